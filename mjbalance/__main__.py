@@ -1,0 +1,3 @@
+from mjbalance.cli import main
+
+raise SystemExit(main())

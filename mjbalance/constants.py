@@ -1,0 +1,52 @@
+"""Paths, MJCF names and the paper's fixed numbers, in one place.
+
+Nothing here is computed: these are names and the values the paper (Xing & Liu, 2011) states.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def _mjcf_dir() -> Path:
+    """The MJCF folder: ``mjbalance/mjcf`` in an installed wheel, the top-level ``mjcf/`` in a source checkout."""
+    packaged = _PACKAGE_DIR / "mjcf"
+    return packaged if (packaged / "one_link.xml").is_file() else _PACKAGE_DIR.parent / "mjcf"
+
+
+MJCF_DIR: Path = _mjcf_dir()
+"""Folder of ``one_link.xml`` ... ``four_link.xml`` and ``common/``."""
+
+MODEL_NAMES: tuple[str, ...] = ("one_link", "two_link", "three_link", "four_link")
+"""The paper's four models, in the order of its sections 1-4."""
+
+FOOT_VARIANTS: tuple[str, ...] = ("contact", "pinned")
+"""``contact``: the foot stands on the floor (planar root joints); ``pinned``: the paper's welded ankle."""
+
+# MJCF names shared by every model file.
+FOOT_BODY = "foot"
+SOLE_GEOM = "sole"
+FLOOR_GEOM = "floor"
+ROOT_JOINTS: tuple[str, str, str] = ("root_x", "root_z", "root_pitch")
+FOOT_FLOOR_SENSOR = "foot_floor"
+BODY_FLOOR_SENSOR = "body_floor"
+STAND_KEY = "stand"
+SIDE_CAMERA = "side"
+TRACK_CAMERA = "track"
+
+# The paper's timing and cost (eq. 3, 6, 9).
+CONTROL_PERIOD_S = 0.01
+"""T: the controller's period and the cost's time step (paper: 0.01 s)."""
+TORQUE_COST_WEIGHT = 0.02
+"""Weight of squared torque relative to squared state error in the per-step cost."""
+IMPULSE_DURATION_S = 0.1
+"""Duration of an impulsive push (paper: 0.1 s), so force = impulse / 0.1 s."""
+GRAVITY_M_S2 = 9.81
+"""Only for closed forms in messages; the simulation uses the compiled model's own gravity."""
+
+DATA_DIR: Path = _PACKAGE_DIR / "data"
+"""Shipped data (push tables, golden values)."""
+TABLES_DIR: Path = DATA_DIR / "tables"
+"""Shipped push tables, one JSON file per model: ``<model>.json``."""

@@ -1,0 +1,67 @@
+"""Controllers behind one small interface (``sim.Controller``), built by name.
+
+- ``lqr``: the paper's baseline, LQR gains for upright standing; for a constant push the desired state is still upright.
+- ``table``: desired state and gains looked up in the push table for the (known) push (``mjbalance.table``).
+- ``online``: the push estimated online by the EKF, then looked up (``mjbalance.estimate``).
+
+Each builder takes the model and the push the case will see (the ``table`` controller reads it as an oracle; the
+``online`` one must not) and returns a batched controller for one case.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from mjbalance.errors import MjBalanceError
+from mjbalance.lqr import solve_lqr
+from mjbalance.models import BalanceModel
+from mjbalance.pushes import PushLike
+from mjbalance.sim import Controller, LinearFeedback
+
+ControllerBuilder = Callable[..., Controller]
+_BUILDERS: dict[str, ControllerBuilder] = {}
+
+
+def register(name: str) -> Callable[[ControllerBuilder], ControllerBuilder]:
+    """Register a controller builder under a name (used by ``make_controller`` and the command line)."""
+
+    def deco(fn: ControllerBuilder) -> ControllerBuilder:
+        _BUILDERS[name] = fn
+        return fn
+
+    return deco
+
+
+def controller_names() -> tuple[str, ...]:
+    _load_optional()
+    return tuple(_BUILDERS)
+
+
+def make_controller(name: str, bm: BalanceModel, push: PushLike | None = None, **options: Any) -> Controller:
+    """Build the named controller for one case of ``bm`` under ``push``."""
+    _load_optional()
+    if name not in _BUILDERS:
+        raise MjBalanceError(f"unknown controller {name!r}; valid: {', '.join(_BUILDERS)}")
+    return _BUILDERS[name](bm, push, **options)
+
+
+@register("lqr")
+def lqr_controller(bm: BalanceModel, push: PushLike | None = None, **_: Any) -> Controller:
+    """LQR for standing upright (the same gains for every push)."""
+    sol = solve_lqr(bm)
+    return LinearFeedback(gains=sol.gains, desired_state=np.zeros(2 * bm.n_joints))
+
+
+def _load_optional() -> None:
+    """Import the modules that register further controllers (table, online) if they are present."""
+    import importlib
+
+    for module in ("mjbalance.table", "mjbalance.online"):
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name != module:
+                raise

@@ -1,0 +1,84 @@
+"""LQR gains for upright standing: the paper's initial values and its baseline controller.
+
+The pinned model is linearized by MuJoCo itself (``mjd_transitionFD`` at the stand keyframe, zero torque, which is
+an equilibrium since every link is vertical). One physics substep's (A, B) is composed over the substeps of a
+control period with the torque held (zero-order hold), giving the exact discrete-time linearization at T = 0.01 s.
+The weights are the paper's per-step cost (eq. 3/6/9): Q = T I, R = 0.02 T I, so the DARE solution P is the cost-to-go
+of the paper's summed cost: J(x0) = x0' P x0.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import scipy.linalg
+
+from mjbalance import constants as C
+from mjbalance.errors import MjBalanceError
+from mjbalance.models import BalanceModel, load_model
+
+
+@dataclass(frozen=True)
+class LqrSolution:
+    """Discrete-time LQR for one model.
+
+    Attributes:
+        gains: K, (n, 2n): tau = -K x.
+        cost_to_go: P, (2n, 2n): the summed cost from x0 is x0' P x0.
+        a, b: the control-period linearization x+ = A x + B tau (joint coordinates, state (q, qdot)).
+        closed_loop_radius: spectral radius of A - B K (< 1 when stable).
+    """
+
+    gains: np.ndarray
+    cost_to_go: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    closed_loop_radius: float
+
+
+def linearize(bm: BalanceModel, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of one control period on the pinned model, about the stand pose with zero torque."""
+    if bm.foot_variant != "pinned":
+        bm = load_model(bm.name, foot="pinned")
+    m = bm.model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)
+    mujoco.mj_forward(m, d)
+    nv, nu = m.nv, m.nu
+    a1 = np.zeros((2 * nv, 2 * nv))
+    b1 = np.zeros((2 * nv, nu))
+    mujoco.mjd_transitionFD(m, d, eps, True, a1, b1, None, None)
+    substeps = round(C.CONTROL_PERIOD_S / m.opt.timestep)
+    a, b = np.eye(2 * nv), np.zeros((2 * nv, nu))
+    for _ in range(substeps):  # x_{i+1} = A1 x_i + B1 u, u held
+        a, b = a1 @ a, a1 @ b + b1
+    # reorder actuators and dofs to the model's joint order (they already are; kept explicit)
+    dofs = np.concatenate([bm.dof_adr, nv + bm.dof_adr])
+    return a[np.ix_(dofs, dofs)], b[np.ix_(dofs, bm.actuator_ids)]
+
+
+def solve_lqr(bm: BalanceModel, torque_weight: float = C.TORQUE_COST_WEIGHT) -> LqrSolution:
+    """The paper's LQR for standing upright; raises if the closed loop is unstable.
+
+    The gains depend only on the pinned body (the foot is not in the linearization), so they are cached per model.
+    """
+    return _solve_lqr(bm.name, float(torque_weight))
+
+
+@functools.lru_cache(maxsize=None)
+def _solve_lqr(name: str, torque_weight: float) -> LqrSolution:
+    bm = load_model(name, foot="pinned")
+    a, b = linearize(bm)
+    n = b.shape[1]
+    period = C.CONTROL_PERIOD_S
+    q = period * np.eye(2 * n)
+    r = torque_weight * period * np.eye(n)
+    p = scipy.linalg.solve_discrete_are(a, b, q, r)
+    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+    radius = float(np.max(np.abs(np.linalg.eigvals(a - b @ k))))
+    if not radius < 1.0:
+        raise MjBalanceError(f"LQR closed loop of {bm.name} is unstable (spectral radius {radius:.4f})")
+    return LqrSolution(gains=k, cost_to_go=p, a=a, b=b, closed_loop_radius=radius)
