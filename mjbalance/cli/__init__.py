@@ -25,6 +25,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "table1",
     "validate",
     "estimate",
+    "compare",
     "limits",
     "video",
     "figures",
