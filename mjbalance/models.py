@@ -152,7 +152,7 @@ class BalanceModel:
     @cached_property
     def root_qpos_adr(self) -> np.ndarray | None:
         """qpos addresses of (root_x, root_z, root_pitch) for the contact foot, None when pinned."""
-        if self.foot_variant == "pinned":
+        if self.foot_variant != "contact":
             return None
         return np.array([self.model.joint(j).qposadr[0] for j in C.ROOT_JOINTS])
 
@@ -294,7 +294,7 @@ def model_spec(name: str) -> mujoco.MjSpec:
 
 def build_spec(name: str, foot_variant: str = "contact", foot: FootGeometry | None = None) -> mujoco.MjSpec:
     """The spec of a model variant: the sole resized to ``foot``, and for ``pinned`` the root joints deleted."""
-    _check_name("foot variant", foot_variant, C.FOOT_VARIANTS)
+    _check_name("foot variant", foot_variant, (*C.FOOT_VARIANTS, "free"))
     foot = foot or FOOT_PRESETS["default"]
     foot.validate()
     spec = model_spec(name)
@@ -311,11 +311,17 @@ def build_spec(name: str, foot_variant: str = "contact", foot: FootGeometry | No
     ly = 2 * sole.size[1]
     m = foot.mass_kg
     body.inertia = [m * (ly**2 + lz**2) / 12, m * (lx**2 + lz**2) / 12, m * (lx**2 + ly**2) / 12]
-    if foot_variant == "pinned":
+    if foot_variant in ("pinned", "free"):
         for joint in C.ROOT_JOINTS:
             spec.delete(spec.joint(joint))
         key = spec.key(C.STAND_KEY)
         key.qpos = np.asarray(key.qpos)[len(C.ROOT_JOINTS) :]
+    if foot_variant == "free":  # a physics check: free-floating, no gravity, nothing to touch
+        body.add_freejoint(name="free")
+        key.qpos = np.concatenate([body.pos, [1.0, 0.0, 0.0, 0.0], key.qpos])
+        spec.option.gravity = [0.0, 0.0, 0.0]
+        for g in spec.geoms:
+            g.contype, g.conaffinity = 0, 0
     return spec
 
 
@@ -349,8 +355,9 @@ def load_model(
 
     Args:
         name: ``one_link``, ``two_link``, ``three_link`` or ``four_link``.
-        foot: ``contact`` (a real foot on the floor), ``pinned`` (the paper's welded ankle), or ``human``
-            (shorthand for the contact foot with the ``human`` preset).
+        foot: ``contact`` (a real foot on the floor), ``pinned`` (the paper's welded ankle), ``human``
+            (shorthand for the contact foot with the ``human`` preset), or ``free`` (a physics check only:
+            free-floating, without gravity or contacts, for momentum tests).
         foot_length: sole length in metres (ankle above its middle unless ``heel_length`` is given).
         heel_length: distance from the ankle back to the heel, metres.
         foot_preset: ``default`` (0.24 m sole, ankle centred) or ``human``.
@@ -358,7 +365,7 @@ def load_model(
     _check_name("model", name, C.MODEL_NAMES)
     if foot == "human":
         foot, foot_preset = "contact", "human"
-    _check_name("foot", foot, (*C.FOOT_VARIANTS, "human"))
+    _check_name("foot", foot, (*C.FOOT_VARIANTS, "human", "free"))
     geometry = foot_geometry(foot_preset, foot_length, heel_length)
     model = build_spec(name, foot, geometry).compile()
     if foot == "contact":

@@ -137,6 +137,8 @@ class SimResult:
     cop: np.ndarray | None = None
     ground_force_n: np.ndarray | None = None
     contact_found: np.ndarray | None = None
+    final_qpos: np.ndarray | None = None
+    final_qvel: np.ndarray | None = None
     warnings: dict[str, int] = field(default_factory=dict)
 
     @property
@@ -373,6 +375,7 @@ def simulate(
             if n
         },
     )
+    result.final_qpos, result.final_qvel = qpos.copy(), qvel.copy()
     if rec:
         result.q, result.qd, result.tau = q_rec, qd_rec, tau_rec
         result.push_force_n = force

@@ -1,0 +1,117 @@
+"""``mjbalance bench``: how fast the closed loop runs against MuJoCo's own limits (a benchmark, not a test).
+
+All three rates are measured in one run, on the same model, cases and threads, so their ratios are meaningful on a
+shared, noisy machine:
+
+- ``closed_loop``: ``sim.simulate`` (the paper's feedback every 10 ms, failure checks and cost) on ``mujoco.batch``;
+- ``open_loop``: ``mujoco.rollout`` of the same number of physics steps with zero torques (the physics limit);
+- ``naive``: a plain Python loop over one ``MjData`` per case, computing the same feedback with numpy.
+
+Rates count physics substeps (2 ms) per second, summed over cases.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+from mjbalance import constants as C
+from mjbalance.lqr import solve_lqr
+from mjbalance.models import load_model
+from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What the benchmark runs (the issue's target setting by default)."""
+
+    model: str = "four_link"
+    foot: str = "contact"
+    n_cases: int = 256
+    nthread: int = 2
+    horizon_s: float = 1.0
+    naive_cases: int = 16
+    repeats: int = 3
+    initial_offset_rad: float = 0.01
+
+
+def _best(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def run_bench(config: BenchConfig = BenchConfig()) -> dict:
+    """Measure the three rates; returns the JSON document ``mjbalance bench --json`` prints."""
+    bm = load_model(config.model, foot=config.foot)
+    m = bm.model
+    n, nj = config.n_cases, bm.n_joints
+    gains = solve_lqr(bm).gains
+    rng = np.random.default_rng(0)
+    # small random lean, flexed slightly where upright sits at a joint's range (the knee's -0.01 rad)
+    lo, hi = bm.joint_range_rad[:, 0], bm.joint_range_rad[:, 1]
+    q0 = np.clip(rng.uniform(-1, 1, (n, nj)) * config.initial_offset_rad, lo + 0.02, hi - 0.02)
+    substeps = round(C.CONTROL_PERIOD_S / m.opt.timestep)
+    n_ctrl = round(config.horizon_s / C.CONTROL_PERIOD_S)
+    n_phys = n_ctrl * substeps
+    # every case runs the whole horizon (a joint-limit "failure" must not shorten the measured work)
+    sim_config = SimConfig(horizon_s=config.horizon_s, nthread=config.nthread, record=False, stop_on_failure=False)
+
+    def closed() -> None:
+        result = simulate(bm, LinearFeedback(gains, np.zeros(2 * nj)), [None] * n, q0=q0, config=sim_config)
+        if result.warnings:
+            raise RuntimeError(f"MuJoCo warnings in the benchmark: {result.warnings}")
+
+    closed()  # warm-up (batch allocation, LQR cache)
+    t_closed = _best(closed, config.repeats)
+
+    data = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, data, m.key(C.STAND_KEY).id)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.zeros(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, data, state0, spec)
+    states = np.tile(state0, (n, 1))
+    states[:, 1 + bm.qpos_adr] = q0  # full-physics state starts with time
+    control = np.zeros((n, n_phys, m.nu))
+    datas = [mujoco.MjData(m) for _ in range(config.nthread)]
+    with mujoco.rollout.Rollout(nthread=config.nthread) as roll:
+
+        def opened() -> None:
+            roll.rollout(m, datas, states, control)
+
+        opened()
+        t_open = _best(opened, config.repeats)
+
+    def naive() -> None:
+        d = mujoco.MjData(m)
+        for c in range(config.naive_cases):
+            mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)
+            d.qpos[bm.qpos_adr] = q0[c]
+            for _ in range(n_ctrl):
+                x = np.concatenate([d.qpos[bm.qpos_adr], d.qvel[bm.dof_adr]])
+                d.ctrl[bm.actuator_ids] = np.clip(-gains @ x, -bm.torque_limit_nm, bm.torque_limit_nm)
+                for _ in range(substeps):
+                    mujoco.mj_step(m, d)
+
+    t_naive = _best(naive, max(1, config.repeats - 1))
+    closed_rate = n * n_phys / t_closed
+    open_rate = n * n_phys / t_open
+    naive_rate = config.naive_cases * n_phys / t_naive
+    return {
+        "config": asdict(config),
+        "mujoco_version": mujoco.__version__,
+        "physics_steps_per_case": n_phys,
+        "closed_loop_steps_per_s": closed_rate,
+        "open_loop_steps_per_s": open_rate,
+        "naive_steps_per_s": naive_rate,
+        "ratio_to_open_loop": closed_rate / open_rate,
+        "speedup_over_naive": closed_rate / naive_rate,
+        "targets": {"ratio_to_open_loop": 0.95, "speedup_over_naive": 3.0},
+    }

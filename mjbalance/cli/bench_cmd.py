@@ -1,0 +1,40 @@
+"""``mjbalance bench``: closed-loop batch vs open-loop rollout vs a plain Python loop (and, with --optimize, the
+optimizer's cost per table entry)."""
+
+from __future__ import annotations
+
+import argparse
+
+from mjbalance.bench import BenchConfig, run_bench
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import positive_float
+from mjbalance.errors import MjBalanceError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmark the batched closed loop (prints JSON with --json)")
+    p.add_argument("--cases", type=int, default=BenchConfig.n_cases, help="simulations per batch (default 256)")
+    p.add_argument("--threads", type=int, default=BenchConfig.nthread, help="MuJoCo threads (default 2)")
+    p.add_argument("--horizon", type=positive_float, default=BenchConfig.horizon_s, help="seconds per case")
+    p.add_argument("--optimize", action="store_true", help="also time one optimized table entry per model")
+    add_json_flag(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    if args.cases < 1 or args.threads < 1:
+        raise MjBalanceError(f"--cases and --threads must be >= 1, got {args.cases} and {args.threads}")
+    result = run_bench(BenchConfig(n_cases=args.cases, nthread=args.threads, horizon_s=args.horizon))
+    text = (
+        f"closed loop {result['closed_loop_steps_per_s']:.3g} steps/s, open loop {result['open_loop_steps_per_s']:.3g},"
+        f" naive {result['naive_steps_per_s']:.3g}: ratio to open loop {result['ratio_to_open_loop']:.3f}"
+        f" (target >= 0.95), speed-up over naive {result['speedup_over_naive']:.2f} (target >= 3)"
+    )
+    if args.optimize:
+        try:
+            from mjbalance.bench_optimize import bench_optimize
+        except ModuleNotFoundError as e:
+            raise MjBalanceError("the optimizer benchmark is not available in this build") from e
+        result["optimize"] = bench_optimize()
+        text += "\noptimize: " + ", ".join(f"{k}: {v}" for k, v in result["optimize"].items())
+    return result, text
