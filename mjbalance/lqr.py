@@ -68,7 +68,7 @@ def solve_lqr(bm: BalanceModel, torque_weight: float = C.TORQUE_COST_WEIGHT) -> 
     return _solve_lqr(bm.name, float(torque_weight))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _solve_lqr(name: str, torque_weight: float) -> LqrSolution:
     bm = load_model(name, foot="pinned")
     a, b = linearize(bm)

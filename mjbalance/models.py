@@ -184,9 +184,7 @@ class BalanceModel:
             try:
                 z = float(height)
             except ValueError:
-                raise MjBalanceError(
-                    f"push height {height!r} in {location!r} is not a number of metres"
-                ) from None
+                raise MjBalanceError(f"push height {height!r} in {location!r} is not a number of metres") from None
             if not math.isfinite(z):
                 raise MjBalanceError(f"push height in {location!r} must be finite")
             return int(self.model.body(body).id), np.array([0.0, 0.0, z])
@@ -370,7 +368,5 @@ def load_model(
     model = build_spec(name, foot, geometry).compile()
     if foot == "contact":
         _settle_stand_key(model)
-    joints = tuple(
-        j for j in _ACTUATED if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) >= 0
-    )
+    joints = tuple(j for j in _ACTUATED if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) >= 0)
     return BalanceModel(name=name, foot_variant=foot, foot=geometry, model=model, joint_names=joints)

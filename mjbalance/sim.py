@@ -64,13 +64,27 @@ def check_gains(gains: np.ndarray, n_joints: int, n_cases: int | None = None) ->
     return k
 
 
+def _per_case(x: np.ndarray | None, n: int, n_cases: int, what: str) -> np.ndarray:
+    """(n,) or (n_cases, n) values per case as (n_cases, n); zeros for None."""
+    if x is None:
+        return np.zeros((n_cases, n))
+    arr = np.asarray(x, dtype=float)
+    if arr.shape not in ((n,), (n_cases, n)):
+        raise MjBalanceError(f"{what} must have shape ({n},) or ({n_cases}, {n}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise MjBalanceError(f"{what} contains NaN or infinite entries")
+    return np.broadcast_to(arr, (n_cases, n))
+
+
 def check_state(x: np.ndarray, n_joints: int, n_cases: int, what: str) -> np.ndarray:
     """A state (q, qdot) per case as (n_cases, 2n); raises for a wrong shape or non-finite entries."""
     arr = np.asarray(x, dtype=float)
     if arr.shape == (2 * n_joints,):
         arr = np.broadcast_to(arr, (n_cases, 2 * n_joints))
     if arr.shape != (n_cases, 2 * n_joints):
-        raise MjBalanceError(f"{what} must have shape ({2 * n_joints},) or ({n_cases}, {2 * n_joints}), got {arr.shape}")
+        raise MjBalanceError(
+            f"{what} must have shape ({2 * n_joints},) or ({n_cases}, {2 * n_joints}), got {arr.shape}"
+        )
     if not np.all(np.isfinite(arr)):
         raise MjBalanceError(f"{what} contains NaN or infinite entries")
     return arr
@@ -231,12 +245,8 @@ def simulate(
         raise MjBalanceError("simulate needs at least one case (one push or None per case)")
     nj = bm.n_joints
     x0 = np.zeros((n_cases, 2 * nj))
-    if q0 is not None:
-        x0[:, :nj] = check_state(np.concatenate([np.broadcast_to(q0, (n_cases, nj)), np.zeros((n_cases, nj))], 1),
-                                 nj, n_cases, "initial angles")[:, :nj]  # fmt: skip
-    if qd0 is not None:
-        x0[:, nj:] = check_state(np.concatenate([np.zeros((n_cases, nj)), np.broadcast_to(qd0, (n_cases, nj))], 1),
-                                 nj, n_cases, "initial velocities")[:, nj:]  # fmt: skip
+    x0[:, :nj] = _per_case(q0, nj, n_cases, "initial angles")
+    x0[:, nj:] = _per_case(qd0, nj, n_cases, "initial velocities")
     controller.reset(n_cases)
     if cost_reference is None:
         cost_reference = getattr(controller, "desired_state", np.zeros(2 * nj))
@@ -370,9 +380,7 @@ def simulate(
         fail_time_s=fail_time,
         fail_reason=reasons,
         warnings={
-            _WARNING_NAMES[i]: int(n)
-            for i, n in enumerate((batch.warning[:, :, 0] - warnings0).sum(axis=0))
-            if n
+            _WARNING_NAMES[i]: int(n) for i, n in enumerate((batch.warning[:, :, 0] - warnings0).sum(axis=0)) if n
         },
     )
     result.final_qpos, result.final_qvel = qpos.copy(), qvel.copy()

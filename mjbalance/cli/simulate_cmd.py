@@ -62,5 +62,6 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         )
         out["out"] = args.out
     verdict = "balanced" if out["balanced"] else f"FELL at {out['fail_time_s']:.2f} s ({out['fail_reason']})"
-    text = f"{bm.name} ({bm.foot_variant}) under {push.text()} with {args.controller}: {verdict}; cost {out['cost']:.4f}"
+    text = f"{bm.name} ({bm.foot_variant}) under {push.text()} with {args.controller}: {verdict}"
+    text += f"; cost {out['cost']:.4f}"
     return out, text

@@ -1,0 +1,22 @@
+"""Shared fixtures. Headless rendering uses EGL unless the environment says otherwise (set before mujoco loads)."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import pytest  # noqa: E402
+
+from mjbalance.models import load_model  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def model_cache():
+    cache = {}
+
+    def get(name: str, foot: str = "contact"):
+        if (name, foot) not in cache:
+            cache[name, foot] = load_model(name, foot=foot)
+        return cache[name, foot]
+
+    return get
