@@ -1,0 +1,551 @@
+"""Online push estimation: an extended Kalman filter on the model's own dynamics (paper section 1.3, Fig. 2).
+
+The robot does not know the push. From the joint encoders (angles, with noise) and the torques it applied, a bank of
+extended Kalman filters (filterpy's ``ExtendedKalmanFilter``) estimates the joint state and the push:
+
+- **State** of each filter: joint angles q (n), velocities qdot (n) and the push force F (1, signed, N) at the
+  filter's push site. The push is modelled as a random walk (``force_walk_n_per_sqrt_s``), which lets one filter
+  follow a constant push, a step, a ramp or a reversal.
+- **Prediction** uses the pinned model itself: the joint torques and the push's generalized force
+  ``J_x(point)^T F`` (the x row of the point Jacobian from ``mujoco.mj_jac``) enter ``qfrc_applied`` and MuJoCo steps
+  the control period (5 physics substeps, torques and push held). The state Jacobian comes from
+  ``mujoco.mjd_transitionFD`` of one substep, composed over the substeps; the push's column is B J_x^T.
+- **Measurement**: the encoder angles, z = q + v, v ~ N(0, (noise_deg)^2) per joint (velocities are not measured).
+- **Location**: one filter per push site (head, chest, hip, knee where the model has it). Each filter's innovation
+  log-likelihood is summed with a forgetting time ``site_memory_s``; the most likely filter gives the site, the
+  push and the state (multiple-model adaptive estimation).
+- **one_link**: every point of the single link moves along the same direction, so the generalized force of a push is
+  -F h cos(theta) whatever the site: **only the moment F*h about the ankle is observable**, never F and h apart.
+  The one-link bank therefore has a single filter whose push state is the moment (N.m); the size it reports is the
+  moment divided by the height of an *assumed* site (``one_link_assumed_site``, head by default), and the site is
+  reported as not observable.
+
+**Impulse or constant** (``PushDetector``): a push starts when the estimated force leaves a dead band (a fixed
+floor and a multiple of its own standard deviation). If it falls back into the band within ``impulse_max_s`` it was
+an impulse (a short burst): its size is the integral of the estimated force over the burst. If it stays out longer,
+it is a constant push that the estimate follows. During a burst, before the kind is known, the running integral is
+the provisional impulse.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import scipy.stats
+from filterpy.kalman import ExtendedKalmanFilter
+
+from mjbalance import constants as C
+from mjbalance.errors import MjBalanceError
+from mjbalance.models import BalanceModel, load_model
+
+MIN_NOISE_RAD = 1e-6
+"""Floor on the encoder noise the filter assumes, so a noise-free encoder (0 deg) keeps R invertible."""
+
+FD_EPS = 1e-6
+"""Finite-difference step of ``mjd_transitionFD`` (the same as the LQR linearization)."""
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Tuning of the push estimator (units in the names).
+
+    Attributes:
+        noise_deg: encoder angle noise (standard deviation) the filter assumes, degrees, >= 0.
+        force_walk_n_per_sqrt_s: random-walk intensity of the push force: its standard deviation grows by this
+            much in one second without measurements. Large enough to follow a 0.1 s impulse, small enough to
+            average out the encoder noise.
+        initial_force_std_n: prior standard deviation of the push force at the start (the push is unknown).
+        angle_process_std_rad: model error per control period on the angles (the filter's pinned model against a
+            real foot).
+        velocity_process_std_rad_s: model error per control period on the velocities.
+        sites: the push sites of the bank; None: every site of the model (ignored for one_link).
+        site_memory_s: forgetting time of the summed innovation log-likelihood that picks the site.
+        one_link_assumed_site: the site one_link's moment is divided by to report a size.
+        jump_window: control periods over which the normalized innovation squared is summed to detect a sudden change
+            of the push (its onset, end, or a step).
+        jump_probability: the chi-square tail probability below which that sum declares a jump.
+        jump_force_std_n: on a jump, the force variance is raised to at least this standard deviation, so the filter
+            re-learns the push within a few periods instead of creeping at the random-walk rate.
+        onset_force_n: dead band floor: below this estimated |force| there is no push.
+        onset_sigma: dead band in standard deviations of the force estimate.
+        impulse_max_s: a burst that ends within this time is an impulse; longer is a constant push.
+    """
+
+    noise_deg: float = 0.1
+    force_walk_n_per_sqrt_s: float = 0.5
+    initial_force_std_n: float = 60.0
+    angle_process_std_rad: float = 1e-5
+    velocity_process_std_rad_s: float = 5e-4
+    sites: tuple[str, ...] | None = None
+    site_memory_s: float = 0.5
+    one_link_assumed_site: str = "head"
+    jump_window: int = 3
+    jump_probability: float = 1e-3
+    jump_force_std_n: float = 60.0
+    onset_force_n: float = 4.0
+    onset_sigma: float = 3.0
+    impulse_max_s: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in (
+            "noise_deg",
+            "force_walk_n_per_sqrt_s",
+            "initial_force_std_n",
+            "angle_process_std_rad",
+            "velocity_process_std_rad_s",
+            "onset_force_n",
+            "onset_sigma",
+        ):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise MjBalanceError(f"estimator {name} must be a finite number >= 0, got {value!r}")
+        for name in ("site_memory_s", "impulse_max_s"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise MjBalanceError(f"estimator {name} must be a finite number > 0, got {value!r}")
+        if self.sites is not None and not self.sites:
+            raise MjBalanceError("estimator sites must name at least one site (or be None for all)")
+
+    @property
+    def noise_rad(self) -> float:
+        return math.radians(self.noise_deg)
+
+
+def default_config() -> EstimatorConfig:
+    return EstimatorConfig()
+
+
+@dataclass(frozen=True)
+class PushEstimate:
+    """What the estimator believes after one control step.
+
+    Attributes:
+        time_s: time of the measurement.
+        force_n: estimated signed force at ``site`` (for one_link: moment / assumed site height).
+        force_std_n: its standard deviation.
+        moment_nm: estimated push moment about the ankle in the stand pose (F * h), signed.
+        site: the most likely site (for one_link the assumed one).
+        site_observable: False for one_link (only the moment is observable).
+        site_probabilities: posterior probability of each site of the bank.
+        phase: ``none`` (no push), ``burst`` (a push began, kind not yet known), ``impulse`` (the last push was a
+            short burst; it is over), ``constant`` (a lasting push).
+        kind: ``impulse`` or ``constant`` once known, else None.
+        size: the push size for the table: |impulse| (N.s) for an impulse or burst, |force| (N) for a constant push.
+        direction: +1 or -1 (0 when there is no push).
+        q, qd: the estimated joint state.
+    """
+
+    time_s: float
+    force_n: float
+    force_std_n: float
+    moment_nm: float
+    site: str
+    site_observable: bool
+    site_probabilities: dict[str, float]
+    phase: str
+    kind: str | None
+    size: float
+    direction: int
+    q: np.ndarray
+    qd: np.ndarray
+
+    def summary(self) -> dict:
+        """JSON-ready fields (without the state)."""
+        return {
+            "time_s": round(self.time_s, 6),
+            "force_n": self.force_n,
+            "force_std_n": self.force_std_n,
+            "moment_nm": self.moment_nm,
+            "site": self.site,
+            "site_probabilities": self.site_probabilities,
+            "phase": self.phase,
+            "kind": self.kind,
+            "size": self.size,
+            "direction": self.direction,
+        }
+
+
+class _MujocoEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the nonlinear prediction done by a MuJoCo rollout (``predict_x``)."""
+
+    def __init__(self, dim_x: int, dim_z: int, fx) -> None:
+        super().__init__(dim_x, dim_z)
+        self._fx = fx
+
+    def predict_x(self, u=0) -> None:
+        self.x = self._fx(self.x, u)
+
+
+def pinned_model(bm: BalanceModel) -> BalanceModel:
+    """The pinned variant of ``bm`` (the filter's prediction model)."""
+    return bm if bm.foot_variant == "pinned" else load_model(bm.name, foot="pinned")
+
+
+class SiteFilter:
+    """One EKF of the bank: joint state and the push force at one point."""
+
+    def __init__(self, pm: BalanceModel, location: str, config: EstimatorConfig, scale: float = 1.0) -> None:
+        """``pm``: the pinned model; ``location``: the push point; ``scale``: push state units per newton at the point
+        (1 for a force; h for one_link's moment, so that the state is F*h)."""
+        self.pm = pm
+        self.location = location
+        self.scale = scale
+        self.config = config
+        m = pm.model
+        self._m = m
+        self._d = mujoco.MjData(m)
+        self._body, self._point = pm.push_point(location)
+        n = pm.n_joints
+        self.n = n
+        if m.nv != n or not np.array_equal(pm.dof_adr, np.arange(n)) or not np.all(m.actuator_gear[:, 0] == 1):
+            raise MjBalanceError(f"{pm.name}: the estimator needs a pinned model with one unit-gear motor per joint")
+        self._substeps = round(C.CONTROL_PERIOD_S / m.opt.timestep)
+        self._jacp = np.zeros((3, m.nv))
+        self._a1 = np.zeros((2 * m.nv, 2 * m.nv))
+        self._b1 = np.zeros((2 * m.nv, m.nu))
+        self._act_of_dof = np.empty(n, dtype=int)
+        for j in range(n):
+            self._act_of_dof[j] = pm.actuator_ids[j]
+        dim_x = 2 * n + 1
+        self.ekf = _MujocoEKF(dim_x, n, self._fx)
+        self._h = np.hstack([np.eye(n), np.zeros((n, n + 1))])
+        period = C.CONTROL_PERIOD_S
+        self.ekf.Q = np.diag(
+            [config.angle_process_std_rad**2] * n
+            + [config.velocity_process_std_rad_s**2] * n
+            + [(scale * config.force_walk_n_per_sqrt_s) ** 2 * period]
+        )
+        self.ekf.R = np.eye(n) * max(config.noise_rad, MIN_NOISE_RAD) ** 2
+        self._jump_threshold = float(scipy.stats.chi2.isf(config.jump_probability, n * config.jump_window))
+        self.reset()
+
+    def reset(self, q0: np.ndarray | None = None, qd0: np.ndarray | None = None) -> None:
+        """Start from a known state (default upright at rest) and an unknown push."""
+        n = self.n
+        x = np.zeros((2 * n + 1, 1))
+        if q0 is not None:
+            x[:n, 0] = q0
+        if qd0 is not None:
+            x[n : 2 * n, 0] = qd0
+        self.ekf.x = x
+        p0 = np.zeros(2 * n + 1)
+        p0[:n] = max(self.config.noise_rad, MIN_NOISE_RAD) ** 2
+        p0[n : 2 * n] = (10 * self.config.velocity_process_std_rad_s) ** 2
+        p0[-1] = (self.scale * self.config.initial_force_std_n) ** 2
+        self.ekf.P = np.diag(p0)
+        self._nis: list[float] = []
+        self.jumped = False
+
+    # --- the model -------------------------------------------------------------------------------------------
+    def push_dofs(self, q: np.ndarray) -> np.ndarray:
+        """Generalized force of a unit x-force at the push point, at posture q (the x row of mj_jac)."""
+        m, d = self._m, self._d
+        d.qpos[:] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        world = d.xpos[self._body] + d.xmat[self._body].reshape(3, 3) @ self._point
+        mujoco.mj_jac(m, d, self._jacp, None, world, self._body)
+        return self._jacp[0].copy()
+
+    def _load(self, x: np.ndarray, tau: np.ndarray, g: np.ndarray) -> None:
+        n = self.n
+        d = self._d
+        d.qpos[:] = x[:n]
+        d.qvel[:] = x[n : 2 * n]
+        d.ctrl[:] = 0.0
+        d.act[:] = 0.0
+        d.qfrc_applied[:] = tau + g * (x[2 * n] / self.scale)
+        d.xfrc_applied[:] = 0.0
+        d.time = 0.0
+
+    def _fx(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nonlinear prediction over one control period; also sets ``ekf.F`` (the state Jacobian)."""
+        n = self.n
+        m, d = self._m, self._d
+        xf = np.asarray(x, float).ravel()
+        tau = np.zeros(m.nv)
+        tau[:] = np.asarray(u, float).ravel()
+        g = self.push_dofs(xf[:n])
+        # Jacobian at the start of the period: one substep from transitionFD, composed over the substeps.
+        self._load(xf, tau, g)
+        mujoco.mj_forward(m, d)
+        mujoco.mjd_transitionFD(m, d, FD_EPS, True, self._a1, self._b1, None, None)
+        a1 = self._a1
+        b1 = self._b1[:, self._act_of_dof]  # columns in dof order (ctrl = 0, so no clamping in the FD)
+        a, b = np.eye(2 * n), np.zeros((2 * n, n))
+        for _ in range(self._substeps):
+            a, b = a1 @ a, a1 @ b + b1
+        jac = np.eye(2 * n + 1)
+        jac[: 2 * n, : 2 * n] = a
+        jac[: 2 * n, 2 * n] = b @ g / self.scale
+        self.ekf.F = jac
+        # the rollout itself
+        self._load(xf, tau, g)
+        for _ in range(self._substeps):
+            mujoco.mj_step(m, d)
+        out = xf.copy()
+        out[:n] = d.qpos
+        out[n : 2 * n] = d.qvel
+        return out.reshape(-1, 1)
+
+    def step(self, tau_applied: np.ndarray, z: np.ndarray) -> float:
+        """Predict over one period with the applied torques, update with the encoder angles; the log-likelihood.
+
+        Before the update the normalized innovation squared (NIS) of the last ``jump_window`` periods is tested
+        against its chi-square bound; a jump raises the force variance (see ``EstimatorConfig``).
+        """
+        ekf = self.ekf
+        ekf.predict(np.asarray(tau_applied, float))
+        zc = np.asarray(z, float).reshape(-1, 1)
+        h = self._h
+        y = zc - h @ ekf.x
+        s = h @ ekf.P @ h.T + ekf.R
+        self._nis.append(float((y.T @ np.linalg.solve(s, y)).item()))
+        if len(self._nis) > self.config.jump_window:
+            self._nis.pop(0)
+        self.jumped = False
+        if len(self._nis) == self.config.jump_window and sum(self._nis) > self._jump_threshold:
+            i = 2 * self.n
+            floor = (self.scale * self.config.jump_force_std_n) ** 2
+            if ekf.P[i, i] < floor:
+                ekf.P[i, i] = floor
+            self._nis.clear()
+            self.jumped = True
+        ekf.update(zc, lambda _x: h, lambda x: h @ x)
+        y = ekf.y
+        s = ekf.S
+        _, logdet = np.linalg.slogdet(s)
+        return -0.5 * float((y.T @ np.linalg.solve(s, y)).item()) - 0.5 * logdet - 0.5 * self.n * math.log(2 * math.pi)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.ekf.x.ravel()
+
+    @property
+    def force_n(self) -> float:
+        return float(self.ekf.x[2 * self.n, 0] / self.scale)
+
+    @property
+    def force_std_n(self) -> float:
+        return float(math.sqrt(max(self.ekf.P[2 * self.n, 2 * self.n], 0.0)) / self.scale)
+
+
+@dataclass
+class PushDetector:
+    """Tells a short burst (impulse) from a lasting (constant) push in a stream of force estimates.
+
+    Phases: ``none`` -> ``burst`` when |F| leaves the dead band; ``burst`` -> ``impulse`` if it returns within
+    ``impulse_max_s`` (size: the integral of the estimate over the burst), ``burst`` -> ``constant`` if it does
+    not. ``impulse`` and ``constant`` go back to ``burst`` at the next onset (``impulse``) or to ``none`` when the
+    constant push ends.
+    """
+
+    onset_force_n: float
+    onset_sigma: float
+    impulse_max_s: float
+    phase: str = "none"
+    burst_start_s: float = 0.0
+    burst_impulse_ns: float = 0.0
+    last_impulse_ns: float = 0.0
+    last_impulse_time_s: float = -math.inf
+    events: list[dict] = field(default_factory=list)
+
+    def reset(self) -> None:
+        self.phase = "none"
+        self.burst_start_s = 0.0
+        self.burst_impulse_ns = 0.0
+        self.last_impulse_ns = 0.0
+        self.last_impulse_time_s = -math.inf
+        self.events = []
+
+    def band_n(self, force_std_n: float) -> float:
+        return max(self.onset_force_n, self.onset_sigma * force_std_n)
+
+    def update(self, t_s: float, force_n: float, force_std_n: float, dt_s: float) -> str:
+        out = abs(force_n) > self.band_n(force_std_n)
+        if self.phase in ("none", "impulse"):
+            if out:
+                self.phase = "burst"
+                self.burst_start_s = t_s
+                self.burst_impulse_ns = force_n * dt_s
+        elif self.phase == "burst":
+            self.burst_impulse_ns += force_n * dt_s
+            if not out:
+                self.phase = "impulse"
+                self.last_impulse_ns = self.burst_impulse_ns
+                self.last_impulse_time_s = t_s
+                self.events.append({"time_s": round(t_s, 6), "kind": "impulse", "size": self.burst_impulse_ns})
+            elif t_s - self.burst_start_s > self.impulse_max_s:
+                self.phase = "constant"
+                self.events.append({"time_s": round(t_s, 6), "kind": "constant", "size": force_n})
+        elif self.phase == "constant" and not out:
+            self.phase = "none"
+            self.events.append({"time_s": round(t_s, 6), "kind": "end", "size": 0.0})
+        return self.phase
+
+
+class PushEstimator:
+    """The estimator of one case: a bank of site filters, the site choice and the impulse/constant detector.
+
+    Call ``observe(time_s, q_measured, tau_applied_before)`` once per control period with the encoder angles at
+    ``time_s`` and the torques applied over the period that ended then (ignored at the first call).
+    """
+
+    def __init__(self, bm: BalanceModel, config: EstimatorConfig = EstimatorConfig()) -> None:
+        self.config = config
+        self.model_name = bm.name
+        pm = pinned_model(bm)
+        self.pm = pm
+        self.site_observable = pm.n_joints > 1
+        if not self.site_observable:
+            site = config.one_link_assumed_site
+            pm.site_id(site)  # raises for a site the model lacks
+            h = pm.site_height_m(site)
+            self.filters = [SiteFilter(pm, site, config, scale=h)]
+        else:
+            sites = config.sites if config.sites is not None else pm.site_names
+            for s in sites:
+                pm.site_id(s)  # raises with the valid names
+            self.filters = [SiteFilter(pm, s, config) for s in sites]
+        self.sites = tuple(f.location for f in self.filters)
+        self.heights_m = {s: pm.site_height_m(s) for s in self.sites}
+        self.detector = PushDetector(config.onset_force_n, config.onset_sigma, config.impulse_max_s)
+        self._decay = math.exp(-C.CONTROL_PERIOD_S / config.site_memory_s)
+        self.reset()
+
+    def reset(self, q0: np.ndarray | None = None, qd0: np.ndarray | None = None) -> None:
+        for f in self.filters:
+            f.reset(q0, qd0)
+        self._score = np.zeros(len(self.filters))
+        self.detector.reset()
+        self._started = False
+        self._best = 0
+        self.latest: PushEstimate | None = None
+
+    def site_probabilities(self) -> np.ndarray:
+        s = self._score - self._score.max()
+        p = np.exp(s)
+        return p / p.sum()
+
+    def observe(self, time_s: float, q_measured: np.ndarray, tau_applied: np.ndarray | None) -> PushEstimate:
+        """One control step of the bank; returns the current estimate."""
+        z = np.asarray(q_measured, float).ravel()
+        if self._started:
+            tau = np.zeros(self.pm.n_joints) if tau_applied is None else np.asarray(tau_applied, float).ravel()
+            for i, f in enumerate(self.filters):
+                ll = f.step(tau, z)
+                self._score[i] = self._decay * self._score[i] + ll
+        self._started = True
+        prob = self.site_probabilities()
+        best = int(np.argmax(prob))
+        self._best = best
+        f = self.filters[best]
+        force, std = f.force_n, f.force_std_n
+        phase = self.detector.update(time_s, force, std, C.CONTROL_PERIOD_S)
+        if phase in ("burst", "impulse"):
+            signed = self.detector.burst_impulse_ns if phase == "burst" else self.detector.last_impulse_ns
+            kind = "impulse"
+        elif phase == "constant":
+            signed, kind = force, "constant"
+        else:
+            signed, kind = 0.0, None
+        x = f.x
+        n = self.pm.n_joints
+        est = PushEstimate(
+            time_s=float(time_s),
+            force_n=force,
+            force_std_n=std,
+            moment_nm=force * self.heights_m[f.location],
+            site=f.location,
+            site_observable=self.site_observable,
+            site_probabilities={s: float(p) for s, p in zip(self.sites, prob, strict=True)},
+            phase=phase,
+            kind=kind,
+            size=abs(float(signed)),
+            direction=0 if signed == 0 else (1 if signed > 0 else -1),
+            q=x[:n].copy(),
+            qd=x[n : 2 * n].copy(),
+        )
+        self.latest = est
+        return est
+
+    def generalized_push(self, q: np.ndarray) -> np.ndarray:
+        """The estimated push as joint torques at posture q: sum over the bank of p_i J_x,i^T F_i (N.m)."""
+        prob = self.site_probabilities()
+        out = np.zeros(self.pm.n_joints)
+        for p, f in zip(prob, self.filters, strict=True):
+            if p > 1e-6:
+                out += p * f.push_dofs(q) * f.force_n
+        return out
+
+    @property
+    def best_filter(self) -> SiteFilter:
+        return self.filters[self._best]
+
+
+class EstimatingController:
+    """A batched controller that sees the robot only through noisy encoders and a ``PushEstimator`` per case.
+
+    Each control step, per case: the encoder angles (true angles plus Gaussian noise of ``config.noise_deg``,
+    drawn from ``seed``) go to the case's estimator with the torques applied over the last period; ``policy`` turns
+    the estimate into torques, which are clipped to the torque limits here (exactly as the simulator clips them), so
+    the estimator is told the torques that were really applied. The true push is never read.
+
+    The default ``policy`` is the upright LQR on the estimated state (output feedback), which is what
+    ``mjbalance estimate`` runs; ``mjbalance.online`` overrides it with the table lookup.
+
+    After a run, ``history[c]`` holds the ``PushEstimate`` of every step of case c.
+    """
+
+    def __init__(
+        self, bm: BalanceModel, config: EstimatorConfig = EstimatorConfig(), seed: int = 0, compensate: bool = True
+    ) -> None:
+        self.bm = bm
+        self.compensate = compensate
+        self.config = config
+        self.seed = int(seed)
+        self._template = PushEstimator(bm, config)
+        self._tau_max = bm.torque_limit_nm
+        self.estimators: list[PushEstimator] = []
+        self.history: list[list[PushEstimate]] = []
+
+    def reset(self, n_cases: int) -> None:
+        self.n_cases = n_cases
+        self.estimators = [self._template] + [PushEstimator(self.bm, self.config) for _ in range(n_cases - 1)]
+        for e in self.estimators:
+            e.reset()
+        self.history = [[] for _ in range(n_cases)]
+        self._rng = np.random.default_rng(self.seed)
+        self._last_tau = np.zeros((n_cases, self.bm.n_joints))
+        self.reset_policy(n_cases)
+
+    def reset_policy(self, n_cases: int) -> None:
+        from mjbalance.lqr import solve_lqr
+
+        self._k_lqr = solve_lqr(self.bm).gains
+
+    def policy(self, case: int, est: PushEstimate) -> np.ndarray:
+        """Torques (before clipping) for one case from its estimate: LQR on the estimated state, and with
+        ``compensate`` the estimated push's generalized force cancelled (tau_ff = -J_x^T F_hat at the chosen site)."""
+        tau = -self._k_lqr @ np.concatenate([est.q, est.qd])
+        if self.compensate and est.phase != "none":
+            tau = tau - self.estimators[case].generalized_push(est.q)
+        return tau
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        n_cases, n = q.shape
+        noise = self._rng.normal(0.0, self.config.noise_rad, size=(n_cases, n))
+        z = q + noise
+        out = np.zeros((n_cases, n))
+        for c in range(n_cases):
+            if not np.all(np.isfinite(q[c])):
+                continue
+            est = self.estimators[c].observe(time_s, z[c], self._last_tau[c])
+            self.history[c].append(est)
+            out[c] = np.clip(self.policy(c, est), -self._tau_max, self._tau_max)
+        self._last_tau = out
+        return out
