@@ -11,6 +11,19 @@ reversals, moving sites) shares the same interface, which is all the simulator u
 Text form (command line): ``KIND:SIZE@WHERE[,t=START][,d=DURATION]``, e.g. ``impulse:10@head``,
 ``constant:-20@chest,t=0.5``, ``impulse:8@torso+0.3`` (0.3 m up the torso from its joint). A negative size pushes
 to -x.
+
+Time-varying profiles (``PushProfile``; constructors ``ramp_profile``, ``step_profile``, ``reverse_profile``,
+``move_profile``, ``knots_profile``) have their own text form, read by ``parse_profile`` (``parse_any_push`` reads
+both forms). Forces in N, signed (negative: toward -x); times in s:
+
+- ``ramp:F0>F1@WHERE[,t=START][,d=DURATION]``: F0 at START rising linearly to F1 at START+DURATION (default 0.5 s),
+  then held; e.g. ``ramp:0>40@head,t=0.5,d=1``.
+- ``step:F0>F1@WHERE,t=T_STEP[,s=START]``: F0 from START (default 0), F1 from T_STEP on; e.g. ``step:20>35@head,t=1``.
+- ``reverse:F@WHERE,t=T_REV[,s=START]``: F, then -F from T_REV on (a step to the opposite direction).
+- ``move:F@WHERE1>WHERE2,t=T_MOVE[,s=START]``: F at WHERE1, from T_MOVE on at WHERE2; e.g. ``move:30@head>hip,t=1``.
+- ``knots:T=F;T=F;...@WHERE[;T=WHERE2...][,hold=0]``: piecewise linear through the knots (two knots at one time
+  make a step), held after the last unless ``hold=0``; WHERE may change at the listed times. Every profile's
+  ``text()`` gives this form (or the form it was made from).
 """
 
 from __future__ import annotations
@@ -130,6 +143,8 @@ class PushProfile:
     forces_n: tuple[float, ...]
     sites: tuple[tuple[float, str], ...] = ((0.0, "head"),)
     hold_last: bool = True
+    label: str = ""
+    """The text form it was made from (``text()`` falls back to the ``knots:`` form); no effect on the force."""
 
     def __post_init__(self) -> None:
         t = np.asarray(self.times_s, float)
@@ -169,6 +184,22 @@ class PushProfile:
     def locations(self) -> tuple[str, ...]:
         return tuple(dict.fromkeys(loc for _, loc in self.sites))
 
+    def force_at_n(self, t_s: float) -> float:
+        """The signed force at time t (after the step at a duplicated knot time)."""
+        return float(self._force(np.asarray([t_s + 1e-12]))[0])
+
+    def impulse_ns(self, t0_s: float, t1_s: float) -> float:
+        """The impulse delivered over [t0, t1] (the exact integral of the piecewise-linear force), N.s."""
+        return self.mean_force_n(t0_s, t1_s) * (t1_s - t0_s)
+
+    def text(self) -> str:
+        """A text form that ``parse_profile`` reads back into the same force and locations."""
+        if self.label:
+            return self.label
+        knots = ";".join(f"{t:g}={f:g}" for t, f in zip(self.times_s, self.forces_n, strict=True))
+        where = self.sites[0][1] + "".join(f";{t:g}={loc}" for t, loc in self.sites[1:])
+        return f"knots:{knots}@{where}" + ("" if self.hold_last else ",hold=0")
+
 
 _PUSH_RE = re.compile(r"^(?P<kind>[a-z]+):(?P<size>[^@]+)@(?P<where>[^,]+)(?P<opts>(,[^,]+)*)$")
 
@@ -205,3 +236,147 @@ def parse_push(text: str) -> Push:
         start_s=opts["t"],
         duration_s=opts["d"],
     )
+
+
+# --- time-varying profiles: constructors and text form ------------------------------------------------------------
+PROFILE_KINDS: tuple[str, ...] = ("ramp", "step", "reverse", "move", "knots")
+DEFAULT_RAMP_S = 0.5
+"""Duration of a ramp when the text form gives none."""
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise MjBalanceError(f"push profile {name} must be a finite number, got {value!r}")
+    return value
+
+
+def ramp_profile(
+    from_n: float, to_n: float, duration_s: float = DEFAULT_RAMP_S, start_s: float = 0.0, location: str = "head"
+) -> PushProfile:
+    """Force rising (or falling) linearly from ``from_n`` at ``start_s`` to ``to_n`` after ``duration_s``, then held."""
+    f0, f1 = _finite("start force", from_n), _finite("end force", to_n)
+    t0 = _finite_nonneg("start time", start_s)
+    d = _finite("ramp duration", duration_s)
+    if d <= 0:
+        raise MjBalanceError(f"ramp duration must be > 0 s, got {duration_s!r}")
+    label = f"ramp:{f0:g}>{f1:g}@{location}" + (f",t={t0:g}" if t0 else "") + f",d={d:g}"
+    return PushProfile((t0, t0 + d), (f0, f1), ((0.0, location),), True, label)
+
+
+def step_profile(
+    from_n: float, to_n: float, step_s: float, start_s: float = 0.0, location: str = "head"
+) -> PushProfile:
+    """A constant ``from_n`` from ``start_s``, stepping to ``to_n`` at ``step_s`` (size or direction change)."""
+    f0, f1 = _finite("force before the step", from_n), _finite("force after the step", to_n)
+    t0 = _finite_nonneg("start time", start_s)
+    ts = _finite_nonneg("step time", step_s)
+    if ts < t0:
+        raise MjBalanceError(f"the step time {ts:g} s comes before the start {t0:g} s")
+    label = f"step:{f0:g}>{f1:g}@{location},t={ts:g}" + (f",s={t0:g}" if t0 else "")
+    return PushProfile((t0, ts, ts), (f0, f0, f1), ((0.0, location),), True, label)
+
+
+def reverse_profile(force_n: float, reverse_s: float, start_s: float = 0.0, location: str = "head") -> PushProfile:
+    """A constant ``force_n`` that reverses to ``-force_n`` at ``reverse_s``."""
+    p = step_profile(force_n, -float(force_n), reverse_s, start_s, location)
+    label = f"reverse:{p.forces_n[0]:g}@{location},t={p.times_s[1]:g}" + (f",s={p.times_s[0]:g}" if start_s else "")
+    return PushProfile(p.times_s, p.forces_n, p.sites, True, label)
+
+
+def move_profile(
+    force_n: float, from_location: str, to_location: str, move_s: float, start_s: float = 0.0
+) -> PushProfile:
+    """A constant ``force_n`` from ``start_s`` at ``from_location`` that moves to ``to_location`` at ``move_s``."""
+    f = _finite("force", force_n)
+    t0 = _finite_nonneg("start time", start_s)
+    tm = _finite_nonneg("move time", move_s)
+    if tm < t0:
+        raise MjBalanceError(f"the move time {tm:g} s comes before the start {t0:g} s")
+    if not from_location or not to_location:
+        raise MjBalanceError("a moving push needs two locations, e.g. move:30@head>hip,t=1")
+    label = f"move:{f:g}@{from_location}>{to_location},t={tm:g}" + (f",s={t0:g}" if t0 else "")
+    return PushProfile((t0,), (f,), ((0.0, from_location), (tm, to_location)), True, label)
+
+
+def knots_profile(
+    knots: list[tuple[float, float]], sites: list[tuple[float, str]], hold_last: bool = True
+) -> PushProfile:
+    """A piecewise-linear profile through ``(time_s, force_n)`` knots with a ``(from_time_s, location)`` schedule."""
+    return PushProfile(tuple(float(t) for t, _ in knots), tuple(float(f) for _, f in knots), tuple(sites), hold_last)
+
+
+_PROFILE_RE = re.compile(r"^(?P<kind>[a-z]+):(?P<body>[^@]+)@(?P<where>[^,]+)(?P<opts>(,[^,]+)*)$")
+_PROFILE_FORMS = (
+    "ramp:F0>F1@WHERE[,t=START][,d=DURATION], step:F0>F1@WHERE,t=T_STEP[,s=START], "
+    "reverse:F@WHERE,t=T_REV[,s=START], move:F@WHERE1>WHERE2,t=T_MOVE[,s=START], knots:T=F;T=F@WHERE[,hold=0]"
+)
+
+
+def _number(text: str, what: str, whole: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise MjBalanceError(f"{what} {text!r} in {whole!r} is not a number; forms: {_PROFILE_FORMS}") from None
+    if not math.isfinite(value):
+        raise MjBalanceError(f"{what} in {whole!r} must be finite")
+    return value
+
+
+def parse_profile(text: str) -> PushProfile:
+    """Read the text form of a time-varying push (see the module docstring)."""
+    m = _PROFILE_RE.match(text.strip())
+    if not m:
+        raise MjBalanceError(f"malformed push profile {text!r}; forms: {_PROFILE_FORMS}")
+    kind, body, where = m["kind"], m["body"].strip(), m["where"].strip()
+    if kind not in PROFILE_KINDS:
+        raise MjBalanceError(f"unknown push profile kind {kind!r} in {text!r}; valid: {', '.join(PROFILE_KINDS)}")
+    allowed = {"ramp": ("t", "d"), "step": ("t", "s"), "reverse": ("t", "s"), "move": ("t", "s"), "knots": ("hold",)}
+    opts: dict[str, float] = {}
+    for opt in filter(None, m["opts"].split(",")):
+        key, _, value = opt.partition("=")
+        key = key.strip()
+        if key not in allowed[kind] or not value:
+            valid = ", ".join(f"{k}=..." for k in allowed[kind])
+            raise MjBalanceError(f"unknown option {opt!r} for a {kind} profile in {text!r}; valid: {valid}")
+        opts[key] = _number(value, f"option {key}", text)
+    needs_t = kind in ("step", "reverse", "move")
+    if needs_t and "t" not in opts:
+        raise MjBalanceError(f"a {kind} profile needs the change time t=..., e.g. {kind}:...,t=1 (got {text!r})")
+    if kind in ("ramp", "step"):
+        lo, sep, hi = body.partition(">")
+        if not sep:
+            raise MjBalanceError(f"a {kind} profile needs two forces F0>F1, got {text!r}")
+        f0, f1 = _number(lo, "force", text), _number(hi, "force", text)
+        if kind == "ramp":
+            return ramp_profile(f0, f1, opts.get("d", DEFAULT_RAMP_S), opts.get("t", 0.0), where)
+        return step_profile(f0, f1, opts["t"], opts.get("s", 0.0), where)
+    if kind == "reverse":
+        return reverse_profile(_number(body, "force", text), opts["t"], opts.get("s", 0.0), where)
+    if kind == "move":
+        a, sep, b = where.partition(">")
+        if not sep:
+            raise MjBalanceError(f"a move profile needs two locations WHERE1>WHERE2, got {text!r}")
+        return move_profile(_number(body, "force", text), a.strip(), b.strip(), opts["t"], opts.get("s", 0.0))
+    knots = []
+    for item in filter(None, body.split(";")):
+        t, sep, f = item.partition("=")
+        if not sep:
+            raise MjBalanceError(f"a knot must read TIME=FORCE, got {item!r} in {text!r}")
+        knots.append((_number(t, "knot time", text), _number(f, "knot force", text)))
+    parts = where.split(";")
+    sites: list[tuple[float, str]] = [(0.0, parts[0].strip())]
+    for item in parts[1:]:
+        t, sep, loc = item.partition("=")
+        if not sep or not loc.strip():
+            raise MjBalanceError(f"a location change must read TIME=WHERE, got {item!r} in {text!r}")
+        sites.append((_number(t, "location time", text), loc.strip()))
+    return knots_profile(knots, sites, hold_last=opts.get("hold", 1.0) != 0)
+
+
+def parse_any_push(text: str) -> Push | PushProfile:
+    """A ``Push`` (impulse/constant) or a ``PushProfile`` (ramp/step/reverse/move/knots), by the kind in front."""
+    kind = text.strip().partition(":")[0]
+    if kind in PROFILE_KINDS:
+        return parse_profile(text)
+    return parse_push(text)
