@@ -1,0 +1,36 @@
+"""``mjbalance validate``: do the pinned-foot controllers keep a real foot flat? Verdict per push, summary per model."""
+
+from __future__ import annotations
+
+import argparse
+
+from mjbalance import constants as C
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import check_threads, positive_float
+from mjbalance.errors import MjBalanceError
+from mjbalance.io import atomic_write_json
+from mjbalance.validate import CONTROLLERS, ValidateConfig, format_text, validate
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "validate", help="contact validity: CoP, tilt and slip of the real foot under the table's pushes"
+    )
+    p.add_argument("--models", nargs="+", default=list(C.MODEL_NAMES), help=f"default: {' '.join(C.MODEL_NAMES)}")
+    p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), help=f"default: {' '.join(CONTROLLERS)}")
+    p.add_argument("--horizon", type=positive_float, default=ValidateConfig.horizon_s, help="s per push (default 3)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="also write the JSON report to this file")
+    add_json_flag(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    for c in args.controllers:
+        if c not in CONTROLLERS:
+            raise MjBalanceError(f"unknown controller {c!r} for validate; valid: {', '.join(CONTROLLERS)}")
+    config = ValidateConfig(horizon_s=args.horizon, nthread=check_threads(args.threads))
+    report = validate(args.models, args.controllers, config)
+    if args.out:
+        atomic_write_json(args.out, report)
+    return report, format_text(report)
