@@ -1,0 +1,110 @@
+"""``mjbalance optimize``: optimize push-table entries (continuation chains) and write them to a table file."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from mjbalance import constants as C
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import positive_float
+from mjbalance.errors import MjBalanceError
+from mjbalance.pushes import PUSH_KINDS
+
+
+def _csv(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("optimize", help="optimize gains for pushes (the push table), resumable")
+    p.add_argument("--model", required=True, help=f"one of {', '.join(C.MODEL_NAMES)}")
+    p.add_argument("--foot", default="pinned,contact", help="pinned, contact or both (comma-separated)")
+    p.add_argument("--kind", default="impulse,constant", help="impulse, constant or both")
+    p.add_argument("--sites", default="head", help="push sites, comma-separated (e.g. head,chest)")
+    p.add_argument("--directions", default="+1,-1", help="+1, -1 or both")
+    p.add_argument("--sizes", default=None, help="sizes to optimize (comma-separated); default: up to the frontier")
+    p.add_argument("--resolution", type=positive_float, default=None, help="frontier bisection resolution (0.02)")
+    p.add_argument("--horizon", type=positive_float, default=None, help="optimization horizon, s (default 2)")
+    p.add_argument("--maxiter", type=int, default=None, help="SLSQP iterations per entry (default 12)")
+    p.add_argument("--workers", type=int, default=1, help="parallel chains (processes or Ray tasks)")
+    p.add_argument("--backend", default="local", help="local (process pool) or ray")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--out", required=True, help="table file to write (resumed if it exists)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_json_flag(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    from mjbalance.sweep import DEFAULT_RESOLUTION, plan_chains, sweep
+
+    if args.model not in C.MODEL_NAMES:
+        raise MjBalanceError(f"unknown model {args.model!r}; valid: {', '.join(C.MODEL_NAMES)}")
+    feet = _csv(args.foot)
+    for f in feet:
+        if f not in C.FOOT_VARIANTS:
+            raise MjBalanceError(f"unknown foot {f!r}; valid: {', '.join(C.FOOT_VARIANTS)}")
+    kinds = _csv(args.kind)
+    for k in kinds:
+        if k not in PUSH_KINDS:
+            raise MjBalanceError(f"unknown push kind {k!r}; valid: {', '.join(PUSH_KINDS)}")
+    try:
+        directions = [int(float(d)) for d in _csv(args.directions)]
+    except ValueError:
+        raise MjBalanceError(f"--directions must be +1, -1 or both, got {args.directions!r}") from None
+    if any(d not in (1, -1) for d in directions):
+        raise MjBalanceError(f"--directions must be +1, -1 or both, got {args.directions!r}")
+    from mjbalance.models import load_model
+
+    bm = load_model(args.model, foot="pinned")
+    sites = _csv(args.sites)
+    for s in sites:
+        bm.site_id(s)
+    sizes = None
+    if args.sizes:
+        try:
+            sizes = [float(s) for s in _csv(args.sizes)]
+        except ValueError:
+            raise MjBalanceError(f"--sizes must be numbers, got {args.sizes!r}") from None
+        if any(not s > 0 for s in sizes):
+            raise MjBalanceError("--sizes must be > 0")
+    cfg = {}
+    if args.horizon:
+        cfg["horizon_s"] = args.horizon
+    if args.maxiter is not None:
+        cfg["maxiter"] = args.maxiter
+    specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(specs), unit="chain", file=sys.stderr, desc=f"optimize {args.model}")
+
+    def progress(info: dict) -> None:
+        if bar is None:
+            return
+        if info["kind"] == "done":
+            bar.update(1)
+        cost = info.get("cost")
+        bar.set_postfix_str(
+            f"entries {info['entries_written']}, {info['chain']} size {info.get('size')}"
+            + (f" cost {cost:.4g}" if cost is not None else "")
+        )
+
+    try:
+        summary = sweep(specs, args.out, workers=args.workers, backend=args.backend, address=args.address,
+                        config_kwargs=cfg, progress=progress)  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+    from mjbalance.sweep import frontier_summary
+    from mjbalance.table import load_table
+
+    table = load_table(args.model, args.out)
+    summary["frontiers"] = frontier_summary(table)
+    lines = [f"{args.out}: {len(table.entries)} entries ({summary['entries_written']} new)"]
+    for r in summary["frontiers"]:
+        lines.append(f"  {r['chain']}: frontier {r['largest_balanced']} {r['unit']} (LQR {r['lqr_max']}, "
+                     f"failed at {r['smallest_failed']}; {r['stop_reason']})")  # fmt: skip
+    return summary, "\n".join(lines)

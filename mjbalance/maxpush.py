@@ -1,0 +1,231 @@
+"""The largest push a controller keeps balanced (paper Table 1), found by batched bisection in simulation.
+
+Each round simulates ``candidates`` sizes evenly spaced in the current bracket (lo balanced, hi not) in one batch;
+the new bracket is (largest balanced size below the first failing one, that failing one). Rounds stop when
+hi - lo <= ``resolution`` x lo (1%). Before that, hi is found by doubling from a guess. The answer is lo.
+
+- ``lqr``: the paper's baseline gains with the upright desired state (``controllers.lqr``).
+- ``table``: each candidate size uses the table entry the lookup gives for that size (``table.PushTable.lookup``);
+  sizes above the table's largest entry have no controller and count as not balanced, so the table's max is at most
+  its frontier (the largest size whose optimization kept every case balanced, found by ``sweep``).
+- any callable ``gains_for(size) -> (gains, desired_state)`` for other uses (e.g. a single optimized entry).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mjbalance.errors import MjBalanceError, TableError
+from mjbalance.lqr import solve_lqr
+from mjbalance.models import BalanceModel
+from mjbalance.pushes import PUSH_UNITS, Push
+from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+RESOLUTION = 0.01
+"""Relative resolution of the answer (the issue's 1%)."""
+CANDIDATES = 16
+"""Sizes simulated per round (one batch)."""
+VERIFY_HORIZON_S = 3.0
+"""Simulated time per candidate: the push and the recovery; the same as the optimizer's final check."""
+GUESS = {"impulse": 8.0, "constant": 30.0}
+"""Where the search for a failing size starts (N.s, N)."""
+MAX_SIZE = {"impulse": 200.0, "constant": 2000.0}
+"""Give up doubling beyond this (nothing balances there: well above any physical bound of a 50 kg robot)."""
+
+GainsFor = Callable[[float], tuple[np.ndarray, np.ndarray] | None]
+
+
+@dataclass(frozen=True)
+class MaxPushResult:
+    model: str
+    foot: str
+    controller: str
+    kind: str
+    site: str
+    direction: int
+    max: float
+    unit: str
+    smallest_failed: float | None
+    resolution: float
+    simulations: int
+    horizon_s: float
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def balanced_sizes(
+    bm: BalanceModel,
+    kind: str,
+    site: str,
+    direction: int,
+    sizes: np.ndarray,
+    gains_for: GainsFor,
+    horizon_s: float = VERIFY_HORIZON_S,
+    nthread: int = 1,
+) -> np.ndarray:
+    """Whether each size is kept balanced, all sizes in one batch (a size without a controller is not)."""
+    pushes, ks, xds, idx = [], [], [], []
+    ok = np.zeros(len(sizes), dtype=bool)
+    for i, s in enumerate(sizes):
+        g = gains_for(float(s))
+        if g is None:
+            continue
+        pushes.append(Push(kind, float(s), direction, site))
+        ks.append(g[0])
+        xds.append(g[1])
+        idx.append(i)
+    if not idx:
+        return ok
+    ctrl = LinearFeedback(gains=np.stack(ks), desired_state=np.stack(xds))
+    res = simulate(bm, ctrl, pushes, config=SimConfig(horizon_s=horizon_s, nthread=nthread, record=False))
+    ok[idx] = res.balanced
+    return ok
+
+
+def bisect_max(
+    bm: BalanceModel,
+    kind: str,
+    site: str,
+    direction: int,
+    gains_for: GainsFor,
+    resolution: float = RESOLUTION,
+    candidates: int = CANDIDATES,
+    horizon_s: float = VERIFY_HORIZON_S,
+    guess: float | None = None,
+    upper: float | None = None,
+    nthread: int = 1,
+) -> tuple[float, float | None, int]:
+    """(largest balanced size, smallest failing size or None, simulations) by batched bisection."""
+    if kind not in PUSH_UNITS:
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(PUSH_UNITS)}")
+    bm.push_point(site)
+    sims = 0
+    lo, hi = 0.0, None
+    if upper is not None:
+        hi = float(upper)
+        ok = balanced_sizes(bm, kind, site, direction, np.array([hi]), gains_for, horizon_s, nthread)
+        sims += 1
+        if ok[0]:
+            return hi, None, sims
+    else:
+        g = float(guess or GUESS[kind])
+        while hi is None:
+            grid = np.linspace(lo, g, candidates + 1)[1:]
+            ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
+            sims += len(grid)
+            if ok.all():
+                lo, g = g, 2 * g
+                if g > MAX_SIZE[kind]:
+                    return lo, None, sims
+            else:
+                first = int(np.argmin(ok))
+                lo = float(grid[first - 1]) if first > 0 else lo
+                hi = float(grid[first])
+    while hi - lo > resolution * max(lo, 1e-6) and hi - lo > 1e-6:
+        grid = np.linspace(lo, hi, candidates + 2)[1:-1]
+        ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
+        sims += len(grid)
+        if ok.all():
+            lo = float(grid[-1])
+        else:
+            first = int(np.argmin(ok))
+            lo = float(grid[first - 1]) if first > 0 else lo
+            hi = float(grid[first])
+    return lo, hi, sims
+
+
+def lqr_gains_for(bm: BalanceModel) -> GainsFor:
+    k = solve_lqr(bm).gains
+    x0 = np.zeros(2 * bm.n_joints)
+    return lambda size: (k, x0)
+
+
+def table_gains_for(bm: BalanceModel, table, kind: str, site: str, direction: int) -> GainsFor:
+    """Per size, the table lookup's gains and desired state; None above the table's largest entry."""
+
+    def f(size: float):
+        try:
+            e = table.lookup(bm, kind, size, direction, site=site)
+        except TableError as err:
+            if "beyond the table's largest entry" in str(err):
+                return None
+            raise
+        return e.gains, e.desired_state
+
+    return f
+
+
+def max_push(
+    bm: BalanceModel,
+    kind: str,
+    site: str = "head",
+    direction: int = 1,
+    controller: str = "lqr",
+    table: str | Path | None = None,
+    resolution: float = RESOLUTION,
+    horizon_s: float = VERIFY_HORIZON_S,
+    nthread: int = 1,
+) -> MaxPushResult:
+    """The largest push of ``kind`` at ``site`` the controller keeps balanced (``lqr`` or ``table``), to 1%."""
+    from mjbalance.table import cached_table, foot_key
+
+    if controller == "lqr":
+        gains_for = lqr_gains_for(bm)
+        upper = None
+    elif controller == "table":
+        t = table if hasattr(table, "lookup") else cached_table(bm.name, table)
+        key = t.check_model(bm)
+        if site not in t.sites(key, kind):
+            bm.push_point(site)
+            raise TableError(f"table has no {kind} entries at {site!r} for {bm.name} ({key})")
+        es = t.balanced_entries(key, kind, site, direction)
+        if not es:
+            raise TableError(f"table has no balanced {kind} entries at {site} direction {direction:+d} ({key})")
+        gains_for = table_gains_for(bm, t, kind, site, direction)
+        upper = es[-1]["size"]
+    else:
+        raise MjBalanceError(f"unknown controller {controller!r} for maxpush; valid: lqr, table")
+    if upper is not None:
+        lo, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
+                                  upper=upper, nthread=nthread)  # fmt: skip
+        if hi is not None:
+            lo2, hi2, s2 = _bisect_between(bm, kind, site, direction, gains_for, 0.0, upper, resolution, horizon_s,
+                                           nthread)  # fmt: skip
+            lo, hi, sims = lo2, hi2, sims + s2
+    else:
+        lo, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
+                                  nthread=nthread)  # fmt: skip
+    return MaxPushResult(
+        model=bm.name,
+        foot=foot_key(bm),
+        controller=controller,
+        kind=kind,
+        site=site,
+        direction=direction,
+        max=round(lo, 6),
+        unit=PUSH_UNITS[kind],
+        smallest_failed=None if hi is None else round(hi, 6),
+        resolution=resolution,
+        simulations=sims,
+        horizon_s=horizon_s,
+    )
+
+
+def _bisect_between(bm, kind, site, direction, gains_for, lo, hi, resolution, horizon_s, nthread):
+    sims = 0
+    while hi - lo > resolution * max(lo, 1e-6) and hi - lo > 1e-6:
+        grid = np.linspace(lo, hi, CANDIDATES + 2)[1:-1]
+        ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
+        sims += len(grid)
+        first = int(np.argmin(ok)) if not ok.all() else len(grid)
+        lo = float(grid[first - 1]) if first > 0 else lo
+        if first < len(grid):
+            hi = float(grid[first])
+        else:
+            lo = float(grid[-1])
+    return lo, hi, sims

@@ -1,0 +1,317 @@
+"""The paper's gain optimization (section 1.2): every entry of K for one push, over its five push cases.
+
+For one push (model, foot, kind, site, direction, size p):
+
+- **Cases.** Impulse: five pushes of size p/5, 2p/5, ..., p from upright at rest, desired state upright.
+  Constant: the push of size p acting throughout, from five initial postures k/5 of the way from upright to the
+  equilibrium x_d (k = 0..4: upright included, x_d itself left out since it costs nothing), desired state x_d
+  (``mjbalance.equilibrium``). The paper says "five initial states ... including the posture where the robot stands
+  straight" without giving the others; evenly spaced is our choice.
+- **Cost.** The paper's eq. (3/6/9) summed over ``horizon_s`` (default 2 s, our choice: the paper gives no horizon;
+  2 s covers the push and the recovery of every model, and keeps a sweep affordable) and over the five cases, plus,
+  for each case that fails (a joint leaves its range, i.e. the paper's violated state constraint, or the robot falls),
+  ``P (1 + remaining/horizon)`` with P = ``fall_penalty`` x the torque cost of every joint saturated for the whole
+  horizon (more than any balanced case's torque cost), and ``remaining`` the time left after the failure, the
+  joint-limit crossing interpolated between control samples so that it varies continuously with the gains: the
+  optimizer is pulled toward failing later, and then not at all.
+  ``extra_penalty(bm, result)`` (per case, e.g. foot-aware terms) is added when given; the cases are then recorded.
+- **Optimizer.** SQP as in the paper (SNOPT is proprietary; SciPy's SLSQP), on scaled variables z = K / S with
+  S_ij = max(|K_lqr,ij|, 0.1 max_j |K_lqr,ij|) (every gain of order 1), bounds |z| <= ``bound``, the objective
+  divided by its starting value, at most ``maxiter`` iterations. The gradient is a forward finite difference
+  (step ``fd_step`` in z) computed as **one** batched ``simulate`` call of all perturbed gain sets x all cases.
+- **Start (continuation).** The paper starts from the LQR gains and each size from the previous size's optimum; we
+  evaluate both (in one batch) and start from the better, so an entry is never worse than LQR on its own cases.
+  The result is the best point evaluated (SLSQP may end on a worse one after a failed line search).
+- **Check.** The result's cases are simulated again over ``verify_horizon_s`` (3 s); ``all_balanced`` is that.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import scipy.optimize
+
+from mjbalance.equilibrium import desired_state
+from mjbalance.errors import MjBalanceError
+from mjbalance.lqr import solve_lqr
+from mjbalance.models import BalanceModel
+from mjbalance.pushes import Push
+from mjbalance.sim import LinearFeedback, SimConfig, SimResult, simulate
+
+N_CASES = 5
+"""The paper's five push cases per optimization."""
+FALL_PENALTY = 1.0
+"""Weight of the per-failed-case penalty, in units of the torque cost of all joints saturated for the horizon
+(an upper bound of a balanced case's torque cost), so any failure costs more than any balanced case's torque."""
+GAIN_SCALE_FLOOR = 0.1
+"""Scale of a gain relative to the largest LQR gain of its row, for gains that LQR sets near zero."""
+
+ExtraPenalty = Callable[[BalanceModel, SimResult], np.ndarray]
+
+
+@dataclass(frozen=True)
+class OptimizeConfig:
+    """Settings of one optimization (every choice the paper leaves open, see the module docstring)."""
+
+    horizon_s: float = 2.0
+    verify_horizon_s: float = 3.0
+    maxiter: int = 12
+    fd_step: float = 1e-3
+    ftol: float = 1e-4
+    bound: float = 6.0
+    fall_penalty: float = FALL_PENALTY
+    nthread: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("horizon_s", "verify_horizon_s", "fd_step", "ftol", "bound"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v <= 0:
+                raise MjBalanceError(f"optimize {name} must be a finite number > 0, got {v!r}")
+        if self.maxiter < 1:
+            raise MjBalanceError(f"optimize maxiter must be >= 1, got {self.maxiter}")
+
+    def describe(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class PushCases:
+    """The five cases of one optimization: pushes, initial angles (5, n) and the desired state (2n,)."""
+
+    pushes: tuple[Push, ...]
+    q0: np.ndarray
+    desired_state: np.ndarray
+
+
+def push_cases(bm: BalanceModel, push: Push) -> PushCases:
+    """The paper's five cases for ``push`` (see the module docstring)."""
+    n = bm.n_joints
+    if push.kind == "impulse":
+        pushes = tuple(push.scaled(push.size * (k + 1) / N_CASES) for k in range(N_CASES))
+        return PushCases(pushes, np.zeros((N_CASES, n)), np.zeros(2 * n))
+    xd = desired_state(bm, push)
+    q0 = np.array([xd[:n] * k / N_CASES for k in range(N_CASES)])
+    return PushCases(tuple([push] * N_CASES), q0, xd)
+
+
+@dataclass
+class Evaluation:
+    """Penalized cost of each gain set and whether all its cases balanced."""
+
+    cost: np.ndarray
+    raw_cost: np.ndarray
+    balanced: np.ndarray
+    case_failed: np.ndarray
+    fail_reason: list[list[str]]
+
+
+def fall_penalty_nm2s(bm: BalanceModel, horizon_s: float, weight: float = FALL_PENALTY) -> float:
+    """Penalty per failed case: ``weight`` x the torque cost of every joint saturated over the whole horizon."""
+    from mjbalance import constants as C
+
+    return weight * C.TORQUE_COST_WEIGHT * horizon_s * float(np.sum(bm.torque_limit_nm**2))
+
+
+def crossing_time_s(bm: BalanceModel, res: SimResult) -> np.ndarray:
+    """Per case: when it failed, with a joint-limit failure interpolated between control samples (continuous in
+    the gains, unlike the sampled failure time); the horizon's end for cases that did not fail."""
+    from mjbalance import constants as C
+
+    t_end = float(res.time_s[-1])
+    out = np.where(res.failed, np.nan_to_num(res.fail_time_s, nan=t_end), t_end)
+    if res.q is None:
+        return out
+    lo, hi = bm.joint_range_rad[:, 0], bm.joint_range_rad[:, 1]
+    for i in np.nonzero(res.failed)[0]:
+        if not res.fail_reason[i].startswith("joint_limit:"):
+            continue
+        k = int(round(res.fail_time_s[i] / C.CONTROL_PERIOD_S))
+        if k < 1:
+            continue
+        q1, q0 = res.q[i, k], res.q[i, k - 1]
+        ex1 = np.maximum(q1 - hi, lo - q1)
+        ex0 = np.maximum(q0 - hi, lo - q0)
+        j = int(np.argmax(ex1))
+        if ex1[j] > 0 and ex0[j] <= 0 and np.isfinite(ex1[j]):
+            out[i] = res.time_s[k] - C.CONTROL_PERIOD_S * ex1[j] / (ex1[j] - ex0[j])
+    return out
+
+
+def evaluate_gains(
+    bm: BalanceModel,
+    gains: np.ndarray,
+    cases: PushCases,
+    horizon_s: float,
+    fall_penalty: float = FALL_PENALTY,
+    nthread: int = 1,
+    extra_penalty: ExtraPenalty | None = None,
+) -> Evaluation:
+    """Simulate every gain set in ``gains`` (m, n, 2n) on every case in ONE batch; sum the penalized cost per set.
+
+    Each failed case adds ``P (1 + remaining / horizon)`` with P from ``fall_penalty_nm2s`` and ``remaining`` the
+    time left after the failure (``crossing_time_s``, continuous in the gains for joint-limit failures).
+    """
+    k = np.asarray(gains, float)
+    m, c = k.shape[0], len(cases.pushes)
+    kk = np.repeat(k, c, axis=0)
+    pushes = list(cases.pushes) * m
+    q0 = np.tile(cases.q0, (m, 1))
+    ctrl = LinearFeedback(gains=kk, desired_state=cases.desired_state)
+    cfg = SimConfig(horizon_s=horizon_s, nthread=nthread, record=True, stop_on_failure=True)
+    res = simulate(bm, ctrl, pushes, q0=q0, cost_reference=cases.desired_state, config=cfg)
+    p_fall = fall_penalty_nm2s(bm, horizon_s, fall_penalty)
+    remaining = np.clip(horizon_s - crossing_time_s(bm, res), 0.0, horizon_s) / horizon_s
+    per_case = np.nan_to_num(res.cost, nan=0.0) + np.where(res.failed, p_fall * (1.0 + remaining), 0.0)
+    if extra_penalty is not None:
+        per_case = per_case + np.asarray(extra_penalty(bm, res), float).reshape(-1)
+    failed = res.failed.reshape(m, c)
+    reasons = [res.fail_reason[i * c : (i + 1) * c] for i in range(m)]
+    return Evaluation(
+        cost=per_case.reshape(m, c).sum(axis=1),
+        raw_cost=res.cost.reshape(m, c).sum(axis=1),
+        balanced=~failed.any(axis=1),
+        case_failed=failed,
+        fail_reason=reasons,
+    )
+
+
+@dataclass
+class OptimizeResult:
+    """One optimized entry: the record a push table keeps."""
+
+    gains: np.ndarray
+    desired_state: np.ndarray
+    cost: float
+    lqr_cost: float
+    start_cost: float
+    started_from: str
+    iterations: int
+    evaluations: int
+    gain_sets_simulated: int
+    batches: int
+    wall_time_s: float
+    status: str
+    all_balanced: bool
+    lqr_balanced: bool
+    fail_reasons: list[str] = field(default_factory=list)
+
+    def record(self) -> dict:
+        """JSON-ready record."""
+        return {
+            "gains": np.round(self.gains, 8).tolist(),
+            "desired_state": np.round(self.desired_state, 10).tolist(),
+            "cost": self.cost,
+            "lqr_cost": self.lqr_cost,
+            "start_cost": self.start_cost,
+            "started_from": self.started_from,
+            "iterations": self.iterations,
+            "evaluations": self.evaluations,
+            "gain_sets_simulated": self.gain_sets_simulated,
+            "batches": self.batches,
+            "wall_time_s": round(self.wall_time_s, 3),
+            "status": self.status,
+            "all_balanced": self.all_balanced,
+            "lqr_balanced": self.lqr_balanced,
+            "fail_reasons": self.fail_reasons,
+        }
+
+
+def gain_scale(bm: BalanceModel) -> np.ndarray:
+    """S (n, 2n): the scale of each gain, from the LQR gains."""
+    k = np.abs(solve_lqr(bm).gains)
+    return np.maximum(k, GAIN_SCALE_FLOOR * k.max(axis=1, keepdims=True))
+
+
+def optimize_gains(
+    bm: BalanceModel,
+    push: Push,
+    start_gains: np.ndarray | None = None,
+    config: OptimizeConfig = OptimizeConfig(),
+    extra_penalty: ExtraPenalty | None = None,
+) -> OptimizeResult:
+    """Optimize all entries of K for ``push`` over its five cases (module docstring), from LQR or ``start_gains``."""
+    t_start = time.perf_counter()
+    n = bm.n_joints
+    cases = push_cases(bm, push)
+    k_lqr = solve_lqr(bm).gains
+    scale = gain_scale(bm)
+    n_par = scale.size
+    counters = {"evals": 0, "sets": 0, "batches": 0}
+
+    def run(ks: np.ndarray, horizon: float | None = None) -> Evaluation:
+        counters["batches"] += 1
+        counters["sets"] += len(ks)
+        return evaluate_gains(
+            bm, ks, cases, horizon or config.horizon_s, config.fall_penalty, config.nthread, extra_penalty
+        )
+
+    starts = [k_lqr] + ([np.asarray(start_gains, float)] if start_gains is not None else [])
+    ev0 = run(np.stack(starts))
+    lqr_cost, lqr_balanced = float(ev0.cost[0]), bool(ev0.balanced[0])
+    i0 = int(np.argmin(ev0.cost))
+    k0 = starts[i0]
+    start_cost = float(ev0.cost[i0])
+    ref = max(start_cost, 1e-9)
+    z0 = np.clip((k0 / scale).ravel(), -config.bound, config.bound)
+    best = {"f": start_cost, "k": k0.copy()}
+    cache: dict[bytes, float] = {}
+
+    def gains_of(z: np.ndarray) -> np.ndarray:
+        return z.reshape(n, 2 * n) * scale
+
+    def note(z: np.ndarray, f: float) -> None:
+        cache[z.tobytes()] = f
+        if f < best["f"]:
+            best["f"], best["k"] = f, gains_of(z).copy()
+
+    def fun(z: np.ndarray) -> float:
+        key = z.tobytes()
+        if key not in cache:
+            counters["evals"] += 1
+            note(z.copy(), float(run(gains_of(z)[None]).cost[0]))
+        return cache[key] / ref
+
+    def jac(z: np.ndarray) -> np.ndarray:
+        counters["evals"] += 1
+        h = config.fd_step
+        zs = np.repeat(z[None], n_par + 1, axis=0)
+        zs[1:] += h * np.eye(n_par)
+        ev = run(np.stack([gains_of(zi) for zi in zs]))
+        note(z.copy(), float(ev.cost[0]))
+        for i in range(1, n_par + 1):
+            if ev.cost[i] < best["f"]:
+                best["f"], best["k"] = float(ev.cost[i]), gains_of(zs[i]).copy()
+        return (ev.cost[1:] - ev.cost[0]) / h / ref
+
+    res = scipy.optimize.minimize(
+        fun,
+        z0,
+        jac=jac,
+        method="SLSQP",
+        bounds=[(-config.bound, config.bound)] * n_par,
+        options={"maxiter": config.maxiter, "ftol": config.ftol},
+    )
+    k_best = best["k"]
+    check = run(k_best[None], config.verify_horizon_s)
+    failed_reasons = sorted({r for r in check.fail_reason[0] if r})
+    return OptimizeResult(
+        gains=k_best,
+        desired_state=cases.desired_state,
+        cost=float(best["f"]),
+        lqr_cost=lqr_cost,
+        start_cost=start_cost,
+        started_from="lqr" if i0 == 0 else "previous",
+        iterations=int(getattr(res, "nit", 0)),
+        evaluations=counters["evals"],
+        gain_sets_simulated=counters["sets"],
+        batches=counters["batches"],
+        wall_time_s=time.perf_counter() - t_start,
+        status=str(res.message),
+        all_balanced=bool(check.balanced[0]),
+        lqr_balanced=lqr_balanced,
+        fail_reasons=failed_reasons,
+    )
