@@ -1,0 +1,211 @@
+"""Headless rendering: frames show the robot, the push arrow appears only while the push acts and scales with its
+force, videos decode back to the frames written, and a missing backend gives one message naming the packages."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+
+from mjbalance import render
+from mjbalance.controllers import make_controller
+from mjbalance.errors import MjBalanceError
+from mjbalance.models import load_model
+from mjbalance.pushes import Push
+from mjbalance.sim import SimConfig, simulate
+
+pytestmark = pytest.mark.render
+
+SMALL = render.VideoConfig(width_px=160, height_px=120, fps=30.0, show_text=False)
+"""Small frames without the text overlay, whose translucent box would cover most of a 160x120 frame."""
+PUSH_START_S = 0.2
+"""The push starts after a few frames, so frames before, during and after it can be compared."""
+
+
+def red_mask(frame: np.ndarray) -> np.ndarray:
+    """Pixels of the push arrow's colour (nothing else in the scene is strongly red)."""
+    f = frame.astype(int)
+    return (f[..., 0] > 150) & (f[..., 1] < 80) & (f[..., 2] < 80)
+
+
+@pytest.fixture(scope="module")
+def one_link():
+    return load_model("one_link", foot="contact")
+
+
+@pytest.fixture(scope="module")
+def recorded(one_link):
+    push = Push("impulse", 8.0, start_s=PUSH_START_S)
+    ctrl = make_controller("lqr", one_link, push)
+    result = simulate(one_link, ctrl, [push], config=SimConfig(horizon_s=0.5, nthread=1))
+    return push, result
+
+
+def test_frames_are_not_blank(one_link, recorded):
+    push, result = recorded
+    frames = list(render.replay_frames(one_link, result, 0, push, SMALL))
+    assert len(frames) == len(render.frame_times_s(0.5, SMALL.fps))
+    for f in frames:
+        assert f.shape == (120, 160, 3) and f.dtype == np.uint8
+        assert f.std() > 10.0, "a frame is (nearly) one flat colour"
+    # the body moves after the push: the last frame differs from the first
+    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).sum() > 0
+
+
+def test_arrow_only_while_push_acts(one_link, recorded):
+    push, result = recorded
+    cfg = dataclasses.replace(SMALL, width_px=320, height_px=240)
+    with_arrow = list(render.replay_frames(one_link, result, 0, push, cfg))
+    no_arrow = list(render.replay_frames(one_link, result, 0, push, dataclasses.replace(cfg, show_push=False)))
+    times = render.frame_times_s(0.5, SMALL.fps)
+    acting = (times >= PUSH_START_S - 1e-9) & (times < push.end_s - 1e-9)
+    assert acting.sum() == 3  # 0.2, 0.233, 0.267 s
+    for t, a, b, on in zip(times, with_arrow, no_arrow, acting, strict=True):
+        if on:
+            assert red_mask(a).sum() > 20, f"no arrow at t={t:.3f} s while the push acts"
+            assert red_mask(b).sum() == 0
+            assert not np.array_equal(a, b)
+        else:
+            assert red_mask(a).sum() == 0, f"an arrow at t={t:.3f} s when no push acts"
+
+
+def test_arrow_length_scales_with_force(one_link):
+    m = one_link.model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
+    mujoco.mj_forward(m, d)
+    point = d.site_xpos[m.site("head").id]
+    cfg = render.VideoConfig(width_px=320, height_px=240, show_text=False, camera="side")
+    widths = {}
+    with render.FrameRenderer(m, cfg) as r:
+        for force in (50.0, 100.0):
+            cols = np.nonzero(red_mask(r.render(d, force, point)).any(axis=0))[0]
+            widths[force] = cols.max() - cols.min() + 1
+    # both arrows end at the head; twice the force draws twice the length (within the arrow head's pixels)
+    assert widths[100.0] / widths[50.0] == pytest.approx(2.0, rel=0.12)
+
+
+def test_cop_marker_only_with_contact(one_link):
+    m = one_link.model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
+    mujoco.mj_forward(m, d)
+    cfg = render.VideoConfig(width_px=320, height_px=240, show_text=False, camera="side")
+
+    def green(frame):
+        f = frame.astype(int)
+        return ((f[..., 1] > 150) & (f[..., 0] < 80) & (f[..., 2] < 100)).sum()
+
+    with render.FrameRenderer(m, cfg) as r:
+        assert green(r.render(d, cop=np.zeros(3))) > 5
+        assert green(r.render(d, cop=None)) == 0
+
+
+def test_video_decodes_back(tmp_path, one_link, recorded):
+    push, result = recorded
+    path = tmp_path / "case.mp4"
+    info = render.write_video(path, render.replay_frames(one_link, result, 0, push, SMALL), SMALL)
+    video = render.read_video(path)
+    n = len(render.frame_times_s(0.5, SMALL.fps))
+    assert info["frames"] == n
+    assert video.shape == (n, 120, 160, 3)
+    assert info["bytes"] == path.stat().st_size > 0
+
+
+def test_applied_push_recovers_the_point(one_link):
+    """The arrow drawn for a dm_control episode comes from xfrc_applied: force at the CoM plus r x F."""
+    m = one_link.model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
+    d.qpos[one_link.qpos_adr] = [-0.2]
+    mujoco.mj_forward(m, d)
+    body = one_link.upper_body_id
+    point = d.xipos[body] + np.array([0.03, -0.01, 0.4])
+    f = np.array([-70.0, 0.0, 0.0])
+    d.xfrc_applied[body, :3] = f
+    d.xfrc_applied[body, 3:] = np.cross(point - d.xipos[body], f)
+    force, drawn = render.applied_push(m, d)
+    assert force == -70.0
+    # the point is found up to a shift along the line of action (x): the same push
+    assert drawn[1:] == pytest.approx(point[1:], abs=1e-12)
+
+
+def test_replay_needs_a_recording(one_link):
+    push = Push("impulse", 2.0)
+    result = simulate(
+        one_link, make_controller("lqr", one_link), [push], config=SimConfig(horizon_s=0.05, nthread=1, record=False)
+    )
+    with pytest.raises(MjBalanceError, match="record=True"):
+        list(render.replay_frames(one_link, result, 0, push, SMALL))
+
+
+def test_backend_order_and_fallback():
+    assert render.backend_order(None) == ("egl", "osmesa")
+    assert render.backend_order("osmesa") == ("osmesa",)
+    with pytest.raises(MjBalanceError, match="MUJOCO_GL"):
+        render.backend_order("vulkan")
+
+    class Ctx:
+        pass
+
+    def egl_broken(name):
+        if name == "egl":
+            raise ImportError("Cannot initialize a EGL device display")
+        return Ctx
+
+    assert render.select_backend(("egl", "osmesa"), egl_broken) == ("osmesa", Ctx)
+
+
+def test_no_backend_names_the_missing_packages():
+    def broken(name):
+        raise ImportError(f"{name} library not found")
+
+    with pytest.raises(MjBalanceError) as e:
+        render.select_backend(("egl", "osmesa"), broken)
+    msg = str(e.value)
+    assert "\n" not in msg
+    for pkg in ("libegl1", "libegl-mesa0", "libgl1-mesa-dri", "libgl1", "libosmesa6"):
+        assert pkg in msg
+
+
+def test_bad_sizes():
+    with pytest.raises(MjBalanceError, match="even"):
+        render.VideoConfig(width_px=321)
+    with pytest.raises(MjBalanceError, match="WIDTHxHEIGHT"):
+        render.parse_size("640by480")
+    assert render.parse_size("640x480") == (640, 480)
+
+
+def test_broken_egl_falls_back_or_says_what_to_install():
+    """A Mesa EGL without its DRI drivers (what a missing libgl1-mesa-dri looks like): the renderer either falls
+    back to another backend that draws, or raises one line naming the packages (run in a fresh process, since the
+    backend is chosen once per process)."""
+    code = (
+        "from mjbalance import render\n"
+        "from mjbalance.errors import MjBalanceError\n"
+        "try:\n"
+        "    name = render.gl_backend()\n"
+        "except MjBalanceError as e:\n"
+        "    print('ERROR', e)\n"
+        "else:\n"
+        "    import mujoco\n"
+        "    from mjbalance.models import load_model\n"
+        "    bm = load_model('one_link')\n"
+        "    d = mujoco.MjData(bm.model); mujoco.mj_forward(bm.model, d)\n"
+        "    with render.FrameRenderer(bm.model, render.VideoConfig(width_px=64, height_px=48)) as r:\n"
+        "        print('OK', name, float(r.render(d).std()))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    env["LIBGL_DRIVERS_PATH"] = "/nonexistent"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    line = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr
+    if line.startswith("OK"):
+        assert float(line.split()[-1]) > 5.0
+    else:
+        assert line.startswith("ERROR"), line
+        assert "libgl1-mesa-dri" in line and "libosmesa6" in line
