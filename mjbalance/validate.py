@@ -23,11 +23,11 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.checks import COP_MARGIN_MIN_M, Thresholds, Verdict, check_result
-from mjbalance.controllers import controller_names, make_controller
 from mjbalance.errors import MjBalanceError
+from mjbalance.lqr import solve_lqr
 from mjbalance.models import BalanceModel, load_model
-from mjbalance.pushes import Push
-from mjbalance.sim import Controller, LinearFeedback, SimConfig, SimResult, simulate
+from mjbalance.pushes import PUSH_UNITS, Push
+from mjbalance.sim import LinearFeedback, SimConfig, simulate
 
 PAPER_TABLE1_HEAD: dict[str, dict[str, float]] = {
     "one_link": {"impulse": 10.0, "constant": 38.0},
@@ -42,6 +42,9 @@ GRID_FRACTIONS: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)
 
 CONTROLLERS: tuple[str, ...] = ("table", "lqr")
 """The controllers validated: the shipped table's (the paper's optimized gains) and the LQR baseline."""
+
+BISECT_CANDIDATES = 8
+"""Sizes per bisection round of ``contact_max_push`` (one batch)."""
 
 TORQUE_SATURATED_FRAC = 0.999
 """An ankle torque at this fraction of its limit counts as saturated (the simulator clips exactly at the limit)."""
@@ -90,44 +93,99 @@ def paper_grid(bm: BalanceModel) -> PushSet:
     return PushSet(tuple(out), "paper_grid")
 
 
-def table_pushes(name: str) -> PushSet | None:
-    """The shipped table's pushes up to its frontier, or None when ``mjbalance.table`` or the table is missing."""
+GainsFor = Callable[[Push], "tuple[np.ndarray, np.ndarray] | None"]
+"""Per push: (gains (n, 2n), desired state (2n,)), or None where the controller has nothing for it."""
+
+
+def _load_table(name: str):
+    """The shipped table of ``name`` (issue 3's ``mjbalance.table``), or None when either is missing."""
     try:
-        from mjbalance import table as table_mod  # issue 3's module
+        from mjbalance import table as table_mod
     except ModuleNotFoundError:
         return None
-    path = C.TABLES_DIR / f"{name}.json"
-    if not path.is_file():
+    if not table_mod.default_path(name).is_file():
         return None
-    reader: Callable | None = getattr(table_mod, "frontier_pushes", None)
-    if reader is None:
-        return None
-    pushes = tuple(reader(table_mod.load_table(path)))
-    return PushSet(pushes, f"table:{path.name}")
+    return table_mod.cached_table(name)
 
 
-def _controllers_for(name: str, bm: BalanceModel, pushes: Sequence[Push]) -> list[Controller]:
-    return [make_controller(name, bm, p) for p in pushes]
+def table_pushes(name: str, foot: str = "pinned") -> PushSet | None:
+    """Every balanced entry of the shipped table's ``foot`` chains (each kind, site, direction; sizes up to the
+    frontier), or None when there is no table."""
+    t = _load_table(name)
+    if t is None:
+        return None
+    chains = sorted({(e["kind"], e["site"], int(e["direction"])) for e in t.entries if e["foot"] == foot})
+    pushes = [
+        Push(kind, float(e["size"]), direction, site)
+        for kind, site, direction in chains
+        for e in t.balanced_entries(foot, kind, site, direction)
+    ]
+    if not pushes:
+        return None
+    return PushSet(tuple(pushes), f"table:{t.path.name}")
+
+
+def gains_for(controller: str, name: str) -> GainsFor:
+    """Gains per push: ``lqr`` (upright), or ``table``: the shipped table's *pinned-foot* lookup (the paper's
+    gains, used unchanged on the real foot: that is the assumption under test)."""
+    if controller == "lqr":
+        k = solve_lqr(load_model(name, foot="pinned")).gains
+        return lambda push: (k, np.zeros(k.shape[1]))
+    if controller == "table":
+        t = _load_table(name)
+        if t is None:
+            raise MjBalanceError(f"no shipped push table for {name}; the table controller needs one")
+        pinned = load_model(name, foot="pinned")
+        from mjbalance.errors import TableError
+
+        def f(push: Push):
+            try:
+                e = t.lookup(pinned, push.kind, push.size, push.direction, site=push.location)
+            except TableError as err:
+                if "beyond the table's largest entry" in str(err):
+                    return None
+                raise
+            return e.gains, e.desired_state
+
+        return f
+    raise MjBalanceError(f"unknown controller {controller!r} for validate; valid: {', '.join(CONTROLLERS)}")
+
+
+def pinned_balanced(
+    name: str, gains: GainsFor, pushes: Sequence[Push], config: ValidateConfig = ValidateConfig()
+) -> list[bool | None]:
+    """Whether each push is balanced on the paper's pinned foot under the same gains (None: no gains)."""
+    bm = load_model(name, foot="pinned")
+    per = [gains(p) for p in pushes]
+    idx = [i for i, g in enumerate(per) if g is not None]
+    out: list[bool | None] = [None] * len(pushes)
+    if not idx:
+        return out
+    ctrl = LinearFeedback(np.stack([per[i][0] for i in idx]), np.stack([per[i][1] for i in idx]))
+    cfg = SimConfig(horizon_s=config.horizon_s, nthread=config.nthread, record=False)
+    result = simulate(bm, ctrl, [pushes[i] for i in idx], config=cfg)
+    for j, i in enumerate(idx):
+        out[i] = bool(not result.failed[j])
+    return out
 
 
 def run_pushes(
-    bm: BalanceModel, controller: str, pushes: Sequence[Push], config: ValidateConfig = ValidateConfig()
-) -> tuple[SimResult | list[SimResult], list[Verdict]]:
-    """Simulate ``pushes`` on ``bm`` under the named controller (one batch when every case is linear feedback)."""
-    ctrls = _controllers_for(controller, bm, pushes)
+    bm: BalanceModel, gains: GainsFor, pushes: Sequence[Push], config: ValidateConfig = ValidateConfig()
+) -> list[Verdict | None]:
+    """Simulate ``pushes`` on ``bm`` in one batch (per-case gains) and check each; None where ``gains`` has none."""
+    per = [gains(p) for p in pushes]
+    idx = [i for i, g in enumerate(per) if g is not None]
+    out: list[Verdict | None] = [None] * len(pushes)
+    if not idx:
+        return out
+    k = np.stack([per[i][0] for i in idx])
+    xd = np.stack([per[i][1] for i in idx])
+    run = [pushes[i] for i in idx]
     sim_cfg = SimConfig(horizon_s=config.horizon_s, nthread=config.nthread, record=True)
-    if all(isinstance(c, LinearFeedback) for c in ctrls):
-        n = bm.n_joints
-        gains = np.stack([np.broadcast_to(c.gains, (n, 2 * n)) if c.gains.ndim == 2 else c.gains[0] for c in ctrls])
-        xd = np.stack([np.broadcast_to(c.desired_state, (2 * n,)).reshape(-1)[: 2 * n] for c in ctrls])
-        result = simulate(bm, LinearFeedback(gains, xd), list(pushes), config=sim_cfg)
-        return result, check_result(bm, result, list(pushes), config.thresholds)
-    results, verdicts = [], []
-    for c, p in zip(ctrls, pushes, strict=True):
-        r = simulate(bm, c, [p], config=sim_cfg)
-        results.append(r)
-        verdicts.extend(check_result(bm, r, [p], config.thresholds))
-    return results, verdicts
+    result = simulate(bm, LinearFeedback(k, xd), run, config=sim_cfg)
+    for i, v in zip(idx, check_result(bm, result, run, config.thresholds), strict=True):
+        out[i] = v
+    return out
 
 
 def _row(bm: BalanceModel, controller: str, push: Push, v: Verdict) -> dict:
@@ -143,22 +201,34 @@ def _row(bm: BalanceModel, controller: str, push: Push, v: Verdict) -> dict:
     }
 
 
+def static_cop_m(bm: BalanceModel, ankle_torque_nm: float) -> float:
+    """CoP at rest under a held ankle torque, from the point under the ankle (toward the toe positive).
+
+    Moment balance of the whole robot at rest: M g x_cop = tau + m_foot g x_foot, with x_foot the foot's CoM
+    (the sole's centre, ``(toe - heel) / 2``; zero for a centred ankle).
+    """
+    m_g = bm.total_mass_kg * C.GRAVITY_M_S2
+    x_foot = (bm.foot.toe_m - bm.foot.heel_m) / 2
+    return (ankle_torque_nm + bm.foot.mass_kg * C.GRAVITY_M_S2 * x_foot) / m_g
+
+
 def static_envelope(bm: BalanceModel) -> dict:
-    """Where +-tau_max puts the CoP at rest (tau / (M g)) and its margin to each sole edge."""
+    """Where +-tau_max puts the CoP at rest (``static_cop_m``) and its margin to each sole edge."""
     m_g = bm.total_mass_kg * C.GRAVITY_M_S2
     tau = float(bm.torque_limit_nm[0])
-    cop = tau / m_g
+    toe_margin = bm.foot.toe_m - static_cop_m(bm, tau)
+    heel_margin = bm.foot.heel_m + static_cop_m(bm, -tau)
     return {
         "ankle_torque_limit_nm": tau,
         "total_mass_kg": round(bm.total_mass_kg, 4),
-        "cop_at_limit_m": round(cop, 5),
+        "cop_at_limit_m": round(tau / m_g, 5),
         "toe_m": bm.foot.toe_m,
         "heel_m": bm.foot.heel_m,
-        "static_toe_margin_m": round(bm.foot.toe_m - cop, 5),
-        "static_heel_margin_m": round(bm.foot.heel_m - cop, 5),
+        "static_toe_margin_m": round(toe_margin, 5),
+        "static_heel_margin_m": round(heel_margin, 5),
         "tilt_torque_toe_nm": round(m_g * bm.foot.toe_m, 3),
         "tilt_torque_heel_nm": round(m_g * bm.foot.heel_m, 3),
-        "static_holds": bool(min(bm.foot.toe_m, bm.foot.heel_m) - cop >= COP_MARGIN_MIN_M),
+        "static_holds": bool(min(toe_margin, heel_margin) >= COP_MARGIN_MIN_M),
     }
 
 
@@ -175,46 +245,54 @@ def _push_text(row: dict) -> str:
 
 
 def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
-    """Per-model answer: does +-50 N.m keep the foot flat under these pushes, and with what margin."""
+    """Per-model answer: does +-50 N.m keep the foot flat under these pushes, and with what margin.
+
+    The answer counts the pushes the controller balances on the paper's pinned foot (the premise under test); the
+    extremes are over those pushes too. Rows the pinned foot already fails are counted apart.
+    """
     m_g = bm.total_mass_kg * C.GRAVITY_M_S2
     out: dict = {"model": bm.name, "pushes": source, "static": static_envelope(bm), "controllers": {}}
     for ctrl in sorted({r["controller"] for r in rows}):
         mine = [r for r in rows if r["controller"] == ctrl]
-        bad = [r for r in mine if r["verdict"] == "violated"]
-        foot_bad = [r for r in bad if _contact_reasons(r)]
-        kinds = Counter(reason.split(":")[0] for r in bad for reason in r["reasons"])
-        worst = min(mine, key=lambda r: r["min_cop_margin_m"])
+        premise = [r for r in mine if r.get("pinned_balanced", True)] or mine
+        foot_bad = [r for r in premise if _contact_reasons(r)]
+        fell_flat = [r for r in premise if r["verdict"] == "violated" and not _contact_reasons(r)]
+        kinds = Counter(reason.split(":")[0] for r in foot_bad for reason in _contact_reasons(r))
+        worst = min(premise, key=lambda r: r["min_cop_margin_m"])
         margin = worst["min_cop_margin_m"]
         out["controllers"][ctrl] = {
             "rows": len(mine),
-            "holds": len(mine) - len(bad),
-            "violated": len(bad),
+            "pinned_balanced_rows": len(premise),
+            "holds": sum(r["verdict"] == "holds" for r in premise),
             "contact_violated": len(foot_bad),
-            "fell_with_flat_foot": len(bad) - len(foot_bad),
+            "fell_with_flat_foot": len(fell_flat),
             "foot_flat": not foot_bad,
             "violation_kinds": dict(kinds),
-            "max_ankle_torque": max(r["max_ankle_torque"] for r in mine),
+            "max_ankle_torque": max(r["max_ankle_torque"] for r in premise),
             "min_cop_margin_m": margin,
             "min_cop_margin_torque_reserve_nm": round(margin * m_g, 3),
-            "max_pitch_rad": max(r["max_pitch_rad"] for r in mine),
-            "max_slip_m": max(r["max_slip_m"] for r in mine),
+            "max_pitch_rad": max(r["max_pitch_rad"] for r in premise),
+            "max_slip_m": max(r["max_slip_m"] for r in premise),
             "worst_push": _push_text(worst),
-            "violated_pushes": [_push_text(r) for r in bad],
+            "contact_violated_pushes": [_push_text(r) for r in foot_bad],
+            "fell_with_flat_foot_pushes": [_push_text(r) for r in fell_flat],
+            "pinned_fails_too": len(mine) - len(premise),
         }
     answers = []
     for ctrl, s in out["controllers"].items():
-        fell = f" ({s['fell_with_flat_foot']} fell with the foot flat)" if s["fell_with_flat_foot"] else ""
+        n = s["pinned_balanced_rows"]
+        fell = f", {s['fell_with_flat_foot']} fall with the foot flat" if s["fell_with_flat_foot"] else ""
+        tail = (
+            f"; smallest CoP margin {1000 * s['min_cop_margin_m']:.1f} mm "
+            f"(= {s['min_cop_margin_torque_reserve_nm']:.1f} N.m of ankle torque) at {s['worst_push']}"
+        )
         if s["foot_flat"]:
-            answers.append(
-                f"{ctrl}: yes, the foot stays flat in all {s['rows']} pushes{fell}; smallest CoP margin "
-                f"{1000 * s['min_cop_margin_m']:.1f} mm (= {s['min_cop_margin_torque_reserve_nm']:.1f} N.m of ankle "
-                f"torque) at {s['worst_push']}"
-            )
+            answers.append(f"{ctrl}: yes, the foot stays flat under all {n} pushes it balances pinned{fell}{tail}")
         else:
+            what = ", ".join(f"{k} {c}" for k, c in s["violation_kinds"].items())
             answers.append(
-                f"{ctrl}: no, the foot tilts or slides in {s['contact_violated']} of {s['rows']} pushes{fell}; "
-                + ", ".join(f"{k} {n}" for k, n in s["violation_kinds"].items())
-                + f"; worst CoP margin {1000 * s['min_cop_margin_m']:.1f} mm at {s['worst_push']}"
+                f"{ctrl}: no, the foot tilts or slides under {s['contact_violated']} of the {n} pushes it balances "
+                f"pinned ({what}){fell}{tail}"
             )
     out["answer"] = "; ".join(answers)
     return out
@@ -226,18 +304,21 @@ def validate_model(
     """Rows and summary of one model (contact foot)."""
     bm = load_model(name, foot="contact")
     push_set = table_pushes(name) or paper_grid(bm)
-    available = controller_names()
     rows: list[dict] = []
-    skipped = []
+    skipped = {}
     for ctrl in controllers:
-        if ctrl not in available or (ctrl == "table" and not push_set.source.startswith("table")):
-            skipped.append(ctrl)
+        if ctrl == "table" and not push_set.source.startswith("table"):
+            skipped[ctrl] = "no shipped table for this model"
             continue
-        _, verdicts = run_pushes(bm, ctrl, push_set.pushes, config)
-        rows += [_row(bm, ctrl, p, v) for p, v in zip(push_set.pushes, verdicts, strict=True)]
+        g = gains_for(ctrl, name)
+        verdicts = run_pushes(bm, g, push_set.pushes, config)
+        pinned = pinned_balanced(name, g, push_set.pushes, config)
+        for p, v, ok in zip(push_set.pushes, verdicts, pinned, strict=True):
+            if v is not None:
+                rows.append({**_row(bm, ctrl, p, v), "pinned_balanced": ok})
     summary = summarize(bm, rows, push_set.source)
     if skipped:
-        summary["skipped_controllers"] = {c: "no shipped table for this model" for c in skipped}
+        summary["skipped_controllers"] = skipped
     return rows, summary
 
 
@@ -265,42 +346,110 @@ def validate(
     }
 
 
-def limiting_factor(
+def classify_limit(bm: BalanceModel, v: Verdict) -> str:
+    """Which limit a violated verdict hit: ``foot_tilt`` (CoP at a sole edge, the foot rolled or lifted),
+    ``slip``, ``torque_limit`` (fell with a flat foot and a saturated ankle: the +-50 N.m bound itself), or
+    ``fall:<reason>`` (fell with a flat foot, ankle not saturated)."""
+    names = {r.split(":")[0] for r in v.reasons}
+    if names & {"foot_tilt", "cop_margin", "foot_lifted"}:
+        return "foot_tilt"
+    if "slip" in names:
+        return "slip"
+    if v.max_ankle_torque_nm >= TORQUE_SATURATED_FRAC * float(bm.torque_limit_nm[0]):
+        return "torque_limit"
+    fell = [r for r in v.reasons if r.startswith("fell")]
+    return "fall:" + (fell[0].split(": ", 1)[1].split(" ")[0] if fell else "unknown")
+
+
+def contact_max_push(
     bm: BalanceModel,
-    controller: str,
+    gains: GainsFor,
     kind: str,
     site: str = "head",
     direction: int = 1,
-    sizes: Sequence[float] = (),
+    upper: float | None = None,
+    resolution: float = 0.01,
     config: ValidateConfig = ValidateConfig(),
 ) -> dict:
-    """The largest of ``sizes`` (ascending) that the contact foot holds, and which limit stops the next one.
+    """The largest push the contact checks pass (foot flat, no fall), by batched bisection, and what bounds it.
 
-    ``limit`` is ``foot_tilt`` (the CoP reached a sole edge / the foot rolled or lifted: the foot bounds the push),
-    ``slip``, ``torque_limit`` (the robot fell with a flat foot and a saturated ankle: the +-50 N.m bound itself),
-    ``fall:<reason>`` (fell with a flat foot, ankle not saturated), or ``none`` (every size held).
-    For Table 1 with the real foot: pass the pinned table's sizes up to and beyond its frontier.
+    Rounds of ``BISECT_CANDIDATES`` sizes in one batch narrow (lo holds, hi violated) to ``resolution`` x lo.
+    ``upper``: the largest size the controller has gains for (the table's frontier); None doubles from a guess.
+    Returns ``max_size``, ``first_failing_size`` (None if ``upper`` itself holds), ``limit`` (``classify_limit``
+    of the failing size, or ``controller_frontier`` when everything up to ``upper`` holds) and its reasons.
     """
-    sizes = sorted(float(s) for s in sizes)
-    if not sizes:
-        raise MjBalanceError("limiting_factor needs at least one push size")
-    pushes = [Push(kind, s, direction, site) for s in sizes]
-    _, verdicts = run_pushes(bm, controller, pushes, config)
-    best = None
-    for s, v in zip(sizes, verdicts, strict=True):
-        if not v.holds:
-            names = {r.split(":")[0] for r in v.reasons}
-            if names & {"foot_tilt", "cop_margin", "foot_lifted"}:
-                limit = "foot_tilt"
-            elif "slip" in names:
-                limit = "slip"
-            elif v.max_ankle_torque_nm >= TORQUE_SATURATED_FRAC * float(bm.torque_limit_nm[0]):
-                limit = "torque_limit"
+
+    def check(sizes: np.ndarray) -> list[Verdict | None]:
+        return run_pushes(bm, gains, [Push(kind, float(x), direction, site) for x in sizes], config)
+
+    lo, hi, hi_verdict = 0.0, None, None
+    if upper is not None:
+        top = check(np.array([upper]))[0]
+        if top is not None and top.holds:
+            return {"max_size": upper, "first_failing_size": None, "limit": "controller_frontier", "reasons": []}
+        hi, hi_verdict = upper, top
+    else:
+        guess = 1.0
+        while hi is None and guess < 4096:
+            v = check(np.array([guess]))[0]
+            if v is None or not v.holds:
+                hi, hi_verdict = guess, v
             else:
-                limit = "fall:" + next(r for r in v.reasons if r.startswith("fell")).split(": ", 1)[1]
-            return {"max_size": best, "first_failing_size": s, "limit": limit, "reasons": list(v.reasons)}
-        best = s
-    return {"max_size": best, "first_failing_size": None, "limit": "none", "reasons": []}
+                lo, guess = guess, 2 * guess
+        if hi is None:
+            raise MjBalanceError(f"no {kind} push up to {guess} fails the contact checks")
+    while hi - lo > resolution * max(lo, 1e-6):
+        grid = np.linspace(lo, hi, BISECT_CANDIDATES + 2)[1:-1]
+        vs = check(grid)
+        bad = [i for i, v in enumerate(vs) if v is None or not v.holds]
+        if bad:
+            j = bad[0]
+            hi, hi_verdict = float(grid[j]), vs[j]
+            lo = float(grid[j - 1]) if j > 0 else lo
+        else:
+            lo = float(grid[-1])
+    limit = "no_controller" if hi_verdict is None else classify_limit(bm, hi_verdict)
+    return {
+        "max_size": round(lo, 6),
+        "first_failing_size": round(hi, 6),
+        "limit": limit,
+        "reasons": [] if hi_verdict is None else list(hi_verdict.reasons),
+    }
+
+
+def limiting_factor(
+    name: str,
+    kind: str,
+    controller: str = "table",
+    site: str = "head",
+    direction: int = 1,
+    resolution: float = 0.01,
+    config: ValidateConfig = ValidateConfig(),
+) -> dict:
+    """Table 1 with the real foot, one cell: the largest push the contact foot keeps flat under the controller's
+    (pinned-foot) gains, beside the pinned frontier, and which limit bounds it (``contact_max_push``)."""
+    bm = load_model(name, foot="contact")
+    upper = None
+    if controller == "table":
+        t = _load_table(name)
+        if t is None:
+            raise MjBalanceError(f"no shipped push table for {name}")
+        es = t.balanced_entries("pinned", kind, site, direction)
+        if not es:
+            raise MjBalanceError(f"the {name} table has no balanced pinned {kind} entries at {site} {direction:+d}")
+        upper = float(es[-1]["size"])
+    out = contact_max_push(bm, gains_for(controller, name), kind, site, direction, upper, resolution, config)
+    return {
+        "model": name,
+        "controller": controller,
+        "kind": kind,
+        "site": site,
+        "direction": direction,
+        "unit": PUSH_UNITS[kind],
+        "pinned_frontier": upper,
+        "contact_max": out["max_size"],
+        **out,
+    }
 
 
 def format_text(report: dict) -> str:
