@@ -44,6 +44,9 @@ from mjbalance.models import BalanceModel, load_model
 MIN_NOISE_RAD = 1e-6
 """Floor on the encoder noise the filter assumes, so a noise-free encoder (0 deg) keeps R invertible."""
 
+MIN_BURST_PERIODS = 3
+"""A burst that delivers less than the dead band's force over this many control periods is noise, not a push."""
+
 FD_EPS = 1e-6
 """Finite-difference step of ``mjd_transitionFD`` (the same as the LQR linearization)."""
 
@@ -69,9 +72,13 @@ class EstimatorConfig:
         jump_probability: the chi-square tail probability below which that sum declares a jump.
         jump_force_std_n: on a jump, the force variance is raised to at least this standard deviation, so the filter
             re-learns the push within a few periods instead of creeping at the random-walk rate.
+        jump_velocity_std_rad_s: on a jump, the velocity variances are raised to at least this, since a push that
+            changed some periods ago has already changed the velocities the filter believes.
         onset_force_n: dead band floor: below this estimated |force| there is no push.
         onset_sigma: dead band in standard deviations of the force estimate.
         impulse_max_s: a burst that ends within this time is an impulse; longer is a constant push.
+        refractory_s: after an impulse ends, the filter corrects its velocities with a short swing of the force
+            estimate the other way; onsets of the opposite sign within this time are taken as that transient.
     """
 
     noise_deg: float = 0.1
@@ -85,9 +92,11 @@ class EstimatorConfig:
     jump_window: int = 3
     jump_probability: float = 1e-3
     jump_force_std_n: float = 60.0
+    jump_velocity_std_rad_s: float = 0.1
     onset_force_n: float = 4.0
-    onset_sigma: float = 3.0
+    onset_sigma: float = 0.0
     impulse_max_s: float = 0.25
+    refractory_s: float = 0.2
 
     def __post_init__(self) -> None:
         for name in (
@@ -98,6 +107,9 @@ class EstimatorConfig:
             "velocity_process_std_rad_s",
             "onset_force_n",
             "onset_sigma",
+            "refractory_s",
+            "jump_force_std_n",
+            "jump_velocity_std_rad_s",
         ):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
@@ -106,6 +118,8 @@ class EstimatorConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
                 raise MjBalanceError(f"estimator {name} must be a finite number > 0, got {value!r}")
+        if self.jump_window < 1 or not 0 < self.jump_probability < 1:
+            raise MjBalanceError("estimator jump_window must be >= 1 and jump_probability in (0, 1)")
         if self.sites is not None and not self.sites:
             raise MjBalanceError("estimator sites must name at least one site (or be None for all)")
 
@@ -313,6 +327,10 @@ class SiteFilter:
             floor = (self.scale * self.config.jump_force_std_n) ** 2
             if ekf.P[i, i] < floor:
                 ekf.P[i, i] = floor
+            vfloor = self.config.jump_velocity_std_rad_s**2
+            for j in range(self.n, 2 * self.n):
+                if ekf.P[j, j] < vfloor:
+                    ekf.P[j, j] = vfloor
             self._nis.clear()
             self.jumped = True
         ekf.update(zc, lambda _x: h, lambda x: h @ x)
@@ -347,6 +365,7 @@ class PushDetector:
     onset_force_n: float
     onset_sigma: float
     impulse_max_s: float
+    refractory_s: float = 0.0
     phase: str = "none"
     burst_start_s: float = 0.0
     burst_impulse_ns: float = 0.0
@@ -368,13 +387,18 @@ class PushDetector:
     def update(self, t_s: float, force_n: float, force_std_n: float, dt_s: float) -> str:
         out = abs(force_n) > self.band_n(force_std_n)
         if self.phase in ("none", "impulse"):
-            if out:
+            # the swing the other way right after an impulse is the filter's velocity correction, not a push
+            swing = t_s - self.last_impulse_time_s <= self.refractory_s and force_n * self.last_impulse_ns < 0
+            if out and not swing:
                 self.phase = "burst"
                 self.burst_start_s = t_s
                 self.burst_impulse_ns = force_n * dt_s
         elif self.phase == "burst":
             self.burst_impulse_ns += force_n * dt_s
             if not out:
+                if abs(self.burst_impulse_ns) < self.onset_force_n * MIN_BURST_PERIODS * dt_s:
+                    self.phase = "none"  # a blip of a period or two: encoder noise, not a push
+                    return self.phase
                 self.phase = "impulse"
                 self.last_impulse_ns = self.burst_impulse_ns
                 self.last_impulse_time_s = t_s
@@ -413,7 +437,9 @@ class PushEstimator:
             self.filters = [SiteFilter(pm, s, config) for s in sites]
         self.sites = tuple(f.location for f in self.filters)
         self.heights_m = {s: pm.site_height_m(s) for s in self.sites}
-        self.detector = PushDetector(config.onset_force_n, config.onset_sigma, config.impulse_max_s)
+        self.detector = PushDetector(
+            config.onset_force_n, config.onset_sigma, config.impulse_max_s, config.refractory_s
+        )
         self._decay = math.exp(-C.CONTROL_PERIOD_S / config.site_memory_s)
         self.reset()
 

@@ -1,0 +1,156 @@
+"""The online controller of the paper's Fig. 2: push estimator -> push table -> torque controller.
+
+Per case and control step (``mjbalance.estimate.EstimatingController`` does the sensing): the encoder angles (with
+noise) and the torques applied go to the EKF bank, which gives the joint state and the push (site, size,
+direction, and whether it is a burst, an impulse or a constant push). The desired state and gains are then looked up
+in the push table (``mjbalance.table``) and tau = -K (x_hat - x_d), clipped to the torque limits. It never reads the
+true push: the builder ignores the push it is given.
+
+What is looked up, by the estimator's phase:
+
+- ``none`` (no push detected): the table's smallest impulse entry at the head, upright (as the ``table`` controller
+  does for a zero push).
+- ``burst`` (a push began; impulse or constant not yet known): while the estimated force is within the table's
+  constant frontier (a force the robot could bear for good), the constant entry for that force: a constant push
+  is resisted from its first instant, as the oracle does (measured: impulse gains for the first 0.25 s of a 30 N
+  push on one_link let the lean run away). Above the frontier no constant push can be balanced, so it is taken as
+  an impulse: the impulse entry for the running integral of the estimated force (the impulse delivered so far).
+- ``impulse`` (the burst ended within ``impulse_max_s``): the controller chosen for the detected impulse is **held for
+  ``hold_s``** (default 2 s, about the time the table's impulse controllers take to bring the robot back upright),
+  then the ``none`` controller again; a new onset ends the hold.
+- ``constant``: the constant entry for the current estimate; it follows the estimate (steps, ramps, reversals).
+
+The site comes from the estimator (the bank's most likely filter); the table is asked by that site's height, so a
+site without entries (e.g. chest when the table holds head and hip) uses the nearest site with entries. A size beyond
+the table's largest entry uses the largest entry (the table itself refuses to extrapolate; the online controller
+must still command something) and counts it in ``beyond_table``. For one_link the estimator gives only the moment
+F*h; it is looked up as the force at the assumed site (head) with the same moment, which is exact for a rigid link.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjbalance.controllers import register
+from mjbalance.errors import MjBalanceError, TableError
+from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
+from mjbalance.models import BalanceModel
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """The online controller's own settings (the estimator's are in ``EstimatorConfig``).
+
+    Attributes:
+        hold_s: how long the controller chosen for a detected impulse is held after the impulse ended.
+        seed: seed of the encoder noise.
+    """
+
+    hold_s: float = 2.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.hold_s) or self.hold_s < 0:
+            raise MjBalanceError(f"online hold_s must be a finite number >= 0, got {self.hold_s!r}")
+
+
+class OnlineController(EstimatingController):
+    """Estimator -> table lookup -> tau = -K (x_hat - x_d) for every case (a Python loop over the cases)."""
+
+    def __init__(
+        self,
+        bm: BalanceModel,
+        table: Any,
+        config: OnlineConfig | None = None,
+        estimator: EstimatorConfig | None = None,
+    ) -> None:
+        config = config or OnlineConfig()
+        super().__init__(bm, estimator or EstimatorConfig(), seed=config.seed, compensate=False)
+        from mjbalance.table import PushTable, cached_table
+
+        self.table = table if isinstance(table, PushTable) else cached_table(bm.name, table)
+        self.foot = self.table.check_model(bm)  # a table for another model or foot is refused here
+        self.online = config
+        self._none = self.table.lookup(bm, "impulse", 0.0, 1, site="head" if "head" in bm.site_names else None,
+                                       height_m=None if "head" in bm.site_names else bm.com_height_m)  # fmt: skip
+        self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def reset_policy(self, n_cases: int) -> None:
+        self.beyond_table = [0] * n_cases
+        self.choices: list[list[tuple[float, str, float, int, str]]] = [[] for _ in range(n_cases)]
+
+    def _lookup(self, case: int, kind: str, size: float, direction: int, site: str) -> tuple[np.ndarray, np.ndarray]:
+        height = self.bm.site_height_m(site)
+        key = (kind, round(size, 3), direction, round(height, 4))
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        try:
+            e = self.table.lookup(self.bm, kind, size, direction, height_m=height)
+        except TableError:
+            # beyond the largest entry (or no entries that way): the largest balanced entry of the nearest site
+            sites = self.table.sites(self.foot, kind)
+            near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
+            es = self.table.balanced_entries(self.foot, kind, near, direction) if near else []
+            if not es:
+                return self._none.gains, np.zeros(2 * self.bm.n_joints)
+            self.beyond_table[case] += 1
+            e = self.table.lookup(self.bm, kind, es[-1]["size"], direction, site=near)
+        hit = (e.gains, e.desired_state)
+        self._cache[key] = hit
+        return hit
+
+    def choose(self, case: int, est: PushEstimate) -> tuple[np.ndarray, np.ndarray]:
+        """Gains and desired state for one case's estimate (module docstring)."""
+        phase = est.phase
+        det = self.estimators[case].detector
+        if phase == "impulse" and est.time_s - det.last_impulse_time_s > self.online.hold_s:
+            phase = "none"
+        if phase == "none" or est.direction == 0 or est.size == 0:
+            return self._none.gains, np.zeros(2 * self.bm.n_joints)
+        if phase == "constant":
+            return self._lookup(case, "constant", est.size, est.direction, est.site)
+        if phase == "burst":
+            force = abs(est.force_n)
+            direction = 1 if est.force_n > 0 else -1
+            if force <= self._constant_frontier(est.site, direction):
+                return self._lookup(case, "constant", force, direction, est.site)
+        return self._lookup(case, "impulse", est.size, est.direction, est.site)
+
+    def _constant_frontier(self, site: str, direction: int) -> float:
+        """The largest balanced constant entry at the site with entries nearest to ``site`` (0 if none)."""
+        key = ("frontier", site, direction)
+        if key not in self._cache:
+            sites = self.table.sites(self.foot, "constant")
+            height = self.bm.site_height_m(site)
+            near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
+            es = self.table.balanced_entries(self.foot, "constant", near, direction) if near else []
+            self._cache[key] = es[-1]["size"] if es else 0.0
+        return self._cache[key]
+
+    def policy(self, case: int, est: PushEstimate) -> np.ndarray:
+        gains, xd = self.choose(case, est)
+        return -gains @ (np.concatenate([est.q, est.qd]) - xd)
+
+
+@register("online")
+def online_controller(
+    bm: BalanceModel,
+    push: Any = None,
+    table: str | Path | Any | None = None,
+    noise_deg: float | None = None,
+    seed: int = 0,
+    hold_s: float = OnlineConfig.hold_s,
+    estimator: EstimatorConfig | None = None,
+    **_: Any,
+) -> OnlineController:
+    """The online controller (the ``push`` argument is ignored: the controller must estimate it)."""
+    est = estimator or EstimatorConfig()
+    if noise_deg is not None:
+        est = EstimatorConfig(**{**est.__dict__, "noise_deg": float(noise_deg)})
+    return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed), est)
