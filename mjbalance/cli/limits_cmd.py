@@ -1,0 +1,46 @@
+"""``mjbalance limits``: the largest push any controller could recover (viability bound) for one model and push."""
+
+from __future__ import annotations
+
+import argparse
+
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import add_model_args, model_from_args
+from mjbalance.errors import MjBalanceError
+from mjbalance.limits import KINDS, viability_bound
+
+
+def _direction(text: str) -> int:
+    table = {"+": 1, "+1": 1, "1": 1, "-": -1, "-1": -1}
+    if text not in table:
+        raise argparse.ArgumentTypeError(f"direction must be + or -, got {text!r}")
+    return table[text]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("limits", help="physical bound: the largest push any controller could recover")
+    add_model_args(p, default_foot="pinned")
+    p.add_argument("--kind", required=True, help="impulse (0.1 s, N.s) or constant (N)")
+    p.add_argument("--site", default="head", help="push site (head, chest, hip, knee) or BODY+HEIGHT")
+    p.add_argument("--direction", type=_direction, default=1, help="+ (toward +x, default) or -")
+    p.add_argument("--method", default="auto", help="auto (exact for one_link, trajopt otherwise), exact, trajopt")
+    p.add_argument("--no-cache", action="store_true", help="recompute a trajectory-optimization bound")
+    p.add_argument("--details", action="store_true", help="include the convergence details (and torques) in --json")
+    add_json_flag(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    if args.kind not in KINDS:
+        raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(KINDS)}")
+    bm = model_from_args(args)
+    b = viability_bound(bm, args.kind, args.site, args.direction, method=args.method, use_cache=not args.no_cache)
+    out = b.to_json()
+    if not args.details:
+        out["details"] = {k: v for k, v in out["details"].items() if k not in ("torques_nm", "starts", "config")}
+    sign = "+" if b.direction > 0 else "-"
+    text = (
+        f"{b.model} ({b.foot}) {b.kind} push at {b.site} toward {sign}x: bound {b.bound:.4g} {b.unit} "
+        f"[{b.method}, limited by {b.limited_by}]"
+    )
+    return out, text

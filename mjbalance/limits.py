@@ -1,0 +1,757 @@
+"""Physical bounds: the largest push that any controller could recover, with the same torque and joint limits.
+
+Two methods, both read every number from the compiled ``MjModel`` (masses, CoM, inertia, site positions, limits):
+
+``exact`` (one_link): the pinned-or-footed inverted pendulum is a one-degree-of-freedom system, so the best any
+controller can do against a push is to brake as hard as the limits allow from the first instant (a comparison
+argument on the phase curve: the smallest angular acceleration at every state gives the lowest speed at every
+angle). The brake is the ankle torque limit, and with a real foot also the largest torque that keeps the centre of
+pressure (CoP) on the sole and the ground force in the friction cone (both affine in the torque, derived below).
+A push is recoverable iff the lean stops at an angle where the body can still be held statically and inside the
+joint range; the impulse is bisected on that test. A constant push that starts on the upright body is recoverable
+iff the upright body can be held at its start: the closed form ``tau_max / h`` (pinned), and with a foot also
+``(M g d_toe - m_f g x_f) / (h + h_ankle)`` (CoP) and ``mu M g`` (friction, the steady state).
+
+``trajopt`` (two_link to four_link, and one_link as its check): direct shooting over piecewise-constant joint
+torques within the torque limits, simulated with ``mujoco.rollout`` on the pinned model (push as a horizontal
+force at the moving site), solved by SLSQP for the largest push such that (i) every joint stays inside its range,
+(ii) at the horizon the robot is nearly at rest (|qdot| <= ``rest_speed_rad_s``) in a posture whose static holding
+torques (with the push, for a constant one) are within ``1 - torque_margin`` of the limits, and (iii) with a foot,
+the CoP of the ground wrench (read by a force/torque sensor on the welded foot) stays on the sole and the wrench in
+the friction cone at every physics step, also in the final static posture. Several starts (the LQR's responses to
+two pushes, then perturbed ones); the bound is the largest push over all starts whose constraints hold within
+``feasibility_tol``. A found trajectory is a certificate that the push can be recovered (by an open-loop
+controller that knows the push), so this bound is exact from below only if the optimizer found the global optimum:
+a controller that beats it reveals a better trajectory the optimizer missed, not a violation of physics.
+
+Multi-link results are cached in ``limits_cache.json`` next to this module, keyed by model fingerprint, MuJoCo
+version and the method's configuration, and recomputed when any of them differ.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+import scipy.integrate
+import scipy.optimize
+
+from mjbalance import constants as C
+from mjbalance.errors import MjBalanceError
+from mjbalance.io import atomic_write_json
+from mjbalance.models import BalanceModel, build_spec
+
+CACHE_PATH = Path(__file__).resolve().parent / "limits_cache.json"
+"""Cached trajectory-optimization bounds (recomputed when the model fingerprint or MuJoCo version differ)."""
+
+KINDS: tuple[str, ...] = ("impulse", "constant")
+UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
+
+_BISECT_REL_TOL = 1e-6
+"""Relative width at which the one-link impulse bisection stops (far below any physical uncertainty)."""
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The largest recoverable push of one kind, site and direction.
+
+    Attributes:
+        bound: push size (N.s for an impulse, N for a constant push), >= 0.
+        unit: ``N.s`` or ``N``.
+        method: ``exact`` (one_link closed form / integration) or ``trajopt`` (trajectory optimization).
+        model, foot, kind, site, direction: what it is the bound of.
+        limited_by: what stops a larger push (``ankle_torque``, ``cop_toe``, ``friction``, ``trajopt`` ...).
+        details: convergence details and the pieces of the closed form (JSON-ready).
+    """
+
+    bound: float
+    unit: str
+    method: str
+    model: str
+    foot: str
+    kind: str
+    site: str
+    direction: int
+    limited_by: str
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the one-link pendulum, from the compiled model
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PendulumParams:
+    """The one-link body seen from its ankle, in the frame of the push (x points the way the push goes).
+
+    Attributes:
+        mass_kg: mass above the ankle.
+        inertia_ankle_kgm2: moment of inertia about the ankle axis.
+        com_m: (x, z) of the body's CoM relative to the ankle, upright.
+        point_m: (x, z) of the push point relative to the ankle, upright.
+        torque_limit_nm: ankle torque bound.
+        lean_limit_rad: joint range in the push's direction (how far it may lean with the push).
+        gravity_m_s2: |g| of the model.
+        foot_mass_kg, foot_com_x_m: the foot's mass and CoM x (push frame) relative to the point under the ankle.
+        ankle_height_m: ankle above the sole.
+        toe_m, heel_m: sole reach ahead (push side) and behind (0 / inf when pinned).
+        friction: sliding friction of the sole (inf when pinned).
+        pinned: no foot constraints.
+    """
+
+    mass_kg: float
+    inertia_ankle_kgm2: float
+    com_m: tuple[float, float]
+    point_m: tuple[float, float]
+    torque_limit_nm: float
+    lean_limit_rad: float
+    gravity_m_s2: float
+    foot_mass_kg: float
+    foot_com_x_m: float
+    ankle_height_m: float
+    toe_m: float
+    heel_m: float
+    friction: float
+    pinned: bool
+
+
+def _rot_y_inertia(inertia: np.ndarray, quat: np.ndarray) -> float:
+    """The yy entry of a principal inertia rotated by quat into its parent (= world when upright)."""
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, quat)
+    r = r.reshape(3, 3)
+    return float((r @ np.diag(inertia) @ r.T)[1, 1])
+
+
+def pendulum_params(bm: BalanceModel, location: str, direction: int = 1) -> PendulumParams:
+    """The one-link body's parameters from ``bm.model`` (body_mass, body_ipos, body_inertia, site positions)."""
+    if bm.n_joints != 1:
+        raise MjBalanceError(f"the exact bound needs one link; {bm.name} has {bm.n_joints} joints")
+    m = bm.model
+    body = bm.upper_body_id
+    if m.body_subtreemass[body] != m.body_mass[body]:
+        raise MjBalanceError("the one-link body must carry all the mass above the ankle")
+    jnt = m.joint(bm.joint_names[0])
+    anchor = m.jnt_pos[jnt.id]  # joint position in the body frame (the body frame is upright at the stand pose)
+    mass = float(m.body_mass[body])
+    com = m.body_ipos[body] - anchor
+    inertia = _rot_y_inertia(m.body_inertia[body], m.body_iquat[body]) + mass * float(com[0] ** 2 + com[2] ** 2)
+    pbody, point = bm.push_point(location)
+    if pbody != body:
+        raise MjBalanceError(f"push location {location!r} is not on the one-link body")
+    point = point - anchor
+    s = float(direction)
+    lo, hi = bm.joint_range_rad[0]
+    # negative ankle angle = lean toward +x: a +x push leans it by -angle, a -x push by +angle
+    lean_limit = float(-lo if direction > 0 else hi)
+    foot = bm.foot
+    fid = bm.foot_body_id
+    pinned = bm.foot_variant == "pinned"
+    foot_com_x = float(m.body_ipos[fid][0]) * s
+    toe, heel = (foot.toe_m, foot.heel_m) if direction > 0 else (foot.heel_m, foot.toe_m)
+    return PendulumParams(
+        mass_kg=mass,
+        inertia_ankle_kgm2=inertia,
+        com_m=(s * float(com[0]), float(com[2])),
+        point_m=(s * float(point[0]), float(point[2])),
+        torque_limit_nm=float(bm.torque_limit_nm[0]),
+        lean_limit_rad=lean_limit,
+        gravity_m_s2=float(-m.opt.gravity[2]),
+        foot_mass_kg=float(m.body_mass[fid]),
+        foot_com_x_m=foot_com_x,
+        ankle_height_m=foot.ankle_height_m,
+        toe_m=math.inf if pinned else toe,
+        heel_m=math.inf if pinned else heel,
+        friction=math.inf if pinned else float(m.geom_friction[bm.sole_geom_id][0]),
+        pinned=pinned,
+    )
+
+
+def _rotate(v: tuple[float, float], theta: float) -> tuple[float, float, float, float, float, float]:
+    """Point v (x, z) of the body leaned forward by theta: position, d/dtheta and d2/dtheta2."""
+    x, z = v
+    c, s = math.cos(theta), math.sin(theta)
+    return (x * c + z * s, -x * s + z * c, -x * s + z * c, -x * c - z * s, -x * c - z * s, x * s - z * c)
+
+
+def brake_interval(p: PendulumParams, theta: float, omega: float, force_n: float) -> tuple[float, float] | None:
+    """The ankle torques (backward positive) that the limits allow at this state, or None if none does.
+
+    Torque limit always; with a foot, the CoP on the sole and the ground force in the friction cone. With the body
+    at angle theta (forward lean), the ground wrench on the static foot follows from the foot's balance:
+        Gx = M_b a_cx - F,   Gz = M_b (g + a_cz) + m_f g,
+        x_p Gz = h_a (F - M_b a_cx) + tau_b + x_f m_f g   (moments about the floor point under the ankle),
+    and the body's CoM acceleration a_c = c'(theta) thetaddot + c''(theta) omega^2 is affine in tau_b through
+        I thetaddot = M_b g x_c(theta) + F z_p(theta) - tau_b.
+    So each constraint (x_p <= toe, x_p >= -heel, |Gx| <= mu Gz) is affine in tau_b.
+    """
+    lo, hi = -p.torque_limit_nm, p.torque_limit_nm
+    if p.pinned:
+        return lo, hi
+
+    def wrench(tau: float) -> tuple[float, float, float]:
+        cx, cz, dcx, dcz, ddcx, ddcz = _rotate(p.com_m, theta)
+        px, pz = _rotate(p.point_m, theta)[:2]
+        acc = (p.mass_kg * p.gravity_m_s2 * cx + force_n * pz - tau) / p.inertia_ankle_kgm2
+        ax = dcx * acc + ddcx * omega**2
+        az = dcz * acc + ddcz * omega**2
+        gx = p.mass_kg * ax - force_n
+        gz = p.mass_kg * (p.gravity_m_s2 + az) + p.foot_mass_kg * p.gravity_m_s2
+        moment = p.ankle_height_m * (force_n - p.mass_kg * ax) + tau + p.foot_com_x_m * p.foot_mass_kg * p.gravity_m_s2
+        return gx, gz, moment
+
+    g0, g1 = np.array(wrench(0.0)), np.array(wrench(1.0))
+    slope = g1 - g0
+    # constraints a + b tau >= 0
+    rows = [
+        (p.toe_m * g0[1] - g0[2], p.toe_m * slope[1] - slope[2]),  # x_p <= toe
+        (p.heel_m * g0[1] + g0[2], p.heel_m * slope[1] + slope[2]),  # x_p >= -heel
+        (p.friction * g0[1] - g0[0], p.friction * slope[1] - slope[0]),  # Gx <= mu Gz
+        (p.friction * g0[1] + g0[0], p.friction * slope[1] + slope[0]),  # -Gx <= mu Gz
+    ]
+    for a, b in rows:
+        if abs(b) < 1e-15:
+            if a < 0:
+                return None
+        elif b > 0:
+            lo = max(lo, -a / b)
+        else:
+            hi = min(hi, -a / b)
+    return (lo, hi) if lo <= hi else None
+
+
+def _holdable(p: PendulumParams, theta: float, force_n: float) -> bool:
+    """Can the body be held at rest at this lean (pushed by force_n) within every limit?"""
+    cx = _rotate(p.com_m, theta)[0]
+    pz = _rotate(p.point_m, theta)[1]
+    need = p.mass_kg * p.gravity_m_s2 * cx + force_n * pz
+    interval = brake_interval(p, theta, 0.0, force_n)
+    return interval is not None and interval[0] <= need <= interval[1]
+
+
+def impulse_recovered(
+    p: PendulumParams, impulse_ns: float, duration_s: float = C.IMPULSE_DURATION_S, max_time_s: float = 20.0
+) -> tuple[bool, dict[str, float]]:
+    """Does the hardest allowed brake stop the lean under this impulse at an angle where the body can be held?"""
+    force = impulse_ns / duration_s
+
+    def rhs(t: float, y: np.ndarray, f: float) -> list[float]:
+        theta, omega = y
+        interval = brake_interval(p, theta, omega, f)
+        tau = interval[1] if interval is not None else 0.0  # infeasible states end the run (event below)
+        cx = _rotate(p.com_m, theta)[0]
+        pz = _rotate(p.point_m, theta)[1]
+        return [omega, (p.mass_kg * p.gravity_m_s2 * cx + f * pz - tau) / p.inertia_ankle_kgm2]
+
+    def stopped(t: float, y: np.ndarray, f: float) -> float:
+        return y[1]
+
+    stopped.terminal, stopped.direction = True, -1  # type: ignore[attr-defined]
+
+    def too_far(t: float, y: np.ndarray, f: float) -> float:
+        return p.lean_limit_rad - y[0]
+
+    too_far.terminal = True  # type: ignore[attr-defined]
+
+    def infeasible(t: float, y: np.ndarray, f: float) -> float:
+        return 1.0 if brake_interval(p, y[0], y[1], f) is not None else -1.0
+
+    infeasible.terminal = True  # type: ignore[attr-defined]
+    opts = {"rtol": 1e-10, "atol": 1e-12, "max_step": 0.01}
+    events = [stopped, too_far] + ([] if p.pinned else [infeasible])
+    y0 = np.zeros(2)
+    phase1 = scipy.integrate.solve_ivp(rhs, (0.0, duration_s), y0, args=(force,), events=events, **opts)
+    t_end, y_end = phase1.t[-1], phase1.y[:, -1]
+    info = {"t_stop_s": math.nan, "theta_stop_rad": math.nan}
+    if phase1.status == 1:  # an event ended the push phase
+        if phase1.t_events[0].size:  # stopped while still pushed: hold with the push on, then it ends
+            info.update(t_stop_s=float(t_end), theta_stop_rad=float(y_end[0]))
+            return _holdable(p, y_end[0], force) and _holdable(p, y_end[0], 0.0), info
+        return False, info
+    phase2 = scipy.integrate.solve_ivp(rhs, (t_end, max_time_s), y_end, args=(0.0,), events=events, **opts)
+    if phase2.status == 1 and phase2.t_events[0].size:
+        theta = float(phase2.y[0, -1])
+        info.update(t_stop_s=float(phase2.t[-1]), theta_stop_rad=theta)
+        return _holdable(p, theta, 0.0), info
+    return False, info
+
+
+def exact_one_link(bm: BalanceModel, kind: str, location: str, direction: int = 1) -> Bound:
+    """The exact bound of the one-link model (pinned or on its foot)."""
+    p = pendulum_params(bm, location, direction)
+    g = p.gravity_m_s2
+    cx0, _ = p.com_m
+    px0, h = p.point_m
+    total_mass = p.mass_kg + p.foot_mass_kg
+    common = {
+        "mass_kg": p.mass_kg,
+        "inertia_ankle_kgm2": p.inertia_ankle_kgm2,
+        "com_height_m": p.com_m[1],
+        "push_height_m": h,
+        "torque_limit_nm": p.torque_limit_nm,
+    }
+    if kind == "constant":
+        pieces = {"ankle_torque": (p.torque_limit_nm - p.mass_kg * g * cx0) / h}
+        if not p.pinned:
+            lever = h + p.ankle_height_m
+            pieces["cop_toe"] = (p.toe_m * total_mass * g - p.foot_com_x_m * p.foot_mass_kg * g
+                                 - p.mass_kg * g * cx0) / lever  # fmt: skip
+            pieces["friction"] = p.friction * total_mass * g
+        limited_by = min(pieces, key=lambda k: pieces[k])
+        value = max(0.0, pieces[limited_by])
+        # the equilibrium the robot then leans to must lie inside the joint range (paper eq. 4)
+        lean = math.atan2(value * h, p.mass_kg * g * p.com_m[1])
+        details = {**common, "pieces_n": pieces, "equilibrium_lean_rad": lean,
+                   "formula": "min(tau_max/h, (M g d_toe - m_f g x_f)/(h + h_ankle), mu M g)"}  # fmt: skip
+        if lean > p.lean_limit_rad:
+            raise MjBalanceError("the constant-push equilibrium lies outside the joint range; no closed form")
+        return Bound(value, UNITS[kind], "exact", bm.name, bm.foot_variant, kind, location, direction, limited_by,
+                     details)  # fmt: skip
+    if kind != "impulse":
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
+    lo, hi = 0.0, 1.0
+    while impulse_recovered(p, hi)[0]:
+        lo, hi = hi, 2 * hi
+        if hi > 1e6:
+            raise MjBalanceError("impulse bound did not close below 1e6 N.s")
+    steps = 0
+    while hi - lo > _BISECT_REL_TOL * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if impulse_recovered(p, mid)[0] else (lo, mid)
+        steps += 1
+    ok, info = impulse_recovered(p, lo)
+    # what binds at the bound: the torque limit, unless the foot constraints cut the brake somewhere
+    limited_by = "ankle_torque"
+    if not p.pinned:
+        interval = brake_interval(p, 0.0, 0.0, lo / C.IMPULSE_DURATION_S)
+        if interval is None or interval[1] < p.torque_limit_nm - 1e-9:
+            limited_by = "foot"
+    theta_star = math.asin(min(1.0, p.torque_limit_nm / (p.mass_kg * g * math.hypot(*p.com_m))))
+    details = {**common, "bisection_steps": steps, "bisection_rel_tol": _BISECT_REL_TOL,
+               "theta_stop_rad": info["theta_stop_rad"], "t_stop_s": info["t_stop_s"],
+               "theta_star_rad": theta_star, "duration_s": C.IMPULSE_DURATION_S}  # fmt: skip
+    return Bound(lo, UNITS[kind], "exact", bm.name, bm.foot_variant, kind, location, direction, limited_by, details)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# trajectory optimization (direct shooting) for every model
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrajoptConfig:
+    """Direct shooting over piecewise-constant torques, solved by SLSQP.
+
+    Attributes:
+        horizon_s: time the robot has to come to rest.
+        knot_s: torque knot spacing (a multiple of the 0.01 s control period, so the simulator can replay it).
+        rest_speed_rad_s: largest joint speed at the horizon that counts as at rest.
+        torque_margin: the final posture must be held with at most (1 - margin) of each torque limit, so that a
+            feedback controller has room to stabilize it.
+        n_starts: starts (the LQR's responses to two pushes, then perturbed ones).
+        maxiter: SLSQP iterations per start.
+        fd_step: forward-difference step in the scaled variables (torque / limit, push / scale).
+        feasibility_tol: largest constraint violation (scaled) of an accepted trajectory.
+        seed: random perturbation of the later starts.
+    """
+
+    horizon_s: float = 2.0
+    knot_s: float = 0.1
+    rest_speed_rad_s: float = 0.05
+    torque_margin: float = 0.05
+    n_starts: int = 3
+    maxiter: int = 80
+    fd_step: float = 1e-5
+    feasibility_tol: float = 1e-4
+    seed: int = 0
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+
+
+_PUSH_SCALE = {"impulse": 10.0, "constant": 40.0}
+"""Push sizes are optimized as multiples of these (N.s, N), the order of the paper's Table 1, for scaling."""
+_PUSH_MAX = {"impulse": 60.0, "constant": 400.0}
+"""Upper bounds of the optimized push (N.s, N): far above what a 50 kg robot recovers, below where the open-loop
+rollouts blow up numerically."""
+_START_FRACTIONS = (0.3, 0.6)
+"""Starts: the LQR's response to pushes of these fractions of the scale (small enough for the LQR to recover);
+further starts perturb the last one with Gaussian torque noise (0.2 of the limit)."""
+
+
+@dataclass
+class _Problem:
+    bm: BalanceModel
+    model: mujoco.MjModel
+    kind: str
+    direction: int
+    contact: bool
+    cfg: TrajoptConfig
+    toe_m: float
+    heel_m: float
+    friction: float
+    weight_n: float
+
+    def __post_init__(self) -> None:
+        m = self.model
+        self.n = self.bm.n_joints
+        self.nstep = round(self.cfg.horizon_s / m.opt.timestep)
+        self.per_knot = round(self.cfg.knot_s / m.opt.timestep)
+        self.nknot = math.ceil(self.nstep / self.per_knot)
+        self.nz = 1 + self.nknot * self.n
+        self.push_steps = round(C.IMPULSE_DURATION_S / m.opt.timestep) if self.kind == "impulse" else self.nstep
+        self.data = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, self.data, m.key(C.STAND_KEY).id)
+        mujoco.mj_forward(m, self.data)
+        self.state0 = np.zeros(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+        mujoco.mj_getState(m, self.data, self.state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        self.work = mujoco.MjData(m)
+        self.lo, self.hi = self.bm.joint_range_rad[:, 0], self.bm.joint_range_rad[:, 1]
+        self.tau_max = self.bm.torque_limit_nm
+        self.sens = m.sensor("limits_grf").adr[0]
+        self.cache: dict[bytes, np.ndarray] = {}
+        self.best: tuple[float, np.ndarray | None] = (-math.inf, None)
+
+    def push_n(self, z: np.ndarray) -> float:
+        """The push size (N.s or N) of z."""
+        return float(z[0]) * _PUSH_SCALE[self.kind]
+
+    def controls(self, zs: np.ndarray) -> np.ndarray:
+        b = zs.shape[0]
+        u = zs[:, 1:].reshape(b, self.nknot, self.n) * self.tau_max
+        u = np.repeat(u, self.per_knot, axis=1)[:, : self.nstep]
+        ctrl = np.zeros((b, self.nstep, self.n + 1))
+        ctrl[:, :, self.bm.actuator_ids] = u
+        size = zs[:, 0] * _PUSH_SCALE[self.kind]
+        force = size / C.IMPULSE_DURATION_S if self.kind == "impulse" else size
+        ctrl[:, : self.push_steps, self.n] = (self.direction * force)[:, None]
+        return ctrl
+
+    def constraints(self, zs: np.ndarray) -> np.ndarray:
+        """Scaled constraint values (>= 0 when met) of each z in the batch, one rollout each."""
+        m = self.model
+        state, sensor = mujoco.rollout.rollout(m, self.data, self.state0, self.controls(zs))
+        nq = m.nq
+        q = state[:, :, 1 : 1 + nq][:, :, self.bm.qpos_adr]
+        qd = state[:, :, 1 + nq : 1 + nq + m.nv][:, :, self.bm.dof_adr]
+        b = zs.shape[0]
+        pad = self.nknot * self.per_knot - self.nstep
+        qw = np.concatenate([q, np.repeat(q[:, -1:], pad, axis=1)], axis=1).reshape(b, self.nknot, self.per_knot, -1)
+        out = [
+            (qw.min(axis=2) - self.lo).reshape(b, -1),
+            (self.hi - qw.max(axis=2)).reshape(b, -1),
+            self.cfg.rest_speed_rad_s - qd[:, -1],
+            self.cfg.rest_speed_rad_s + qd[:, -1],
+        ]
+        final_force = 0.0
+        static = np.zeros((b, 2 * self.n))
+        static_foot = np.zeros((b, 3))
+        for i in range(b):
+            if self.kind == "constant":
+                size = zs[i, 0] * _PUSH_SCALE[self.kind]
+                final_force = self.direction * size
+            tau, wrench = self.static_hold(q[i, -1], final_force)
+            ratio = tau / self.tau_max
+            static[i] = np.concatenate([1 - self.cfg.torque_margin - ratio, 1 - self.cfg.torque_margin + ratio])
+            if self.contact:
+                static_foot[i] = self.foot_rows(wrench[None])[0]
+        out.append(static)
+        if self.contact:
+            w = sensor[:, :, self.sens : self.sens + 6]
+            rows = self.foot_rows(w.reshape(-1, 6)).reshape(b, self.nstep, 3)
+            rows = np.concatenate([rows, np.repeat(rows[:, -1:], pad, axis=1)], axis=1)
+            out.append(rows.reshape(b, self.nknot, self.per_knot, 3).min(axis=2).reshape(b, -1))
+            out.append(static_foot)
+        c = np.concatenate(out, axis=1)
+        return np.nan_to_num(c, nan=-1e3, posinf=-1e3, neginf=-1e3)
+
+    def foot_rows(self, w: np.ndarray) -> np.ndarray:
+        """(toe Fz + My, heel Fz - My, mu Fz - |Fx|) / weight: CoP on the sole and friction (world wrench on foot).
+
+        The sensor site lies on the floor under the ankle, so the CoP is x_p = -My / Fz (push frame: times the
+        direction).
+        """
+        fx, fz, my = w[:, 0] * self.direction, w[:, 2], w[:, 4] * self.direction
+        return (
+            np.stack([self.toe_m * fz + my, self.heel_m * fz - my, self.friction * fz - np.abs(fx)], 1) / self.weight_n
+        )
+
+    def static_hold(self, q: np.ndarray, force: float) -> tuple[np.ndarray, np.ndarray]:
+        """Joint torques that hold posture q at rest under the push force, and the ground wrench then."""
+        m, d = self.model, self.work
+        d.qpos[:] = 0.0
+        d.qpos[self.bm.qpos_adr] = q
+        d.qvel[:] = 0.0
+        d.ctrl[:] = 0.0
+        d.ctrl[self.n] = force
+        mujoco.mj_forward(m, d)
+        tau = (d.qfrc_bias - d.qfrc_actuator)[self.bm.dof_adr]
+        d.ctrl[self.bm.actuator_ids] = tau
+        mujoco.mj_forward(m, d)
+        return tau, d.sensordata[self.sens : self.sens + 6].copy()
+
+    def evaluate(self, z: np.ndarray) -> np.ndarray:
+        """Constraint values and their forward-difference Jacobian, one batched rollout (cached by z)."""
+        key = z.tobytes()
+        if key not in self.cache:
+            if len(self.cache) > 8:
+                self.cache.clear()
+            h = self.cfg.fd_step
+            step = np.full(self.nz, h)
+            step[1:][z[1:] + h > 1.0] = -h  # step back from the upper torque bound
+            zs = np.tile(z, (self.nz + 1, 1))
+            zs[1:] += np.diag(step)
+            c = self.constraints(zs)
+            jac = (c[1:] - c[0]) / step[:, None]
+            self.cache[key] = np.concatenate([c[:1], jac], axis=0)
+            if c[0].min() >= -self.cfg.feasibility_tol and z[0] > self.best[0]:
+                self.best = (float(z[0]), z.copy())
+        return self.cache[key]
+
+
+def _trajopt_model(bm: BalanceModel, location: str) -> mujoco.MjModel:
+    """The pinned model with the foot of ``bm``, a ground-wrench sensor on the floor under the ankle, and the push
+    as a world-x force actuator at the push point (a site transmission with a world reference site)."""
+    spec = build_spec(bm.name, "pinned", bm.foot)
+    foot = spec.body(C.FOOT_BODY)
+    site = foot.add_site()
+    site.name = "limits_floor"
+    site.pos = [0.0, 0.0, -bm.foot.ankle_height_m]
+    for name, kind in (("limits_grf", mujoco.mjtSensor.mjSENS_FORCE), ("limits_grm", mujoco.mjtSensor.mjSENS_TORQUE)):
+        sensor = spec.add_sensor()
+        sensor.name = name
+        sensor.type = kind
+        sensor.objtype = mujoco.mjtObj.mjOBJ_SITE
+        sensor.objname = "limits_floor"
+    ref = spec.worldbody.add_site()
+    ref.name = "limits_ref"
+    body_id, point = bm.push_point(location)
+    target = spec.body(bm.model.body(body_id).name).add_site()
+    target.name = "limits_push"
+    target.pos = point
+    act = spec.add_actuator()
+    act.name = "limits_push"
+    act.trntype = mujoco.mjtTrn.mjTRN_SITE
+    act.target = "limits_push"
+    act.refsite = "limits_ref"
+    act.gear = [1, 0, 0, 0, 0, 0]
+    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+    return spec.compile()
+
+
+def _lqr_start(problem: _Problem, size: float, rng: np.random.Generator | None) -> np.ndarray:
+    """A start from the LQR's torques under a push of ``size`` (averaged per knot), optionally perturbed."""
+    from mjbalance.lqr import solve_lqr
+
+    k = solve_lqr(problem.bm).gains
+    m, d = problem.model, mujoco.MjData(problem.model)
+    mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)
+    n = problem.n
+    u = np.zeros((problem.nknot, n))
+    force = problem.direction * (size / C.IMPULSE_DURATION_S if problem.kind == "impulse" else size)
+    substeps = round(C.CONTROL_PERIOD_S / m.opt.timestep)
+    step = 0
+    for knot in range(problem.nknot):
+        acc = np.zeros(n)
+        for _ in range(problem.per_knot // substeps):
+            x = np.concatenate([d.qpos[problem.bm.qpos_adr], d.qvel[problem.bm.dof_adr]])
+            tau = np.clip(-k @ x, -problem.tau_max, problem.tau_max)
+            d.ctrl[problem.bm.actuator_ids] = tau
+            for _ in range(substeps):
+                d.ctrl[n] = force if step < problem.push_steps else 0.0
+                mujoco.mj_step(m, d)
+                step += 1
+            acc += tau
+        u[knot] = acc / (problem.per_knot // substeps) / problem.tau_max
+    if rng is not None:
+        u = np.clip(u + rng.normal(0.0, 0.2, u.shape), -1, 1)
+    return np.concatenate([[size / _PUSH_SCALE[problem.kind]], u.ravel()])
+
+
+def trajopt_bound(
+    bm: BalanceModel, kind: str, location: str, direction: int = 1, config: TrajoptConfig = TrajoptConfig()
+) -> Bound:
+    """An estimate of the bound by direct shooting (see the module docstring); no cache."""
+    if kind not in KINDS:
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
+    contact = bm.foot_variant != "pinned"
+    model = _trajopt_model(bm, location)
+    foot = bm.foot
+    toe, heel = (foot.toe_m, foot.heel_m) if direction > 0 else (foot.heel_m, foot.toe_m)
+    weight = float(-model.opt.gravity[2] * model.body_subtreemass[model.body(C.FOOT_BODY).id])
+    friction = float(model.geom_friction[model.geom(C.SOLE_GEOM).id][0])
+    prob = _Problem(bm, model, kind, direction, contact, config, toe, heel, friction, weight)
+    rng = np.random.default_rng(config.seed)
+    starts = [_lqr_start(prob, f * _PUSH_SCALE[kind], None) for f in _START_FRACTIONS]
+    while len(starts) < config.n_starts:
+        starts.append(_lqr_start(prob, _START_FRACTIONS[-1] * _PUSH_SCALE[kind], rng))
+    starts = starts[: config.n_starts]
+    s_max = _PUSH_MAX[kind] / _PUSH_SCALE[kind]
+    constraints = [{"type": "ineq", "fun": lambda z: prob.evaluate(z)[0], "jac": lambda z: prob.evaluate(z)[1:].T}]
+    runs = []
+    best_z: np.ndarray | None = None
+    best = 0.0
+    for i, z0 in enumerate(starts):
+        prob.best = (-math.inf, None)
+        # phase 1: a feasible trajectory for the start's push (held fixed), closest to the start's torques
+        fixed = [(z0[0], z0[0])] + [(-1.0, 1.0)] * (prob.nz - 1)
+        res1 = scipy.optimize.minimize(
+            lambda z, z0=z0: float(np.sum((z - z0) ** 2)),
+            z0,
+            jac=lambda z, z0=z0: 2 * (z - z0),
+            bounds=fixed,
+            constraints=constraints,
+            method="SLSQP",
+            options={"maxiter": config.maxiter, "ftol": 1e-6},
+        )
+        # phase 2: the largest push, from there
+        res = scipy.optimize.minimize(
+            lambda z: -z[0],
+            res1.x,
+            jac=lambda z: -np.eye(len(z))[0],
+            bounds=[(0.0, s_max)] + [(-1.0, 1.0)] * (prob.nz - 1),
+            constraints=constraints,
+            method="SLSQP",
+            options={"maxiter": config.maxiter, "ftol": 1e-7},
+        )
+        final_violation = float(max(0.0, -prob.evaluate(res.x)[0].min()))
+        found = prob.push_n(prob.best[1]) if prob.best[1] is not None else 0.0
+        runs.append({"start": i, "push": found, "slsqp_push": prob.push_n(res.x), "nit": int(res1.nit + res.nit),
+                     "phase1_feasible": bool(prob.evaluate(res1.x)[0].min() >= -config.feasibility_tol),
+                     "status": int(res.status), "message": str(res.message),
+                     "final_violation": final_violation})  # fmt: skip
+        if prob.best[1] is not None and found > best:
+            best, best_z = found, prob.best[1]
+    pushes = [r["push"] for r in runs]
+    details: dict[str, Any] = {
+        "config": dataclasses.asdict(config),
+        "starts": runs,
+        "spread_rel": (max(pushes) - min(pushes)) / max(pushes) if max(pushes) > 0 else math.nan,
+        "n_variables": prob.nz,
+    }
+    if best_z is not None:
+        details["torques_nm"] = (best_z[1:].reshape(prob.nknot, prob.n) * prob.tau_max).round(4).tolist()
+        details["verification"] = replay(bm, kind, location, direction, best_z, prob)
+    return Bound(best, UNITS[kind], "trajopt", bm.name, bm.foot_variant, kind, location, direction, "trajopt",
+                 details)  # fmt: skip
+
+
+def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.ndarray, prob: _Problem) -> dict[str, Any]:
+    """Replay the optimized torques in ``mjbalance.sim`` (the project's simulator and its push) as feed-forward
+    plus LQR tracking of the optimized trajectory, on the pinned model and (with a foot) on the contact model."""
+    from mjbalance.lqr import solve_lqr
+    from mjbalance.pushes import Push
+    from mjbalance.sim import SimConfig, simulate
+
+    state, _ = mujoco.rollout.rollout(prob.model, prob.data, prob.state0, prob.controls(z[None]))
+    nq = prob.model.nq
+    substeps = round(C.CONTROL_PERIOD_S / prob.model.opt.timestep)
+    x_ref = np.concatenate([state[0, :, 1 : 1 + nq][:, bm.qpos_adr], state[0, :, 1 + nq :][:, bm.dof_adr]], axis=1)
+    x_ref = np.concatenate([np.zeros((1, 2 * bm.n_joints)), x_ref])[::substeps]  # state at each control period
+    u = np.repeat(z[1:].reshape(prob.nknot, prob.n) * prob.tau_max, prob.per_knot // substeps, axis=0)
+    gains = solve_lqr(bm).gains
+
+    class Tracking:
+        def reset(self, n_cases: int) -> None:
+            pass
+
+        def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+            k = min(round(time_s / C.CONTROL_PERIOD_S), len(u) - 1)
+            err = np.concatenate([q, qd], axis=1) - x_ref[min(k, len(x_ref) - 1)]
+            return u[k] - err @ gains.T
+
+    push = Push(kind, prob.push_n(z), direction, location)
+    out = {}
+    variants = [("pinned", bm if bm.foot_variant == "pinned" else _pinned_twin(bm))]
+    if bm.foot_variant != "pinned":
+        variants.append((bm.foot_variant, bm))
+    for name, model in variants:
+        res = simulate(model, Tracking(), [push], config=SimConfig(horizon_s=prob.cfg.horizon_s, nthread=1))
+        out[name] = {**res.case_summary(0), "final_speed_rad_s": float(np.abs(res.qd[0, -1]).max())}
+    return out
+
+
+def _pinned_twin(bm: BalanceModel) -> BalanceModel:
+    """The pinned model with the same foot geometry as ``bm``."""
+    model = build_spec(bm.name, "pinned", bm.foot).compile()
+    return BalanceModel(name=bm.name, foot_variant="pinned", foot=bm.foot, model=model, joint_names=bm.joint_names)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the public entry point, with the cache
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _cache_key(bm: BalanceModel, kind: str, site: str, direction: int, cfg: TrajoptConfig) -> str:
+    return f"{bm.name}|{bm.foot_variant}|{bm.fingerprint}|{kind}|{site}|{direction:+d}|{cfg.key()}"
+
+
+def _read_cache(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if data.get("mujoco_version") != mujoco.__version__:
+        return {}
+    return data.get("entries", {})
+
+
+def viability_bound(
+    bm: BalanceModel,
+    kind: str,
+    site: str,
+    direction: int = 1,
+    *,
+    method: str = "auto",
+    config: TrajoptConfig = TrajoptConfig(),
+    use_cache: bool = True,
+    cache_path: Path | None = None,
+) -> Bound:
+    """The largest push of ``kind`` at ``site`` in ``direction`` that any controller could recover on ``bm``.
+
+    Args:
+        bm: the model; its foot variant decides whether the CoP and friction constraints apply.
+        kind: ``impulse`` (0.1 s, N.s) or ``constant`` (from t = 0 on, N).
+        site: a push site (``head``, ``chest``...) or ``BODY+HEIGHT``.
+        direction: +1 (toward +x) or -1.
+        method: ``auto`` (exact for one_link, trajopt otherwise), ``exact`` or ``trajopt``.
+        config: the trajectory optimization's settings.
+        use_cache: read and write the trajopt cache (``limits_cache.json``).
+        cache_path: another cache file (tests).
+    """
+    if kind not in KINDS:
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
+    if direction not in (1, -1):
+        raise MjBalanceError(f"direction must be +1 or -1, got {direction!r}")
+    bm.push_point(site)  # validates the location
+    if method not in ("auto", "exact", "trajopt"):
+        raise MjBalanceError(f"unknown method {method!r}; valid: auto, exact, trajopt")
+    if method == "exact" or (method == "auto" and bm.n_joints == 1):
+        return exact_one_link(bm, kind, site, direction)
+    path = cache_path or CACHE_PATH
+    key = _cache_key(bm, kind, site, direction, config)
+    if use_cache:
+        entry = _read_cache(path).get(key)
+        if entry is not None:
+            return Bound(**entry)
+    bound = trajopt_bound(bm, kind, site, direction, config)
+    if use_cache:
+        entries = _read_cache(path)
+        entries[key] = bound.to_json()
+        try:
+            atomic_write_json(path, {"mujoco_version": mujoco.__version__, "entries": entries})
+        except OSError:
+            pass  # a read-only install still computes; it just does not remember
+    return bound
