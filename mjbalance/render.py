@@ -467,31 +467,51 @@ def render_data(
 
 
 def episode_frames(
-    env: Any, policy: Callable[[Any], np.ndarray], config: VideoConfig = VideoConfig(), push: str = ""
+    env: Any, policy: Callable[[Any], np.ndarray], config: VideoConfig = VideoConfig(), title: str | None = None
 ) -> tuple[list[np.ndarray], dict]:
-    """Run one dm_control episode under ``policy`` (TimeStep -> action) and draw it at ``config.fps``.
+    """Run one dm_control episode under ``policy`` (TimeStep -> action), then draw it at ``config.fps``.
 
-    The push arrow is read back from ``xfrc_applied`` each step, so any task that pushes through it is drawn.
-    Returns the frames and a summary (steps, final time, whether the episode ended early with discount 0).
+    The episode runs first, keeping each control step's ``qpos``, ``xfrc_applied`` and ``ctrl``,
+    so that every frame can show the episode's outcome. The push arrow is read back from ``xfrc_applied``: any task
+    that pushes through it is drawn. Returns the frames and a summary (steps, final time, fell, fail reason, return).
     """
     physics = env.physics
     model, data = physics.model.ptr, physics.data.ptr
-    frames: list[np.ndarray] = []
     timestep = env.reset()
-    next_frame = 0.0
-    steps, ended_early, ret = 0, False, 0.0
+    task = getattr(env, "task", None)
+    label = title if title is not None else push_label(getattr(task, "push", None))
+    states = []
+    steps, ret = 0, 0.0
+
+    def keep() -> None:
+        states.append((float(data.time), data.qpos.copy(), data.xfrc_applied.copy(), data.ctrl.copy()))
+
+    keep()
+    while not timestep.last():
+        action = policy(timestep)
+        timestep = env.step(action)
+        ret += float(timestep.reward or 0.0)
+        steps += 1
+        keep()  # the state reached, and the push and torques that acted over the step to it
+    fell = bool(timestep.discount is not None and timestep.discount == 0)
+    reason = getattr(task, "fail_reason", None)
+    times = np.array([st[0] for st in states]) - states[0][0]
+    end_s = float(times[-1])
+    verdict = f"fell at {end_s:.2f} s ({reason or 'discount 0'})" if fell else f"stood {end_s:.1f} s"
+    frames: list[np.ndarray] = []
+    d = mujoco.MjData(model)
     with FrameRenderer(model, config) as renderer:
-        while True:
-            if data.time + 1e-9 >= next_frame:
-                frames.append(render_data(renderer, data, push=push, verdict=f"step {steps}"))
-                next_frame += 1.0 / config.fps
-            if timestep.last():
-                ended_early = bool(timestep.discount is not None and timestep.discount == 0)
-                break
-            timestep = env.step(policy(timestep))
-            ret += float(timestep.reward or 0.0)
-            steps += 1
-    return frames, {"steps": steps, "time_s": float(data.time), "fell": ended_early, "return": ret}
+        for t in frame_times_s(end_s, config.fps):
+            i = min(int(np.searchsorted(times, t - 1e-9)), len(states) - 1)
+            d.qpos[:] = states[i][1]
+            # what acts from this state on: the push and torques recorded with the next state
+            nxt = states[i + 1] if i + 1 < len(states) else None
+            d.xfrc_applied[:] = 0.0 if nxt is None else nxt[2]
+            d.ctrl[:] = 0.0 if nxt is None else nxt[3]
+            mujoco.mj_forward(model, d)
+            frames.append(render_data(renderer, d, time_s=float(t), push=label, verdict=verdict))
+    summary = {"steps": steps, "time_s": end_s, "fell": fell, "fail_reason": reason, "return": ret, "push": label}
+    return frames, summary
 
 
 # --- files ---------------------------------------------------------------------------------------------------------

@@ -35,7 +35,11 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         if args.push:
             raise MjBalanceError("--push and --task exclude each other: a task draws its own push")
         out = _task_video(args, config)
-        text = f"{out['task']} episode of {out['model']}: {out['steps']} steps -> {out['video']['path']}"
+        verdict = f"FELL ({out['fail_reason']})" if out["fell"] else "stood"
+        text = (
+            f"{out['model']} task {out['task']} (seed {out['seed']}, push {out['push']}) with {out['controller']}: "
+            f"{verdict} after {out['time_s']:.2f} s -> {out['video']['path']} ({out['video']['frames']} frames)"
+        )
         return out, text
     if not args.push:
         raise MjBalanceError("give --push (e.g. impulse:15@head) or --task")
@@ -57,28 +61,23 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
 
 
 def _task_video(args: argparse.Namespace, config: object) -> dict:
-    """One episode of ``mjbalance.tasks`` under a controller policy."""
+    """One episode of an ``mjbalance.tasks`` environment under a controller policy."""
     from mjbalance import render
 
     try:
         from mjbalance import tasks
+        from mjbalance.tasks.policies import ControllerPolicy
     except ModuleNotFoundError as e:
         raise MjBalanceError(f"--task needs mjbalance.tasks (the dm_control suite), which is not available: {e}") from e
-    foot = getattr(args, "foot", "contact")
-    env = tasks.load(
-        args.model,
-        args.task,
-        task_kwargs={"random": args.seed, "foot": foot},
-        environment_kwargs={"time_limit": args.horizon},
-    )
-    policy = _task_policy(tasks, env, args)
-    frames, summary = render.episode_frames(env, policy, config, push=f"{args.task} task")
+    task = args.task
+    if args.foot == "pinned" and not task.endswith("_pinned"):
+        task = f"{task}_pinned"
+    elif args.foot not in ("contact", "pinned"):
+        raise MjBalanceError(f"--task runs the contact or pinned foot, not {args.foot!r}")
+    env = tasks.load(args.model, task, task_kwargs={"random": args.seed, "time_limit": args.horizon})
+    options = {"table": args.table} if args.table else {}
+    policy = ControllerPolicy(env, args.controller, **options)
+    frames, summary = render.episode_frames(env, policy, config, title=None)
     info = render.write_video(args.out, frames, config)
-    return {"model": args.model, "task": args.task, "seed": args.seed, **summary, "video": info}
-
-
-def _task_policy(tasks: object, env: object, args: argparse.Namespace) -> object:
-    make_policy = getattr(tasks, "make_policy", None) or getattr(tasks, "controller_policy", None)
-    if make_policy is None:
-        raise MjBalanceError("mjbalance.tasks has no controller policies (make_policy) yet")
-    return make_policy(args.controller, env)
+    return {"model": args.model, "task": task, "seed": args.seed, "controller": args.controller, **summary,
+            "video": info}  # fmt: skip
