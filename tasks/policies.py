@@ -79,11 +79,11 @@ class ZeroPolicy:
 
 
 class RandomPolicy:
-    """Torques drawn uniformly within the torque limits (for smoke tests and baselines)."""
+    """Torques drawn uniformly within ``scale`` times the torque limits (for smoke tests and baselines)."""
 
-    def __init__(self, env: control.Environment, seed: int | None = None) -> None:
+    def __init__(self, env: control.Environment, seed: int | None = None, scale: float = 1.0) -> None:
         spec = env.action_spec()
-        self._low, self._high = spec.minimum, spec.maximum
+        self._low, self._high = scale * spec.minimum, scale * spec.maximum
         self._random = np.random.RandomState(seed)
 
     def __call__(self, timestep: dm_env.TimeStep) -> np.ndarray:
