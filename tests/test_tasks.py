@@ -374,3 +374,20 @@ def test_episode_renders_from_the_side_camera():
     after = env.physics.render(height=120, width=160, camera_id="side")
     assert before.shape == (120, 160, 3) and before.std() > 1.0
     assert np.abs(after.astype(int) - before.astype(int)).mean() > 0.1  # the robot moved
+
+
+@pytest.mark.parametrize("foot", FOOT_VARIANTS)
+def test_physics_is_the_compiled_balance_model(foot, model_cache):
+    """The environment steps a copy of load_model's MjModel: same fingerprint, same (settled) stand keyframe."""
+    env = tasks.load("three_link", "stand" if foot == "contact" else "stand_pinned")
+    physics = env.physics
+    bm = model_cache("three_link", foot)
+    m = physics.model.ptr
+    assert m is not bm.model and m is not physics.balance_model.model
+    np.testing.assert_array_equal(m.key_qpos, bm.model.key_qpos)
+    for name in ("body_mass", "body_inertia", "geom_size", "actuator_ctrlrange", "jnt_range", "site_pos"):
+        np.testing.assert_array_equal(getattr(m, name), getattr(bm.model, name), err_msg=name)
+    assert m.opt.timestep == bm.model.opt.timestep and m.opt.integrator == bm.model.opt.integrator
+    copied = physics.copy()
+    assert copied.balance_model is physics.balance_model
+    np.testing.assert_array_equal(copied.joint_angles(), physics.joint_angles())
