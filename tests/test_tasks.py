@@ -197,6 +197,42 @@ def test_impulse_changes_linear_momentum_by_the_impulse(model, location, integra
     assert np.abs(physics.joint_velocities()).max() > 0.1  # the push also turned the joints
 
 
+def _horizontal_momentum_gain(model: str, impulse: float, timestep_s: float) -> tuple[float, float]:
+    """(dP_x, ground's horizontal impulse) over 0.3 s of an impulse at the head on the standing contact model.
+
+    Stepped one physics step at a time: after each step the contact sensor holds the force that acted in it."""
+    env = tasks.load(model, "impulse", task_kwargs={"size": impulse, "direction": 1, "start_s": 0.05})
+    physics = env.physics
+    m = physics.model.ptr
+    m.opt.timestep = timestep_s
+    substeps = round(0.01 / timestep_s)
+    env.reset()
+    sensor = physics.balance_model.sensor_slice("foot_floor").start
+    p0, ground = physics.linear_momentum()[0], 0.0
+    for _ in range(30):
+        env.task.before_step(np.zeros(m.nu), physics)
+        for _ in range(substeps):
+            physics.step(1)
+            ground += timestep_s * physics.data.sensordata[sensor + 1]
+        env.task.after_step(physics)
+    assert physics.failure() is None and physics.contact_count() > 0
+    return physics.linear_momentum()[0] - p0, ground
+
+
+@pytest.mark.parametrize("model", MODEL_NAMES)
+def test_impulse_on_the_standing_contact_model_balances_with_the_ground_force(model):
+    """On the floor, dP_x = impulse + the floor's horizontal impulse (the only other horizontal force). The
+    implicitfast integrator makes this balance first-order in h (measured: residual 0.03-3% of the impulse at the
+    model's 2 ms, exactly 4x less per 4x smaller step), so the check runs at 0.5 and 0.125 ms and extrapolates
+    (Richardson, first order) to h -> 0."""
+    impulse = 5.0
+    coarse, fine = (_horizontal_momentum_gain(model, impulse, h) for h in (0.0005, 0.000125))
+    delivered_coarse, delivered_fine = coarse[0] - coarse[1], fine[0] - fine[1]
+    assert delivered_fine == pytest.approx(impulse, rel=5e-3)
+    assert (4 * delivered_fine - delivered_coarse) / 3 == pytest.approx(impulse, rel=2e-4)
+    assert abs(fine[1]) > 0.1 * impulse  # the floor did take part
+
+
 @pytest.mark.parametrize("location", ["head", "chest", "torso+0.2"])
 def test_push_acts_at_its_point(location):
     """The xfrc_applied wrench (force at the CoM plus the moment) gives the same accelerations as MuJoCo's own
