@@ -79,10 +79,13 @@ PUSH_KINDS: tuple[str, ...] = ("none", "impulse", "constant", "varying")
 
 def _fixed_or_range(name: str, value: float | Sequence[float], low_bound: float = 0.0) -> tuple[float, float]:
     """A number (fixed) or a (low, high) pair (drawn uniformly) as (low, high); raises for a bad one."""
-    pair = (value, value) if np.isscalar(value) else tuple(value)  # type: ignore[arg-type]
+    try:
+        pair = [float(value)] * 2 if np.isscalar(value) else [float(v) for v in value]  # type: ignore[arg-type,union-attr]
+    except (TypeError, ValueError):
+        raise MjBalanceError(f"{name} must be a number or a (low, high) pair, got {value!r}") from None
     if len(pair) != 2:
         raise MjBalanceError(f"{name} must be a number or a (low, high) pair, got {value!r}")
-    low, high = float(pair[0]), float(pair[1])
+    low, high = pair
     if not (math.isfinite(low) and math.isfinite(high)) or low < low_bound or high < low:
         raise MjBalanceError(f"{name} must be finite with {low_bound:g} <= low <= high, got {value!r}")
     return low, high

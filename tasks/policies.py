@@ -124,7 +124,9 @@ def run_episode(env: control.Environment, policy: Any, max_steps: int | None = N
     """Reset ``env`` and run ``policy`` (any callable TimeStep -> action) until the episode ends or ``max_steps``."""
     timestep = env.reset()
     observations = [dict(timestep.observation)]
-    rewards, discounts, actions = [], [], []
+    rewards: list[float] = []
+    discounts: list[float] = []
+    actions: list[np.ndarray] = []
     while not timestep.last() and (max_steps is None or len(rewards) < max_steps):
         action = policy(timestep)
         timestep = env.step(action)

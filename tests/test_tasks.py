@@ -3,6 +3,8 @@ and its physics held to closed forms and to mjbalance.sim."""
 
 from __future__ import annotations
 
+import pickle
+
 import dm_env
 import mujoco
 import numpy as np
@@ -424,6 +426,6 @@ def test_physics_is_the_compiled_balance_model(foot, model_cache):
     for name in ("body_mass", "body_inertia", "geom_size", "actuator_ctrlrange", "jnt_range", "site_pos"):
         np.testing.assert_array_equal(getattr(m, name), getattr(bm.model, name), err_msg=name)
     assert m.opt.timestep == bm.model.opt.timestep and m.opt.integrator == bm.model.opt.integrator
-    copied = physics.copy()
-    assert copied.balance_model is physics.balance_model
-    np.testing.assert_array_equal(copied.joint_angles(), physics.joint_angles())
+    for copied in (physics.copy(), pickle.loads(pickle.dumps(physics))):
+        assert copied.balance_model.fingerprint == physics.balance_model.fingerprint
+        np.testing.assert_array_equal(copied.joint_angles(), physics.joint_angles())
