@@ -528,8 +528,17 @@ class EstimatingController:
     """
 
     def __init__(
-        self, bm: BalanceModel, config: EstimatorConfig = EstimatorConfig(), seed: int = 0, compensate: bool = True
+        self,
+        bm: BalanceModel,
+        config: EstimatorConfig = EstimatorConfig(),
+        seed: int = 0,
+        compensate: bool = True,
+        encoder_noise_deg: float | None = None,
     ) -> None:
+        """``encoder_noise_deg``: the real encoders' noise (default: what the filter assumes, ``config.noise_deg``)."""
+        if encoder_noise_deg is not None and (not math.isfinite(encoder_noise_deg) or encoder_noise_deg < 0):
+            raise MjBalanceError(f"encoder noise must be a finite number >= 0 degrees, got {encoder_noise_deg!r}")
+        self.encoder_noise_rad = config.noise_rad if encoder_noise_deg is None else math.radians(encoder_noise_deg)
         self.bm = bm
         self.compensate = compensate
         self.config = config
@@ -538,6 +547,9 @@ class EstimatingController:
         self._tau_max = bm.torque_limit_nm
         self.estimators: list[PushEstimator] = []
         self.history: list[list[PushEstimate]] = []
+        self.record_covariance = False
+        """Set True to keep the chosen filter's (x, P) of every step in ``posteriors`` (consistency checks)."""
+        self.posteriors: list[list[tuple[np.ndarray, np.ndarray]]] = []
 
     def reset(self, n_cases: int) -> None:
         self.n_cases = n_cases
@@ -545,6 +557,7 @@ class EstimatingController:
         for e in self.estimators:
             e.reset()
         self.history = [[] for _ in range(n_cases)]
+        self.posteriors = [[] for _ in range(n_cases)]
         self._rng = np.random.default_rng(self.seed)
         self._last_tau = np.zeros((n_cases, self.bm.n_joints))
         self.reset_policy(n_cases)
@@ -564,7 +577,7 @@ class EstimatingController:
 
     def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         n_cases, n = q.shape
-        noise = self._rng.normal(0.0, self.config.noise_rad, size=(n_cases, n))
+        noise = self._rng.normal(0.0, self.encoder_noise_rad, size=(n_cases, n))
         z = q + noise
         out = np.zeros((n_cases, n))
         for c in range(n_cases):
@@ -572,6 +585,9 @@ class EstimatingController:
                 continue
             est = self.estimators[c].observe(time_s, z[c], self._last_tau[c])
             self.history[c].append(est)
+            if self.record_covariance:
+                bf = self.estimators[c].best_filter
+                self.posteriors[c].append((bf.x.copy(), bf.ekf.P.copy()))
             out[c] = np.clip(self.policy(c, est), -self._tau_max, self._tau_max)
         self._last_tau = out
         return out
