@@ -49,6 +49,10 @@ FRICTION_USE_WARN = 0.9
 """Friction use |F_t| / (mu F_n) reported as a warning (not a violation) above this: the contact is near sliding."""
 
 
+CONTACT_REASONS: frozenset[str] = frozenset({"foot_tilt", "cop_margin", "slip", "penetration", "foot_lifted"})
+"""The reasons that are the foot's; ``fell`` alone is the controller's (or the torque limit's)."""
+
+
 @dataclass(frozen=True)
 class Thresholds:
     """The checks' limits (defaults: the module's constants)."""
@@ -74,6 +78,15 @@ class Verdict:
     min_contacts: int
     first_violation_s: float | None
     warnings: tuple[str, ...] = ()
+    cop_min_x_m: float = float("nan")
+    cop_max_x_m: float = float("nan")
+
+    def tilt_side(self, toe_m: float, heel_m: float) -> str | None:
+        """``toe`` or ``heel``: the sole edge the CoP came nearest to where a contact check failed; None if none
+        did (a fall with a flat foot, or no violation)."""
+        if not any(r.split(":")[0] in CONTACT_REASONS for r in self.reasons):
+            return None
+        return "heel" if self.cop_min_x_m + heel_m < toe_m - self.cop_max_x_m else "toe"
 
     @property
     def verdict(self) -> str:
@@ -93,6 +106,7 @@ class Verdict:
             "min_contacts": self.min_contacts,
             "first_violation_s": self.first_violation_s,
             "warnings": list(self.warnings),
+            "cop_range_m": [round(self.cop_min_x_m, 5), round(self.cop_max_x_m, 5)],
         }
 
 
@@ -138,6 +152,7 @@ def check_case(trace: ContactTrace, case: int, fail_reason: str = "", thresholds
     if np.any(use > FRICTION_USE_WARN):
         warn = (f"friction use {np.max(use):.2f} > {FRICTION_USE_WARN}",)
     finite_margin = margin[np.isfinite(margin)]
+    cop = trace.cop_x_m[case][v][in_contact]
     return Verdict(
         holds=not reasons,
         reasons=tuple(reasons),
@@ -150,6 +165,8 @@ def check_case(trace: ContactTrace, case: int, fail_reason: str = "", thresholds
         min_contacts=int(np.min(trace.n_contacts[case][v])),
         first_violation_s=min(times) if times else None,
         warnings=warn,
+        cop_min_x_m=float(np.min(cop)) if len(cop) else float("nan"),
+        cop_max_x_m=float(np.max(cop)) if len(cop) else float("nan"),
     )
 
 

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from mjbalance import constants as C
-from mjbalance.checks import COP_MARGIN_MIN_M, Thresholds, Verdict, check_result
+from mjbalance.checks import CONTACT_REASONS, COP_MARGIN_MIN_M, Thresholds, Verdict, check_result
 from mjbalance.errors import MjBalanceError
 from mjbalance.lqr import solve_lqr
 from mjbalance.models import BalanceModel, load_model
@@ -232,12 +232,8 @@ def static_envelope(bm: BalanceModel) -> dict:
     }
 
 
-CONTACT_CHECKS: frozenset[str] = frozenset({"foot_tilt", "cop_margin", "slip", "penetration", "foot_lifted"})
-"""Reasons that are the foot's (a fall alone is the controller's)."""
-
-
-def _contact_reasons(row: dict) -> list[str]:
-    return [r for r in row["reasons"] if r.split(":")[0] in CONTACT_CHECKS]
+def contact_reasons(row: dict) -> list[str]:
+    return [r for r in row["reasons"] if r.split(":")[0] in CONTACT_REASONS]
 
 
 def _push_text(row: dict) -> str:
@@ -255,9 +251,9 @@ def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
     for ctrl in sorted({r["controller"] for r in rows}):
         mine = [r for r in rows if r["controller"] == ctrl]
         premise = [r for r in mine if r.get("pinned_balanced", True)] or mine
-        foot_bad = [r for r in premise if _contact_reasons(r)]
-        fell_flat = [r for r in premise if r["verdict"] == "violated" and not _contact_reasons(r)]
-        kinds = Counter(reason.split(":")[0] for r in foot_bad for reason in _contact_reasons(r))
+        foot_bad = [r for r in premise if contact_reasons(r)]
+        fell_flat = [r for r in premise if r["verdict"] == "violated" and not contact_reasons(r)]
+        kinds = Counter(reason.split(":")[0] for r in foot_bad for reason in contact_reasons(r))
         worst = min(premise, key=lambda r: r["min_cop_margin_m"])
         margin = worst["min_cop_margin_m"]
         out["controllers"][ctrl] = {

@@ -21,6 +21,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=positive_float, default=ValidateConfig.horizon_s, help="s per push (default 3)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="also write the JSON report to this file")
+    p.add_argument(
+        "--foot-sweep",
+        action="store_true",
+        help="also find the shortest sole and heel that keep the foot flat (about 30 s per model)",
+    )
     add_json_flag(p)
     p.set_defaults(run=run)
 
@@ -31,6 +36,13 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
             raise MjBalanceError(f"unknown controller {c!r} for validate; valid: {', '.join(CONTROLLERS)}")
     config = ValidateConfig(horizon_s=args.horizon, nthread=check_threads(args.threads))
     report = validate(args.models, args.controllers, config)
+    text = format_text(report)
+    if args.foot_sweep:
+        from mjbalance.footsweep import foot_sweep, format_sweep, static_checks
+
+        report["foot_sweep"] = {m: foot_sweep(m, config=config) for m in args.models}
+        report["static_checks"] = static_checks()
+        text += "\n" + format_sweep(report["foot_sweep"], report["static_checks"])
     if args.out:
         atomic_write_json(args.out, report)
-    return report, format_text(report)
+    return report, text
