@@ -14,7 +14,7 @@ from mjbalance.tasks.policies import ControllerPolicy, RandomPolicy, ZeroPolicy,
 
 from mjbalance import tasks
 from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES
-from mjbalance.controllers import make_controller
+from mjbalance.controllers import controller_names, make_controller
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.maxpush import max_push
 from mjbalance.pushes import Push, PushProfile
@@ -376,6 +376,21 @@ def test_table_policy_survives_half_its_max_push_and_zero_torque_falls(model):
         pytest.skip(f"no usable shipped table for {model}: {e}")
     assert table_max > 1.0
     _survive_and_fall(model, "impulse_pinned", "table", table_max / 2)
+
+
+@pytest.mark.parametrize("name", controller_names())
+def test_every_registered_controller_runs_as_a_policy(name):
+    """One loop for any controller: each registered one keeps the pinned one-link up under a 6 N.s impulse
+    (half the paper's 10 N.s and below the LQR's own maximum)."""
+    kwargs = {"size": 6.0, "direction": 1, "start_s": 0.2, "time_limit": 2.0}
+    env = tasks.load("one_link", "impulse_pinned", task_kwargs=kwargs)
+    try:
+        episode = run_episode(env, ControllerPolicy(env, name))
+    except TableError as e:
+        pytest.skip(f"{name}: {e}")
+    assert not episode.fell and episode.n_steps == 200
+    assert np.all(np.abs(episode.actions) <= env.physics.balance_model.torque_limit_nm)
+    assert np.abs(episode.actions).max() > 1.0
 
 
 def test_unknown_controller_policy_raises():
