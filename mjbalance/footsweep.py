@@ -57,9 +57,12 @@ STATIC_SETTLE_S = 4.0
 """From here on the hold is at rest and the checks read it."""
 STATIC_HOLD_S = 1.0
 """Duration of the static hold after settling."""
-STATIC_TORQUE_FRAC = 0.98
-"""Fraction of the torque limit held statically: at the limit itself the hold is unstable (the CoP is then
-2 mm short of tau_max / (M g); the static bound is stated from the closed form at the full limit)."""
+STATIC_TORQUE_FRAC = 0.95
+"""Fraction of the torque limit held statically. At the limit itself the hold is unstable: the loaded soft sole
+pitches the foot toe-down by about 0.002-0.003 rad, which adds about 1 N.m of gravity torque, and any need above
+the limit tips the robot (measured: held at 0.98 x 50 N.m the one-link body drifts into saturation and falls).
+At 0.95 the CoP is 5 mm short of tau_max / (M g); the static bound is stated from the closed form at the full
+limit."""
 STATIC_GAIN_SCALE = 2.0
 """Stiffness of the hold relative to LQR (twice LQR settles the one-link body in well under a second)."""
 

@@ -19,6 +19,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
+import mujoco
 import numpy as np
 
 from mjbalance import constants as C
@@ -334,8 +335,14 @@ def validate(
         r, s = validate_model(m, controllers, config)
         rows += r
         summaries[m] = s
+    tables = {}
+    for m in models:
+        t = _load_table(m)
+        tables[m] = None if t is None else t.doc.get("checksum")
     return {
         "config": {"horizon_s": config.horizon_s, "thresholds": asdict(config.thresholds)},
+        "mujoco_version": mujoco.__version__,
+        "table_checksums": tables,
         "summary": summaries,
         "rows": rows,
         "wall_s": round(time.perf_counter() - t0, 2),
