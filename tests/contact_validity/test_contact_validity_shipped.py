@@ -1,0 +1,90 @@
+"""The contact verdicts the shipped report states stay true: every scenario of ``mjbalance/data/contact_validity.json``
+(written by ``mjbalance validate --out mjbalance/data/contact_validity.json``) is simulated again and must give the
+same verdict, and the out-of-envelope scenarios must stay violated for the stated reason.
+
+A report made with other push tables or another MuJoCo than the ones installed is stale: the suite fails and says
+how to write it again (the verdicts it states are then unproven).
+"""
+
+import json
+from collections import defaultdict
+
+import mujoco
+import pytest
+
+from mjbalance import constants as C
+from mjbalance.footsweep import static_hold
+from mjbalance.models import load_model
+from mjbalance.pushes import Push
+from mjbalance.validate import ValidateConfig, _load_table, gains_for, run_pushes
+
+pytestmark = pytest.mark.contact
+
+REPORT = C.DATA_DIR / "contact_validity.json"
+REGENERATE = "write it again with: mjbalance validate --out mjbalance/data/contact_validity.json"
+
+
+@pytest.fixture(scope="module")
+def report():
+    if not REPORT.is_file():
+        pytest.fail(f"no shipped contact-validity report at {REPORT}; {REGENERATE}")
+    doc = json.loads(REPORT.read_text())
+    if doc["mujoco_version"] != mujoco.__version__:
+        pytest.fail(
+            f"the report was made with MuJoCo {doc['mujoco_version']}, this is {mujoco.__version__}; {REGENERATE}"
+        )
+    for model, checksum in doc["table_checksums"].items():
+        t = _load_table(model)
+        now = None if t is None else t.doc.get("checksum")
+        if now != checksum:
+            pytest.fail(f"the report's {model} table ({checksum}) is not the shipped one ({now}); {REGENERATE}")
+    return doc
+
+
+def _groups(doc):
+    groups = defaultdict(list)
+    for row in doc["rows"]:
+        groups[row["model"], row["controller"]].append(row)
+    return groups
+
+
+@pytest.mark.parametrize("model", C.MODEL_NAMES)
+def test_stated_verdicts_still_hold(report, model):
+    groups = {k: v for k, v in _groups(report).items() if k[0] == model}
+    if not groups:
+        pytest.skip(f"the report has no rows for {model}")
+    config = ValidateConfig(horizon_s=report["config"]["horizon_s"], nthread=1)
+    bm = load_model(model, foot="contact")
+    for (_, controller), rows in groups.items():
+        pushes = [Push(r["kind"], r["size"], r["direction"], r["site"]) for r in rows]
+        verdicts = run_pushes(bm, gains_for(controller, model), pushes, config)
+        changed = [
+            f"{p.text()} ({controller}): report says {r['verdict']}, now {v.verdict} {list(v.reasons)}"
+            for p, r, v in zip(pushes, rows, verdicts, strict=True)
+            if v.verdict != r["verdict"]
+        ]
+        assert not changed, "\n".join(changed)
+        assert sum(r["verdict"] == "holds" for r in rows) > 0 or controller == "lqr"
+
+
+def test_summary_answers_every_model(report):
+    for s in report["summary"].values():
+        assert s["answer"].startswith(tuple(s["controllers"]))
+        for c in s["controllers"].values():
+            assert c["holds"] + c["contact_violated"] + c["fell_with_flat_foot"] == c["pinned_balanced_rows"]
+
+
+def test_human_foot_tilts_at_the_heel_statically():
+    human = load_model("one_link", foot="human")
+    v = static_hold(human, -0.95 * 50.0)
+    assert v.verdict == "violated" and "foot_tilt" in {r.split(":")[0] for r in v.reasons}
+    assert v.tilt_side(human.foot.toe_m, human.foot.heel_m) == "heel"
+    assert static_hold(human, 0.95 * 50.0).holds  # the long toe carries the forward torque
+
+
+def test_default_foot_holds_the_limit_statically():
+    bm = load_model("one_link")
+    for tq in (47.5, -47.5):
+        v = static_hold(bm, tq)
+        assert v.holds, v.reasons
+        assert 0.015 < v.min_cop_margin_m < bm.foot.toe_m - 47.5 / (bm.total_mass_kg * 9.81) + 0.001
