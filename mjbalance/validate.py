@@ -442,6 +442,15 @@ def limiting_factor(
             raise MjBalanceError(f"the {name} table has no balanced pinned {kind} entries at {site} {direction:+d}")
         upper = float(es[-1]["size"])
     out = contact_max_push(bm, gains_for(controller, name), kind, site, direction, upper, resolution, config)
+    pinned_max = upper
+    if controller == "lqr":  # the pinned foot's own LQR maximum (issue 3's maxpush), for the side-by-side
+        try:
+            from mjbalance.maxpush import max_push
+
+            pinned_max = max_push(load_model(name, foot="pinned"), kind, site, direction, "lqr",
+                                  resolution=resolution, nthread=config.nthread).max  # fmt: skip
+        except ModuleNotFoundError:
+            pinned_max = None
     return {
         "model": name,
         "controller": controller,
@@ -450,9 +459,52 @@ def limiting_factor(
         "direction": direction,
         "unit": PUSH_UNITS[kind],
         "pinned_frontier": upper,
+        "pinned_max": pinned_max,
         "contact_max": out["max_size"],
         **out,
     }
+
+
+def real_foot_table1(
+    models: Sequence[str] = C.MODEL_NAMES,
+    kinds: Sequence[str] = ("impulse", "constant"),
+    directions: Sequence[int] = (1, -1),
+    controllers: Sequence[str] = CONTROLLERS,
+    site: str = "head",
+    config: ValidateConfig = ValidateConfig(),
+) -> list[dict]:
+    """Table 1 with the real foot: per model, kind, direction and controller, ``limiting_factor`` at ``site``.
+
+    The ``table`` controller is skipped where a model has no shipped table (the row says so).
+    """
+    rows = []
+    for name in models:
+        for kind in kinds:
+            for d in directions:
+                for ctrl in controllers:
+                    try:
+                        rows.append(limiting_factor(name, kind, ctrl, site, d, config=config))
+                    except MjBalanceError as e:
+                        rows.append({"model": name, "controller": ctrl, "kind": kind, "site": site, "direction": d,
+                                     "unit": PUSH_UNITS[kind], "contact_max": None, "limit": None,
+                                     "error": str(e)})  # fmt: skip
+    return rows
+
+
+def format_table1(rows: list[dict]) -> str:
+    """Text rendering of ``real_foot_table1``."""
+    lines = [f"{'model':<11}{'kind':<9}{'dir':>4}  {'controller':<10}{'pinned':>9}{'contact':>9}  limit"]
+    for r in rows:
+        pinned = "-" if r.get("pinned_max") is None else f"{r['pinned_max']:.4g}"
+        contact = "-" if r.get("contact_max") is None else f"{r['contact_max']:.4g}"
+        lines.append(
+            f"{r['model']:<11}{r['kind']:<9}{r['direction']:>+4d}  {r['controller']:<10}{pinned:>9}{contact:>9}  "
+            f"{r.get('limit') or r.get('error', '')[:60]}"
+        )
+    lines.append("pinned: table: its largest balanced entry (the pinned frontier), lqr: maxpush on the pinned foot;")
+    lines.append("contact: the largest push the real")
+    lines.append("foot keeps flat under the same gains; limit: what stops the next size (foot_tilt, torque_limit, ...)")
+    return "\n".join(lines)
 
 
 def format_text(report: dict) -> str:

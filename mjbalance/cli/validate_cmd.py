@@ -22,6 +22,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="also write the JSON report to this file")
     p.add_argument(
+        "--table1",
+        action="store_true",
+        help="also Table 1 with the real foot: largest push keeping the foot flat, and what limits it",
+    )
+    p.add_argument(
         "--foot-sweep",
         action="store_true",
         help="also find the shortest sole and heel that keep the foot flat (about 30 s per model)",
@@ -37,6 +42,11 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     config = ValidateConfig(horizon_s=args.horizon, nthread=check_threads(args.threads))
     report = validate(args.models, args.controllers, config)
     text = format_text(report)
+    if args.table1:
+        from mjbalance.validate import format_table1, real_foot_table1
+
+        report["table1_real_foot"] = real_foot_table1(args.models, controllers=args.controllers, config=config)
+        text += "\n" + format_table1(report["table1_real_foot"])
     if args.foot_sweep:
         from mjbalance.footsweep import foot_sweep, format_sweep, static_checks
 
