@@ -4,10 +4,16 @@ Each round simulates ``candidates`` sizes evenly spaced in the current bracket (
 the new bracket is (largest balanced size below the first failing one, that failing one). Rounds stop when
 hi - lo <= ``resolution`` x lo (1%). Before that, hi is found by doubling from a guess. The answer is lo.
 
-- ``lqr``: the paper's baseline gains with the upright desired state (``controllers.lqr``).
+- ``lqr``: the paper's LQR baseline: LQR gains with the paper's desired state, upright for an impulse and the
+  leaning equilibrium for a constant push (section 2.2: its trajectories "move to the equilibrium state"; with it
+  two_link handles 35.6 N at the head, the paper's 35 N).
+- ``lqr_upright``: LQR gains with the upright desired state for every push (``controllers.lqr``); against a
+  constant push this holds only about half as much (the steady lean adds to the ankle torque).
 - ``table``: each candidate size uses the table entry the lookup gives for that size (``table.PushTable.lookup``);
   sizes above the table's largest entry have no controller and count as not balanced, so the table's max is at most
-  its frontier (the largest size whose optimization kept every case balanced, found by ``sweep``).
+  its frontier (the largest size whose optimization kept every case balanced, found by ``sweep``). A grid of sizes
+  up to the largest entry is simulated in one batch; if all balance the max is the largest entry (and
+  ``smallest_failed`` is where the optimization failed), else bisection below the first failing size.
 - any callable ``gains_for(size) -> (gains, desired_state)`` for other uses (e.g. a single optimized entry).
 """
 
@@ -139,10 +145,24 @@ def bisect_max(
     return lo, hi, sims
 
 
-def lqr_gains_for(bm: BalanceModel) -> GainsFor:
+def lqr_gains_for(bm: BalanceModel, kind: str = "impulse", site: str = "head", direction: int = 1,
+                  upright: bool = False) -> GainsFor:  # fmt: skip
+    """LQR gains with the paper's desired state for each size (upright for an impulse, the equilibrium for a
+    constant push; None where no equilibrium lies within the joint limits), or always upright (``upright``)."""
+    from mjbalance.equilibrium import NoEquilibriumError, desired_state
+
     k = solve_lqr(bm).gains
     x0 = np.zeros(2 * bm.n_joints)
-    return lambda size: (k, x0)
+    if upright or kind == "impulse":
+        return lambda size: (k, x0)
+
+    def f(size: float):
+        try:
+            return k, desired_state(bm, Push(kind, size, direction, site))
+        except NoEquilibriumError:
+            return None
+
+    return f
 
 
 def table_gains_for(bm: BalanceModel, table, kind: str, site: str, direction: int) -> GainsFor:
@@ -174,8 +194,8 @@ def max_push(
     """The largest push of ``kind`` at ``site`` the controller keeps balanced (``lqr`` or ``table``), to 1%."""
     from mjbalance.table import cached_table, foot_key
 
-    if controller == "lqr":
-        gains_for = lqr_gains_for(bm)
+    if controller in ("lqr", "lqr_upright"):
+        gains_for = lqr_gains_for(bm, kind, site, direction, upright=controller == "lqr_upright")
         upper = None
     elif controller == "table":
         t = table if hasattr(table, "lookup") else cached_table(bm.name, table)
@@ -188,15 +208,23 @@ def max_push(
             raise TableError(f"table has no balanced {kind} entries at {site} direction {direction:+d} ({key})")
         gains_for = table_gains_for(bm, t, kind, site, direction)
         upper = es[-1]["size"]
+        frontier_failed = t.frontier(key, kind, site, direction)["smallest_failed"]
     else:
-        raise MjBalanceError(f"unknown controller {controller!r} for maxpush; valid: lqr, table")
+        raise MjBalanceError(f"unknown controller {controller!r} for maxpush; valid: lqr, lqr_upright, table")
     if upper is not None:
-        lo, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
-                                  upper=upper, nthread=nthread)  # fmt: skip
-        if hi is not None:
-            lo2, hi2, s2 = _bisect_between(bm, kind, site, direction, gains_for, 0.0, upper, resolution, horizon_s,
-                                           nthread)  # fmt: skip
-            lo, hi, sims = lo2, hi2, sims + s2
+        # every size of a grid up to the largest entry, each with its own entry, in one batch; bisect below the
+        # first failure if there is one
+        grid = np.linspace(0.0, upper, CANDIDATES + 1)[1:]
+        ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
+        sims = len(grid)
+        if ok.all():
+            lo, hi = float(upper), frontier_failed
+        else:
+            first = int(np.argmin(ok))
+            lo0 = float(grid[first - 1]) if first > 0 else 0.0
+            lo, hi, s2 = _bisect_between(bm, kind, site, direction, gains_for, lo0, float(grid[first]), resolution,
+                                         horizon_s, nthread)  # fmt: skip
+            sims += s2
     else:
         lo, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
                                   nthread=nthread)  # fmt: skip
@@ -229,3 +257,35 @@ def _bisect_between(bm, kind, site, direction, gains_for, lo, hi, resolution, ho
         else:
             lo = float(grid[-1])
     return lo, hi, sims
+
+
+def optimized_frontier(
+    bm: BalanceModel,
+    kind: str,
+    site: str = "head",
+    direction: int = 1,
+    resolution: float = 0.02,
+    config_kwargs: dict | None = None,
+) -> dict:
+    """The frontier of optimization itself (no file): optimize at increasing sizes until the optimization can no
+    longer keep every case balanced, then bisect with warm-started optimizations (``sweep.run_chain``).
+
+    Returns ``largest_balanced``, ``smallest_failed``, ``lqr_max``, ``stop_reason``, ``unit`` and the ``entries``.
+    """
+    from mjbalance.sweep import ChainSpec, run_chain
+    from mjbalance.table import foot_key
+
+    spec = ChainSpec(bm.name, bm.foot_variant, kind, site, direction, None, resolution)
+    if foot_key(bm) not in ("pinned", "contact"):
+        raise MjBalanceError("optimized_frontier runs on the standard pinned or contact foot")
+    out: dict = {"entries": [], "unit": PUSH_UNITS[kind]}
+
+    def sink(msg: tuple) -> None:
+        what, _, payload = msg
+        if what == "entry":
+            out["entries"].append(payload)
+        else:
+            out.update({k: v for k, v in payload.items() if k != "size"})
+
+    run_chain(spec, {}, {}, sink, dict(config_kwargs or {}))
+    return out

@@ -3,7 +3,7 @@
 A chain is one (model, foot, kind, site, direction). With explicit ``sizes`` it optimizes them in increasing order,
 each from the previous optimum (continuation). Without, it finds the table's frontier:
 
-1. the LQR max push L of the chain (``maxpush.bisect_max``, 1%);
+1. the LQR max push L of the chain (``maxpush.bisect_max``, 1%; LQR gains with the paper's desired state);
 2. sizes ``START_FRACTIONS`` x L, then growing by ``GROWTH`` until an optimization can no longer keep all five
    cases balanced (or no equilibrium lies within the joint limits), at most ``MAX_GROWTH_STEPS`` times;
 3. bisection between the last balanced and the first failed size, each step warm-started from the last balanced
@@ -33,8 +33,8 @@ START_FRACTIONS = (0.5, 1.0)
 """Entry sizes below the LQR max (fractions of it): the low end of the table and the continuation's start."""
 GROWTH = 1.15
 """Ratio between successive sizes above the LQR max while every case still balances."""
-MAX_GROWTH_STEPS = 8
-"""At most this many growth steps (1.15^8 = 3.1 x the LQR max)."""
+MAX_GROWTH_STEPS = 10
+"""At most this many growth steps (1.15^10 = 4 x the LQR max)."""
 DEFAULT_RESOLUTION = 0.02
 """Frontier bisection stops when the gap is below this fraction of the size."""
 MIN_START = {"impulse": 1.0, "constant": 5.0}
@@ -127,7 +127,8 @@ def run_chain(
 
     lqr_max = state.get("lqr_max")
     if lqr_max is None:
-        lqr_max, _, _ = bisect_max(bm, spec.kind, spec.site, spec.direction, lqr_gains_for(bm), 0.01,
+        gains_for = lqr_gains_for(bm, spec.kind, spec.site, spec.direction)
+        lqr_max, _, _ = bisect_max(bm, spec.kind, spec.site, spec.direction, gains_for, 0.01,
                                    horizon_s=cfg.verify_horizon_s)  # fmt: skip
         sink(("note", spec.key, {"lqr_max": lqr_max}))
     base = max(float(lqr_max), MIN_START[spec.kind])

@@ -1,0 +1,50 @@
+"""``mjbalance maxpush``: the largest push a controller keeps balanced, by batched bisection in simulation."""
+
+from __future__ import annotations
+
+import argparse
+
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import add_model_args, check_threads, model_from_args, positive_float
+from mjbalance.errors import MjBalanceError
+
+
+def _direction(text: str) -> int:
+    table = {"+": 1, "+1": 1, "1": 1, "right": 1, "-": -1, "-1": -1, "left": -1}
+    if text not in table:
+        raise argparse.ArgumentTypeError(f"direction must be + or - (or +1/-1), got {text!r}")
+    return table[text]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("maxpush", help="largest push a controller keeps balanced (1% resolution)")
+    add_model_args(p)
+    p.add_argument("--kind", required=True, help="impulse or constant")
+    p.add_argument("--site", default="head", help="push site (default head)")
+    p.add_argument("--direction", type=_direction, default=1, help="+ (toward +x, default) or -")
+    p.add_argument(
+        "--controller", default="lqr", help="lqr (equilibrium target for constant pushes), lqr_upright or table"
+    )
+    p.add_argument("--table", default=None, help="push table JSON (default: the shipped table of the model)")
+    p.add_argument("--resolution", type=positive_float, default=0.01, help="relative resolution (default 0.01)")
+    p.add_argument("--horizon", type=positive_float, default=3.0, help="simulated time per candidate, s")
+    p.add_argument("--threads", type=int, default=1)
+    add_json_flag(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    from mjbalance.maxpush import max_push
+    from mjbalance.pushes import PUSH_KINDS
+
+    if args.kind not in PUSH_KINDS:
+        raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(PUSH_KINDS)}")
+    bm = model_from_args(args)
+    bm.push_point(args.site)
+    r = max_push(bm, args.kind, args.site, args.direction, args.controller, args.table, args.resolution,
+                 args.horizon, check_threads(args.threads))  # fmt: skip
+    out = r.as_dict()
+    text = (f"{r.model} ({r.foot}) {r.controller}: largest {r.kind} push at {r.site} toward "
+            f"{'+x' if r.direction > 0 else '-x'} kept balanced: {r.max:.4g} {r.unit} "
+            f"(fails at {r.smallest_failed} {r.unit}; {r.simulations} simulations)")  # fmt: skip
+    return out, text
