@@ -148,7 +148,7 @@ def check_case(trace: ContactTrace, case: int, fail_reason: str = "", thresholds
         fell_at = float(t[-1])
         reasons.append(f"fell: {fail_reason} (at t={fell_at:.2f} s)")
         times.append(fell_at)
-    warn = ()
+    warn: tuple[str, ...] = ()
     if np.any(use > FRICTION_USE_WARN):
         warn = (f"friction use {np.max(use):.2f} > {FRICTION_USE_WARN}",)
     finite_margin = margin[np.isfinite(margin)]

@@ -202,7 +202,7 @@ def replay_contacts(
     The replay applies the recorded torques with the simulator's zero-order hold and its push schedule, so the
     state follows the batch's bit for bit; it stops where the case failed (later samples repeat the last one).
     """
-    if result.tau is None or result.q is None:
+    if result.tau is None or result.q is None or result.qd is None:
         raise MjBalanceError("replay needs a result simulated with SimConfig(record=True)")
     m = bm.model
     d = mujoco.MjData(m)
@@ -276,7 +276,7 @@ def sensor_cop_x_m(bm: BalanceModel, result: SimResult) -> np.ndarray:
     Cheaper than ``contact_trace`` (no replay) but approximate: the sensor's ``pos`` weights the contact points by
     the full force norm, a few millimetres off the CoP when the corners carry unequal friction.
     """
-    if result.foot_pose is None or result.cop is None:
+    if result.foot_pose is None or result.cop is None or result.contact_found is None:
         raise MjBalanceError("contact read-outs need a result simulated with SimConfig(record=True)")
     pose = result.foot_pose
     c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])

@@ -141,7 +141,7 @@ def pushes_hold(name: str, toe_m: float, heel_m: float, sp: SweepPushes, config:
     config = config or ValidateConfig()
     bm = _foot(name, toe_m, heel_m)
     verdicts = run_pushes(bm, gains_for(sp.controller, name), sp.pushes, config)
-    side = {"toe": [], "heel": []}
+    side: dict[str, list[str]] = {"toe": [], "heel": []}
     for p, v in zip(sp.pushes, verdicts, strict=True):
         where = None if v is None else v.tilt_side(toe_m, heel_m)
         if where:
@@ -251,7 +251,7 @@ def static_checks(torque_nm: float = 50.0) -> dict:
         "sole_at_cop": (_ceil(torque_nm / m_g) - 0.004, _ceil(torque_nm / m_g) - 0.004),
         "human": (FOOT_PRESETS["human"].toe_m, FOOT_PRESETS["human"].heel_m),
     }
-    out = {}
+    out: dict[str, dict] = {}
     for key, (toe, heel) in feet.items():
         bm = _foot("one_link", toe, heel)
         out[key] = {"toe_m": toe, "heel_m": heel}

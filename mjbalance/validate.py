@@ -158,11 +158,12 @@ def pinned_balanced(
     """Whether each push is balanced on the paper's pinned foot under the same gains (None: no gains)."""
     bm = load_model(name, foot="pinned")
     per = [gains(p) for p in pushes]
-    idx = [i for i, g in enumerate(per) if g is not None]
+    have = [(i, g) for i, g in enumerate(per) if g is not None]
+    idx = [i for i, _ in have]
     out: list[bool | None] = [None] * len(pushes)
-    if not idx:
+    if not have:
         return out
-    ctrl = LinearFeedback(np.stack([per[i][0] for i in idx]), np.stack([per[i][1] for i in idx]))
+    ctrl = LinearFeedback(np.stack([g[0] for _, g in have]), np.stack([g[1] for _, g in have]))
     cfg = SimConfig(horizon_s=config.horizon_s, nthread=config.nthread, record=False)
     result = simulate(bm, ctrl, [pushes[i] for i in idx], config=cfg)
     for j, i in enumerate(idx):
@@ -175,12 +176,13 @@ def run_pushes(
 ) -> list[Verdict | None]:
     """Simulate ``pushes`` on ``bm`` in one batch (per-case gains) and check each; None where ``gains`` has none."""
     per = [gains(p) for p in pushes]
-    idx = [i for i, g in enumerate(per) if g is not None]
+    have = [(i, g) for i, g in enumerate(per) if g is not None]
+    idx = [i for i, _ in have]
     out: list[Verdict | None] = [None] * len(pushes)
-    if not idx:
+    if not have:
         return out
-    k = np.stack([per[i][0] for i in idx])
-    xd = np.stack([per[i][1] for i in idx])
+    k = np.stack([g[0] for _, g in have])
+    xd = np.stack([g[1] for _, g in have])
     run = [pushes[i] for i in idx]
     sim_cfg = SimConfig(horizon_s=config.horizon_s, nthread=config.nthread, record=True)
     result = simulate(bm, LinearFeedback(k, xd), run, config=sim_cfg)
@@ -505,6 +507,57 @@ def format_table1(rows: list[dict]) -> str:
     lines.append("contact: the largest push the real")
     lines.append("foot keeps flat under the same gains; limit: what stops the next size (foot_tilt, torque_limit, ...)")
     return "\n".join(lines)
+
+
+def foot_aware_comparison(
+    name: str, kind: str = "impulse", direction: int = 1, site: str = "head", config: ValidateConfig = ValidateConfig()
+) -> dict:
+    """How much push capacity the pinned-foot table loses on the real foot, and how much a foot-aware entry wins back.
+
+    At the table's frontier entry (its largest balanced push, size P), the contact foot's largest push that passes
+    the contact checks (``contact_max_push``, up to 2 P) under: ``table_lookup`` (the table's gains per size, as
+    validate uses them), ``frontier_entry`` (the frontier entry's gains for every size), ``reoptimized`` (that entry
+    optimized again on the contact foot by issue 3's ``optimize_gains``, started from it) and ``foot_aware`` (the
+    same with ``contact.cop_penalty`` added). Desired states are the table's lookup for each size in every variant.
+    """
+    from mjbalance.contact import cop_penalty
+    from mjbalance.optimize import OptimizeConfig, optimize_gains
+
+    t = _load_table(name)
+    if t is None:
+        raise MjBalanceError(f"no shipped push table for {name}")
+    es = t.balanced_entries("pinned", kind, site, direction)
+    if not es:
+        raise MjBalanceError(f"the {name} table has no balanced pinned {kind} entries at {site} {direction:+d}")
+    top = float(es[-1]["size"])
+    bm = load_model(name, foot="contact")
+    lookup = gains_for("table", name)
+    top_gains = lookup(Push(kind, top, direction, site))
+    if top_gains is None:
+        raise MjBalanceError(f"the {name} table gives no gains at its own frontier {top}")
+    k_top = top_gains[0]
+
+    def with_gains(k: np.ndarray) -> GainsFor:
+        def f(p: Push):
+            g = lookup(p) if p.size <= top else lookup(Push(kind, top, direction, site))
+            return None if g is None else (k, g[1])
+
+        return f
+
+    out: dict = {"model": name, "kind": kind, "site": site, "direction": direction, "pinned_frontier": top}
+    t0 = time.perf_counter()
+    out["table_lookup"] = contact_max_push(bm, lookup, kind, site, direction, top, config=config)["max_size"]
+    out["frontier_entry"] = contact_max_push(bm, with_gains(k_top), kind, site, direction, None, config=config)
+    for label, extra in (("reoptimized", None), ("foot_aware", cop_penalty)):
+        res = optimize_gains(bm, Push(kind, top, direction, site), start_gains=k_top,
+                             config=OptimizeConfig(nthread=config.nthread), extra_penalty=extra)  # fmt: skip
+        out[label] = contact_max_push(bm, with_gains(np.asarray(res.gains)), kind, site, direction, None,
+                                      config=config)  # fmt: skip
+        out[label]["optimizer_all_balanced"] = res.all_balanced
+    for key in ("frontier_entry", "reoptimized", "foot_aware"):
+        out[key] = {k: out[key][k] for k in ("max_size", "limit", "optimizer_all_balanced") if k in out[key]}
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    return out
 
 
 def format_text(report: dict) -> str:
