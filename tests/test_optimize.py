@@ -1,0 +1,110 @@
+"""The paper's gain optimization: its cases, one batch per evaluation, penalties, and the result's record."""
+
+import numpy as np
+import pytest
+
+from mjbalance.lqr import solve_lqr
+from mjbalance.optimize import (
+    N_CASES,
+    OptimizeConfig,
+    evaluate_gains,
+    fall_penalty_nm2s,
+    optimize_gains,
+    push_cases,
+)
+from mjbalance.pushes import Push
+from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+H = 0.6  # short horizons keep these tests at a second or two
+
+
+def test_cases_impulse_and_constant(model_cache):
+    bm = model_cache("two_link", "pinned")
+    c = push_cases(bm, Push("impulse", 10.0, -1, "chest"))
+    assert [p.size for p in c.pushes] == pytest.approx([2, 4, 6, 8, 10])
+    assert all(p.direction == -1 and p.location == "chest" for p in c.pushes)
+    assert np.all(c.q0 == 0) and np.all(c.desired_state == 0)
+    c = push_cases(bm, Push("constant", 20.0))
+    assert len(c.pushes) == N_CASES and all(p.size == 20.0 for p in c.pushes)
+    qd = c.desired_state[:2]
+    assert np.allclose(c.q0, [qd * k / 5 for k in range(5)])  # upright first, evenly toward x_d
+    assert np.all(c.q0[0] == 0)
+
+
+def test_one_batch_equals_separate_simulations(model_cache):
+    bm = model_cache("two_link", "pinned")
+    cases = push_cases(bm, Push("constant", 15.0))
+    k = solve_lqr(bm).gains
+    ks = np.stack([k, 1.3 * k, 0.7 * k])
+    ev = evaluate_gains(bm, ks, cases, H)
+    for i, ki in enumerate(ks):
+        ctrl = LinearFeedback(gains=ki, desired_state=cases.desired_state)
+        r = simulate(bm, ctrl, list(cases.pushes), q0=cases.q0, cost_reference=cases.desired_state,
+                     config=SimConfig(horizon_s=H, nthread=1, record=False))  # fmt: skip
+        assert not r.failed.any()
+        assert ev.cost[i] == pytest.approx(r.cost.sum(), rel=1e-12)
+
+
+def test_failure_costs_more_than_any_balanced_case(model_cache):
+    bm = model_cache("one_link", "pinned")
+    cases = push_cases(bm, Push("impulse", 8.0))
+    ev = evaluate_gains(bm, np.stack([solve_lqr(bm).gains, np.zeros((1, 2))]), cases, 1.5)
+    assert ev.balanced[0] and not ev.balanced[1]
+    p = fall_penalty_nm2s(bm, 1.5)
+    assert p == pytest.approx(0.02 * 1.5 * 50.0**2)  # every joint saturated for the horizon
+    assert ev.cost[1] >= p * ev.case_failed[1].sum() > ev.cost[0]
+
+
+def test_extra_penalty_hook_gets_recorded_cases(model_cache):
+    bm = model_cache("one_link", "contact")
+    cases = push_cases(bm, Push("impulse", 4.0))
+    k = solve_lqr(bm).gains[None]
+    seen = {}
+
+    def hook(bm_, res):
+        seen["q"] = res.q.shape
+        seen["cop"] = res.cop is not None
+        return np.full(res.n_cases, 0.5)
+
+    base = evaluate_gains(bm, k, cases, H)
+    more = evaluate_gains(bm, k, cases, H, extra_penalty=hook)
+    assert seen["q"][0] == N_CASES and seen["cop"]
+    assert more.cost[0] == pytest.approx(base.cost[0] + 0.5 * N_CASES)
+
+
+def test_optimize_improves_on_lqr_and_records_everything(model_cache):
+    bm = model_cache("one_link", "pinned")
+    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=H, maxiter=4)
+    r = optimize_gains(bm, Push("impulse", 10.0), config=cfg)
+    assert r.cost <= r.lqr_cost and r.cost < r.lqr_cost * 0.999  # SLSQP finds a better K than LQR
+    assert r.all_balanced and r.lqr_balanced and r.started_from == "lqr"
+    assert 1 <= r.iterations <= 4 and r.evaluations >= r.iterations
+    # every gradient is ONE batch of (1 + 2) gain sets: batches = 1 (starts) + evaluations + 1 (check)
+    assert r.batches == r.evaluations + 2
+    rec = r.record()
+    for key in ("gains", "desired_state", "cost", "lqr_cost", "iterations", "evaluations", "wall_time_s", "status",
+                "all_balanced"):  # fmt: skip
+        assert key in rec
+    # the recorded cost is what the gains give (no bookkeeping slip)
+    ev = evaluate_gains(bm, r.gains[None], push_cases(bm, Push("impulse", 10.0)), H)
+    assert ev.cost[0] == pytest.approx(r.cost, rel=1e-9)
+
+
+def test_continuation_starts_from_the_better_of_lqr_and_previous(model_cache):
+    bm = model_cache("one_link", "pinned")
+    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=H, maxiter=3)
+    first = optimize_gains(bm, Push("impulse", 10.0), config=cfg)
+    second = optimize_gains(bm, Push("impulse", 10.0), start_gains=first.gains, config=cfg)
+    assert second.started_from == "previous"
+    assert second.start_cost == pytest.approx(first.cost, rel=1e-9)
+    assert second.cost <= first.cost
+    long = OptimizeConfig(horizon_s=1.5, verify_horizon_s=1.5, maxiter=1)
+    bad = optimize_gains(bm, Push("impulse", 10.0), start_gains=np.zeros((1, 2)), config=long)
+    assert bad.started_from == "lqr"  # zero gains fall: LQR is the better start
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="horizon_s"):
+        OptimizeConfig(horizon_s=0)
+    with pytest.raises(ValueError, match="maxiter"):
+        OptimizeConfig(maxiter=0)
