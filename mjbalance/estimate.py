@@ -67,9 +67,13 @@ class EstimatorConfig:
         sites: the push sites of the bank; None: every site of the model (ignored for one_link).
         site_memory_s: forgetting time of the summed innovation log-likelihood that picks the site.
         one_link_assumed_site: the site one_link's moment is divided by to report a size.
-        jump_window: control periods over which the normalized innovation squared is summed to detect a sudden change
-            of the push (its onset, end, or a step).
-        jump_probability: the chi-square tail probability below which that sum declares a jump.
+        jump_test: ``force`` (default): the force corrections K_F y of the last ``jump_window`` periods, summed and
+            divided by their standard deviation, a one-degree-of-freedom test along the direction a push change
+            shows in; ``nis``: the normalized innovation squared summed over the window, an omnibus chi-square test
+            (measured: it false-alarms on the real foot's model error and detects the end of an impulse later).
+        jump_window: control periods over which the test sums (detects a sudden change: onset, end, or a step).
+        jump_probability: the tail probability (two-sided normal for ``force``, chi-square for ``nis``) below
+            which the test declares a jump.
         jump_force_std_n: on a jump, the force variance is raised to at least this standard deviation, so the filter
             re-learns the push within a few periods instead of creeping at the random-walk rate.
         jump_velocity_std_rad_s: on a jump, the velocity variances are raised to at least this, since a push that
@@ -89,8 +93,9 @@ class EstimatorConfig:
     sites: tuple[str, ...] | None = None
     site_memory_s: float = 0.5
     one_link_assumed_site: str = "head"
+    jump_test: str = "force"
     jump_window: int = 3
-    jump_probability: float = 1e-3
+    jump_probability: float = 1e-4
     jump_force_std_n: float = 60.0
     jump_velocity_std_rad_s: float = 0.1
     onset_force_n: float = 4.0
@@ -118,6 +123,8 @@ class EstimatorConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
                 raise MjBalanceError(f"estimator {name} must be a finite number > 0, got {value!r}")
+        if self.jump_test not in ("force", "nis"):
+            raise MjBalanceError(f"unknown estimator jump_test {self.jump_test!r}; valid: force, nis")
         if self.jump_window < 1 or not 0 < self.jump_probability < 1:
             raise MjBalanceError("estimator jump_window must be >= 1 and jump_probability in (0, 1)")
         if self.sites is not None and not self.sites:
@@ -233,7 +240,10 @@ class SiteFilter:
             + [(scale * config.force_walk_n_per_sqrt_s) ** 2 * period]
         )
         self.ekf.R = np.eye(n) * max(config.noise_rad, MIN_NOISE_RAD) ** 2
-        self._jump_threshold = float(scipy.stats.chi2.isf(config.jump_probability, n * config.jump_window))
+        if config.jump_test == "nis":
+            self._jump_threshold = float(scipy.stats.chi2.isf(config.jump_probability, n * config.jump_window))
+        else:
+            self._jump_threshold = float(scipy.stats.norm.isf(config.jump_probability / 2))
         self.reset()
 
     def reset(self, q0: np.ndarray | None = None, qd0: np.ndarray | None = None) -> None:
@@ -250,7 +260,7 @@ class SiteFilter:
         p0[n : 2 * n] = (10 * self.config.velocity_process_std_rad_s) ** 2
         p0[-1] = (self.scale * self.config.initial_force_std_n) ** 2
         self.ekf.P = np.diag(p0)
-        self._nis: list[float] = []
+        self._nis: list[tuple[float, float]] = []
         self.jumped = False
 
     # --- the model -------------------------------------------------------------------------------------------
@@ -309,8 +319,8 @@ class SiteFilter:
     def step(self, tau_applied: np.ndarray, z: np.ndarray) -> float:
         """Predict over one period with the applied torques, update with the encoder angles; the log-likelihood.
 
-        Before the update the normalized innovation squared (NIS) of the last ``jump_window`` periods is tested
-        against its chi-square bound; a jump raises the force variance (see ``EstimatorConfig``).
+        Before the update the jump test of ``EstimatorConfig.jump_test`` runs over the last ``jump_window``
+        periods; a jump raises the force and velocity variances (see ``EstimatorConfig``).
         """
         ekf = self.ekf
         ekf.predict(np.asarray(tau_applied, float))
@@ -318,11 +328,23 @@ class SiteFilter:
         h = self._h
         y = zc - h @ ekf.x
         s = h @ ekf.P @ h.T + ekf.R
-        self._nis.append(float((y.T @ np.linalg.solve(s, y)).item()))
+        if self.config.jump_test == "nis":
+            self._nis.append((float((y.T @ np.linalg.solve(s, y)).item()), 0.0))
+        else:
+            k_f = ekf.P[2 * self.n] @ h.T @ np.linalg.inv(s)  # the force row of the Kalman gain
+            self._nis.append((float(k_f @ y[:, 0]), float(k_f @ s @ k_f)))
         if len(self._nis) > self.config.jump_window:
             self._nis.pop(0)
         self.jumped = False
-        if len(self._nis) == self.config.jump_window and sum(self._nis) > self._jump_threshold:
+        if len(self._nis) == self.config.jump_window:
+            if self.config.jump_test == "nis":
+                stat = sum(a for a, _ in self._nis)
+            else:
+                stat = abs(sum(a for a, _ in self._nis)) / math.sqrt(max(sum(v for _, v in self._nis), 1e-300))
+            jump = stat > self._jump_threshold
+        else:
+            jump = False
+        if jump:
             i = 2 * self.n
             floor = (self.scale * self.config.jump_force_std_n) ** 2
             if ekf.P[i, i] < floor:
@@ -569,9 +591,10 @@ class EstimatingController:
 
     def policy(self, case: int, est: PushEstimate) -> np.ndarray:
         """Torques (before clipping) for one case from its estimate: LQR on the estimated state, and with
-        ``compensate`` the estimated push's generalized force cancelled (tau_ff = -J_x^T F_hat at the chosen site)."""
+        ``compensate`` the estimated push's generalized force cancelled while a push acts (burst or constant)
+        (tau_ff = -sum_i p_i J_x,i^T F_i over the bank)."""
         tau = -self._k_lqr @ np.concatenate([est.q, est.qd])
-        if self.compensate and est.phase != "none":
+        if self.compensate and est.phase in ("burst", "constant"):
             tau = tau - self.estimators[case].generalized_push(est.q)
         return tau
 

@@ -13,8 +13,10 @@ What is looked up, by the estimator's phase:
 - ``burst`` (a push began; impulse or constant not yet known): while the estimated force is within the table's
   constant frontier (a force the robot could bear for good), the constant entry for that force: a constant push
   is resisted from its first instant, as the oracle does (measured: impulse gains for the first 0.25 s of a 30 N
-  push on one_link let the lean run away). Above the frontier no constant push can be balanced, so it is taken as
-  an impulse: the impulse entry for the running integral of the estimated force (the impulse delivered so far).
+  push on one_link let the lean run away). Well above the frontier (``IMPULSE_FORCE_FACTOR``) no constant push can
+  be balanced, so it is taken as an impulse: the impulse entry for the larger of the impulse delivered so far
+  (the running integral of the estimate) and the estimated force times the paper's 0.1 s impulse duration (what
+  the burst will deliver if it is an impulse of the paper's kind), so the impulse gains fit from the onset.
 - ``impulse`` (the burst ended within ``impulse_max_s``): the controller chosen for the detected impulse is **held for
   ``hold_s``** (default 2 s, about the time the table's impulse controllers take to bring the robot back upright),
   then the ``none`` controller again; a new onset ends the hold.
@@ -36,10 +38,16 @@ from typing import Any
 
 import numpy as np
 
+from mjbalance import constants as C
 from mjbalance.controllers import register
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
 from mjbalance.models import BalanceModel
+
+IMPULSE_FORCE_FACTOR = 1.5
+"""During a burst, an estimated force up to this multiple of the table's constant frontier is still treated as a
+constant push (the entry at the frontier): the estimate overshoots the true force by 10-25% in its first 0.1 s
+(measured on one_link, 34 N), while impulses of the table's sizes push with 40-190 N, several times the frontier."""
 
 
 @dataclass(frozen=True)
@@ -118,8 +126,11 @@ class OnlineController(EstimatingController):
         if phase == "burst":
             force = abs(est.force_n)
             direction = 1 if est.force_n > 0 else -1
-            if force <= self._constant_frontier(est.site, direction):
+            if force <= IMPULSE_FORCE_FACTOR * self._constant_frontier(est.site, direction):
                 return self._lookup(case, "constant", force, direction, est.site)
+            if force > 0:
+                size = max(est.size, force * C.IMPULSE_DURATION_S)
+                return self._lookup(case, "impulse", size, direction, est.site)
         return self._lookup(case, "impulse", est.size, est.direction, est.site)
 
     def _constant_frontier(self, site: str, direction: int) -> float:

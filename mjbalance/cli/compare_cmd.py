@@ -1,0 +1,50 @@
+"""``mjbalance compare``: max push of LQR, the oracle table controller and the online controller, in one table."""
+
+from __future__ import annotations
+
+import argparse
+
+from mjbalance import constants as C
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import positive_float
+from mjbalance.compare import CompareConfig, compare, format_table
+from mjbalance.errors import MjBalanceError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("compare", help="max push: LQR vs table with the true push (oracle) vs online (estimated)")
+    p.add_argument("--models", default=",".join(C.MODEL_NAMES), help="comma-separated (default: all four)")
+    p.add_argument("--foot", default="pinned", help="pinned (default) or contact")
+    p.add_argument("--site", default="head")
+    p.add_argument("--kinds", default="impulse,constant")
+    p.add_argument("--directions", default="+1,-1", help="+1, -1 or both (default)")
+    p.add_argument("--table", default=None, help="push table JSON (only with a single model)")
+    p.add_argument("--noise-deg", type=float, default=0.1, help="encoder noise of the online runs, degrees")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
+    add_json_flag(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    for m in models:
+        if m not in C.MODEL_NAMES:
+            raise MjBalanceError(f"unknown model {m!r}; valid: {', '.join(C.MODEL_NAMES)}")
+    if args.table and len(models) != 1:
+        raise MjBalanceError("--table needs exactly one model in --models")
+    try:
+        directions = tuple(int(d) for d in args.directions.split(","))
+    except ValueError:
+        raise MjBalanceError(f"--directions must be +1, -1 or +1,-1, got {args.directions!r}") from None
+    config = CompareConfig(
+        foot=args.foot,
+        site=args.site,
+        kinds=tuple(k.strip() for k in args.kinds.split(",")),
+        directions=directions,
+        horizon_s=args.horizon,
+        seed=args.seed,
+        noise_deg=args.noise_deg,
+    )
+    result = compare(models, config, {models[0]: args.table} if args.table else None)
+    return result, format_table(result)

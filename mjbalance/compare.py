@@ -1,0 +1,178 @@
+"""LQR, the table with the true push known (oracle) and the online (estimated) controller side by side.
+
+For each model, push kind and direction at one site (the head by default), the largest push each controller keeps
+balanced:
+
+- ``lqr`` and ``oracle`` (the ``table`` controller, told the true push): ``mjbalance.maxpush.max_push``.
+- ``online``: the same rule by batched bisection (``online_max_push``): a grid of sizes up to
+  ``ONLINE_GRID_TOP`` x the oracle's max in one batch, then bisection below the first failing size to ``resolution``
+  (the largest balanced size below the first failure counts, as in ``maxpush``). Each case has its own encoder
+  noise (seeded); the online controller never sees the true push.
+
+The ratio online / oracle is the issue's target (at least 0.9 for every model and kind).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjbalance.errors import MjBalanceError, TableError
+from mjbalance.estimate import EstimatorConfig
+from mjbalance.maxpush import RESOLUTION, VERIFY_HORIZON_S, max_push
+from mjbalance.models import load_model
+from mjbalance.pushes import PUSH_KINDS, PUSH_UNITS, Push
+from mjbalance.sim import SimConfig, simulate
+
+TARGET_RATIO = 0.9
+"""The issue's target: online keeps at least 90% of the oracle's max push."""
+ONLINE_GRID_TOP = 1.1
+"""The first online grid reaches this multiple of the oracle's max (the online controller may do a bit better)."""
+ONLINE_CANDIDATES = 8
+"""Sizes per online batch (each case runs the estimator bank in Python, so batches stay small)."""
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """What ``compare`` runs.
+
+    Attributes:
+        foot: ``pinned`` or ``contact``.
+        site: where the pushes act.
+        kinds, directions: the push kinds and directions compared.
+        resolution: relative resolution of every max (1%, as maxpush).
+        horizon_s: simulated time per candidate.
+        seed: encoder noise seed of the online runs.
+        noise_deg: encoder noise of the online runs, degrees.
+    """
+
+    foot: str = "pinned"
+    site: str = "head"
+    kinds: tuple[str, ...] = PUSH_KINDS
+    directions: tuple[int, ...] = (1, -1)
+    resolution: float = RESOLUTION
+    horizon_s: float = VERIFY_HORIZON_S
+    seed: int = 0
+    noise_deg: float = 0.1
+
+    def __post_init__(self) -> None:
+        for k in self.kinds:
+            if k not in PUSH_KINDS:
+                raise MjBalanceError(f"unknown push kind {k!r}; valid: {', '.join(PUSH_KINDS)}")
+        for d in self.directions:
+            if d not in (1, -1):
+                raise MjBalanceError(f"push direction must be +1 or -1, got {d!r}")
+        if not 0 < self.resolution < 1 or self.horizon_s <= 0:
+            raise MjBalanceError("compare needs 0 < resolution < 1 and a horizon > 0 s")
+        if self.noise_deg < 0:
+            raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
+
+
+def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
+    """Whether the online controller keeps each size balanced (all sizes in one batch)."""
+    from mjbalance.online import OnlineConfig, OnlineController
+
+    sizes = np.asarray(sizes, float)
+    est = EstimatorConfig(noise_deg=config.noise_deg)
+    ctl = OnlineController(bm, table, OnlineConfig(seed=config.seed), est)
+    pushes = [Push(kind, float(s), direction, site) for s in sizes]
+    res = simulate(bm, ctl, pushes, config=SimConfig(horizon_s=config.horizon_s, nthread=1, record=False))
+    return res.balanced
+
+
+def online_max_push(bm, kind: str, site: str, direction: int, table, upper: float, config: CompareConfig) -> dict:
+    """The online controller's max push by batched bisection below ``ONLINE_GRID_TOP`` x ``upper``."""
+    sims = 0
+    grid = np.linspace(0.0, ONLINE_GRID_TOP * upper, ONLINE_CANDIDATES + 1)[1:]
+    ok = online_balanced(bm, kind, site, direction, grid, table, config)
+    sims += len(grid)
+    if ok.all():
+        return {"max": float(grid[-1]), "smallest_failed": None, "simulations": sims}
+    first = int(np.argmin(ok))
+    lo = float(grid[first - 1]) if first > 0 else 0.0
+    hi = float(grid[first])
+    while hi - lo > config.resolution * max(lo, 1e-6) and hi - lo > 1e-6:
+        grid = np.linspace(lo, hi, ONLINE_CANDIDATES + 2)[1:-1]
+        ok = online_balanced(bm, kind, site, direction, grid, table, config)
+        sims += len(grid)
+        first = int(np.argmin(ok)) if not ok.all() else len(grid)
+        if first > 0:
+            lo = float(grid[first - 1])
+        if first < len(grid):
+            hi = float(grid[first])
+    return {"max": lo, "smallest_failed": hi, "simulations": sims}
+
+
+def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), table_paths: dict | None = None) -> dict:
+    """One row per model x kind x direction: the max push of lqr, oracle and online, and the online/oracle ratio."""
+    from mjbalance.table import cached_table
+
+    rows = []
+    for name in models:
+        bm = load_model(name, foot=config.foot)
+        path = (table_paths or {}).get(name)
+        try:
+            table = cached_table(name, path)
+            table.check_model(bm)
+        except TableError as e:
+            rows.append({"model": name, "foot": config.foot, "error": str(e)})
+            continue
+        for kind in config.kinds:
+            for direction in config.directions:
+                row: dict = {"model": name, "foot": config.foot, "kind": kind, "site": config.site,
+                             "direction": direction, "unit": PUSH_UNITS[kind]}  # fmt: skip
+                lqr = max_push(bm, kind, config.site, direction, "lqr", resolution=config.resolution,
+                               horizon_s=config.horizon_s)  # fmt: skip
+                row["lqr"] = lqr.max
+                try:
+                    oracle = max_push(bm, kind, config.site, direction, "table", table=table,
+                                      resolution=config.resolution, horizon_s=config.horizon_s)  # fmt: skip
+                except TableError as e:
+                    row.update(oracle=None, online=None, ratio=None, target_met=None, note=str(e))
+                    rows.append(row)
+                    continue
+                row["oracle"] = oracle.max
+                upper = max(oracle.max, lqr.max)
+                online = online_max_push(bm, kind, config.site, direction, table, upper, config)
+                row["online"] = round(online["max"], 6)
+                row["online_smallest_failed"] = online["smallest_failed"]
+                row["ratio"] = round(online["max"] / oracle.max, 4) if oracle.max > 0 else None
+                row["target_met"] = None if row["ratio"] is None else bool(row["ratio"] >= TARGET_RATIO)
+                rows.append(row)
+    return {
+        "foot": config.foot,
+        "site": config.site,
+        "noise_deg": config.noise_deg,
+        "seed": config.seed,
+        "resolution": config.resolution,
+        "horizon_s": config.horizon_s,
+        "target_ratio": TARGET_RATIO,
+        "rows": rows,
+    }
+
+
+def format_table(result: dict) -> str:
+    """The comparison as a text table."""
+    lines = [
+        f"max push at the {result['site']} ({result['foot']} foot), online with {result['noise_deg']} deg encoder "
+        f"noise (seed {result['seed']}); target online >= {result['target_ratio']:.0%} of oracle",
+        f"{'model':<11} {'kind':<9} {'dir':>3} {'unit':<4} {'lqr':>8} {'oracle':>8} {'online':>8} {'ratio':>6}  met",
+    ]
+    for r in result["rows"]:
+        if "error" in r:
+            lines.append(f"{r['model']:<11} {r['error']}")
+            continue
+
+        def num(v):
+            return f"{v:8.2f}" if isinstance(v, (int, float)) else f"{'-':>8}"
+
+        ratio = f"{r['ratio']:6.2f}" if r.get("ratio") is not None else f"{'-':>6}"
+        met = {True: "yes", False: "NO", None: "-"}[r.get("target_met")]
+        lines.append(
+            f"{r['model']:<11} {r['kind']:<9} {r['direction']:>+3d} {r['unit']:<4} {num(r['lqr'])} "
+            f"{num(r.get('oracle'))} {num(r.get('online'))} {ratio}  {met}"
+            + (f"  ({r['note']})" if r.get("note") else "")
+        )
+    return "\n".join(lines)
