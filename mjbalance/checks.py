@@ -93,21 +93,25 @@ class Verdict:
         return "holds" if self.holds else "violated"
 
     def as_dict(self) -> dict:
-        """JSON-ready fields (rounded for reading)."""
+        """JSON-ready fields (rounded for reading; a non-finite value, e.g. no contact at all, is None)."""
         return {
             "verdict": self.verdict,
             "reasons": list(self.reasons),
-            "max_ankle_torque": round(self.max_ankle_torque_nm, 4),
-            "min_cop_margin_m": round(self.min_cop_margin_m, 5),
-            "max_pitch_rad": round(self.max_pitch_rad, 5),
-            "max_slip_m": round(self.max_slip_m, 5),
-            "max_penetration_m": round(self.max_penetration_m, 6),
-            "max_friction_use": round(self.max_friction_use, 4),
+            "max_ankle_torque": _num(self.max_ankle_torque_nm, 4),
+            "min_cop_margin_m": _num(self.min_cop_margin_m, 5),
+            "max_pitch_rad": _num(self.max_pitch_rad, 5),
+            "max_slip_m": _num(self.max_slip_m, 5),
+            "max_penetration_m": _num(self.max_penetration_m, 6),
+            "max_friction_use": _num(self.max_friction_use, 4),
             "min_contacts": self.min_contacts,
             "first_violation_s": self.first_violation_s,
             "warnings": list(self.warnings),
-            "cop_range_m": [round(self.cop_min_x_m, 5), round(self.cop_max_x_m, 5)],
+            "cop_range_m": [_num(self.cop_min_x_m, 5), _num(self.cop_max_x_m, 5)],
         }
+
+
+def _num(x: float, digits: int) -> float | None:
+    return round(float(x), digits) if np.isfinite(x) else None
 
 
 def _first(t: np.ndarray, bad: np.ndarray) -> float | None:

@@ -257,7 +257,7 @@ def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
         foot_bad = [r for r in premise if contact_reasons(r)]
         fell_flat = [r for r in premise if r["verdict"] == "violated" and not contact_reasons(r)]
         kinds = Counter(reason.split(":")[0] for r in foot_bad for reason in contact_reasons(r))
-        worst = min(premise, key=lambda r: r["min_cop_margin_m"])
+        worst = min(premise, key=lambda r: -np.inf if r["min_cop_margin_m"] is None else r["min_cop_margin_m"])
         margin = worst["min_cop_margin_m"]
         out["controllers"][ctrl] = {
             "rows": len(mine),
@@ -269,9 +269,9 @@ def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
             "violation_kinds": dict(kinds),
             "max_ankle_torque": max(r["max_ankle_torque"] for r in premise),
             "min_cop_margin_m": margin,
-            "min_cop_margin_torque_reserve_nm": round(margin * m_g, 3),
-            "max_pitch_rad": max(r["max_pitch_rad"] for r in premise),
-            "max_slip_m": max(r["max_slip_m"] for r in premise),
+            "min_cop_margin_torque_reserve_nm": None if margin is None else round(margin * m_g, 3),
+            "max_pitch_rad": max(r["max_pitch_rad"] or 0.0 for r in premise),
+            "max_slip_m": max(r["max_slip_m"] or 0.0 for r in premise),
             "worst_push": _push_text(worst),
             "contact_violated_pushes": [_push_text(r) for r in foot_bad],
             "fell_with_flat_foot_pushes": [_push_text(r) for r in fell_flat],
@@ -281,10 +281,13 @@ def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
     for ctrl, s in out["controllers"].items():
         n = s["pinned_balanced_rows"]
         fell = f", {s['fell_with_flat_foot']} fall with the foot flat" if s["fell_with_flat_foot"] else ""
-        tail = (
-            f"; smallest CoP margin {1000 * s['min_cop_margin_m']:.1f} mm "
-            f"(= {s['min_cop_margin_torque_reserve_nm']:.1f} N.m of ankle torque) at {s['worst_push']}"
-        )
+        if s["min_cop_margin_m"] is None:
+            tail = f"; the sole leaves the floor entirely at {s['worst_push']}"
+        else:
+            tail = (
+                f"; smallest CoP margin {1000 * s['min_cop_margin_m']:.1f} mm "
+                f"(= {s['min_cop_margin_torque_reserve_nm']:.1f} N.m of ankle torque) at {s['worst_push']}"
+            )
         if s["foot_flat"]:
             answers.append(f"{ctrl}: yes, the foot stays flat under all {n} pushes it balances pinned{fell}{tail}")
         else:

@@ -27,6 +27,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="also Table 1 with the real foot: largest push keeping the foot flat, and what limits it",
     )
     p.add_argument(
+        "--foot-aware",
+        action="store_true",
+        help="also re-optimize each table's frontier entry on the real foot, with and without the CoP penalty",
+    )
+    p.add_argument(
         "--foot-sweep",
         action="store_true",
         help="also find the shortest sole and heel that keep the foot flat (about 30 s per model)",
@@ -47,6 +52,18 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
 
         report["table1_real_foot"] = real_foot_table1(args.models, controllers=args.controllers, config=config)
         text += "\n" + format_table1(report["table1_real_foot"])
+    if args.foot_aware:
+        from mjbalance.validate import foot_aware_comparison
+
+        rows = []
+        for m in args.models:
+            for kind in ("impulse", "constant"):
+                try:
+                    rows.append(foot_aware_comparison(m, kind, 1, config=config))
+                except MjBalanceError as e:
+                    rows.append({"model": m, "kind": kind, "error": str(e)})
+        report["foot_aware"] = rows
+        text += "\n" + "\n".join(str(r) for r in rows)
     if args.foot_sweep:
         from mjbalance.footsweep import foot_sweep, format_sweep, static_checks
 
