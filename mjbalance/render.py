@@ -585,41 +585,47 @@ paper's state constraints are checked, not simulated), so a body that went on lo
 
 def simulate_for_video(
     bm: BalanceModel,
-    controller: str,
+    controller: str | Any,
     push: PushLike,
     horizon_s: float = VIDEO_HORIZON_S,
     **controller_options: Any,
 ) -> SimResult:
     """Simulate one case for a video: recorded, and the physics goes on after a failure so the fall is seen.
 
-    The verdict (``failed``, ``fail_time_s``, ``fail_reason``) is the simulator's first failure, as everywhere else.
+    ``controller`` is a registered name (built for this push) or a ready ``sim.Controller``. The verdict (``failed``,
+    ``fail_time_s``, ``fail_reason``) is the simulator's first failure, as everywhere else.
     """
     from mjbalance.controllers import make_controller
     from mjbalance.sim import SimConfig, simulate
 
-    ctrl = make_controller(controller, bm, push, **controller_options)
+    ctrl = make_controller(controller, bm, push, **controller_options) if isinstance(controller, str) else controller
     config = SimConfig(horizon_s=horizon_s, nthread=1, record=True, stop_on_failure=False)
     return simulate(bm, ctrl, [push], config=config)
 
 
 def render_case(
     bm: BalanceModel,
-    controller: str,
+    controller: str | Any,
     push: PushLike,
     out: str | os.PathLike,
     horizon_s: float = VIDEO_HORIZON_S,
     config: VideoConfig = VideoConfig(),
+    controller_label: str | None = None,
     **controller_options: Any,
 ) -> dict:
-    """Simulate one push under a named controller and write its video; returns the video summary and the verdict."""
+    """Simulate one push under a controller (a name or a ``sim.Controller``) and write its video.
+
+    Returns the verdict and the video's summary.
+    """
     result = simulate_for_video(bm, controller, push, horizon_s, **controller_options)
-    title = f"{push_label(push)} | {controller}"
+    label = controller_label or (controller if isinstance(controller, str) else type(controller).__name__)
+    title = f"{push_label(push)} | {label}"
     until = None if not result.failed[0] else float(result.fail_time_s[0]) + AFTER_FALL_S
     info = write_video(out, replay_frames(bm, result, 0, push, config, title=title, until_s=until), config)
     return {
         "model": bm.name,
         "foot": bm.foot_variant,
-        "controller": controller,
+        "controller": label,
         "push": push_label(push),
         "horizon_s": horizon_s,
         **result.case_summary(0),

@@ -1,0 +1,50 @@
+"""``mjbalance report``: the whole validation (Table 1, contact, comparisons, figures, videos) in one folder."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+from pathlib import Path
+
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import check_threads
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="run the whole validation and write report/README.md with figures and videos")
+    p.add_argument("--out", default="report", help="report folder (default report/)")
+    p.add_argument("--quick", action="store_true", help="fewer models, directions and sizes; short videos (< 2 min)")
+    p.add_argument("--showcase-dir", default=None, help="where the videos go (default OUT/videos)")
+    p.add_argument("--threads", type=int, default=1, help="MuJoCo threads per batch (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_json_flag(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    from mjbalance.report import ReportConfig, make_report
+
+    cfg = ReportConfig(
+        out_dir=Path(args.out),
+        quick=args.quick,
+        showcase_dir=Path(args.showcase_dir) if args.showcase_dir else None,
+        nthread=check_threads(args.threads),
+        command=_command(args),
+    )
+    meta = make_report(cfg, progress=not args.no_progress)
+    lines = [f"wrote {meta['readme']} in {meta['wall_s']:.0f} s"]
+    for key, s in meta["sections"].items():
+        lines.append(f"  {key:<8} {s['status']:<14} {s['wall_s']:7.1f} s")
+    return meta, "\n".join(lines)
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command that makes this report again (from the parsed options, so it holds for any caller)."""
+    parts = ["mjbalance", "report", "--out", shlex.quote(args.out)]
+    if args.quick:
+        parts.append("--quick")
+    if args.showcase_dir:
+        parts += ["--showcase-dir", shlex.quote(args.showcase_dir)]
+    if args.threads != 1:
+        parts += ["--threads", str(args.threads)]
+    return " ".join(parts)

@@ -1,0 +1,523 @@
+"""``mjbalance report``: the whole validation in one folder, ``report/README.md`` with its images, videos and JSON.
+
+The report is a set of sections. Each calls the public function of the module that computes it, imported when the
+section runs; a module that is not installed gives a section that says so plainly (never a number of ours):
+
+=====================  =====================================================================  ====================
+section                what                                                                   computed by
+=====================  =====================================================================  ====================
+Table 1                largest pushes at the head: paper / LQR / optimized, pinned and        ``table1.table1``
+                       contact foot, right and left, with the physical bound where known      (``maxpush``, ``limits``)
+Contact validity       does +-50 N.m keep the real foot flat, per model                       ``validate.validate``
+LQR, oracle, online    max push of LQR, the table with the push known, and the online EKF     ``compare``
+Figures                the paper's Fig. 3, 4, 6, 7, 8, 10, 12 redrawn                         ``figures``
+Videos                 per model, a recovery near its max impulse and the fall just above     ``render``
+=====================  =====================================================================  ====================
+
+``quick=True`` (for the test suite) runs fewer models, directions and sizes, short horizons and small videos; the
+README says which. Every file the README links to is written before the README itself, and the README links only
+to files that exist.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import math
+import os
+import platform
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mjbalance import constants as C
+from mjbalance.errors import MjBalanceError
+from mjbalance.io import atomic_write_json, atomic_write_text
+
+QUICK_MODELS: tuple[str, ...] = ("one_link",)
+"""Models of ``--quick``: one_link, whose physical bounds are exact closed forms; the other models' bounds come from
+trajectory optimization (about a minute each unless ``mjbalance.limits`` has them cached), too slow for the test
+suite's 2 minutes."""
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """What the report runs.
+
+    Attributes:
+        out_dir: the report folder (README.md, images, videos, JSON).
+        quick: fewer models, directions and sizes, shorter horizons and smaller videos.
+        showcase_dir: where the videos go (default ``<out_dir>/videos``); the repository's ``videos/`` is made
+            with ``--showcase-dir videos``.
+        nthread: MuJoCo threads per batch.
+        command: the command line recorded in the README.
+    """
+
+    out_dir: Path = Path("report")
+    quick: bool = False
+    showcase_dir: Path | None = None
+    nthread: int = 1
+    command: str = "mjbalance report"
+
+    @property
+    def models(self) -> tuple[str, ...]:
+        return QUICK_MODELS if self.quick else C.MODEL_NAMES
+
+    @property
+    def feet(self) -> tuple[str, ...]:
+        return ("pinned", "contact")
+
+    @property
+    def directions(self) -> tuple[int, ...]:
+        return (1,) if self.quick else (1, -1)
+
+    @property
+    def videos_dir(self) -> Path:
+        return self.showcase_dir if self.showcase_dir is not None else self.out_dir / "videos"
+
+
+@dataclass
+class Section:
+    """One part of the report.
+
+    Attributes:
+        key: short name (JSON file stem).
+        title: heading in the README.
+        status: ``ok``, ``not available`` (a module is missing) or ``error`` (it raised; the message is shown).
+        markdown: the section's body.
+        data: its JSON-ready result (written to ``<key>.json``).
+        files: files it wrote (the README may link to them).
+        wall_s: how long it took.
+    """
+
+    key: str
+    title: str
+    status: str = "ok"
+    markdown: str = ""
+    data: Any = None
+    files: list[Path] = field(default_factory=list)
+    wall_s: float = 0.0
+
+
+class ModuleMissing(Exception):
+    """A section's module is not installed (raised by ``_module``)."""
+
+
+def _module(name: str) -> Any:
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as e:
+        if e.name == name:
+            raise ModuleMissing(name) from None
+        raise
+
+
+def _fmt(x: Any, digits: int = 4) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        if math.isnan(x):
+            return "-"
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_fmt(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _rel(path: Path, base: Path) -> str:
+    return Path(os.path.relpath(Path(path).resolve(), Path(base).resolve())).as_posix()
+
+
+# --- sections ------------------------------------------------------------------------------------------------------
+def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
+    """Table 1 side by side with the paper (``mjbalance.table1``)."""
+    t1 = _module("mjbalance.table1")
+    rows = t1.table1(models=cfg.models, feet=cfg.feet, directions=cfg.directions, nthread=cfg.nthread)
+    ctx["table1_rows"] = rows
+    by: dict[tuple, dict] = {}
+    for r in rows:
+        by.setdefault((r["model"], r["kind"], r["direction"]), {})[(r["foot"], r["controller"])] = r
+    header = ["model", "push", "dir", "paper", "LQR pinned", "optimized pinned"]
+    if "contact" in cfg.feet:
+        header += ["LQR contact", "optimized contact"]
+    has_bound = any("bound" in r for r in rows)
+    if has_bound:
+        header += ["bound pinned", "optimized / bound"]
+    table = []
+    for (model, kind, d), cell in by.items():
+        any_row = next(iter(cell.values()))
+        unit = any_row["unit"]
+        opt_p = cell.get(("pinned", "optimized"), {})
+        lqr_p = cell.get(("pinned", "lqr"), {})
+        paper = opt_p.get("paper")
+        if lqr_p.get("paper") is not None:
+            paper = f"{_fmt(lqr_p['paper'])} / {_fmt(paper)}"
+        line = [model, f"{kind} ({unit})", f"{d:+d}", paper, lqr_p.get("max"), opt_p.get("max")]
+        if "contact" in cfg.feet:
+            line += [cell.get(("contact", "lqr"), {}).get("max"), cell.get(("contact", "optimized"), {}).get("max")]
+        if has_bound:
+            line += [opt_p.get("bound"), opt_p.get("fraction_of_bound")]
+        table.append(line)
+    errors = sorted({f"{r['model']} {r['foot']} {r['controller']}: {r['error']}" for r in rows if r.get("error")})
+    md = [
+        "The largest push kept balanced at the head, found by simulation (bisection to 1%, `mjbalance.maxpush`), "
+        "beside the paper's Table 1 (optimized controller, pushes to the right; for two_link constant pushes also "
+        "section 2.2's LQR / optimized range). `-` means not computed (see the notes below).",
+        "",
+        _md_table(header, table),
+    ]
+    if has_bound:
+        md += ["", "bound: the largest push any controller could recover with the same limits (`mjbalance.limits`)."]
+    if errors:
+        md += ["", "Not computed:", ""] + [f"- {e}" for e in errors]
+    return Section("table1", "Table 1: maximum pushes, paper vs mjbalance", data=rows, markdown="\n".join(md))
+
+
+def section_contact(cfg: ReportConfig, ctx: dict) -> Section:
+    """The +-50 N.m verdict per model on the real foot (``mjbalance.validate``)."""
+    v = _module("mjbalance.validate")
+    config = v.ValidateConfig(nthread=cfg.nthread) if "nthread" in v.ValidateConfig.__dataclass_fields__ else None
+    result = v.validate(models=cfg.models, **({"config": config} if config is not None else {}))
+    md = [
+        'The paper pins the ankle and bounds its torque by +-50 N.m "to prevent the foot from tilting". Here the '
+        "pinned-foot controllers run on a real 0.24 m foot in contact with the floor (`mjbalance validate`).",
+        "",
+    ]
+    header = ["model", "controller", "pushes", "foot stays flat", "max ankle torque (N.m)", "min CoP margin (mm)",
+              "max pitch (rad)", "max slip (mm)", "worst push"]  # fmt: skip
+    table = []
+    for model, s in result["summary"].items():
+        for ctrl, c in s.get("controllers", {}).items():
+            table.append([model, ctrl, c["pinned_balanced_rows"], "yes" if c["foot_flat"] else "no",
+                          c["max_ankle_torque"], 1000 * c["min_cop_margin_m"], c["max_pitch_rad"],
+                          1000 * c["max_slip_m"], c["worst_push"]])  # fmt: skip
+    md.append(_md_table(header, table))
+    md += ["", "Verdict per model:", ""]
+    for model, s in result["summary"].items():
+        src = s.get("pushes", "")
+        md.append(f"- **{model}** ({src}): {s.get('answer', '-')}")
+    return Section(
+        "contact", "Contact validity: does +-50 N.m keep the foot flat?", data=result, markdown="\n".join(md)
+    )
+
+
+def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
+    """LQR vs the table with the push known (oracle) vs the online estimator (``mjbalance.compare``)."""
+    cmp = _module("mjbalance.compare")
+    config = cmp.CompareConfig(directions=cfg.directions)
+    result = cmp.compare(cfg.models, config)
+    header = ["model", "push", "dir", "LQR", "optimized, push known", "online (EKF)", "online / known", "target met"]
+    table, notes = [], []
+    for r in result["rows"]:
+        if "error" in r:
+            notes.append(f"{r['model']}: {r['error']}")
+            continue
+        met = {True: "yes", False: "no", None: "-"}[r.get("target_met")]
+        table.append([r["model"], f"{r['kind']} ({r['unit']})", f"{r['direction']:+d}", r.get("lqr"),
+                      r.get("oracle"), r.get("online"), r.get("ratio"), met])  # fmt: skip
+        if r.get("note"):
+            notes.append(f"{r['model']} {r['kind']} {r['direction']:+d}: {r['note']}")
+    md = [
+        f"Largest push at the {result['site']} ({result['foot']} foot) kept balanced by the LQR, by the push table "
+        "told the true push (the paper's lookup with a known push), and by the online controller that estimates the "
+        f"push with the EKF from encoders with {result['noise_deg']} degree noise (seed {result['seed']}); "
+        f"target: online at least {result['target_ratio']:.0%} of the known-push controller (`mjbalance compare`).",
+        "",
+        _md_table(header, table),
+    ]
+    if notes:
+        md += ["", "Not computed:", ""] + [f"- {n}" for n in notes]
+    return Section("compare", _TITLES["compare"], data=result, markdown="\n".join(md))
+
+
+def section_figures(cfg: ReportConfig, ctx: dict) -> Section:
+    """The paper's figures (``mjbalance.figures``)."""
+    from mjbalance import figures
+
+    out = cfg.out_dir / "figures"
+    results = figures.make_figures(out, quick=cfg.quick)
+    md = [
+        "Redrawn from our simulations on the pinned foot (the paper's), with the shipped push table's gains where "
+        "the table has the push (LQR where the model has no table yet, as each title says). A push our model "
+        "cannot hold is drawn up to its fall, marked `x`.",
+        "",
+    ]
+    files = [out / "figures.json"]
+    for r in results:
+        cases = next(iter(r.cases.values()))
+        fell = [f"{c['size']:g}" for c in cases if not c["balanced"]]
+        used = sorted({c["controller_used"] for cs in r.cases.values() for c in cs})
+        md.append(f"### {r.spec.paper}")
+        md.append("")
+        md.append(f"![{r.name}]({_rel(r.path, cfg.out_dir)})")
+        md.append("")
+        line = f"Controllers: {', '.join(used)}. " + (
+            f"Fell: {', '.join(fell)} {r.spec.unit}." if fell else "Every push balanced."
+        )
+        if r.notes:
+            line += " Notes: " + "; ".join(r.notes)
+        md += [line, ""]
+        files.append(r.path)
+    data = [r.summary() for r in results]
+    return Section("figures", "The paper's figures, redrawn", data=data, markdown="\n".join(md), files=files)
+
+
+def _video_sizes(model: str, ctx: dict) -> tuple[float, float | None, str, str]:
+    """(largest balanced impulse, smallest that fell, controller, where the numbers came from) at the head."""
+    rows = ctx.get("table1_rows") or []
+    for controller, row_ctrl in (("table", "optimized"), ("lqr", "lqr")):
+        for r in rows:
+            if (r["model"], r["foot"], r["controller"], r["kind"], r["direction"]) == (
+                model, "pinned", row_ctrl, "impulse", 1
+            ) and r.get("max"):  # fmt: skip
+                return float(r["max"]), r.get("smallest_failed"), controller, "Table 1 above"
+    mp = _module("mjbalance.maxpush")
+    from mjbalance.models import load_model
+
+    bm = load_model(model, foot="pinned")
+    for controller in ("table", "lqr"):
+        try:
+            r = mp.max_push(bm, "impulse", "head", 1, controller)
+        except MjBalanceError:
+            continue
+        return float(r.max), r.smallest_failed, controller, "mjbalance.maxpush"
+    raise MjBalanceError(f"no max impulse for {model}")
+
+
+FALL_SEARCH_STEP = 0.02
+"""The fall video's push: the smallest of max x (1 + 2% k), k = 1 ... FALL_SEARCH_STEPS, that falls when simulated
+(the bisection's smallest failing size may be where the table's *optimization* failed, which the frontier's gains
+can still hold)."""
+FALL_SEARCH_STEPS = 25
+FALL_SEARCH_HORIZON_S = 3.0
+
+
+def _first_fall_above(bm: Any, controller: str, best: float, failed: float | None) -> float:
+    """The smallest impulse just above ``best`` that the controller is seen to fail (one batch of simulations)."""
+    import numpy as np
+
+    from mjbalance.figures import choose_controller
+    from mjbalance.pushes import Push
+    from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+    sizes = [best * (1 + FALL_SEARCH_STEP * k) for k in range(1, FALL_SEARCH_STEPS + 1)]
+    if failed is not None and failed > best:
+        sizes = sorted({float(failed), *sizes})
+    pushes = [Push("impulse", round(x, 4), 1, "head") for x in sizes]
+    chosen = [choose_controller(bm, controller, p) for p in pushes]
+    ctrl = LinearFeedback(np.stack([c.gains for c in chosen]), np.stack([c.desired_state for c in chosen]))
+    res = simulate(bm, ctrl, pushes, config=SimConfig(horizon_s=FALL_SEARCH_HORIZON_S, nthread=1, record=False))
+    falls = [p.size for p, f in zip(pushes, res.failed, strict=True) if f]
+    if not falls:
+        raise MjBalanceError(f"{bm.name} kept balance up to {pushes[-1].size:g} N.s: no fall found above {best:g}")
+    return float(min(falls))
+
+
+def _video_controller(bm: Any, controller: str, push: Any) -> tuple[Any, str]:
+    """The controller of a video: the table's entry for the push, or past the table's frontier its largest entry's
+    gains (``figures.choose_controller``: the table itself refuses to extrapolate)."""
+    from mjbalance.figures import choose_controller
+    from mjbalance.sim import LinearFeedback
+
+    ch = choose_controller(bm, controller, push)
+    return LinearFeedback(gains=ch.gains, desired_state=ch.desired_state), ch.note
+
+
+def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
+    """Per model, a recovery near its max impulse and the fall just above it (``mjbalance.render``)."""
+    from mjbalance import render
+    from mjbalance.models import load_model
+    from mjbalance.pushes import Push
+
+    out = cfg.videos_dir
+    models = ("one_link",) if cfg.quick else C.MODEL_NAMES
+    vc = (
+        render.VideoConfig(width_px=320, height_px=240, fps=10.0)
+        if cfg.quick
+        else render.VideoConfig(width_px=480, height_px=360, fps=30.0)
+    )
+    horizon = FALL_SEARCH_HORIZON_S  # the fall found by the search must happen within the video
+    rows, files, md = [], [], []
+    md.append(
+        "Pinned foot, push at the head to the right, the controller whose max impulse Table 1 found (the push "
+        "table's where the model has one). The red arrow is the push (length 0.4 m per 100 N), the green dot the "
+        "centre of pressure, the overlay gives time, push, ankle torque and the simulator's verdict. "
+        f"{vc.width_px}x{vc.height_px} at {vc.fps:g} frames/s, headless ({render.gl_backend()})."
+    )
+    md.append("")
+    header = ["model", "controller", "push", "verdict", "video", "frames", "kB", "render frames/s"]
+    table = []
+    for model in models:
+        try:
+            best, failed, controller, source = _video_sizes(model, ctx)
+        except (MjBalanceError, ModuleMissing) as e:
+            table.append([model, "-", "-", f"no max impulse: {e}", "-", "-", "-", "-"])
+            continue
+        bm = load_model(model, foot="pinned")
+        above = _first_fall_above(bm, controller, best, failed)
+        for label, size in (("recovery", best), ("fall", above)):
+            push = Push("impulse", round(float(size), 4), 1, "head")
+            path = out / f"{model}_{label}.mp4"
+            ctrl, note = _video_controller(bm, controller, push)
+            info = render.render_case(bm, ctrl, push, path, horizon, vc, controller_label=controller)
+            info["controller_note"] = note
+            v = info["video"]
+            verdict = "balanced" if info["balanced"] else f"fell at {info['fail_time_s']:.2f} s ({info['fail_reason']})"
+            rows.append({"model": model, "kind": label, "size_ns": push.size, "source": source, **info})
+            table.append([model, controller, f"{push.size:g} N.s ({label})", verdict,
+                          f"[{path.name}]({_rel(path, cfg.out_dir)})", v["frames"], round(v["bytes"] / 1024),
+                          v["frames_per_s"]])  # fmt: skip
+            files.append(path)
+    if rows:
+        first = rows[0]
+        gif = out / f"{first['model']}_{first['kind']}.gif"
+        gif_cfg = render.VideoConfig(width_px=240, height_px=180, fps=10.0)
+        bm = load_model(first["model"], foot="pinned")
+        push = Push("impulse", first["size_ns"], 1, "head")
+        ctrl, _ = _video_controller(bm, first["controller"], push)
+        result = render.simulate_for_video(bm, ctrl, push, horizon)
+        title = f"{push.text()} | {first['controller']}"
+        render.write_video(gif, render.replay_frames(bm, result, 0, push, gif_cfg, title=title), gif_cfg)
+        files.append(gif)
+        md += [f"![{gif.stem}]({_rel(gif, cfg.out_dir)})", ""]
+    md.append(_md_table(header, table))
+    return Section("videos", "Videos of recoveries and falls", data=rows, markdown="\n".join(md), files=files)
+
+
+SECTIONS: tuple[tuple[str, Callable[[ReportConfig, dict], Section]], ...] = (
+    ("table1", section_table1),
+    ("contact", section_contact),
+    ("compare", section_compare),
+    ("figures", section_figures),
+    ("videos", section_videos),
+)
+"""The report's sections in order (the videos use Table 1's max impulses, so they come after it)."""
+
+_TITLES = {
+    "table1": "Table 1: maximum pushes, paper vs mjbalance",
+    "contact": "Contact validity: does +-50 N.m keep the foot flat?",
+    "compare": "LQR vs optimized (push known) vs online (push estimated)",
+    "figures": "The paper's figures, redrawn",
+    "videos": "Videos of recoveries and falls",
+}
+
+
+def _run_section(key: str, fn: Callable[[ReportConfig, dict], Section], cfg: ReportConfig, ctx: dict) -> Section:
+    start = time.perf_counter()
+    try:
+        sec = fn(cfg, ctx)
+    except ModuleMissing as e:
+        sec = Section(key, _TITLES[key], status="not available",
+                      markdown=f"Not available: `{e}` is not part of this installation, so this section has no "
+                               "results.")  # fmt: skip
+    except Exception as e:  # noqa: BLE001 - one failing section must not lose the others; the README says so
+        sec = Section(key, _TITLES[key], status="error",
+                      markdown=f"This section failed: `{type(e).__name__}: {e}`.",
+                      data={"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()})  # fmt: skip
+    sec.wall_s = time.perf_counter() - start
+    return sec
+
+
+def versions() -> dict:
+    """Versions of everything that shapes the numbers."""
+    import mujoco
+    import numpy
+    import scipy
+
+    import mjbalance
+
+    out = {
+        "mjbalance": getattr(mjbalance, "__version__", "unknown"),
+        "mujoco": mujoco.__version__,
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+    }
+    from importlib import metadata
+
+    try:
+        out["dm_control"] = metadata.version("dm-control")
+    except metadata.PackageNotFoundError:
+        out["dm_control"] = None
+    return out
+
+
+def make_report(cfg: ReportConfig = ReportConfig(), progress: bool = True) -> dict:
+    """Run every section and write ``README.md``, ``report.json`` and one JSON file per section."""
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx: dict = {}
+    sections: list[Section] = []
+    bar = tqdm(SECTIONS, desc="report", unit="section", file=sys.stderr, disable=not progress)
+    for key, fn in bar:
+        bar.set_postfix_str(key)
+        sec = _run_section(key, fn, cfg, ctx)
+        if sec.data is not None:
+            path = atomic_write_json(out / f"{key}.json", sec.data)
+            sec.files.append(path)
+        sections.append(sec)
+    bar.close()
+    wall = time.perf_counter() - start
+    meta = {
+        "command": cfg.command,
+        "quick": cfg.quick,
+        "models": list(cfg.models),
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S"),
+        "versions": versions(),
+        "wall_s": round(wall, 1),
+        "sections": {s.key: {"status": s.status, "wall_s": round(s.wall_s, 1)} for s in sections},
+    }
+    readme = _readme(cfg, sections, meta)
+    atomic_write_json(out / "report.json", meta)
+    atomic_write_text(out / "README.md", readme)
+    return {**meta, "out": str(out), "readme": str(out / "README.md")}
+
+
+def _readme(cfg: ReportConfig, sections: list[Section], meta: dict) -> str:
+    v = meta["versions"]
+    lines = [
+        "# mjbalance validation report",
+        "",
+        "Xing & Liu (2011), *Multiple Balance Strategies for Humanoid Standing Control*, checked in MuJoCo.",
+        "",
+        f"Made by `{meta['command']}` on {meta['created_utc']} UTC in {meta['wall_s']:.0f} s"
+        + (" (**quick**: fewer models, directions and sizes, short horizons)" if cfg.quick else "")
+        + ".",
+        "",
+        f"mjbalance {v['mjbalance']}, MuJoCo {v['mujoco']}, dm_control {v.get('dm_control')}, numpy {v['numpy']}, "
+        f"scipy {v['scipy']}, Python {v['python']}, {v['platform']}, {v['cpus']} CPUs.",
+        "",
+        "| section | status | wall time (s) |",
+        "|---|---|---|",
+    ]
+    lines += [f"| [{s.title}](#{_anchor(s.title)}) | {s.status} | {s.wall_s:.1f} |" for s in sections]
+    lines.append("")
+    for s in sections:
+        lines += [f"## {s.title}", "", s.markdown.strip(), ""]
+        data_files = [f for f in s.files if f.suffix == ".json" and f.parent == Path(cfg.out_dir)]
+        if data_files:
+            lines += ["Data: " + ", ".join(f"[{f.name}]({_rel(f, cfg.out_dir)})" for f in data_files), ""]
+    lines += ["---", f"Everything above was computed by `{meta['command']}`; nothing is typed in but the paper's "
+              "numbers."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _anchor(title: str) -> str:
+    keep = "".join(ch for ch in title.lower() if ch.isalnum() or ch in " -_")
+    return keep.replace(" ", "-")
+
+
+__all__ = ["SECTIONS", "ReportConfig", "Section", "make_report", "versions"]
