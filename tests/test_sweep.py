@@ -1,0 +1,99 @@
+"""Sweeps: chains on a process pool or Ray give the same entries; a killed run loses nothing and resumes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mjbalance.sweep import ChainSpec, plan_chains, sweep
+from mjbalance.table import load_table
+
+CFG = {"horizon_s": 0.5, "verify_horizon_s": 0.5, "maxiter": 2}
+
+
+def _specs():
+    return [
+        ChainSpec("one_link", "pinned", "impulse", "head", 1, sizes=(3.0, 6.0)),
+        ChainSpec("one_link", "pinned", "constant", "chest", -1, sizes=(10.0, 20.0)),
+    ]
+
+
+def _entries(path):
+    return {(e["kind"], e["site"], e["direction"], e["size"]): e for e in load_table("one_link", path).entries}
+
+
+def test_plan_puts_head_chains_first():
+    specs = plan_chains("two_link", sites=("head", "chest"))
+    assert len(specs) == 16
+    assert all(s.site == "head" for s in specs[:8])
+
+
+def test_local_pool_matches_in_process_and_continues_chains(tmp_path):
+    one = tmp_path / "serial.json"
+    two = tmp_path / "pool.json"
+    s1 = sweep(_specs(), one, workers=1, config_kwargs=CFG)
+    s2 = sweep(_specs(), two, workers=2, config_kwargs=CFG)
+    assert s1["entries_written"] == s2["entries_written"] == 4
+    a, b = _entries(one), _entries(two)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k]["gains"], b[k]["gains"])
+        assert a[k]["cost"] == b[k]["cost"]
+    # continuation: the second size of a chain starts from the first's optimum unless LQR is better
+    assert a[("impulse", "head", 1, 6.0)]["started_from"] in ("previous", "lqr")
+    t = load_table("one_link", one)
+    assert t.chains["pinned/impulse/head/+1"]["done"]
+    assert t.doc["horizon_s"] == 0.5 and "lookup" in t.doc["choices"]
+
+
+def test_ray_backend_matches_local(tmp_path):
+    pytest.importorskip("ray")
+    local = tmp_path / "local.json"
+    ray_out = tmp_path / "ray.json"
+    sweep(_specs(), local, workers=1, config_kwargs=CFG)
+    sweep(_specs(), ray_out, workers=2, backend="ray", config_kwargs=CFG)
+    a, b = _entries(local), _entries(ray_out)
+    assert a.keys() == b.keys() and len(a) == 4
+    for k in a:
+        assert np.array_equal(a[k]["gains"], b[k]["gains"])
+        assert a[k]["cost"] == b[k]["cost"]
+
+
+def test_killed_run_keeps_every_entry_and_resumes(tmp_path):
+    out = tmp_path / "two_link.json"
+    sizes = "2,4,6,8,10,12"
+    cmd = [sys.executable, "-m", "mjbalance", "optimize", "--model", "two_link", "--foot", "pinned", "--kind",
+           "impulse", "--sites", "head", "--directions", "+1", "--sizes", sizes, "--horizon", "1.5", "--maxiter", "8",
+           "--no-progress", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        n = 0
+        while time.time() < deadline and proc.poll() is None:
+            if out.exists():
+                try:
+                    n = len(json.loads(out.read_text())["entries"])
+                except (json.JSONDecodeError, KeyError):
+                    pytest.fail("a reader saw a half-written table")
+                if n >= 1:
+                    break
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert n >= 1
+    t = load_table("two_link", out)  # loads: checksum intact
+    before = {e["size"]: e for e in t.entries}
+    assert 1 <= len(before) < 6, "the run finished before it was killed; the test proves nothing"
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+    after = {e["size"]: e for e in load_table("two_link", out).entries}
+    assert sorted(after) == [2.0, 4.0, 6.0, 8.0, 10.0, 12.0]
+    for size, e in before.items():
+        assert after[size] == e  # kept as written (not recomputed: the same wall time too)
