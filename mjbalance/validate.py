@@ -41,8 +41,10 @@ PAPER_TABLE1_HEAD: dict[str, dict[str, float]] = {
 GRID_FRACTIONS: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)
 """Sizes of the fallback grid, as fractions of the paper's maxima."""
 
-CONTROLLERS: tuple[str, ...] = ("table", "lqr")
-"""The controllers validated: the shipped table's (the paper's optimized gains) and the LQR baseline."""
+CONTROLLERS: tuple[str, ...] = ("table", "lqr", "table_contact")
+"""The controllers validated: the shipped table's pinned-foot gains (the paper's optimized controller), the LQR
+baseline, and the table's contact-foot chains where it has them (the foot-aware table)."""
+ALL_CONTROLLERS = CONTROLLERS
 
 BISECT_CANDIDATES = 8
 """Sizes per bisection round of ``contact_max_push`` (one batch)."""
@@ -109,6 +111,11 @@ def _load_table(name: str):
     return table_mod.cached_table(name)
 
 
+def _has_chains(name: str, foot: str) -> bool:
+    t = _load_table(name)
+    return t is not None and any(e["foot"] == foot and e.get("all_balanced") for e in t.entries)
+
+
 def table_pushes(name: str, foot: str = "pinned") -> PushSet | None:
     """Every balanced entry of the shipped table's ``foot`` chains (each kind, site, direction; sizes up to the
     frontier), or None when there is no table."""
@@ -127,29 +134,48 @@ def table_pushes(name: str, foot: str = "pinned") -> PushSet | None:
 
 
 def gains_for(controller: str, name: str) -> GainsFor:
-    """Gains per push: ``lqr`` (upright), or ``table``: the shipped table's *pinned-foot* lookup (the paper's
-    gains, used unchanged on the real foot: that is the assumption under test)."""
+    """Gains and desired state per push.
+
+    - ``lqr``: LQR gains with the paper's desired state (upright for an impulse, the leaning equilibrium for a
+      constant push, ``equilibrium.desired_state``; None where no equilibrium lies within the joint limits), as
+      issue 3's ``maxpush`` uses them;
+    - ``table``: the shipped table's *pinned-foot* lookup (the paper's gains, used unchanged on the real foot: the
+      assumption under test);
+    - ``table_contact``: the same table's contact-foot chains (optimized on the real foot), where it has them.
+    """
+    from mjbalance.errors import TableError
+
     if controller == "lqr":
-        k = solve_lqr(load_model(name, foot="pinned")).gains
-        return lambda push: (k, np.zeros(k.shape[1]))
-    if controller == "table":
+        from mjbalance.equilibrium import NoEquilibriumError, desired_state
+
+        pinned = load_model(name, foot="pinned")
+        k = solve_lqr(pinned).gains
+
+        def f_lqr(push: Push):
+            try:
+                return k, desired_state(pinned, push)
+            except NoEquilibriumError:
+                return None
+
+        return f_lqr
+    if controller in ("table", "table_contact"):
         t = _load_table(name)
         if t is None:
-            raise MjBalanceError(f"no shipped push table for {name}; the table controller needs one")
-        pinned = load_model(name, foot="pinned")
-        from mjbalance.errors import TableError
+            raise MjBalanceError(f"no shipped push table for {name}; the {controller} controller needs one")
+        bm = load_model(name, foot="pinned" if controller == "table" else "contact")
 
         def f(push: Push):
             try:
-                e = t.lookup(pinned, push.kind, push.size, push.direction, site=push.location)
+                e = t.lookup(bm, push.kind, push.size, push.direction, site=push.location)
             except TableError as err:
-                if "beyond the table's largest entry" in str(err):
+                text = str(err)
+                if "beyond the table's largest entry" in text or "has no " in text:
                     return None
                 raise
             return e.gains, e.desired_state
 
         return f
-    raise MjBalanceError(f"unknown controller {controller!r} for validate; valid: {', '.join(CONTROLLERS)}")
+    raise MjBalanceError(f"unknown controller {controller!r} for validate; valid: {', '.join(ALL_CONTROLLERS)}")
 
 
 def pinned_balanced(
@@ -309,8 +335,11 @@ def validate_model(
     rows: list[dict] = []
     skipped = {}
     for ctrl in controllers:
-        if ctrl == "table" and not push_set.source.startswith("table"):
+        if ctrl.startswith("table") and not push_set.source.startswith("table"):
             skipped[ctrl] = "no shipped table for this model"
+            continue
+        if ctrl == "table_contact" and not _has_chains(name, "contact"):
+            skipped[ctrl] = "the shipped table has no contact-foot chains"
             continue
         g = gains_for(ctrl, name)
         verdicts = run_pushes(bm, g, push_set.pushes, config)
@@ -437,24 +466,28 @@ def limiting_factor(
     """Table 1 with the real foot, one cell: the largest push the contact foot keeps flat under the controller's
     (pinned-foot) gains, beside the pinned frontier, and which limit bounds it (``contact_max_push``)."""
     bm = load_model(name, foot="contact")
-    upper = None
-    if controller == "table":
+    upper = pinned_max = None
+    if controller in ("table", "table_contact"):
         t = _load_table(name)
         if t is None:
             raise MjBalanceError(f"no shipped push table for {name}")
-        es = t.balanced_entries("pinned", kind, site, direction)
-        if not es:
-            raise MjBalanceError(f"the {name} table has no balanced pinned {kind} entries at {site} {direction:+d}")
-        upper = float(es[-1]["size"])
+        for foot in ("pinned", "contact"):
+            es = t.balanced_entries(foot, kind, site, direction)
+            if foot == "pinned" and es:
+                pinned_max = float(es[-1]["size"])
+            if foot == ("pinned" if controller == "table" else "contact"):
+                if not es:
+                    raise MjBalanceError(f"the {name} table has no balanced {foot} {kind} entries at {site} "
+                                         f"{direction:+d}")  # fmt: skip
+                upper = float(es[-1]["size"])
     out = contact_max_push(bm, gains_for(controller, name), kind, site, direction, upper, resolution, config)
-    pinned_max = upper
     if controller == "lqr":  # the pinned foot's own LQR maximum (issue 3's maxpush), for the side-by-side
         try:
             from mjbalance.maxpush import max_push
 
             pinned_max = max_push(load_model(name, foot="pinned"), kind, site, direction, "lqr",
                                   resolution=resolution, nthread=config.nthread).max  # fmt: skip
-        except ModuleNotFoundError:
+        except (ModuleNotFoundError, MjBalanceError):
             pinned_max = None
     return {
         "model": name,

@@ -9,7 +9,7 @@ from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import check_threads, positive_float
 from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json
-from mjbalance.validate import CONTROLLERS, ValidateConfig, format_text, validate
+from mjbalance.validate import ALL_CONTROLLERS, CONTROLLERS, ValidateConfig, format_text, validate
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -42,8 +42,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     for c in args.controllers:
-        if c not in CONTROLLERS:
-            raise MjBalanceError(f"unknown controller {c!r} for validate; valid: {', '.join(CONTROLLERS)}")
+        if c not in ALL_CONTROLLERS:
+            raise MjBalanceError(f"unknown controller {c!r} for validate; valid: {', '.join(ALL_CONTROLLERS)}")
     config = ValidateConfig(horizon_s=args.horizon, nthread=check_threads(args.threads))
     report = validate(args.models, args.controllers, config)
     text = format_text(report)
