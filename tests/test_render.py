@@ -209,3 +209,23 @@ def test_broken_egl_falls_back_or_says_what_to_install():
     else:
         assert line.startswith("ERROR"), line
         assert "libgl1-mesa-dri" in line and "libosmesa6" in line
+
+
+def test_dm_control_episode_is_drawn_with_its_push():
+    """An mjbalance.tasks episode: the arrow comes from xfrc_applied, so it shows exactly while the task pushes."""
+    tasks = pytest.importorskip("mjbalance.tasks")
+    from mjbalance.tasks.policies import ControllerPolicy
+
+    env = tasks.load(
+        "one_link",
+        "impulse_pinned",
+        task_kwargs={"random": 0, "time_limit": 0.4, "size": 8.0, "direction": 1, "start_s": 0.1},
+    )
+    cfg = render.VideoConfig(width_px=320, height_px=240, fps=30.0, show_text=False)
+    frames, summary = render.episode_frames(env, ControllerPolicy(env, "lqr"), cfg)
+    times = render.frame_times_s(0.4, cfg.fps)
+    assert len(frames) == len(times)
+    assert summary["steps"] == 40 and not summary["fell"]
+    for t, f in zip(times, frames, strict=True):
+        on = 0.1 - 1e-9 <= t < 0.2 - 1e-9
+        assert (red_mask(f).sum() > 20) == on, f"arrow {'missing' if on else 'shown'} at t={t:.3f} s"
