@@ -1,0 +1,73 @@
+"""Max push by batched bisection: held to the static bound tau_max / h, to the resolution, and to the table."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mjbalance.maxpush import balanced_sizes, bisect_max, lqr_gains_for, max_push
+from mjbalance.table import default_path, load_table
+
+
+@pytest.mark.parametrize("site", ["head", "chest"])
+def test_one_link_constant_lqr_reaches_the_static_bound(model_cache, site):
+    # with the equilibrium as desired state the ankle saturates from the start: the static bound tau_max / h
+    bm = model_cache("one_link", "pinned")
+    bound = bm.torque_limit_nm[0] / bm.site_height_m(site)
+    r = max_push(bm, "constant", site, 1, "lqr")  # 3 s: a push 0.1% over the bound falls slower than that
+    assert r.max == pytest.approx(bound, rel=0.02) and r.max <= bound * 1.001
+    assert r.unit == "N" and r.smallest_failed > r.max
+
+
+def test_bisection_brackets_to_the_resolution(model_cache):
+    bm = model_cache("two_link", "pinned")
+    gains_for = lqr_gains_for(bm)
+    lo, hi, sims = bisect_max(bm, "impulse", "head", -1, gains_for, resolution=0.01, horizon_s=1.5)
+    assert hi - lo <= 0.01 * lo
+    ok = balanced_sizes(bm, "impulse", "head", -1, np.array([lo, hi]), gains_for, 1.5)
+    assert ok.tolist() == [True, False]  # checked again by simulation
+    assert sims >= 16
+
+
+def test_upright_lqr_holds_less_than_equilibrium_lqr(model_cache):
+    bm = model_cache("one_link", "pinned")
+    up = max_push(bm, "constant", "head", 1, "lqr_upright", horizon_s=2.0)
+    eq = max_push(bm, "constant", "head", 1, "lqr", horizon_s=2.0)
+    assert up.max < 0.8 * eq.max
+
+
+def test_shipped_table_one_link_pinned_constant_head_within_2_percent(model_cache):
+    if not default_path("one_link").exists():
+        pytest.skip("shipped table not generated yet")
+    bm = model_cache("one_link", "pinned")
+    r = max_push(bm, "constant", "head", 1, "table")
+    assert r.max == pytest.approx(50.0 / 1.314, rel=0.02)
+    t = load_table("one_link")
+    assert r.max <= t.frontier("pinned", "constant", "head", 1)["largest_balanced"] + 1e-9
+
+
+def test_shipped_table_not_worse_than_lqr(model_cache):
+    if not default_path("one_link").exists():
+        pytest.skip("shipped table not generated yet")
+    bm = model_cache("one_link", "pinned")
+    for d in (1, -1):
+        assert max_push(bm, "impulse", "head", d, "table").max >= max_push(bm, "impulse", "head", d, "lqr").max
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "mjbalance", "maxpush", *args], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+
+
+def test_cli_json_and_errors():
+    r = _cli("--model", "one_link", "--foot", "pinned", "--kind", "impulse", "--direction", "-", "--horizon", "1.5",
+             "--json")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["unit"] == "N.s" and out["direction"] == -1 and out["max"] > 5
+    r = _cli("--model", "one_link", "--kind", "impulse", "--site", "elbow")
+    assert r.returncode == 2 and "unknown site" in r.stderr and r.stderr.count("\n") == 1
+    r = _cli("--model", "one_link", "--kind", "sideways")
+    assert r.returncode == 2 and "unknown push kind" in r.stderr
