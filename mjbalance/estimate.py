@@ -100,7 +100,7 @@ class EstimatorConfig:
     jump_velocity_std_rad_s: float = 0.1
     onset_force_n: float = 4.0
     onset_sigma: float = 0.0
-    impulse_max_s: float = 0.25
+    impulse_max_s: float = 0.3
     refractory_s: float = 0.2
 
     def __post_init__(self) -> None:
@@ -416,7 +416,11 @@ class PushDetector:
                 self.burst_start_s = t_s
                 self.burst_impulse_ns = force_n * dt_s
         elif self.phase == "burst":
-            self.burst_impulse_ns += force_n * dt_s
+            lasted = t_s - self.burst_start_s >= MIN_BURST_PERIODS * dt_s - 1e-9
+            if out and lasted and force_n * self.burst_impulse_ns < 0:
+                out = False  # the estimate swung through zero: the burst is over (the swing is the correction)
+            else:
+                self.burst_impulse_ns += force_n * dt_s
             if not out:
                 if abs(self.burst_impulse_ns) < self.onset_force_n * MIN_BURST_PERIODS * dt_s:
                     self.phase = "none"  # a blip of a period or two: encoder noise, not a push
@@ -649,7 +653,9 @@ def run_estimate(
     """Simulate one push with the estimator in the loop; the true and estimated push over time (JSON-ready).
 
     ``controller``: ``compensate`` (upright LQR on the estimated state plus cancellation of the estimated push's
-    generalized force; needs no table) or ``online`` (the table-driven controller, ``mjbalance.online``).
+    generalized force; needs no table; for constant pushes), ``lqr`` (upright LQR on the estimated state only; for
+    impulses, where cancelling a still uncertain estimate feeds its errors back) or ``online`` (the table-driven
+    controller, ``mjbalance.online``).
     The true force is compared as the force at the true location; for one_link, whose filter estimates the moment,
     as the force at the assumed site with the same moment.
     """
@@ -658,14 +664,14 @@ def run_estimate(
     config = config or EstimatorConfig()
     for loc in push.locations():
         bm.push_point(loc)
-    if controller == "compensate":
-        ctl: EstimatingController = EstimatingController(bm, config, seed=seed, compensate=True)
+    if controller in ("compensate", "lqr"):
+        ctl: EstimatingController = EstimatingController(bm, config, seed=seed, compensate=controller == "compensate")
     elif controller == "online":
         from mjbalance.online import OnlineConfig, OnlineController
 
         ctl = OnlineController(bm, table, OnlineConfig(seed=seed), config)
     else:
-        raise MjBalanceError(f"unknown estimate controller {controller!r}; valid: compensate, online")
+        raise MjBalanceError(f"unknown estimate controller {controller!r}; valid: compensate, lqr, online")
     res = simulate(bm, ctl, [push], config=SimConfig(horizon_s=horizon_s, nthread=1))
     hist = ctl.history[0]
     n = len(hist)

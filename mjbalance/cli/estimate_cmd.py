@@ -20,7 +20,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the encoder noise")
     p.add_argument("--horizon", type=positive_float, default=2.0, help="simulated time, s (default 2)")
     p.add_argument(
-        "--controller", default="compensate", help="compensate (LQR + estimated push cancelled; no table) or online"
+        "--controller",
+        default="compensate",
+        help="compensate (LQR + estimated push cancelled; no table), lqr (LQR on the estimate) or online",
     )
     p.add_argument("--table", default=None, help="push table for --controller online")
     add_json_flag(p)
