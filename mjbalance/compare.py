@@ -176,3 +176,64 @@ def format_table(result: dict) -> str:
             + (f"  ({r['note']})" if r.get("note") else "")
         )
     return "\n".join(lines)
+
+
+class OracleProfileController:
+    """The table controller told a time-varying push: at each step, the constant entry for the true force then.
+
+    This is the oracle the online controller is held to under step changes (it switches entries at the instant of
+    the change, which no estimator can).
+    """
+
+    def __init__(self, bm, profile, table) -> None:
+        from mjbalance.table import cached_table
+
+        self.bm = bm
+        self.profile = profile
+        self.table = table if hasattr(table, "lookup") else cached_table(bm.name, table)
+        self._lookups: dict = {}
+
+    def reset(self, n_cases: int) -> None:
+        self.n_cases = n_cases
+
+    def _entry(self, force: float, location: str):
+        key = (round(force, 6), location)
+        if key not in self._lookups:
+            n = self.bm.n_joints
+            if abs(force) < 1e-9:
+                e = self.table.lookup(self.bm, "impulse", 0.0, 1, site="head")
+                self._lookups[key] = (e.gains, np.zeros(2 * n))
+            else:
+                e = self.table.lookup(self.bm, "constant", abs(force), 1 if force > 0 else -1,
+                                      height_m=self.bm.site_height_m(location))  # fmt: skip
+                self._lookups[key] = (e.gains, e.desired_state)
+        return self._lookups[key]
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        k, xd = self._entry(self.profile.force_at_n(time_s), self.profile.location_at(time_s))
+        x = np.concatenate([q, qd], axis=1)
+        return -(x - xd) @ k.T
+
+
+def step_following(bm, profile, change_s: float, table=None, seed: int = 0, horizon_s: float = 3.0) -> dict:
+    """Oracle and online under one time-varying push: did each keep balance, and how long after ``change_s`` the
+    online estimate took to stay within 5% of the true force (``estimate.settle_time_s``)."""
+    from mjbalance.estimate import run_estimate, settle_time_s
+
+    oracle = simulate(bm, OracleProfileController(bm, profile, table), [profile],
+                      config=SimConfig(horizon_s=horizon_s, nthread=1, record=False))  # fmt: skip
+    out = run_estimate(bm, profile, seed=seed, horizon_s=horizon_s, controller="online", table=table)
+    t = np.array(out["time_s"])
+    after = t > change_s
+    settle = settle_time_s(t[after], np.array(out["estimated_force_n"])[after], np.array(out["true_force_n"])[after])
+    return {
+        "model": bm.name,
+        "foot": bm.foot_variant,
+        "push": profile.text(),
+        "oracle_balanced": bool(oracle.balanced[0]),
+        "online_balanced": out["balanced"],
+        "online_fail_reason": out["fail_reason"],
+        "follow_time_s": None if settle is None else round(settle - change_s, 4),
+        "target_met": (not bool(oracle.balanced[0]))
+        or (out["balanced"] and settle is not None and settle - change_s <= 0.5),
+    }

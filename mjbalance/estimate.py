@@ -94,7 +94,7 @@ class EstimatorConfig:
     site_memory_s: float = 0.5
     one_link_assumed_site: str = "head"
     jump_test: str = "force"
-    jump_window: int = 3
+    jump_window: int = 6
     jump_probability: float = 1e-4
     jump_force_std_n: float = 60.0
     jump_velocity_std_rad_s: float = 0.1

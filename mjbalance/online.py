@@ -20,7 +20,8 @@ What is looked up, by the estimator's phase:
 - ``impulse`` (the burst ended within ``impulse_max_s``): the controller chosen for the detected impulse is **held for
   ``hold_s``** (default 2 s, about the time the table's impulse controllers take to bring the robot back upright),
   then the ``none`` controller again; a new onset ends the hold.
-- ``constant``: the constant entry for the current estimate; it follows the estimate (steps, ramps, reversals).
+- ``constant``: the constant entry for the current estimate; it follows the estimate (steps, ramps, reversals)
+  while the estimate is confident (``CONFIDENT_STD_N``), else holds its last confident choice.
 
 The site comes from the estimator (the bank's most likely filter); the table is asked by that site's height, so a
 site without entries (e.g. chest when the table holds head and hip) uses the nearest site with entries. A size beyond
@@ -48,6 +49,13 @@ IMPULSE_FORCE_FACTOR = 1.5
 """During a burst, an estimated force up to this multiple of the table's constant frontier is still treated as a
 constant push (the entry at the frontier): the estimate overshoots the true force by 10-25% in its first 0.1 s
 (measured on one_link, 34 N), while impulses of the table's sizes push with 40-190 N, several times the frontier."""
+
+
+CONFIDENT_STD_FRACTION = 0.2
+CONFIDENT_STD_N = 2.0
+"""During a constant push the controller follows the estimate only while its standard deviation is below
+0.2 |F| + 2 N; after a detected change the variance is raised and the estimate swings for about 0.1 s (measured
+on one_link, 15 -> 30 N: +47 N then -47 N), so meanwhile the last confident choice is held."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +97,7 @@ class OnlineController(EstimatingController):
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def reset_policy(self, n_cases: int) -> None:
+        self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
         self.beyond_table = [0] * n_cases
         self.choices: list[list[tuple[float, str, float, int, str]]] = [[] for _ in range(n_cases)]
 
@@ -122,7 +131,14 @@ class OnlineController(EstimatingController):
         if phase == "none" or est.direction == 0 or est.size == 0:
             return self._none.gains, np.zeros(2 * self.bm.n_joints)
         if phase == "constant":
-            return self._lookup(case, "constant", est.size, est.direction, est.site)
+            confident = est.force_std_n <= CONFIDENT_STD_FRACTION * abs(est.force_n) + CONFIDENT_STD_N
+            last = self._last_constant[case]
+            if not confident and last is not None:
+                return last  # the estimate is re-learning a change (a jump raised its variance): hold the last choice
+            choice = self._lookup(case, "constant", est.size, est.direction, est.site)
+            self._last_constant[case] = choice
+            return choice
+        self._last_constant[case] = None
         if phase == "burst":
             force = abs(est.force_n)
             direction = 1 if est.force_n > 0 else -1
