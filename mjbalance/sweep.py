@@ -245,6 +245,7 @@ def sweep(
     extra_penalty=None,
 ) -> dict:
     """Run the chains (all of one model), merge every entry into ``out`` as it arrives; returns a summary."""
+    from mjbalance.optimize import OptimizeConfig
     from mjbalance.table import SIZE_DECIMALS
 
     if not specs:
@@ -262,11 +263,12 @@ def sweep(
     table = _open_table(model, out, config_kwargs)
     for foot in sorted({s.foot for s in specs}):
         table.add_fingerprint(_load(model, foot))
-    table.save(out)
 
     todo = []
     for s in specs:
-        st = table.chains.get(s.key, {})
+        st = table.chains.setdefault(s.key, {})
+        st.setdefault("settings", {"optimize": OptimizeConfig(**config_kwargs).describe(), "resolution": s.resolution,
+                                   "sizes": None if s.sizes is None else list(s.sizes)})  # fmt: skip
         if st.get("done") and s.sizes is None:
             continue
         known = {
@@ -276,6 +278,7 @@ def sweep(
             and int(e["direction"]) == s.direction
         }  # fmt: skip
         todo.append((s, known, st))
+    table.save(out)
     counts = {"entries_written": 0, "chains": len(todo), "chains_done": 0, "skipped_done": len(specs) - len(todo)}
     t0 = time.perf_counter()
 
