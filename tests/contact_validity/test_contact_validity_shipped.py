@@ -1,5 +1,5 @@
 """The contact verdicts the shipped report states stay true: every scenario of ``mjbalance/data/contact_validity.json``
-(written by ``mjbalance validate --out mjbalance/data/contact_validity.json``) is simulated again and must give the
+(written by ``mjbalance validate --foot-sweep --out mjbalance/data/contact_validity.json``) is simulated again and must give the
 same verdict, and the out-of-envelope scenarios must stay violated for the stated reason.
 
 A report made with other push tables or another MuJoCo than the ones installed is stale: the suite fails and says
@@ -21,7 +21,7 @@ from mjbalance.validate import ValidateConfig, _load_table, gains_for, run_pushe
 pytestmark = pytest.mark.contact
 
 REPORT = C.DATA_DIR / "contact_validity.json"
-REGENERATE = "write it again with: mjbalance validate --out mjbalance/data/contact_validity.json"
+REGENERATE = "write it again with: mjbalance validate --foot-sweep --out mjbalance/data/contact_validity.json"
 
 
 @pytest.fixture(scope="module")
@@ -88,3 +88,36 @@ def test_default_foot_holds_the_limit_statically():
         v = static_hold(bm, tq)
         assert v.holds, v.reasons
         assert 0.015 < v.min_cop_margin_m < bm.foot.toe_m - 47.5 / (bm.total_mass_kg * 9.81) + 0.001
+
+
+def _sweep_cases(doc):
+    """Per model and sweep: the stated shortest foot (holds) and the longest evaluated one below it (fails)."""
+    cases = []
+    for model, r in doc.get("foot_sweep", {}).items():
+        for sweep, key in (("sole", "shortest_sole_m"), ("heel", "shortest_heel_m")):
+            answer = r["under_pushes"][key]
+            evals = r["evaluations"][sweep]
+            if answer is None:
+                continue
+            length = (lambda e: e["toe_m"] + e["heel_m"]) if sweep == "sole" else (lambda e: e["heel_m"])
+            at = next(e for e in evals if abs(length(e) - answer) < 1e-9)
+            below = [e for e in evals if length(e) < answer - 1e-9]
+            cases.append((model, sweep, at, max(below, key=length) if below else None))
+    return cases
+
+
+def test_stated_shortest_feet_still_hold_and_shorter_ones_still_tilt(report):
+    from mjbalance.footsweep import pushes_hold, sweep_pushes
+
+    cases = _sweep_cases(report)
+    if not cases:
+        pytest.skip("the report has no foot sweep (write it with --foot-sweep)")
+    config = ValidateConfig(horizon_s=report["config"]["horizon_s"], nthread=1)
+    for model, sweep, at, below in cases:
+        sp = sweep_pushes(model, report["foot_sweep"][model]["controller"], config)
+        key = "holds" if sweep == "sole" else "heel_violated"
+        now = pushes_hold(model, at["toe_m"], at["heel_m"], sp, config)
+        assert now[key] == at[key], f"{model} {sweep} at {at['toe_m']}/{at['heel_m']}: {now}"
+        if below is not None:
+            now = pushes_hold(model, below["toe_m"], below["heel_m"], sp, config)
+            assert now[key] == below[key], f"{model} {sweep} at {below['toe_m']}/{below['heel_m']}: {now}"
