@@ -55,6 +55,7 @@ class ReportConfig:
             with ``--showcase-dir videos``.
         nthread: MuJoCo threads per batch.
         command: the command line recorded in the README.
+        sections: the sections to run (default all, in ``SECTIONS`` order).
     """
 
     out_dir: Path = Path("report")
@@ -62,6 +63,7 @@ class ReportConfig:
     showcase_dir: Path | None = None
     nthread: int = 1
     command: str = "mjbalance report"
+    sections: tuple[str, ...] | None = None
 
     @property
     def models(self) -> tuple[str, ...]:
@@ -347,9 +349,11 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
     horizon = FALL_SEARCH_HORIZON_S  # the fall found by the search must happen within the video
     rows, files, md = [], [], []
     md.append(
-        "Pinned foot, push at the head to the right, the controller whose max impulse Table 1 found (the push "
-        "table's where the model has one). The red arrow is the push (length 0.4 m per 100 N), the green dot the "
-        "centre of pressure, the overlay gives time, push, ankle torque and the simulator's verdict. "
+        "Pinned foot, push at the head to the right: the largest impulse the controller keeps balanced (Table 1, "
+        "or `mjbalance.maxpush` when Table 1 is not run; the push table's controller where the model has a table, "
+        "else LQR), and the smallest impulse above it seen to fall. The red arrow is the push (length 0.4 m per "
+        "100 N), the green dot the centre of pressure, the overlay gives time, push, ankle torque and the "
+        "simulator's verdict. "
         f"{vc.width_px}x{vc.height_px} at {vc.fps:g} frames/s, headless ({render.gl_backend()})."
     )
     md.append("")
@@ -389,7 +393,24 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
         files.append(gif)
         md += [f"![{gif.stem}]({_rel(gif, cfg.out_dir)})", ""]
     md.append(_md_table(header, table))
+    if rows:
+        files.append(_write_video_index(out, rows, md[0], cfg))
     return Section("videos", "Videos of recoveries and falls", data=rows, markdown="\n".join(md), files=files)
+
+
+def _write_video_index(out: Path, rows: list[dict], intro: str, cfg: ReportConfig) -> Path:
+    """``README.md`` in the videos folder: what each video shows, its verdict, and the command that made it."""
+    lines = ["# mjbalance showcase videos", "", intro, ""]
+    gifs = sorted(out.glob("*.gif"))
+    lines += [f"![{g.stem}]({g.name})" for g in gifs] + [""]
+    lines += ["| model | controller | push | verdict | video | kB |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        verdict = "balanced" if r["balanced"] else f"fell at {r['fail_time_s']:.2f} s ({r['fail_reason']})"
+        name = Path(r["video"]["path"]).name
+        lines.append(f"| {r['model']} | {r['controller']} | {r['push']} ({r['kind']}) | {verdict} | [{name}]({name}) "
+                     f"| {round(r['video']['bytes'] / 1024)} |")  # fmt: skip
+    lines += ["", f"Made by `{cfg.command}`" + (" (quick)" if cfg.quick else "") + "."]
+    return atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
 
 
 SECTIONS: tuple[tuple[str, Callable[[ReportConfig, dict], Section]], ...] = (
@@ -461,7 +482,11 @@ def make_report(cfg: ReportConfig = ReportConfig(), progress: bool = True) -> di
     out.mkdir(parents=True, exist_ok=True)
     ctx: dict = {}
     sections: list[Section] = []
-    bar = tqdm(SECTIONS, desc="report", unit="section", file=sys.stderr, disable=not progress)
+    chosen = [(k, fn) for k, fn in SECTIONS if cfg.sections is None or k in cfg.sections]
+    unknown = sorted(set(cfg.sections or ()) - {k for k, _ in SECTIONS})
+    if unknown:
+        raise MjBalanceError(f"unknown report section(s) {', '.join(unknown)}; valid: {', '.join(_TITLES)}")
+    bar = tqdm(chosen, desc="report", unit="section", file=sys.stderr, disable=not progress)
     for key, fn in bar:
         bar.set_postfix_str(key)
         sec = _run_section(key, fn, cfg, ctx)

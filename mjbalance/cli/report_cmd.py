@@ -16,6 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="fewer models, directions and sizes; short videos (< 2 min)")
     p.add_argument("--showcase-dir", default=None, help="where the videos go (default OUT/videos)")
     p.add_argument("--threads", type=int, default=1, help="MuJoCo threads per batch (default 1)")
+    p.add_argument(
+        "--sections", default=None, help="comma-separated: table1,contact,compare,figures,videos (default all)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -30,6 +33,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         showcase_dir=Path(args.showcase_dir) if args.showcase_dir else None,
         nthread=check_threads(args.threads),
         command=_command(args),
+        sections=tuple(x.strip() for x in args.sections.split(",") if x.strip()) if args.sections else None,
     )
     meta = make_report(cfg, progress=not args.no_progress)
     lines = [f"wrote {meta['readme']} in {meta['wall_s']:.0f} s"]
@@ -45,6 +49,8 @@ def _command(args: argparse.Namespace) -> str:
         parts.append("--quick")
     if args.showcase_dir:
         parts += ["--showcase-dir", shlex.quote(args.showcase_dir)]
+    if args.sections:
+        parts += ["--sections", shlex.quote(args.sections)]
     if args.threads != 1:
         parts += ["--threads", str(args.threads)]
     return " ".join(parts)
