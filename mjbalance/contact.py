@@ -273,8 +273,10 @@ comparable with the paper's per-case costs of order 1, so the optimizer trades i
 def sensor_cop_x_m(bm: BalanceModel, result: SimResult) -> np.ndarray:
     """(n_cases, n_steps + 1) CoP along the sole from the recorded ``foot_floor`` sensor alone (NaN off the floor).
 
-    Cheaper than ``contact_trace`` (no replay) but approximate: the sensor's ``pos`` weights the contact points by
-    the full force norm, a few millimetres off the CoP when the corners carry unequal friction.
+    Approximate: the sensor's ``pos`` weights the contact points by the full force norm, millimetres off the CoP
+    when the corners carry unequal friction (up to 18 mm measured on two_link under random torques); the sensor's
+    torque about that point would correct it (x_cop = pos_x - torque_y / F_z, within 0.8 mm), but the simulator
+    does not record it. Prefer ``balance_cop_x_m`` or ``contact_trace``.
     """
     if result.foot_pose is None or result.cop is None or result.contact_found is None:
         raise MjBalanceError("contact read-outs need a result simulated with SimConfig(record=True)")
@@ -285,16 +287,36 @@ def sensor_cop_x_m(bm: BalanceModel, result: SimResult) -> np.ndarray:
     return np.where(result.contact_found >= CONTACT_FOUND_MIN, dx * c + dz * s, np.nan)
 
 
+def balance_cop_x_m(bm: BalanceModel, result: SimResult) -> np.ndarray:
+    """(n_cases, n_steps + 1) CoP along the sole from the foot's moment balance about the ankle (NaN off the floor).
+
+    For the light foot (its own inertia neglected) the ground's moment about the ankle balances the ankle torque and
+    the foot's weight: x_cop = (tau + m_foot g x_foot - F_x h_ankle) / F_z, with F = the recorded ground force on the
+    sole and tau the torque held over the period before the sample. Independent of the contact list; agrees with the
+    replayed CoP to about 0.3 mm (tested), without a replay.
+    """
+    if result.ground_force_n is None or result.tau is None or result.contact_found is None:
+        raise MjBalanceError("contact read-outs need a result simulated with SimConfig(record=True)")
+    fx, fz = result.ground_force_n[..., 0], result.ground_force_n[..., 2]
+    tau = np.concatenate([result.tau[:, :1, 0], result.tau[:, :, 0]], axis=1)
+    x_foot = (bm.foot.toe_m - bm.foot.heel_m) / 2
+    g = -float(bm.model.opt.gravity[2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cop = (tau + bm.foot.mass_kg * g * x_foot - fx * bm.foot.ankle_height_m) / fz
+    return np.where((result.contact_found >= CONTACT_FOUND_MIN) & (fz > 0), cop, np.nan)
+
+
 def cop_penalty(bm: BalanceModel, result: SimResult) -> np.ndarray:
     """Per-case penalty on the CoP coming near or leaving the sole (the foot-aware optimizer's ``extra_penalty``).
 
     Sum over the samples up to the end or the failure of ``COP_PENALTY_WEIGHT * max(0, COP_PENALTY_MARGIN_M -
     margin)^2``, a sample without contact (the foot in the air) counting as margin ``-heel_m`` (fully off).
-    Uses the sensor's CoP (``sensor_cop_x_m``), so it needs ``record=True`` but no replay; zeros for a pinned model.
+    Uses the foot's moment balance (``balance_cop_x_m``), so it needs ``record=True`` but no replay; zeros for a
+    pinned model.
     """
     if bm.foot_variant == "pinned":
         return np.zeros(result.n_cases)
-    cop_x = sensor_cop_x_m(bm, result)
+    cop_x = balance_cop_x_m(bm, result)
     margin = np.minimum(bm.foot.toe_m - cop_x, cop_x + bm.foot.heel_m)
     margin = np.where(np.isnan(margin), -bm.foot.heel_m, margin)
     short = np.clip(COP_PENALTY_MARGIN_M - margin, 0.0, None)

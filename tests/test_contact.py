@@ -13,6 +13,7 @@ import pytest
 
 from mjbalance import constants as C
 from mjbalance.contact import (
+    balance_cop_x_m,
     contact_trace,
     cop_penalty,
     friction_coefficient,
@@ -94,6 +95,8 @@ def test_replay_is_bit_exact_and_matches_the_sensor(model_cache):
     assert 2e-4 < tr.penetration_m.mean() < 1e-3
     # the sensor's force-norm-weighted point is within millimetres of the CoP
     assert np.nanmax(np.abs(sensor_cop_x_m(bm, r) - tr.cop_x_m)) < 0.005
+    # an independent CoP: the foot's moment balance about the ankle from the recorded torque and ground force
+    np.testing.assert_allclose(balance_cop_x_m(bm, r)[tr.valid], tr.cop_x_m[tr.valid], atol=5e-4)
 
 
 def test_sole_points_match_mujoco_geometry(model_cache):
