@@ -113,9 +113,9 @@ class CaseController:
 
     requested: str
     used: str
-    note: str = ""
-    gains: np.ndarray | None = None
-    desired_state: np.ndarray | None = None
+    note: str
+    gains: np.ndarray
+    desired_state: np.ndarray
 
 
 def _table_module() -> Any | None:
@@ -180,7 +180,7 @@ class Curves:
         """JSON-ready summary of curve i (push, controller used, outcome, extreme angles)."""
         r = self.result
         end = curve_end(r, i)
-        q = r.q[i, : end + 1]
+        q = _recorded(r.q)[i, : end + 1]
         return {
             "push": self.pushes[i].text(),
             "size": self.pushes[i].size,
@@ -191,8 +191,14 @@ class Curves:
             "min_angle_rad": q.min(axis=0).round(5).tolist(),
             "max_angle_rad": q.max(axis=0).round(5).tolist(),
             "final_angle_rad": q[-1].round(5).tolist(),
-            "desired_state": None if self.chosen[i].desired_state is None else self.chosen[i].desired_state.tolist(),
+            "desired_state": self.chosen[i].desired_state.tolist(),
         }
+
+
+def _recorded(a: np.ndarray | None) -> np.ndarray:
+    if a is None:
+        raise MjBalanceError("figures need a SimResult recorded with record=True")
+    return a
 
 
 def curve_end(result: SimResult, i: int) -> int:
@@ -277,7 +283,7 @@ def draw_figure(spec: FigureSpec, curves: dict[str, Curves], bm: BalanceModel, q
             style = "--" if ctrl == "lqr" else "-"
             for i in range(len(c.pushes)):
                 end = curve_end(c.result, i)
-                q = c.result.q[i, : end + 1]
+                q = _recorded(c.result.q)[i, : end + 1]
                 lab = f"{_legend_label(spec, c, i)} ({'LQR' if ctrl == 'lqr' else 'optimized'})"
                 ax.plot(q[:, ia], q[:, ih], style, color=colors[i], lw=1.4, gid="curve", label=lab)
                 if c.result.failed[i]:
@@ -302,7 +308,7 @@ def draw_figure(spec: FigureSpec, curves: dict[str, Curves], bm: BalanceModel, q
         r = main.result
         for j, joint in enumerate(joints):
             ax = angle_axes[j]
-            _plot_time_series(ax, spec, main, r.q[:, :, j], colors, "-", label=(j == 0))
+            _plot_time_series(ax, spec, main, _recorded(r.q)[:, :, j], colors, "-", label=(j == 0))
             lo, hi = bm.joint_range_rad[j]
             ax.set_title(f"{joint} angle", fontsize=9)
             ax.set_ylabel("rad")
@@ -310,13 +316,13 @@ def draw_figure(spec: FigureSpec, curves: dict[str, Curves], bm: BalanceModel, q
             ax.grid(alpha=0.3)
             for lim in (lo, hi):
                 ax.axhline(lim, color="0.6", lw=0.8, ls=":", gid="limit")
-            ymin = min(float(np.nanmin(r.q[:, :, j])), 0.0)
-            ymax = max(float(np.nanmax(r.q[:, :, j])), 0.0)
+            ymin = min(float(np.nanmin(_recorded(r.q)[:, :, j])), 0.0)
+            ymax = max(float(np.nanmax(_recorded(r.q)[:, :, j])), 0.0)
             pad = 0.1 * (ymax - ymin or 0.1)
             ax.set_ylim(max(lo, ymin) - pad, min(hi, ymax) + pad)
             if two_rows:
                 ax = grid[1, j]
-                _plot_time_series(ax, spec, main, main.result.tau[:, :, j], colors, "-", label=False)
+                _plot_time_series(ax, spec, main, _recorded(main.result.tau)[:, :, j], colors, "-", label=False)
                 ax.set_title(f"{joint} torque", fontsize=9)
                 ax.set_ylabel("N.m")
                 ax.set_xlabel("time (s)")

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+from typing import TYPE_CHECKING
 
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, model_from_args, positive_float
 from mjbalance.errors import MjBalanceError
+
+if TYPE_CHECKING:
+    from mjbalance.render import VideoConfig
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -60,12 +65,12 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     return out, text
 
 
-def _task_video(args: argparse.Namespace, config: object) -> dict:
+def _task_video(args: argparse.Namespace, config: VideoConfig) -> dict:
     """One episode of an ``mjbalance.tasks`` environment under a controller policy."""
     from mjbalance import render
 
     try:
-        from mjbalance import tasks
+        tasks = importlib.import_module("mjbalance.tasks")
         from mjbalance.tasks.policies import ControllerPolicy
     except ModuleNotFoundError as e:
         raise MjBalanceError(f"--task needs mjbalance.tasks (the dm_control suite), which is not available: {e}") from e
