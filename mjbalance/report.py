@@ -153,6 +153,8 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
     has_bound = any("bound" in r for r in rows)
     if has_bound:
         header += ["bound pinned", "optimized / bound"]
+        if "contact" in cfg.feet:
+            header += ["bound contact"]
     table = []
     for (model, kind, d), cell in by.items():
         any_row = next(iter(cell.values()))
@@ -167,6 +169,8 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
             line += [cell.get(("contact", "lqr"), {}).get("max"), cell.get(("contact", "optimized"), {}).get("max")]
         if has_bound:
             line += [opt_p.get("bound"), opt_p.get("fraction_of_bound")]
+            if "contact" in cfg.feet:
+                line += [cell.get(("contact", "optimized"), cell.get(("contact", "lqr"), {})).get("bound")]
         table.append(line)
     errors = sorted({f"{r['model']} {r['foot']} {r['controller']}: {r['error']}" for r in rows if r.get("error")})
     md = [
@@ -177,7 +181,12 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
         _md_table(header, table),
     ]
     if has_bound:
-        md += ["", "bound: the largest push any controller could recover with the same limits (`mjbalance.limits`)."]
+        md += [
+            "",
+            "bound: the largest push any controller could recover with the same torque and joint limits "
+            "(`mjbalance.limits`: exact for one_link, trajectory optimization above; on the contact foot with the "
+            "CoP kept on the sole and the friction cone).",
+        ]
     if errors:
         md += ["", "Not computed:", ""] + [f"- {e}" for e in errors]
     return Section("table1", "Table 1: maximum pushes, paper vs mjbalance", data=rows, markdown="\n".join(md))
