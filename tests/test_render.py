@@ -229,3 +229,18 @@ def test_dm_control_episode_is_drawn_with_its_push():
     for t, f in zip(times, frames, strict=True):
         on = 0.1 - 1e-9 <= t < 0.2 - 1e-9
         assert (red_mask(f).sum() > 20) == on, f"arrow {'missing' if on else 'shown'} at t={t:.3f} s"
+
+
+def test_video_command(tmp_path, capsys):
+    from mjbalance.cli import main
+
+    out = tmp_path / "v.mp4"
+    argv = ["video", "--model", "one_link", "--foot", "pinned", "--push", "impulse:5@head", "--size", "160x120",
+            "--horizon", "0.3", "--fps", "30", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "balanced" in capsys.readouterr().out
+    assert render.read_video(out).shape == (len(render.frame_times_s(0.3, 30.0)), 120, 160, 3)
+    assert main(["video", "--model", "one_link", "--out", str(out)]) == 2
+    assert "give --push" in capsys.readouterr().err
+    assert main(["video", "--model", "one_link", "--push", "impulse:5@nose", "--out", str(out)]) == 2
+    assert "valid: head" in capsys.readouterr().err
