@@ -47,6 +47,10 @@ MIN_NOISE_RAD = 1e-6
 MIN_BURST_PERIODS = 3
 """A burst that delivers less than the dead band's force over this many control periods is noise, not a push."""
 
+MIN_SWING_IMPULSE_NS = 1.0
+"""Only an impulse of at least this size is followed by a correction swing worth ignoring (``refractory_s``); a
+smaller "impulse" is usually early noise, and ignoring the opposite onset after it would hide a real push."""
+
 FD_EPS = 1e-6
 """Finite-difference step of ``mjd_transitionFD`` (the same as the LQR linearization)."""
 
@@ -410,7 +414,11 @@ class PushDetector:
         out = abs(force_n) > self.band_n(force_std_n)
         if self.phase in ("none", "impulse"):
             # the swing the other way right after an impulse is the filter's velocity correction, not a push
-            swing = t_s - self.last_impulse_time_s <= self.refractory_s and force_n * self.last_impulse_ns < 0
+            swing = (
+                t_s - self.last_impulse_time_s <= self.refractory_s
+                and force_n * self.last_impulse_ns < 0
+                and abs(self.last_impulse_ns) >= MIN_SWING_IMPULSE_NS
+            )
             if out and not swing:
                 self.phase = "burst"
                 self.burst_start_s = t_s

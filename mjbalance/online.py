@@ -51,6 +51,12 @@ constant push (the entry at the frontier): the estimate overshoots the true forc
 (measured on one_link, 34 N), while impulses of the table's sizes push with 40-190 N, several times the frontier."""
 
 
+SIGNIFICANT_SIGMA = 0.5
+"""During a burst the estimate is acted on only once it is this many standard deviations from zero: in the first
+0.05 s the force's prior uncertainty (60 N) dominates, and acting on a noise-made estimate of the wrong sign put the
+full ankle torque the wrong way (measured: one_link, 30 N, 5 falls in 32 encoder-noise draws; with 0, 0.5, 1.5
+sigma: 13, 15, 13 of 16 balanced at 30 N and 7, 7, 1 of 16 at 32 N)."""
+
 CONFIDENT_STD_FRACTION = 0.2
 CONFIDENT_STD_N = 2.0
 """During a constant push the controller follows the estimate only while its standard deviation is below
@@ -140,6 +146,8 @@ class OnlineController(EstimatingController):
             return choice
         self._last_constant[case] = None
         if phase == "burst":
+            if abs(est.force_n) < SIGNIFICANT_SIGMA * est.force_std_n:
+                return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
             force = abs(est.force_n)
             direction = 1 if est.force_n > 0 else -1
             if force <= IMPULSE_FORCE_FACTOR * self._constant_frontier(est.site, direction):
