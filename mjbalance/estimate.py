@@ -20,11 +20,23 @@ extended Kalman filters (filterpy's ``ExtendedKalmanFilter``) estimates the join
   moment divided by the height of an *assumed* site (``one_link_assumed_site``, head by default), and the site is
   reported as not observable.
 
-**Impulse or constant** (``PushDetector``): a push starts when the estimated force leaves a dead band (a fixed
-floor and a multiple of its own standard deviation). If it falls back into the band within ``impulse_max_s`` it was
-an impulse (a short burst): its size is the integral of the estimated force over the burst. If it stays out longer,
-it is a constant push that the estimate follows. During a burst, before the kind is known, the running integral is
-the provisional impulse.
+**Sudden changes** (onset, end, step): the random walk is slow (0.5 N/sqrt(s), so the estimate averages out the
+encoder noise), so each filter also tests, before every update, the sum of its last ``jump_window`` (6) force
+corrections K_F y against their standard deviation (a one-degree-of-freedom test along the direction in which a
+push change shows); past the threshold (two-sided p = 1e-4) the force and velocity variances are raised so the
+filter re-learns the push within about 0.1 s. (An omnibus NIS test is available as ``jump_test="nis"``; measured, it
+false-alarmed on the real foot's model error: three_link, 0.79 s.)
+
+**Impulse or constant** (``PushDetector``): a push starts when the estimated force leaves a dead band
+(``onset_force_n``, 4 N). If it falls back into the band, or swings through zero, within ``impulse_max_s`` (0.3 s)
+it was an impulse (a short burst): its size is the integral of the estimated force over the burst. If it stays out
+longer, it is a constant push that the estimate follows. During a burst, before the kind is known, the running
+integral is the provisional impulse. The swing the other way right after an impulse (the filter correcting its
+velocities) is not a new push (``refractory_s``).
+
+Measured limits (0.1 degree noise, seed 0): the size of an 8 N.s impulse is over-counted (about 12.5 N.s on
+two_link: the integral runs until the end is detected); one_link's impulses are classified as constant pushes (its
+single encoder sees the end of the burst too late).
 """
 
 from __future__ import annotations
