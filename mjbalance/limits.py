@@ -13,16 +13,23 @@ iff the upright body can be held at its start: the closed form ``tau_max / h`` (
 ``(M g d_toe - m_f g x_f) / (h + h_ankle)`` (CoP) and ``mu M g`` (friction, the steady state).
 
 ``trajopt`` (two_link to four_link, and one_link as its check): direct shooting over piecewise-constant joint
-torques within the torque limits, simulated with ``mujoco.rollout`` on the pinned model (push as a horizontal
-force at the moving site), solved by SLSQP for the largest push such that (i) every joint stays inside its range,
-(ii) at the horizon the robot is nearly at rest (|qdot| <= ``rest_speed_rad_s``) in a posture whose static holding
-torques (with the push, for a constant one) are within ``1 - torque_margin`` of the limits, and (iii) with a foot,
-the CoP of the ground wrench (read by a force/torque sensor on the welded foot) stays on the sole and the wrench in
-the friction cone at every physics step, also in the final static posture. Several starts (the LQR's responses to
-two pushes, then perturbed ones); the bound is the largest push over all starts whose constraints hold within
-``feasibility_tol``. A found trajectory is a certificate that the push can be recovered (by an open-loop
-controller that knows the push), so this bound is exact from below only if the optimizer found the global optimum:
-a controller that beats it reveals a better trajectory the optimizer missed, not a violation of physics.
+torques (knots every ``knot_s``) within the torque limits, simulated with ``mujoco.batch`` on the pinned model like
+``mjbalance.sim`` (0.01 s control periods, 2 ms physics steps; the push is a horizontal world-x force at the moving
+push point, a site actuator with a world reference site). The torque over each knot is u_ff - K x(t_knot) (K: the
+LQR gain of the knot-sampled system), which spans every piecewise-constant torque history but keeps single shooting
+through the unstable robot well conditioned; |torque| <= tau_max is a constraint per knot. SLSQP (finite-difference
+gradients, one batch per gradient) first finds a feasible trajectory for a start push, then maximizes the push in
+rounds, each allowed to raise it by at most ``_TRUST`` over the last feasible one. Constraints: (i) every joint inside
+its range at every control period, (ii) at the horizon nearly at rest (|qdot| <= ``rest_speed_rad_s``) in a posture
+whose static holding torques (with the push, for a constant one) are within ``1 - torque_margin`` of the limits,
+(iii) with a foot, the CoP of the ground wrench (a force/torque sensor on the welded foot, at the floor under the
+ankle) on the sole and the wrench in the friction cone at every control period and in the final static posture.
+Several starts (the LQR alone under two push sizes, then perturbed feed-forward); the bound is the largest push over
+all starts whose constraints hold within ``feasibility_tol``, replayed in ``mjbalance.sim`` as a check. A found
+trajectory is a certificate that the push can be recovered (by a controller that knows the push), so this bound is
+exact from below only if the optimizer found the global optimum: a controller that beats it reveals a better
+trajectory the optimizer missed, not a violation of physics. Convergence check: on one_link it recovers the exact
+bound within 1% (tests).
 
 Multi-link results are cached in ``limits_cache.json`` next to this module, keyed by model fingerprint, MuJoCo
 version and the method's configuration, and recomputed when any of them differ.
@@ -39,7 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import mujoco
-import mujoco.rollout
+import mujoco.batch
 import numpy as np
 import scipy.integrate
 import scipy.optimize
@@ -55,7 +62,10 @@ CACHE_PATH = Path(__file__).resolve().parent / "limits_cache.json"
 KINDS: tuple[str, ...] = ("impulse", "constant")
 UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
 
-_BISECT_REL_TOL = 1e-6
+TRAJOPT_VERSION = 1
+"""Bump when the trajectory optimization changes, so that cached bounds are recomputed."""
+
+_BISECT_REL_TOL = 1e-5
 """Relative width at which the one-link impulse bisection stops (far below any physical uncertainty)."""
 
 
@@ -238,7 +248,7 @@ def _holdable(p: PendulumParams, theta: float, force_n: float) -> bool:
     pz = _rotate(p.point_m, theta)[1]
     need = p.mass_kg * p.gravity_m_s2 * cx + force_n * pz
     interval = brake_interval(p, theta, 0.0, force_n)
-    return interval is not None and interval[0] <= need <= interval[1]
+    return bool(interval is not None and interval[0] <= need <= interval[1])
 
 
 def impulse_recovered(
@@ -278,7 +288,7 @@ def impulse_recovered(
     if phase1.status == 1:  # an event ended the push phase
         if phase1.t_events[0].size:  # stopped while still pushed: hold with the push on, then it ends
             info.update(t_stop_s=float(t_end), theta_stop_rad=float(y_end[0]))
-            return _holdable(p, y_end[0], force) and _holdable(p, y_end[0], 0.0), info
+            return bool(_holdable(p, y_end[0], force) and _holdable(p, y_end[0], 0.0)), info
         return False, info
     phase2 = scipy.integrate.solve_ivp(rhs, (t_end, max_time_s), y_end, args=(0.0,), events=events, **opts)
     if phase2.status == 1 and phase2.t_events[0].size:
@@ -288,8 +298,18 @@ def impulse_recovered(
     return False, info
 
 
+_EXACT: dict[tuple[str, str, str, str, int], Bound] = {}
+
+
 def exact_one_link(bm: BalanceModel, kind: str, location: str, direction: int = 1) -> Bound:
-    """The exact bound of the one-link model (pinned or on its foot)."""
+    """The exact bound of the one-link model (pinned or on its foot); memoized by the model's fingerprint."""
+    key = (bm.fingerprint, repr(bm.foot), kind, location, direction)
+    if key not in _EXACT:
+        _EXACT[key] = _exact_one_link(bm, kind, location, direction)
+    return _EXACT[key]
+
+
+def _exact_one_link(bm: BalanceModel, kind: str, location: str, direction: int = 1) -> Bound:
     p = pendulum_params(bm, location, direction)
     g = p.gravity_m_s2
     cx0, _ = p.com_m
@@ -361,9 +381,10 @@ class TrajoptConfig:
         torque_margin: the final posture must be held with at most (1 - margin) of each torque limit, so that a
             feedback controller has room to stabilize it.
         n_starts: starts (the LQR's responses to two pushes, then perturbed ones).
-        maxiter: SLSQP iterations per start.
+        maxiter: SLSQP iterations per feasibility search.
         fd_step: forward-difference step in the scaled variables (torque / limit, push / scale).
         feasibility_tol: largest constraint violation (scaled) of an accepted trajectory.
+        bisect_rel_tol: the push bisection stops when (infeasible - feasible) / feasible is below this.
         seed: random perturbation of the later starts.
     """
 
@@ -371,14 +392,17 @@ class TrajoptConfig:
     knot_s: float = 0.1
     rest_speed_rad_s: float = 0.05
     torque_margin: float = 0.05
-    n_starts: int = 3
-    maxiter: int = 80
+    n_starts: int = 2
+    maxiter: int = 60
     fd_step: float = 1e-5
     feasibility_tol: float = 1e-4
+    bisect_rel_tol: float = 0.005
     seed: int = 0
 
     def key(self) -> str:
-        return hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+        """A short hash of the settings and the method's version (a cache entry of another method is not reused)."""
+        doc = {**dataclasses.asdict(self), "method_version": TRAJOPT_VERSION}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
 
 
 _PUSH_SCALE = {"impulse": 10.0, "constant": 40.0}
@@ -387,12 +411,48 @@ _PUSH_MAX = {"impulse": 60.0, "constant": 400.0}
 """Upper bounds of the optimized push (N.s, N): far above what a 50 kg robot recovers, below where the open-loop
 rollouts blow up numerically."""
 _START_FRACTIONS = (0.3, 0.6)
-"""Starts: the LQR's response to pushes of these fractions of the scale (small enough for the LQR to recover);
-further starts perturb the last one with Gaussian torque noise (0.2 of the limit)."""
+"""Starts: the LQR alone (no feed-forward) under pushes of these fractions of the scale; further starts add Gaussian
+feed-forward noise (0.2 of the limit) to the last one."""
+_GROW = 1.25
+"""Factor by which the push grows from a feasible one until a feasibility search fails."""
+_U_FF_MAX = 3.0
+"""Bound of the feed-forward torque in units of the limit (the applied torque is constrained to the limit)."""
+_TRUST = 1.3
+"""Each maximization round may raise the push by at most this factor over the last feasible one (beyond the frontier
+the robot falls, where gradients say nothing)."""
+_ROUNDS = 8
+"""Maximization rounds per start (each ends when SLSQP stops; the next starts from its best feasible point)."""
+
+
+def knot_lqr_gains(bm: BalanceModel, per_knot: int) -> np.ndarray:
+    """LQR gain of the pinned model sampled once per knot (``per_knot`` control periods, torque held), with the
+    paper's weights per unit time; it stabilizes the upright robot at the knot rate."""
+    import scipy.linalg
+
+    from mjbalance.lqr import linearize
+
+    a, b = linearize(bm)
+    ak, bk = np.eye(len(a)), np.zeros_like(b)
+    for _ in range(per_knot):
+        ak, bk = a @ ak, a @ bk + b
+    dt = per_knot * C.CONTROL_PERIOD_S
+    q, r = dt * np.eye(len(a)), C.TORQUE_COST_WEIGHT * dt * np.eye(b.shape[1])
+    p = scipy.linalg.solve_discrete_are(ak, bk, q, r)
+    return np.linalg.solve(r + bk.T @ p @ bk, bk.T @ p @ ak)
 
 
 @dataclass
 class _Problem:
+    """The shooting problem: z = (push / scale, feed-forward torques / limit at each knot and joint).
+
+    The torque over knot k is u_ff[k] - K x(t_k), held for the knot, with K the LQR gain of the knot-sampled system,
+    and |torque| <= tau_max is a constraint per knot: any piecewise-constant torque history within the limits can be
+    written this way (u_ff = tau + K x), but single shooting through the unstable open loop is ill-conditioned (a
+    two-link mode grows about e^12-fold in 2 s), and the feedback keeps the sensitivities tame. Clipping instead of
+    constraining would zero the gradient of every saturated torque, which is where the optimum lies.
+    The loop runs like ``mjbalance.sim``: 0.01 s control periods, 2 ms physics steps.
+    """
+
     bm: BalanceModel
     model: mujoco.MjModel
     kind: str
@@ -407,74 +467,110 @@ class _Problem:
     def __post_init__(self) -> None:
         m = self.model
         self.n = self.bm.n_joints
-        self.nstep = round(self.cfg.horizon_s / m.opt.timestep)
-        self.per_knot = round(self.cfg.knot_s / m.opt.timestep)
-        self.nknot = math.ceil(self.nstep / self.per_knot)
+        self.substeps = round(C.CONTROL_PERIOD_S / m.opt.timestep)
+        self.nctrl = round(self.cfg.horizon_s / C.CONTROL_PERIOD_S)
+        self.per_knot = round(self.cfg.knot_s / C.CONTROL_PERIOD_S)
+        self.nknot = math.ceil(self.nctrl / self.per_knot)
         self.nz = 1 + self.nknot * self.n
-        self.push_steps = round(C.IMPULSE_DURATION_S / m.opt.timestep) if self.kind == "impulse" else self.nstep
-        self.data = mujoco.MjData(m)
-        mujoco.mj_resetDataKeyframe(m, self.data, m.key(C.STAND_KEY).id)
-        mujoco.mj_forward(m, self.data)
-        self.state0 = np.zeros(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS))
-        mujoco.mj_getState(m, self.data, self.state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        self.push_ctrl = round(C.IMPULSE_DURATION_S / C.CONTROL_PERIOD_S) if self.kind == "impulse" else self.nctrl
         self.work = mujoco.MjData(m)
         self.lo, self.hi = self.bm.joint_range_rad[:, 0], self.bm.joint_range_rad[:, 1]
         self.tau_max = self.bm.torque_limit_nm
+        self.gains = knot_lqr_gains(self.bm, self.per_knot)
         self.sens = m.sensor("limits_grf").adr[0]
+        self.qadr = np.array([m.joint(j).qposadr[0] for j in self.bm.joint_names])
+        self.dadr = np.array([m.joint(j).dofadr[0] for j in self.bm.joint_names])
+        self.act = np.array([m.actuator(j).id for j in self.bm.joint_names])
+        self.push_act = m.actuator("limits_push").id
+        self.batches: dict[int, mujoco.batch.Batch] = {}
         self.cache: dict[bytes, np.ndarray] = {}
         self.best: tuple[float, np.ndarray | None] = (-math.inf, None)
+        self.stop_when_feasible = False
 
     def push_n(self, z: np.ndarray) -> float:
         """The push size (N.s or N) of z."""
         return float(z[0]) * _PUSH_SCALE[self.kind]
 
-    def controls(self, zs: np.ndarray) -> np.ndarray:
+    def feedforward(self, zs: np.ndarray) -> np.ndarray:
+        """(b, nctrl, n) feed-forward torques per control period."""
+        u = zs[:, 1:].reshape(zs.shape[0], self.nknot, self.n) * self.tau_max
+        return np.repeat(u, self.per_knot, axis=1)[:, : self.nctrl]
+
+    def run(self, zs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Closed loop of every z: q, qd (b, nctrl + 1, n), torque (b, nctrl, n), ground wrench (b, nctrl, 6),
+        alive (b,). The torque is not clipped here: the limits are constraints, so their gradients stay informative."""
+        m = self.model
         b = zs.shape[0]
-        u = zs[:, 1:].reshape(b, self.nknot, self.n) * self.tau_max
-        u = np.repeat(u, self.per_knot, axis=1)[:, : self.nstep]
-        ctrl = np.zeros((b, self.nstep, self.n + 1))
-        ctrl[:, :, self.bm.actuator_ids] = u
+        batch = self.batches.get(b)
+        if batch is None:
+            batch = self.batches[b] = mujoco.batch.Batch(m, b, 1, persistent=True)
+        batch.reset(keyframe=m.key(C.STAND_KEY).id, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        qpos, qvel, ctrl, sd = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl"), batch.bind("sensordata")
+        batch.forward()
+        uff = self.feedforward(zs)
         size = zs[:, 0] * _PUSH_SCALE[self.kind]
-        force = size / C.IMPULSE_DURATION_S if self.kind == "impulse" else size
-        ctrl[:, : self.push_steps, self.n] = (self.direction * force)[:, None]
-        return ctrl
+        force = self.direction * (size / C.IMPULSE_DURATION_S if self.kind == "impulse" else size)
+        q = np.zeros((b, self.nctrl + 1, self.n))
+        qd = np.zeros((b, self.nctrl + 1, self.n))
+        wrench = np.zeros((b, self.nctrl, 6))
+        tau = np.zeros((b, self.nctrl, self.n))
+        alive = np.ones(b, dtype=bool)
+        for k in range(self.nctrl + 1):
+            q[:, k], qd[:, k] = qpos[:, self.qadr], qvel[:, self.dadr]
+            if k == self.nctrl:
+                break
+            if k % self.per_knot == 0:  # feedback sampled at the knots, torque held over the knot
+                x = np.concatenate([q[:, k], qd[:, k]], axis=1)
+                held = np.nan_to_num(uff[:, k] - x @ self.gains.T)
+            tau[:, k] = held
+            ctrl[:, self.act] = held
+            ctrl[:, self.push_act] = force if k < self.push_ctrl else 0.0
+            ids = np.nonzero(alive)[0]
+            try:
+                if len(ids) == b:
+                    batch.step(nstep=self.substeps)
+                else:
+                    batch.step(ids=ids, nstep=self.substeps)
+            except mujoco.batch.SimulationError as e:
+                alive[np.asarray(e.ids, dtype=int)] = False
+            wrench[:, k] = sd[:, self.sens : self.sens + 6]
+        return q, qd, tau, wrench, alive
 
     def constraints(self, zs: np.ndarray) -> np.ndarray:
-        """Scaled constraint values (>= 0 when met) of each z in the batch, one rollout each."""
-        m = self.model
-        state, sensor = mujoco.rollout.rollout(m, self.data, self.state0, self.controls(zs))
-        nq = m.nq
-        q = state[:, :, 1 : 1 + nq][:, :, self.bm.qpos_adr]
-        qd = state[:, :, 1 + nq : 1 + nq + m.nv][:, :, self.bm.dof_adr]
+        """Scaled constraint values (>= 0 when met) of each z in the batch."""
+        q, qd, tau, wrench, alive = self.run(zs)
         b = zs.shape[0]
-        pad = self.nknot * self.per_knot - self.nstep
-        qw = np.concatenate([q, np.repeat(q[:, -1:], pad, axis=1)], axis=1).reshape(b, self.nknot, self.per_knot, -1)
+        pad = self.nknot * self.per_knot - self.nctrl
+
+        def windows(a: np.ndarray, reduce) -> np.ndarray:  # per-knot extremes over the samples after t = 0
+            a = a[:, 1:] if a.shape[1] == self.nctrl + 1 else a
+            a = np.concatenate([a, np.repeat(a[:, -1:], pad, axis=1)], axis=1)
+            return reduce(a.reshape(b, self.nknot, self.per_knot, -1), axis=2).reshape(b, -1)
+
         out = [
-            (qw.min(axis=2) - self.lo).reshape(b, -1),
-            (self.hi - qw.max(axis=2)).reshape(b, -1),
+            windows(q, np.min) - np.tile(self.lo, self.nknot),
+            np.tile(self.hi, self.nknot) - windows(q, np.max),
+            1.0 - windows(tau / self.tau_max, np.max),
+            1.0 + windows(tau / self.tau_max, np.min),
             self.cfg.rest_speed_rad_s - qd[:, -1],
             self.cfg.rest_speed_rad_s + qd[:, -1],
         ]
-        final_force = 0.0
         static = np.zeros((b, 2 * self.n))
         static_foot = np.zeros((b, 3))
         for i in range(b):
-            if self.kind == "constant":
-                size = zs[i, 0] * _PUSH_SCALE[self.kind]
-                final_force = self.direction * size
-            tau, wrench = self.static_hold(q[i, -1], final_force)
+            final_force = self.direction * zs[i, 0] * _PUSH_SCALE[self.kind] if self.kind == "constant" else 0.0
+            tau, w = self.static_hold(q[i, -1], final_force)
             ratio = tau / self.tau_max
             static[i] = np.concatenate([1 - self.cfg.torque_margin - ratio, 1 - self.cfg.torque_margin + ratio])
             if self.contact:
-                static_foot[i] = self.foot_rows(wrench[None])[0]
+                static_foot[i] = self.foot_rows(w[None])[0]
         out.append(static)
         if self.contact:
-            w = sensor[:, :, self.sens : self.sens + 6]
-            rows = self.foot_rows(w.reshape(-1, 6)).reshape(b, self.nstep, 3)
-            rows = np.concatenate([rows, np.repeat(rows[:, -1:], pad, axis=1)], axis=1)
-            out.append(rows.reshape(b, self.nknot, self.per_knot, 3).min(axis=2).reshape(b, -1))
+            rows = self.foot_rows(wrench.reshape(-1, 6)).reshape(b, self.nctrl, 3)
+            out.append(windows(rows, np.min))
             out.append(static_foot)
         c = np.concatenate(out, axis=1)
+        c[~alive] = -1e3
         return np.nan_to_num(c, nan=-1e3, posinf=-1e3, neginf=-1e3)
 
     def foot_rows(self, w: np.ndarray) -> np.ndarray:
@@ -484,33 +580,32 @@ class _Problem:
         direction).
         """
         fx, fz, my = w[:, 0] * self.direction, w[:, 2], w[:, 4] * self.direction
-        return (
-            np.stack([self.toe_m * fz + my, self.heel_m * fz - my, self.friction * fz - np.abs(fx)], 1) / self.weight_n
-        )
+        rows = [self.toe_m * fz + my, self.heel_m * fz - my, self.friction * fz - np.abs(fx)]
+        return np.stack(rows, 1) / self.weight_n
 
     def static_hold(self, q: np.ndarray, force: float) -> tuple[np.ndarray, np.ndarray]:
         """Joint torques that hold posture q at rest under the push force, and the ground wrench then."""
         m, d = self.model, self.work
         d.qpos[:] = 0.0
-        d.qpos[self.bm.qpos_adr] = q
+        d.qpos[self.qadr] = q
         d.qvel[:] = 0.0
         d.ctrl[:] = 0.0
-        d.ctrl[self.n] = force
+        d.ctrl[self.push_act] = force
         mujoco.mj_forward(m, d)
-        tau = (d.qfrc_bias - d.qfrc_actuator)[self.bm.dof_adr]
-        d.ctrl[self.bm.actuator_ids] = tau
+        tau = (d.qfrc_bias - d.qfrc_actuator)[self.dadr]
+        d.ctrl[self.act] = tau
         mujoco.mj_forward(m, d)
         return tau, d.sensordata[self.sens : self.sens + 6].copy()
 
     def evaluate(self, z: np.ndarray) -> np.ndarray:
-        """Constraint values and their forward-difference Jacobian, one batched rollout (cached by z)."""
+        """Constraint values and their forward-difference Jacobian, one batched closed loop (cached by z)."""
         key = z.tobytes()
         if key not in self.cache:
             if len(self.cache) > 8:
                 self.cache.clear()
             h = self.cfg.fd_step
             step = np.full(self.nz, h)
-            step[1:][z[1:] + h > 1.0] = -h  # step back from the upper torque bound
+            step[1:][z[1:] + h > _U_FF_MAX] = -h  # step back from the upper bound
             zs = np.tile(z, (self.nz + 1, 1))
             zs[1:] += np.diag(step)
             c = self.constraints(zs)
@@ -518,6 +613,8 @@ class _Problem:
             self.cache[key] = np.concatenate([c[:1], jac], axis=0)
             if c[0].min() >= -self.cfg.feasibility_tol and z[0] > self.best[0]:
                 self.best = (float(z[0]), z.copy())
+        if self.stop_when_feasible and self.best[1] is not None:
+            raise _Feasible
         return self.cache[key]
 
 
@@ -551,33 +648,32 @@ def _trajopt_model(bm: BalanceModel, location: str) -> mujoco.MjModel:
     return spec.compile()
 
 
-def _lqr_start(problem: _Problem, size: float, rng: np.random.Generator | None) -> np.ndarray:
-    """A start from the LQR's torques under a push of ``size`` (averaged per knot), optionally perturbed."""
-    from mjbalance.lqr import solve_lqr
+class _Feasible(Exception):
+    """Raised inside SLSQP as soon as an evaluated point meets every constraint (a feasibility search)."""
 
-    k = solve_lqr(problem.bm).gains
-    m, d = problem.model, mujoco.MjData(problem.model)
-    mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)
-    n = problem.n
-    u = np.zeros((problem.nknot, n))
-    force = problem.direction * (size / C.IMPULSE_DURATION_S if problem.kind == "impulse" else size)
-    substeps = round(C.CONTROL_PERIOD_S / m.opt.timestep)
-    step = 0
-    for knot in range(problem.nknot):
-        acc = np.zeros(n)
-        for _ in range(problem.per_knot // substeps):
-            x = np.concatenate([d.qpos[problem.bm.qpos_adr], d.qvel[problem.bm.dof_adr]])
-            tau = np.clip(-k @ x, -problem.tau_max, problem.tau_max)
-            d.ctrl[problem.bm.actuator_ids] = tau
-            for _ in range(substeps):
-                d.ctrl[n] = force if step < problem.push_steps else 0.0
-                mujoco.mj_step(m, d)
-                step += 1
-            acc += tau
-        u[knot] = acc / (problem.per_knot // substeps) / problem.tau_max
-    if rng is not None:
-        u = np.clip(u + rng.normal(0.0, 0.2, u.shape), -1, 1)
-    return np.concatenate([[size / _PUSH_SCALE[problem.kind]], u.ravel()])
+
+def _feasible(prob: _Problem, z0: np.ndarray) -> np.ndarray | None:
+    """A feasible z with the push of z0 held fixed, searched by SLSQP from z0 (closest to z0); None if none found."""
+    bounds = [(z0[0], z0[0])] + [(-_U_FF_MAX, _U_FF_MAX)] * (prob.nz - 1)
+    prob.best = (-math.inf, None)
+    prob.stop_when_feasible = True
+    try:
+        scipy.optimize.minimize(
+            lambda z: float(np.sum((z - z0) ** 2)),
+            z0,
+            jac=lambda z: 2 * (z - z0),
+            bounds=bounds,
+            constraints=[
+                {"type": "ineq", "fun": lambda z: prob.evaluate(z)[0], "jac": lambda z: prob.evaluate(z)[1:].T}
+            ],  # noqa: E501
+            method="SLSQP",
+            options={"maxiter": prob.cfg.maxiter, "ftol": 1e-6},
+        )
+    except _Feasible:
+        pass
+    finally:
+        prob.stop_when_feasible = False
+    return prob.best[1]
 
 
 def trajopt_bound(
@@ -594,9 +690,10 @@ def trajopt_bound(
     friction = float(model.geom_friction[model.geom(C.SOLE_GEOM).id][0])
     prob = _Problem(bm, model, kind, direction, contact, config, toe, heel, friction, weight)
     rng = np.random.default_rng(config.seed)
-    starts = [_lqr_start(prob, f * _PUSH_SCALE[kind], None) for f in _START_FRACTIONS]
+    starts = [np.concatenate([[f], np.zeros(prob.nz - 1)]) for f in _START_FRACTIONS]
     while len(starts) < config.n_starts:
-        starts.append(_lqr_start(prob, _START_FRACTIONS[-1] * _PUSH_SCALE[kind], rng))
+        noise = np.clip(rng.normal(0.0, 0.2, prob.nz - 1), -_U_FF_MAX, _U_FF_MAX)
+        starts.append(np.concatenate([[_START_FRACTIONS[-1]], noise]))
     starts = starts[: config.n_starts]
     s_max = _PUSH_MAX[kind] / _PUSH_SCALE[kind]
     constraints = [{"type": "ineq", "fun": lambda z: prob.evaluate(z)[0], "jac": lambda z: prob.evaluate(z)[1:].T}]
@@ -604,36 +701,32 @@ def trajopt_bound(
     best_z: np.ndarray | None = None
     best = 0.0
     for i, z0 in enumerate(starts):
-        prob.best = (-math.inf, None)
-        # phase 1: a feasible trajectory for the start's push (held fixed), closest to the start's torques
-        fixed = [(z0[0], z0[0])] + [(-1.0, 1.0)] * (prob.nz - 1)
-        res1 = scipy.optimize.minimize(
-            lambda z, z0=z0: float(np.sum((z - z0) ** 2)),
-            z0,
-            jac=lambda z, z0=z0: 2 * (z - z0),
-            bounds=fixed,
-            constraints=constraints,
-            method="SLSQP",
-            options={"maxiter": config.maxiter, "ftol": 1e-6},
-        )
-        # phase 2: the largest push, from there
-        res = scipy.optimize.minimize(
-            lambda z: -z[0],
-            res1.x,
-            jac=lambda z: -np.eye(len(z))[0],
-            bounds=[(0.0, s_max)] + [(-1.0, 1.0)] * (prob.nz - 1),
-            constraints=constraints,
-            method="SLSQP",
-            options={"maxiter": config.maxiter, "ftol": 1e-7},
-        )
-        final_violation = float(max(0.0, -prob.evaluate(res.x)[0].min()))
-        found = prob.push_n(prob.best[1]) if prob.best[1] is not None else 0.0
-        runs.append({"start": i, "push": found, "slsqp_push": prob.push_n(res.x), "nit": int(res1.nit + res.nit),
-                     "phase1_feasible": bool(prob.evaluate(res1.x)[0].min() >= -config.feasibility_tol),
-                     "status": int(res.status), "message": str(res.message),
-                     "final_violation": final_violation})  # fmt: skip
-        if prob.best[1] is not None and found > best:
-            best, best_z = found, prob.best[1]
+        z_lo = _feasible(prob, z0)
+        lo = float(z0[0])
+        if z_lo is None:
+            runs.append({"start": i, "push": 0.0, "feasible_start": False})
+            continue
+        # maximize the push within a trust region above the last feasible one, round after round
+        nit = 0
+        for _ in range(_ROUNDS):
+            prob.best = (-math.inf, None)
+            res = scipy.optimize.minimize(
+                lambda z: -z[0],
+                z_lo,
+                jac=lambda z: -np.eye(len(z))[0],
+                bounds=[(lo, min(lo * _TRUST, s_max))] + [(-_U_FF_MAX, _U_FF_MAX)] * (prob.nz - 1),
+                constraints=constraints,
+                method="SLSQP",
+                options={"maxiter": config.maxiter, "ftol": 1e-8},
+            )
+            nit += int(res.nit)
+            if prob.best[1] is None or prob.best[0] <= lo * (1 + 1e-4):
+                break
+            lo, z_lo = prob.best[0], prob.best[1]
+        runs.append({"start": i, "push": prob.push_n(z_lo), "feasible_start": True, "slsqp_iterations": nit,
+                     "last_message": str(res.message)})  # fmt: skip
+        if prob.push_n(z_lo) > best:
+            best, best_z = prob.push_n(z_lo), z_lo
     pushes = [r["push"] for r in runs]
     details: dict[str, Any] = {
         "config": dataclasses.asdict(config),
@@ -642,35 +735,28 @@ def trajopt_bound(
         "n_variables": prob.nz,
     }
     if best_z is not None:
-        details["torques_nm"] = (best_z[1:].reshape(prob.nknot, prob.n) * prob.tau_max).round(4).tolist()
+        details["feedforward_nm"] = (best_z[1:].reshape(prob.nknot, prob.n) * prob.tau_max).round(4).tolist()
         details["verification"] = replay(bm, kind, location, direction, best_z, prob)
     return Bound(best, UNITS[kind], "trajopt", bm.name, bm.foot_variant, kind, location, direction, "trajopt",
                  details)  # fmt: skip
 
 
 def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.ndarray, prob: _Problem) -> dict[str, Any]:
-    """Replay the optimized torques in ``mjbalance.sim`` (the project's simulator and its push) as feed-forward
-    plus LQR tracking of the optimized trajectory, on the pinned model and (with a foot) on the contact model."""
-    from mjbalance.lqr import solve_lqr
+    """Replay the optimized controller (feed-forward plus the LQR term) in ``mjbalance.sim``, with its own push
+    (``xfrc_applied``) and failure checks, on the pinned model and (with a foot) on the contact model."""
     from mjbalance.pushes import Push
     from mjbalance.sim import SimConfig, simulate
 
-    state, _ = mujoco.rollout.rollout(prob.model, prob.data, prob.state0, prob.controls(z[None]))
-    nq = prob.model.nq
-    substeps = round(C.CONTROL_PERIOD_S / prob.model.opt.timestep)
-    x_ref = np.concatenate([state[0, :, 1 : 1 + nq][:, bm.qpos_adr], state[0, :, 1 + nq :][:, bm.dof_adr]], axis=1)
-    x_ref = np.concatenate([np.zeros((1, 2 * bm.n_joints)), x_ref])[::substeps]  # state at each control period
-    u = np.repeat(z[1:].reshape(prob.nknot, prob.n) * prob.tau_max, prob.per_knot // substeps, axis=0)
-    gains = solve_lqr(bm).gains
+    uff = prob.feedforward(z[None])[0]
+    gains = prob.gains
 
-    class Tracking:
+    class Replay:
         def reset(self, n_cases: int) -> None:
             pass
 
         def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-            k = min(round(time_s / C.CONTROL_PERIOD_S), len(u) - 1)
-            err = np.concatenate([q, qd], axis=1) - x_ref[min(k, len(x_ref) - 1)]
-            return u[k] - err @ gains.T
+            k = min(round(time_s / C.CONTROL_PERIOD_S), len(uff) - 1)
+            return uff[k] - np.concatenate([q, qd], axis=1) @ gains.T
 
     push = Push(kind, prob.push_n(z), direction, location)
     out = {}
@@ -678,7 +764,7 @@ def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.nda
     if bm.foot_variant != "pinned":
         variants.append((bm.foot_variant, bm))
     for name, model in variants:
-        res = simulate(model, Tracking(), [push], config=SimConfig(horizon_s=prob.cfg.horizon_s, nthread=1))
+        res = simulate(model, Replay(), [push], config=SimConfig(horizon_s=prob.cfg.horizon_s, nthread=1))
         out[name] = {**res.case_summary(0), "final_speed_rad_s": float(np.abs(res.qd[0, -1]).max())}
     return out
 

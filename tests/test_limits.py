@@ -207,10 +207,11 @@ def test_foot_sensor_cop_matches_the_contact_model() -> None:
 
 
 def test_trajopt_recovers_the_exact_one_link_bound(one_pinned: BalanceModel) -> None:
-    """Direct shooting, one start, on one_link: within 1% of the exact bound (and never above it by more)."""
+    """Direct shooting, one start, 1.2 s horizon (the exact lean stops by 0.94 s at 99.5% of the bound), on one_link:
+    within 1% of the exact bound."""
     exact = viability_bound(one_pinned, "impulse", "head").bound
-    b = viability_bound(one_pinned, "impulse", "head", method="trajopt", config=TrajoptConfig(n_starts=1),
-                        use_cache=False)  # fmt: skip
+    config = TrajoptConfig(horizon_s=1.2, n_starts=1)
+    b = viability_bound(one_pinned, "impulse", "head", method="trajopt", config=config, use_cache=False)
     assert b.method == "trajopt"
     assert b.bound == pytest.approx(exact, rel=0.01)
     assert b.details["verification"]["pinned"]["balanced"]
@@ -221,9 +222,47 @@ def test_trajopt_recovers_the_exact_bound_with_a_foot() -> None:
     """The CoP constraint in the optimization gives the exact heel-limited bound of the human foot within 1%."""
     bm = load_model("one_link", "human")
     exact = viability_bound(bm, "impulse", "head", -1).bound
-    b = viability_bound(bm, "impulse", "head", -1, method="trajopt", config=TrajoptConfig(n_starts=1),
-                        use_cache=False)  # fmt: skip
+    config = TrajoptConfig(horizon_s=1.2, n_starts=1)
+    b = viability_bound(bm, "impulse", "head", -1, method="trajopt", config=config, use_cache=False)
     assert b.bound == pytest.approx(exact, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    ("foot", "direction"), [("pinned", 1), ("human", 1), ("human", -1)], ids=["pinned", "human+", "human-"]
+)
+def test_no_controller_exceeds_its_bound(foot: str, direction: int) -> None:
+    """The LQR's verified max push (issue 3's bisection in the simulator) stays below the one-link bound; a push
+    recovered above it would reveal a bug in the pushes, the simulator or the bound. The human foot's backward bound
+    is set by the heel (CoP), so this also holds the CoP derivation to MuJoCo's soft contact."""
+    from mjbalance.maxpush import max_push
+
+    bm = load_model("one_link", foot)
+    for kind in limits.KINDS:
+        bound = viability_bound(bm, kind, "head", direction).bound
+        reached = max_push(bm, kind, "head", direction, controller="lqr").max
+        assert 0 < reached <= bound
+
+
+@pytest.mark.skipif(not (C.TABLES_DIR / "one_link.json").is_file(), reason="no shipped one_link push table")
+def test_table_controller_stays_below_the_bound(one_pinned: BalanceModel) -> None:
+    from mjbalance.maxpush import max_push
+
+    for kind in limits.KINDS:
+        bound = viability_bound(one_pinned, kind, "head").bound
+        reached = max_push(one_pinned, kind, "head", 1, controller="table").max
+        assert 0.5 * bound < reached <= bound
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", limits.KINDS)
+def test_lqr_stays_below_the_two_link_trajopt_bound(kind: str) -> None:
+    """The trajectory optimization must find at least what the LQR recovers (else the optimizer missed it)."""
+    from mjbalance.maxpush import max_push
+
+    bm = load_model("two_link", "pinned")
+    b = viability_bound(bm, kind, "head")  # the shipped cache, or minutes of optimization
+    assert b.method == "trajopt"
+    assert max_push(bm, kind, "head", 1, controller="lqr").max <= b.bound
 
 
 def test_cache_is_keyed_by_version_and_fingerprint(tmp_path, monkeypatch) -> None:
