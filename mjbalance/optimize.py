@@ -7,8 +7,9 @@ For one push (model, foot, kind, site, direction, size p):
   equilibrium x_d (k = 0..4: upright included, x_d itself left out since it costs nothing), desired state x_d
   (``mjbalance.equilibrium``). The paper says "five initial states ... including the posture where the robot stands
   straight" without giving the others; evenly spaced is our choice.
-- **Cost.** The paper's eq. (3/6/9) summed over ``horizon_s`` (default 2 s, our choice: the paper gives no horizon;
-  2 s covers the push and the recovery of every model, and keeps a sweep affordable) and over the five cases, plus,
+- **Cost.** The paper's eq. (3/6/9) summed over ``horizon_s`` (default 3 s, our choice: the paper gives no horizon;
+  3 s covers the push and the recovery of every model; with 2 s, gains that drift slowly into a joint limit between
+  2 and 3 s looked balanced to the optimizer) and over the five cases, plus,
   for each case that fails (a joint leaves its range, i.e. the paper's violated state constraint, or the robot falls),
   ``P (1 + remaining/horizon)`` with P = ``fall_penalty`` x the torque cost of every joint saturated for the whole
   horizon (more than any balanced case's torque cost), and ``remaining`` the time left after the failure, the
@@ -22,7 +23,8 @@ For one push (model, foot, kind, site, direction, size p):
 - **Start (continuation).** The paper starts from the LQR gains and each size from the previous size's optimum; we
   evaluate both (in one batch) and start from the better, so an entry is never worse than LQR on its own cases.
   The result is the best point evaluated (SLSQP may end on a worse one after a failed line search).
-- **Check.** The result's cases are simulated again over ``verify_horizon_s`` (3 s); ``all_balanced`` is that.
+- **Check.** The result's cases are simulated again over ``verify_horizon_s`` (3 s, the max-push horizon);
+  ``all_balanced`` is that.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ ExtraPenalty = Callable[[BalanceModel, SimResult], np.ndarray]
 class OptimizeConfig:
     """Settings of one optimization (every choice the paper leaves open, see the module docstring)."""
 
-    horizon_s: float = 2.0
+    horizon_s: float = 3.0
     verify_horizon_s: float = 3.0
     maxiter: int = 12
     fd_step: float = 1e-3
