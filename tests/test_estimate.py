@@ -13,22 +13,22 @@ from mjbalance.models import load_model
 from mjbalance.pushes import Push, knots_profile, parse_push
 from mjbalance.sim import SimConfig, simulate
 
-# one_link holds a constant push at the head with the (table-free) compensating controller only well inside its
-# 38 N bound, since that controller stays upright and the ankle alone carries F*h; the others take 30 N.
-HEAD_PUSH_N = {"one_link": 25.0, "two_link": 30.0, "three_link": 30.0, "four_link": 30.0}
+HEAD_PUSH_N = 30.0
+"""The issue's example push (measured: every model keeps balance with the compensating controller)."""
 
 
+@pytest.mark.parametrize("seed", [0, 3])
 @pytest.mark.parametrize("model", C.MODEL_NAMES)
-def test_constant_push_at_head_within_5pct_in_half_a_second(model):
+def test_constant_push_at_head_within_5pct_in_half_a_second(model, seed):
     bm = load_model(model)  # the real (contact) foot; the filter predicts with the pinned model
-    out = run_estimate(bm, Push("constant", HEAD_PUSH_N[model], 1, "head"), EstimatorConfig(noise_deg=0.1),
-                       seed=0, horizon_s=1.5)  # fmt: skip
+    out = run_estimate(bm, Push("constant", HEAD_PUSH_N, 1, "head"), EstimatorConfig(noise_deg=0.1),
+                       seed=seed, horizon_s=1.5)  # fmt: skip
     assert out["balanced"]
     assert out["time_to_5pct_s"] is not None and out["time_to_5pct_s"] <= 0.5
     est = np.array(out["estimated_force_n"])
     t = np.array(out["time_s"])
     # bias: measured 2.8% on one_link (the real foot pitches ~2 mrad under the ankle torque; the filter has no foot)
-    assert abs(est[t > 0.5].mean() - HEAD_PUSH_N[model]) < 0.04 * HEAD_PUSH_N[model]
+    assert abs(est[t > 0.5].mean() - HEAD_PUSH_N) < 0.04 * HEAD_PUSH_N
     if model != "one_link":
         assert out["site_chosen"] == "head" and out["site_correct"]
 
