@@ -18,11 +18,17 @@ from mjbalance.sim import SimConfig, simulate
 table_mod = pytest.importorskip("mjbalance.table")
 
 
-def _table_or_skip(model: str):
+def _table_or_skip(model: str, kinds: tuple[str, ...] = ("impulse", "constant")):
+    """The shipped pinned table of ``model`` (made by the push-table work); skip while it lacks head entries."""
     try:
-        return table_mod.cached_table(model)
-    except TableError as e:  # the shipped tables are produced by the push-table work
+        table = table_mod.cached_table(model)
+    except TableError as e:
         pytest.skip(f"no usable shipped table for {model}: {e}")
+    for kind in kinds:
+        for direction in (1, -1):
+            if not table.balanced_entries("pinned", kind, "head", direction):
+                pytest.skip(f"the shipped {model} table has no pinned {kind} entries at the head ({direction:+d})")
+    return table
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +75,7 @@ def test_constant_push_follows_the_estimate(one_link):
 
 def test_impulse_controller_is_held_then_released():
     bm = load_model("two_link", foot="pinned")
-    table = _table_or_skip("two_link")
+    table = _table_or_skip("two_link", ("impulse",))
     p = Push("impulse", 8.0, 1, "head")
     ctl = OnlineController(bm, table, OnlineConfig(hold_s=0.5))
     simulate(bm, ctl, [p], config=SimConfig(horizon_s=1.5, nthread=1))
