@@ -19,7 +19,8 @@ What is looked up, by the estimator's phase:
   the burst will deliver if it is an impulse of the paper's kind), so the impulse gains fit from the onset.
 - ``impulse`` (the burst ended within ``impulse_max_s``): the controller chosen for the detected impulse is **held for
   ``hold_s``** (default 2 s, about the time the table's impulse controllers take to bring the robot back upright),
-  then the ``none`` controller again; a new onset ends the hold.
+  then the ``none`` controller again. A larger push during the hold takes over; a smaller burst or impulse during
+  the hold (the filter's rebound after a large impulse) keeps the held controller.
 - ``constant``: the constant entry for the current estimate; it follows the estimate (steps, ramps, reversals)
   while the estimate is confident (``CONFIDENT_STD_N``), else holds its last confident choice.
 
@@ -104,6 +105,7 @@ class OnlineController(EstimatingController):
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
+        self._held: list[tuple[float, int, str, float] | None] = [None] * n_cases
         self.beyond_table = [0] * n_cases
         self.choices: list[list[tuple[float, str, float, int, str]]] = [[] for _ in range(n_cases)]
 
@@ -128,12 +130,31 @@ class OnlineController(EstimatingController):
         self._cache[key] = hit
         return hit
 
+    def _update_held(self, case: int, est: PushEstimate) -> None:
+        """Remember the impulse whose controller is held; a smaller one detected during the hold (the filter's
+        rebound after a large impulse, measured on two_link at 12.5 N.s: 2 N.s right after) does not replace it."""
+        det = self.estimators[case].detector
+        if est.phase != "impulse" or det.last_impulse_time_s != est.time_s:
+            return
+        new = (est.size, est.direction, est.site, est.time_s)
+        held = self._held[case]
+        if held is not None and est.time_s - held[3] <= self.online.hold_s and held[0] >= new[0]:
+            return
+        self._held[case] = new
+
+    def _active_hold(self, case: int, time_s: float) -> tuple[float, int, str, float] | None:
+        held = self._held[case]
+        return held if held is not None and time_s - held[3] <= self.online.hold_s else None
+
     def choose(self, case: int, est: PushEstimate) -> tuple[np.ndarray, np.ndarray]:
         """Gains and desired state for one case's estimate (module docstring)."""
         phase = est.phase
-        det = self.estimators[case].detector
-        if phase == "impulse" and est.time_s - det.last_impulse_time_s > self.online.hold_s:
-            phase = "none"
+        held = self._active_hold(case, est.time_s)
+        if phase == "impulse":
+            if held is None:
+                phase = "none"
+            else:
+                return self._lookup(case, "impulse", held[0], held[1], held[2])
         if phase == "none" or est.direction == 0 or est.size == 0:
             return self._none.gains, np.zeros(2 * self.bm.n_joints)
         if phase == "constant":
@@ -145,17 +166,17 @@ class OnlineController(EstimatingController):
             self._last_constant[case] = choice
             return choice
         self._last_constant[case] = None
-        if phase == "burst":
-            if abs(est.force_n) < SIGNIFICANT_SIGMA * est.force_std_n:
-                return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
-            force = abs(est.force_n)
-            direction = 1 if est.force_n > 0 else -1
-            if force <= IMPULSE_FORCE_FACTOR * self._constant_frontier(est.site, direction):
-                return self._lookup(case, "constant", force, direction, est.site)
-            if force > 0:
-                size = max(est.size, force * C.IMPULSE_DURATION_S)
-                return self._lookup(case, "impulse", size, direction, est.site)
-        return self._lookup(case, "impulse", est.size, est.direction, est.site)
+        # burst
+        force = abs(est.force_n)
+        direction = 1 if est.force_n > 0 else -1
+        projected = max(est.size, force * C.IMPULSE_DURATION_S)
+        if held is not None and projected < held[0]:
+            return self._lookup(case, "impulse", held[0], held[1], held[2])  # a smaller burst during the hold
+        if force < SIGNIFICANT_SIGMA * est.force_std_n:
+            return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
+        if force <= IMPULSE_FORCE_FACTOR * self._constant_frontier(est.site, direction):
+            return self._lookup(case, "constant", force, direction, est.site)
+        return self._lookup(case, "impulse", projected, direction, est.site)
 
     def _constant_frontier(self, site: str, direction: int) -> float:
         """The largest balanced constant entry at the site with entries nearest to ``site`` (0 if none)."""
@@ -169,6 +190,7 @@ class OnlineController(EstimatingController):
         return self._cache[key]
 
     def policy(self, case: int, est: PushEstimate) -> np.ndarray:
+        self._update_held(case, est)
         gains, xd = self.choose(case, est)
         return -gains @ (np.concatenate([est.q, est.qd]) - xd)
 

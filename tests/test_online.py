@@ -88,7 +88,9 @@ def test_impulse_controller_is_held_then_released():
     after = [e for e in ctl.history[0] if e.time_s > last + 0.55 and e.phase in ("impulse", "none")]
     assert held and after
     assert held[0].size == pytest.approx(size)  # the detected impulse is what is held
-    want = table.lookup(bm, "impulse", held[-1].size, 1, site="head")
+    # a smaller rebound detected during the hold does not replace the held (largest) impulse
+    largest = max(ev["size"] for ev in det.events if ev["kind"] == "impulse" and ev["time_s"] <= t_end + 0.5)
+    want = table.lookup(bm, "impulse", largest, 1, site="head")
     g, xd = ctl.choose(0, held[-1])
     assert np.array_equal(g, want.gains) and not np.any(xd)
     g_after, _ = ctl.choose(0, after[-1])
