@@ -62,7 +62,7 @@ CACHE_PATH = Path(__file__).resolve().parent / "limits_cache.json"
 KINDS: tuple[str, ...] = ("impulse", "constant")
 UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
 
-TRAJOPT_VERSION = 1
+TRAJOPT_VERSION = 2
 """Bump when the trajectory optimization changes, so that cached bounds are recomputed."""
 
 _BISECT_REL_TOL = 1e-5
@@ -378,6 +378,8 @@ class TrajoptConfig:
         horizon_s: time the robot has to come to rest.
         knot_s: torque knot spacing (a multiple of the 0.01 s control period, so the simulator can replay it).
         rest_speed_rad_s: largest joint speed at the horizon that counts as at rest.
+        joint_margin_rad: joints stay this far inside their ranges (the simulator's replay, whose push is applied a
+            little differently, then does not touch a limit the optimum rides on).
         torque_margin: the final posture must be held with at most (1 - margin) of each torque limit, so that a
             feedback controller has room to stabilize it.
         n_starts: starts (the LQR's responses to two pushes, then perturbed ones).
@@ -391,6 +393,7 @@ class TrajoptConfig:
     horizon_s: float = 2.0
     knot_s: float = 0.1
     rest_speed_rad_s: float = 0.05
+    joint_margin_rad: float = 0.005
     torque_margin: float = 0.05
     n_starts: int = 2
     maxiter: int = 60
@@ -482,6 +485,7 @@ class _Problem:
         self.dadr = np.array([m.joint(j).dofadr[0] for j in self.bm.joint_names])
         self.act = np.array([m.actuator(j).id for j in self.bm.joint_names])
         self.push_act = m.actuator("limits_push").id
+        self.push_site, self.floor_site = m.site("limits_push").id, m.site("limits_floor").id
         self.batches: dict[int, mujoco.batch.Batch] = {}
         self.cache: dict[bytes, np.ndarray] = {}
         self.best: tuple[float, np.ndarray | None] = (-math.inf, None)
@@ -506,6 +510,7 @@ class _Problem:
             batch = self.batches[b] = mujoco.batch.Batch(m, b, 1, persistent=True)
         batch.reset(keyframe=m.key(C.STAND_KEY).id, stage=mujoco.mjtStage.mjSTAGE_NONE)
         qpos, qvel, ctrl, sd = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl"), batch.bind("sensordata")
+        site_xpos = batch.bind("site_xpos")
         batch.forward()
         uff = self.feedforward(zs)
         size = zs[:, 0] * _PUSH_SCALE[self.kind]
@@ -533,8 +538,22 @@ class _Problem:
                     batch.step(ids=ids, nstep=self.substeps)
             except mujoco.batch.SimulationError as e:
                 alive[np.asarray(e.ids, dtype=int)] = False
-            wrench[:, k] = sd[:, self.sens : self.sens + 6]
+            f = force if k < self.push_ctrl else np.zeros(b)
+            wrench[:, k] = self.ground_wrench(sd[:, self.sens : self.sens + 6], site_xpos, f)
         return q, qd, tau, wrench, alive
+
+    def ground_wrench(self, sensed: np.ndarray, site_xpos: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """The ground's wrench on the foot from the foot's force/torque sensor, less the push.
+
+        The push is an actuator force (a generalized force), which MuJoCo's body interaction forces do not see as an
+        external force, so the sensor reads the push as if the ground carried it: x-force F and moment z_p F about
+        the floor point (z_p: push point height above the floor). Checked against ``xfrc_applied`` in the tests.
+        """
+        out = np.array(sensed, dtype=float, copy=True)
+        height = site_xpos[..., self.push_site, 2] - site_xpos[..., self.floor_site, 2]
+        out[..., 0] -= force
+        out[..., 4] -= height * force
+        return out
 
     def constraints(self, zs: np.ndarray) -> np.ndarray:
         """Scaled constraint values (>= 0 when met) of each z in the batch."""
@@ -548,8 +567,8 @@ class _Problem:
             return reduce(a.reshape(b, self.nknot, self.per_knot, -1), axis=2).reshape(b, -1)
 
         out = [
-            windows(q, np.min) - np.tile(self.lo, self.nknot),
-            np.tile(self.hi, self.nknot) - windows(q, np.max),
+            windows(q, np.min) - np.tile(self.lo + self.cfg.joint_margin_rad, self.nknot),
+            np.tile(self.hi - self.cfg.joint_margin_rad, self.nknot) - windows(q, np.max),
             1.0 - windows(tau / self.tau_max, np.max),
             1.0 + windows(tau / self.tau_max, np.min),
             self.cfg.rest_speed_rad_s - qd[:, -1],
@@ -595,7 +614,7 @@ class _Problem:
         tau = (d.qfrc_bias - d.qfrc_actuator)[self.dadr]
         d.ctrl[self.act] = tau
         mujoco.mj_forward(m, d)
-        return tau, d.sensordata[self.sens : self.sens + 6].copy()
+        return tau, self.ground_wrench(d.sensordata[self.sens : self.sens + 6], d.site_xpos, np.asarray(force))
 
     def evaluate(self, z: np.ndarray) -> np.ndarray:
         """Constraint values and their forward-difference Jacobian, one batched closed loop (cached by z)."""
@@ -804,6 +823,7 @@ def viability_bound(
     config: TrajoptConfig = TrajoptConfig(),
     use_cache: bool = True,
     cache_path: Path | None = None,
+    allow_compute: bool = True,
 ) -> Bound:
     """The largest push of ``kind`` at ``site`` in ``direction`` that any controller could recover on ``bm``.
 
@@ -816,6 +836,8 @@ def viability_bound(
         config: the trajectory optimization's settings.
         use_cache: read and write the trajopt cache (``limits_cache.json``).
         cache_path: another cache file (tests).
+        allow_compute: when False, a trajopt bound that is not cached raises ``MjBalanceError`` instead of running
+            the optimization (minutes per bound on one core).
     """
     if kind not in KINDS:
         raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
@@ -832,6 +854,11 @@ def viability_bound(
         entry = _read_cache(path).get(key)
         if entry is not None:
             return Bound(**entry)
+    if not allow_compute:
+        raise MjBalanceError(
+            f"no cached {kind} bound for {bm.name} ({bm.foot_variant}, fingerprint {bm.fingerprint}) at {site}; "
+            f"compute it with: mjbalance limits --model {bm.name} --kind {kind} --site {site}"
+        )
     bound = trajopt_bound(bm, kind, site, direction, config)
     if use_cache:
         entries = _read_cache(path)

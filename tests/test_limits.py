@@ -206,6 +206,33 @@ def test_foot_sensor_cop_matches_the_contact_model() -> None:
         assert fx == pytest.approx(grf[0], abs=0.01 * fz)
 
 
+def test_ground_wrench_removes_the_push() -> None:
+    """The push is an actuator in the optimization's model; the foot sensor would count it as carried by the ground.
+    The corrected wrench equals the sensor's reading with the same push applied as ``xfrc_applied`` instead."""
+    bm = load_model("two_link", "human")
+    m = limits._trajopt_model(bm, "head")
+    prob = limits._Problem(bm, m, "impulse", -1, True, TrajoptConfig(), 0.05, 0.2, 1.0, 490.0)
+    force = -80.0
+    sid = m.site("limits_push").id
+    d1, d2 = mujoco.MjData(m), mujoco.MjData(m)
+    for d in (d1, d2):
+        d.qpos[:] = [0.2, -0.4]
+        d.ctrl[bm.actuator_ids] = [-50.0, 30.0]
+    d1.ctrl[m.actuator("limits_push").id] = force
+    mujoco.mj_forward(m, d1)
+    mujoco.mj_kinematics(m, d2)
+    mujoco.mj_comPos(m, d2)
+    body = m.site_bodyid[sid]
+    r = d2.site_xpos[sid] - d2.xipos[body]
+    d2.xfrc_applied[body, 0] = force
+    d2.xfrc_applied[body, 3:] = np.cross(r, [force, 0.0, 0.0])
+    mujoco.mj_forward(m, d2)
+    np.testing.assert_allclose(d1.qacc, d2.qacc, rtol=1e-9)
+    adr = prob.sens
+    corrected = prob.ground_wrench(d1.sensordata[adr : adr + 6], d1.site_xpos, np.asarray(force))
+    np.testing.assert_allclose(corrected, d2.sensordata[adr : adr + 6], atol=1e-8)
+
+
 def test_trajopt_recovers_the_exact_one_link_bound(one_pinned: BalanceModel) -> None:
     """Direct shooting, one start, 1.2 s horizon (the exact lean stops by 0.94 s at 99.5% of the bound), on one_link:
     within 1% of the exact bound."""
