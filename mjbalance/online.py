@@ -155,13 +155,16 @@ class OnlineController(EstimatingController):
                 phase = "none"
             else:
                 return self._lookup(case, "impulse", held[0], held[1], held[2])
+        confident = est.force_std_n <= CONFIDENT_STD_FRACTION * abs(est.force_n) + CONFIDENT_STD_N
+        last = self._last_constant[case]
+        if not confident and last is not None:
+            # a constant push changed (a jump raised the variance): hold the last choice while the estimate
+            # re-learns, also while it passes through zero (a reversal) or looks like a new burst
+            return last
         if phase == "none" or est.direction == 0 or est.size == 0:
+            self._last_constant[case] = None
             return self._none.gains, np.zeros(2 * self.bm.n_joints)
         if phase == "constant":
-            confident = est.force_std_n <= CONFIDENT_STD_FRACTION * abs(est.force_n) + CONFIDENT_STD_N
-            last = self._last_constant[case]
-            if not confident and last is not None:
-                return last  # the estimate is re-learning a change (a jump raised its variance): hold the last choice
             choice = self._lookup(case, "constant", est.size, est.direction, est.site)
             self._last_constant[case] = choice
             return choice
