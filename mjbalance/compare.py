@@ -204,8 +204,12 @@ class OracleProfileController:
                 e = self.table.lookup(self.bm, "impulse", 0.0, 1, site="head")
                 self._lookups[key] = (e.gains, np.zeros(2 * n))
             else:
-                e = self.table.lookup(self.bm, "constant", abs(force), 1 if force > 0 else -1,
-                                      height_m=self.bm.site_height_m(location))  # fmt: skip
+                # as the online controller does: the nearest site with entries, at the same ankle moment
+                sites = self.table.sites(self.table.check_model(self.bm), "constant")
+                h = self.bm.site_height_m(location)
+                near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - h))
+                e = self.table.lookup(self.bm, "constant", abs(force) * h / self.bm.site_height_m(near),
+                                      1 if force > 0 else -1, site=near)  # fmt: skip
                 self._lookups[key] = (e.gains, e.desired_state)
         return self._lookups[key]
 

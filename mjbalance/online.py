@@ -24,8 +24,8 @@ What is looked up, by the estimator's phase:
 - ``constant``: the constant entry for the current estimate; it follows the estimate (steps, ramps, reversals)
   while the estimate is confident (``CONFIDENT_STD_N``), else holds its last confident choice.
 
-The site comes from the estimator (the bank's most likely filter); the table is asked by that site's height, so a
-site without entries (e.g. chest when the table holds head and hip) uses the nearest site with entries. A size beyond
+The site comes from the estimator (the bank's most likely filter); a site without entries (e.g. chest when the
+table holds head and hip) uses the nearest site with entries, the size scaled to the same ankle moment. A size beyond
 the table's largest entry uses the largest entry (the table itself refuses to extrapolate; the online controller
 must still command something) and counts it in ``beyond_table``. For one_link the estimator gives only the moment
 F*h; it is looked up as the force at the assumed site (head) with the same moment, which is exact for a rigid link.
@@ -110,18 +110,23 @@ class OnlineController(EstimatingController):
         self.choices: list[list[tuple[float, str, float, int, str]]] = [[] for _ in range(n_cases)]
 
     def _lookup(self, case: int, kind: str, size: float, direction: int, site: str) -> tuple[np.ndarray, np.ndarray]:
+        """Entry for a push at ``site``; a site without entries uses the nearest site (by height) that has them,
+        with the size scaled to the same moment about the ankle (F h / h_near), the quantity the lean depends on."""
         height = self.bm.site_height_m(site)
         key = (kind, round(size, 3), direction, round(height, 4))
         hit = self._cache.get(key)
         if hit is not None:
             return hit
+        sites = self.table.sites(self.foot, kind)
+        near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
+        if near is None:
+            return self._none.gains, np.zeros(2 * self.bm.n_joints)
+        size_near = size * height / self.bm.site_height_m(near)
         try:
-            e = self.table.lookup(self.bm, kind, size, direction, height_m=height)
+            e = self.table.lookup(self.bm, kind, size_near, direction, site=near)
         except TableError:
-            # beyond the largest entry (or no entries that way): the largest balanced entry of the nearest site
-            sites = self.table.sites(self.foot, kind)
-            near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
-            es = self.table.balanced_entries(self.foot, kind, near, direction) if near else []
+            # beyond the largest entry (or no entries that way): the largest balanced entry of that site
+            es = self.table.balanced_entries(self.foot, kind, near, direction)
             if not es:
                 return self._none.gains, np.zeros(2 * self.bm.n_joints)
             self.beyond_table[case] += 1
