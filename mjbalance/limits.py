@@ -823,7 +823,7 @@ def viability_bound(
     config: TrajoptConfig = TrajoptConfig(),
     use_cache: bool = True,
     cache_path: Path | None = None,
-    allow_compute: bool = True,
+    allow_compute: bool = False,
 ) -> Bound:
     """The largest push of ``kind`` at ``site`` in ``direction`` that any controller could recover on ``bm``.
 
@@ -836,8 +836,9 @@ def viability_bound(
         config: the trajectory optimization's settings.
         use_cache: read and write the trajopt cache (``limits_cache.json``).
         cache_path: another cache file (tests).
-        allow_compute: when False, a trajopt bound that is not cached raises ``MjBalanceError`` instead of running
-            the optimization (minutes per bound on one core).
+        allow_compute: run the trajectory optimization (minutes per bound on one core) when the bound is not cached;
+            by default (with ``method="auto"``) an uncached trajopt bound raises ``MjBalanceError``, so that a table
+            of many bounds stays fast; ``method="trajopt"`` always computes what is not cached.
     """
     if kind not in KINDS:
         raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
@@ -854,7 +855,7 @@ def viability_bound(
         entry = _read_cache(path).get(key)
         if entry is not None:
             return Bound(**entry)
-    if not allow_compute:
+    if not allow_compute and method == "auto":
         raise MjBalanceError(
             f"no cached {kind} bound for {bm.name} ({bm.foot_variant}, fingerprint {bm.fingerprint}) at {site}; "
             f"compute it with: mjbalance limits --model {bm.name} --kind {kind} --site {site}"

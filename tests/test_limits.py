@@ -287,7 +287,7 @@ def test_lqr_stays_below_the_two_link_trajopt_bound(kind: str) -> None:
     from mjbalance.maxpush import max_push
 
     bm = load_model("two_link", "pinned")
-    b = viability_bound(bm, kind, "head")  # the shipped cache, or minutes of optimization
+    b = viability_bound(bm, kind, "head", allow_compute=True)  # the shipped cache, or minutes of optimization
     assert b.method == "trajopt"
     assert max_push(bm, kind, "head", 1, controller="lqr").max <= b.bound
 
@@ -302,14 +302,18 @@ def test_cache_is_keyed_by_version_and_fingerprint(tmp_path, monkeypatch) -> Non
     monkeypatch.setattr(limits, "trajopt_bound", fake)
     path = tmp_path / "cache.json"
     bm = load_model("two_link", "pinned")
-    first = viability_bound(bm, "constant", "head", cache_path=path)
+    with pytest.raises(MjBalanceError, match="no cached constant bound"):
+        viability_bound(bm, "constant", "head", cache_path=path)
+    first = viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True)
     assert viability_bound(bm, "constant", "head", cache_path=path) == first and len(calls) == 1
     doc = json.loads(path.read_text())
     doc["mujoco_version"] = "0.0.0"
     path.write_text(json.dumps(doc))
-    assert viability_bound(bm, "constant", "head", cache_path=path).bound != first.bound  # recomputed
+    with pytest.raises(MjBalanceError):  # another MuJoCo version's entries are not used
+        viability_bound(bm, "constant", "head", cache_path=path)
+    assert viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True).bound != first.bound
     other = _with_torque_limit(bm, 60.0)
-    viability_bound(other, "constant", "head", cache_path=path)
+    viability_bound(other, "constant", "head", cache_path=path, allow_compute=True)
     assert len(calls) == 3 and calls[-1] == other.fingerprint != bm.fingerprint
 
 

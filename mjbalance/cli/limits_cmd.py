@@ -24,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--site", default="head", help="push site (head, chest, hip, knee) or BODY+HEIGHT")
     p.add_argument("--direction", type=_direction, default=1, help="+ (toward +x, default) or -")
     p.add_argument("--method", default="auto", help="auto (exact for one_link, trajopt otherwise), exact, trajopt")
-    p.add_argument("--no-cache", action="store_true", help="recompute a trajectory-optimization bound")
+    p.add_argument("--no-cache", action="store_true", help="recompute a trajectory-optimization bound (minutes)")
     p.add_argument("--details", action="store_true", help="include the convergence details (and torques) in --json")
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -34,7 +34,9 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.kind not in KINDS:
         raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(KINDS)}")
     bm = model_from_args(args)
-    b = viability_bound(bm, args.kind, args.site, args.direction, method=args.method, use_cache=not args.no_cache)
+    b = viability_bound(
+        bm, args.kind, args.site, args.direction, method=args.method, use_cache=not args.no_cache, allow_compute=True
+    )
     out = b.to_json()
     if not args.details:
         out["details"] = {k: v for k, v in out["details"].items() if k not in ("torques_nm", "starts", "config")}
