@@ -303,33 +303,42 @@ def _video_sizes(model: str, ctx: dict) -> tuple[float, float | None, str, str]:
     raise MjBalanceError(f"no max impulse for {model}")
 
 
-FALL_SEARCH_STEP = 0.02
-"""The fall video's push: the smallest of max x (1 + 2% k), k = 1 ... FALL_SEARCH_STEPS, that falls when simulated
-(the bisection's smallest failing size may be where the table's *optimization* failed, which the frontier's gains
-can still hold)."""
-FALL_SEARCH_STEPS = 25
+FALL_SEARCH_RATIO = 1.04
+"""The fall video's push is the smallest impulse above the max that is seen to fall: first a geometric grid
+max x 1.04^k (k = 1 ... FALL_SEARCH_STEPS, up to about 3x), then FALL_SEARCH_FINE sizes between the last balanced
+and the first failing size of that grid. (The bisection's smallest failing size may be where the table's
+*optimization* failed, which the frontier's gains can still hold.)"""
+FALL_SEARCH_STEPS = 28
+FALL_SEARCH_FINE = 10
 FALL_SEARCH_HORIZON_S = 3.0
 
 
-def _first_fall_above(bm: Any, controller: str, best: float, failed: float | None) -> float:
-    """The smallest impulse just above ``best`` that the controller is seen to fail (one batch of simulations)."""
+def _fails(bm: Any, controller: str, sizes: Sequence[float]) -> list[bool]:
+    """Which impulses at the head fall within ``FALL_SEARCH_HORIZON_S`` (one batch of simulations)."""
     import numpy as np
 
     from mjbalance.figures import choose_controller
     from mjbalance.pushes import Push
     from mjbalance.sim import LinearFeedback, SimConfig, simulate
 
-    sizes = [best * (1 + FALL_SEARCH_STEP * k) for k in range(1, FALL_SEARCH_STEPS + 1)]
-    if failed is not None and failed > best:
-        sizes = sorted({float(failed), *sizes})
-    pushes = [Push("impulse", round(x, 4), 1, "head") for x in sizes]
+    pushes = [Push("impulse", float(x), 1, "head") for x in sizes]
     chosen = [choose_controller(bm, controller, p) for p in pushes]
     ctrl = LinearFeedback(np.stack([c.gains for c in chosen]), np.stack([c.desired_state for c in chosen]))
     res = simulate(bm, ctrl, pushes, config=SimConfig(horizon_s=FALL_SEARCH_HORIZON_S, nthread=1, record=False))
-    falls = [p.size for p, f in zip(pushes, res.failed, strict=True) if f]
-    if not falls:
-        raise MjBalanceError(f"{bm.name} kept balance up to {pushes[-1].size:g} N.s: no fall found above {best:g}")
-    return float(min(falls))
+    return [bool(f) for f in res.failed]
+
+
+def _first_fall_above(bm: Any, controller: str, best: float) -> float:
+    """The smallest impulse just above ``best`` that the controller is seen to fail."""
+    coarse = [round(best * FALL_SEARCH_RATIO**k, 4) for k in range(1, FALL_SEARCH_STEPS + 1)]
+    failed = _fails(bm, controller, coarse)
+    if not any(failed):
+        raise MjBalanceError(f"kept balance up to {coarse[-1]:g} N.s: no fall found above {best:g} N.s")
+    i = failed.index(True)
+    lo, hi = (best if i == 0 else coarse[i - 1]), coarse[i]
+    fine = [round(lo + (hi - lo) * (k + 1) / FALL_SEARCH_FINE, 4) for k in range(FALL_SEARCH_FINE)]
+    fine_failed = _fails(bm, controller, fine)
+    return fine[fine_failed.index(True)] if any(fine_failed) else hi
 
 
 def _video_controller(bm: Any, controller: str, push: Any) -> tuple[Any, str]:
@@ -370,13 +379,19 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
     table = []
     for model in models:
         try:
-            best, failed, controller, source = _video_sizes(model, ctx)
+            best, _, controller, source = _video_sizes(model, ctx)
         except (MjBalanceError, ModuleMissing) as e:
             table.append([model, "-", "-", f"no max impulse: {e}", "-", "-", "-", "-"])
             continue
         bm = load_model(model, foot="pinned")
-        above = _first_fall_above(bm, controller, best, failed)
+        try:
+            above = _first_fall_above(bm, controller, best)
+        except MjBalanceError as e:
+            table.append([model, controller, f"{best:g} N.s", f"no fall video: {e}", "-", "-", "-", "-"])
+            above = None
         for label, size in (("recovery", best), ("fall", above)):
+            if size is None:
+                continue
             push = Push("impulse", round(float(size), 4), 1, "head")
             path = out / f"{model}_{label}.mp4"
             ctrl, note = _video_controller(bm, controller, push)
