@@ -767,15 +767,17 @@ def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.nda
     from mjbalance.sim import SimConfig, simulate
 
     uff = prob.feedforward(z[None])[0]
-    gains = prob.gains
+    gains, per_knot = prob.gains, prob.per_knot
 
     class Replay:
         def reset(self, n_cases: int) -> None:
-            pass
+            self.held = np.zeros((n_cases, len(gains)))
 
         def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
             k = min(round(time_s / C.CONTROL_PERIOD_S), len(uff) - 1)
-            return uff[k] - np.concatenate([q, qd], axis=1) @ gains.T
+            if k % per_knot == 0:  # the feedback is sampled at the knots, as in the optimization
+                self.held = uff[k] - np.concatenate([q, qd], axis=1) @ gains.T
+            return self.held
 
     push = Push(kind, prob.push_n(z), direction, location)
     out = {}
