@@ -62,7 +62,7 @@ CACHE_PATH = Path(__file__).resolve().parent / "limits_cache.json"
 KINDS: tuple[str, ...] = ("impulse", "constant")
 UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
 
-TRAJOPT_VERSION = 2
+TRAJOPT_VERSION = 3
 """Bump when the trajectory optimization changes, so that cached bounds are recomputed."""
 
 _BISECT_REL_TOL = 1e-5
@@ -423,8 +423,11 @@ _U_FF_MAX = 3.0
 _TRUST = 1.3
 """Each maximization round may raise the push by at most this factor over the last feasible one (beyond the frontier
 the robot falls, where gradients say nothing)."""
-_ROUNDS = 8
-"""Maximization rounds per start (each ends when SLSQP stops; the next starts from its best feasible point)."""
+_ROUNDS = 14
+"""Most maximization rounds per start (each ends when SLSQP stops; the next starts from its best feasible point)."""
+_TRUST_MIN = 0.01
+"""The search ends when a round may raise the push by less than this fraction (after failed rounds divide the
+region's growth by 3: 30%, 10%, 3.3%, 1.1%)."""
 
 
 def knot_lqr_gains(bm: BalanceModel, per_knot: int) -> np.ndarray:
@@ -725,25 +728,28 @@ def trajopt_bound(
         if z_lo is None:
             runs.append({"start": i, "push": 0.0, "feasible_start": False})
             continue
-        # maximize the push within a trust region above the last feasible one, round after round
-        nit = 0
-        for _ in range(_ROUNDS):
+        # maximize the push within a trust region above the last feasible one, round after round; a round that
+        # finds nothing better shrinks the region, and the search ends when the region is below _TRUST_MIN
+        nit, trust, rounds = 0, _TRUST, 0
+        while rounds < _ROUNDS and trust - 1 >= _TRUST_MIN:
+            rounds += 1
             prob.best = (-math.inf, None)
             res = scipy.optimize.minimize(
                 lambda z: -z[0],
                 z_lo,
                 jac=lambda z: -np.eye(len(z))[0],
-                bounds=[(lo, min(lo * _TRUST, s_max))] + [(-_U_FF_MAX, _U_FF_MAX)] * (prob.nz - 1),
+                bounds=[(lo, min(lo * trust, s_max))] + [(-_U_FF_MAX, _U_FF_MAX)] * (prob.nz - 1),
                 constraints=constraints,
                 method="SLSQP",
                 options={"maxiter": config.maxiter, "ftol": 1e-8},
             )
             nit += int(res.nit)
             if prob.best[1] is None or prob.best[0] <= lo * (1 + 1e-4):
-                break
+                trust = 1 + (trust - 1) / 3
+                continue
             lo, z_lo = prob.best[0], prob.best[1]
         runs.append({"start": i, "push": prob.push_n(z_lo), "feasible_start": True, "slsqp_iterations": nit,
-                     "last_message": str(res.message)})  # fmt: skip
+                     "rounds": rounds, "final_trust": trust, "last_message": str(res.message)})  # fmt: skip
         if prob.push_n(z_lo) > best:
             best, best_z = prob.push_n(z_lo), z_lo
     pushes = [r["push"] for r in runs]
