@@ -13,11 +13,13 @@ Fig. 12    four_link    constant    10, 20, 30, 40, 50, 60 N                join
 =========  ===========  ==========  ======================================  ==================================
 
 The paper's curves come from its optimized controller, so each curve uses the ``table`` controller (the shipped push
-table) where the table has an entry for the push; Fig. 8 adds the ``lqr`` controller it compares with. Where a model
-has no table yet, the figure uses ``lqr`` and says so in its title. A push beyond the table's largest balanced entry
-(its frontier) is simulated with the gains and desired state of that largest entry, which is the best the table
-holds, and the legend says so. Every push size is drawn: a case that fails is drawn up to its failure, with an ``x``
-at the failure and "fell at T s (reason)" in the legend, so pushes our models cannot hold are shown, not dropped.
+table) where the table has an entry for the push; Fig. 8 adds the LQR it compares with, whose desired state is, as
+in the paper ("moves to the equilibrium state") and in ``maxpush``'s LQR rows, the equilibrium of the constant push.
+Where a model has no table yet, the figure uses ``lqr`` and says so in its title. A push beyond the table's largest
+balanced entry (its frontier) is simulated with the gains and desired state of that largest entry, which is the best
+the table holds, and the legend says so. Every push size is drawn: a case that fails is drawn up to its failure,
+with an ``x`` at the failure and "fell at T s (reason)" in the legend, so pushes our models cannot hold are shown,
+not dropped.
 
 The default foot is ``pinned`` (the paper's welded ankle); ``foot="contact"`` redraws them on the real foot.
 """
@@ -133,14 +135,15 @@ def choose_controller(
 ) -> CaseController:
     """The gains and desired state of one curve (see the module docstring for the table's frontier and fallback)."""
     if name == "lqr":
+        xd, note = lqr_desired_state(bm, push)
         from mjbalance.lqr import solve_lqr
 
-        return CaseController("lqr", "lqr", "", solve_lqr(bm).gains, np.zeros(2 * bm.n_joints))
+        return CaseController("lqr", "lqr", note, solve_lqr(bm).gains, xd)
     if name != "table":
         raise MjBalanceError(f"figures draw the table or lqr controller, not {name!r}")
     mod = _table_module()
     if mod is None:
-        return _lqr_fallback(bm, "mjbalance.table is not available")
+        return _lqr_fallback(bm, "mjbalance.table is not available", push)
     try:
         t = mod.cached_table(bm.name, table)
         e = t.lookup_push(bm, push)
@@ -151,9 +154,9 @@ def choose_controller(
             foot = t.check_model(bm)
             es = t.balanced_entries(foot, push.kind, push.location, push.direction)
         except TableError:
-            return _lqr_fallback(bm, f"no push table for {bm.name} ({bm.foot_variant}): {err}")
+            return _lqr_fallback(bm, f"no push table for {bm.name} ({bm.foot_variant}): {err}", push)
         if not es or push.size <= es[-1]["size"]:
-            return _lqr_fallback(bm, str(err))
+            return _lqr_fallback(bm, str(err), push)
         top = es[-1]
         note = f"beyond the table's frontier: gains of its largest entry, {top['size']:.4g} {PUSH_UNITS[push.kind]}"
         return CaseController(
@@ -161,10 +164,30 @@ def choose_controller(
         )
 
 
-def _lqr_fallback(bm: BalanceModel, why: str) -> CaseController:
+def lqr_desired_state(bm: BalanceModel, push: Push) -> tuple[np.ndarray, str]:
+    """The LQR's desired state as in the paper's comparison (and ``maxpush``'s LQR rows): upright for an impulse,
+    the equilibrium leaning into a constant push (``mjbalance.equilibrium``); upright, with a note, where there is
+    none within the joint limits or the module is missing."""
+    upright = np.zeros(2 * bm.n_joints)
+    if push.kind == "impulse" or push.size == 0:
+        return upright, ""
+    try:
+        from mjbalance.equilibrium import NoEquilibriumError, desired_state
+    except ModuleNotFoundError as e:
+        if e.name != "mjbalance.equilibrium":
+            raise
+        return upright, "LQR to upright: mjbalance.equilibrium is not available"
+    try:
+        return np.asarray(desired_state(bm, push), float), ""
+    except NoEquilibriumError as e:
+        return upright, f"LQR to upright: {e}"
+
+
+def _lqr_fallback(bm: BalanceModel, why: str, push: Push) -> CaseController:
     from mjbalance.lqr import solve_lqr
 
-    return CaseController("table", "lqr", why, solve_lqr(bm).gains, np.zeros(2 * bm.n_joints))
+    xd, note = lqr_desired_state(bm, push)
+    return CaseController("table", "lqr", "; ".join(n for n in (why, note) if n), solve_lqr(bm).gains, xd)
 
 
 @dataclass
@@ -333,7 +356,7 @@ def draw_figure(spec: FigureSpec, curves: dict[str, Curves], bm: BalanceModel, q
         axes = grid
         axes[0, 0].legend(fontsize=6.5, loc="best")
     if spec.panels == "paths":
-        ctrl_text = f"optimized: {ctrl_text}"
+        ctrl_text = f"solid: {ctrl_text}; dashed: LQR to the equilibrium"
     quick_text = ", quick: short horizon" if quick else ""
     fig.suptitle(f"{spec.paper}\n({ctrl_text}, {bm.foot_variant} foot{quick_text})", fontsize=10)
     return fig

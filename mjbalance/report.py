@@ -263,16 +263,19 @@ def section_figures(cfg: ReportConfig, ctx: dict) -> Section:
     ]
     files = [out / "figures.json"]
     for r in results:
-        cases = next(iter(r.cases.values()))
-        fell = [f"{c['size']:g}" for c in cases if not c["balanced"]]
         used = sorted({c["controller_used"] for cs in r.cases.values() for c in cs})
         md.append(f"### {r.spec.paper}")
         md.append("")
         md.append(f"![{r.name}]({_rel(r.path, cfg.out_dir)})")
         md.append("")
-        line = f"Controllers: {', '.join(used)}. " + (
-            f"Fell: {', '.join(fell)} {r.spec.unit}." if fell else "Every push balanced."
-        )
+        outcomes = []
+        for cases in r.cases.values():
+            fell = [f"{c['size']:g}" for c in cases if not c["balanced"]]
+            who = "/".join(sorted({c["controller_used"] for c in cases}))
+            outcomes.append(
+                f"{who}: " + (f"fell at {', '.join(fell)} {r.spec.unit}" if fell else "every push balanced")
+            )
+        line = f"Controllers: {', '.join(used)}. " + "; ".join(outcomes) + "."
         if r.notes:
             line += " Notes: " + "; ".join(r.notes)
         md += [line, ""]

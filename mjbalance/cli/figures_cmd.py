@@ -25,11 +25,13 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     out = {"out": args.out, "foot": args.foot, "quick": args.quick, "figures": [r.summary() for r in results]}
     lines = []
     for r in results:
-        cases = next(iter(r.cases.values()))
-        fell = [f"{c['size']:g}" for c in cases if not c["balanced"]]
+        parts = []
+        for cases in r.cases.values():
+            fell = [f"{c['size']:g}" for c in cases if not c["balanced"]]
+            used = "/".join(sorted({c["controller_used"] for c in cases}))
+            parts.append(f"{used}: " + (f"fell at {', '.join(fell)} {r.spec.unit}" if fell else "all balanced"))
         lines.append(
-            f"{r.path}: {r.spec.paper}; {len(cases)} pushes"
-            + (f", fell: {', '.join(fell)} {r.spec.unit}" if fell else ", all balanced")
+            f"{r.path}: {r.spec.paper}; {len(r.spec.sizes)} pushes; {'; '.join(parts)}"
             + (f" ({'; '.join(r.notes)})" if r.notes else "")
         )
     return out, "\n".join(lines)
