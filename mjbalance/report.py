@@ -207,9 +207,12 @@ def section_contact(cfg: ReportConfig, ctx: dict) -> Section:
     table = []
     for model, s in result["summary"].items():
         for ctrl, c in s.get("controllers", {}).items():
-            table.append([model, ctrl, c["pinned_balanced_rows"], "yes" if c["foot_flat"] else "no",
-                          c["max_ankle_torque"], 1000 * c["min_cop_margin_m"], c["max_pitch_rad"],
-                          1000 * c["max_slip_m"], c["worst_push"]])  # fmt: skip
+            margin, slip = c.get("min_cop_margin_m"), c.get("max_slip_m")
+            flat = c.get("foot_flat")
+            table.append([model, ctrl, c.get("pinned_balanced_rows", c.get("rows")),
+                          "-" if flat is None else "yes" if flat else "no", c.get("max_ankle_torque"),
+                          None if margin is None else 1000 * margin, c.get("max_pitch_rad"),
+                          None if slip is None else 1000 * slip, c.get("worst_push")])  # fmt: skip
     md.append(_md_table(header, table))
     md += ["", "Verdict per model:", ""]
     for model, s in result["summary"].items():
