@@ -279,7 +279,7 @@ def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
     out: dict = {"model": bm.name, "pushes": source, "static": static_envelope(bm), "controllers": {}}
     for ctrl in sorted({r["controller"] for r in rows}):
         mine = [r for r in rows if r["controller"] == ctrl]
-        premise = [r for r in mine if r.get("pinned_balanced", True)] or mine
+        premise = [r for r in mine if r.get("pinned_balanced") is not False] or mine
         foot_bad = [r for r in premise if contact_reasons(r)]
         fell_flat = [r for r in premise if r["verdict"] == "violated" and not contact_reasons(r)]
         kinds = Counter(reason.split(":")[0] for r in foot_bad for reason in contact_reasons(r))
@@ -306,6 +306,7 @@ def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
     answers = []
     for ctrl, s in out["controllers"].items():
         n = s["pinned_balanced_rows"]
+        which = "it has gains for" if ctrl == "table_contact" else "it balances pinned"
         fell = f", {s['fell_with_flat_foot']} fall with the foot flat" if s["fell_with_flat_foot"] else ""
         if s["min_cop_margin_m"] is None:
             tail = f"; the sole leaves the floor entirely at {s['worst_push']}"
@@ -315,12 +316,12 @@ def summarize(bm: BalanceModel, rows: list[dict], source: str) -> dict:
                 f"(= {s['min_cop_margin_torque_reserve_nm']:.1f} N.m of ankle torque) at {s['worst_push']}"
             )
         if s["foot_flat"]:
-            answers.append(f"{ctrl}: yes, the foot stays flat under all {n} pushes it balances pinned{fell}{tail}")
+            answers.append(f"{ctrl}: yes, the foot stays flat under all {n} pushes {which}{fell}{tail}")
         else:
             what = ", ".join(f"{k} {c}" for k, c in s["violation_kinds"].items())
             answers.append(
-                f"{ctrl}: no, the foot tilts or slides under {s['contact_violated']} of the {n} pushes it balances "
-                f"pinned ({what}){fell}{tail}"
+                f"{ctrl}: no, the foot tilts or slides under {s['contact_violated']} of the {n} pushes {which} "
+                f"({what}){fell}{tail}"
             )
     out["answer"] = "; ".join(answers)
     return out
@@ -343,7 +344,13 @@ def validate_model(
             continue
         g = gains_for(ctrl, name)
         verdicts = run_pushes(bm, g, push_set.pushes, config)
-        pinned = pinned_balanced(name, g, push_set.pushes, config)
+        # the premise under test: the push is balanced on the paper's pinned foot (table_contact was made on the
+        # contact foot, so every push it has gains for counts)
+        pinned = (
+            [None] * len(push_set.pushes)
+            if ctrl == "table_contact"
+            else pinned_balanced(name, g, push_set.pushes, config)
+        )
         for p, v, ok in zip(push_set.pushes, verdicts, pinned, strict=True):
             if v is not None:
                 rows.append({**_row(bm, ctrl, p, v), "pinned_balanced": ok})
