@@ -411,14 +411,15 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
                           v["frames_per_s"]])  # fmt: skip
             files.append(path)
     if rows:
-        first = rows[0]
+        # the animated image shows the richest strategy recovering: the last model with a recovery video
+        first = [r for r in rows if r["kind"] == "recovery"][-1]
         gif = out / f"{first['model']}_{first['kind']}.gif"
-        gif_cfg = render.VideoConfig(width_px=240, height_px=180, fps=10.0)
+        gif_cfg = render.VideoConfig(width_px=320, height_px=240, fps=10.0)
         bm = load_model(first["model"], foot="pinned")
         push = Push("impulse", first["size_ns"], 1, "head")
         ctrl, _ = _video_controller(bm, first["controller"], push)
         result = render.simulate_for_video(bm, ctrl, push, horizon)
-        title = f"{push.text()} | {first['controller']}"
+        title = f"{push.size:.1f} N.s, head"  # short: the GIF is small
         render.write_video(gif, render.replay_frames(bm, result, 0, push, gif_cfg, title=title), gif_cfg)
         files.append(gif)
         md += [f"![{gif.stem}]({_rel(gif, cfg.out_dir)})", ""]
