@@ -538,17 +538,17 @@ def real_foot_table1(
 
 def format_table1(rows: list[dict]) -> str:
     """Text rendering of ``real_foot_table1``."""
-    lines = [f"{'model':<11}{'kind':<9}{'dir':>4}  {'controller':<10}{'pinned':>9}{'contact':>9}  limit"]
+    lines = [f"{'model':<11}{'kind':<9}{'dir':>4}  {'controller':<14}{'pinned':>8}{'contact':>9}  limit"]
     for r in rows:
         pinned = "-" if r.get("pinned_max") is None else f"{r['pinned_max']:.4g}"
         contact = "-" if r.get("contact_max") is None else f"{r['contact_max']:.4g}"
         lines.append(
-            f"{r['model']:<11}{r['kind']:<9}{r['direction']:>+4d}  {r['controller']:<10}{pinned:>9}{contact:>9}  "
+            f"{r['model']:<11}{r['kind']:<9}{r['direction']:>+4d}  {r['controller']:<14}{pinned:>8}{contact:>9}  "
             f"{r.get('limit') or r.get('error', '')[:60]}"
         )
     lines.append("pinned: table: its largest balanced entry (the pinned frontier), lqr: maxpush on the pinned foot;")
-    lines.append("contact: the largest push the real")
-    lines.append("foot keeps flat under the same gains; limit: what stops the next size (foot_tilt, torque_limit, ...)")
+    lines.append("contact: the largest push the real foot keeps flat under the same gains (table_contact: the")
+    lines.append("table's contact-foot chains); limit: what stops the next size (controller_frontier: the gains end)")
     return "\n".join(lines)
 
 
