@@ -46,6 +46,7 @@ class CompareConfig:
         horizon_s: simulated time per candidate.
         seed: encoder noise seed of the online runs.
         noise_deg: encoder noise of the online runs, degrees.
+        burst_as: the online controller's ``OnlineConfig.burst_as``.
     """
 
     foot: str = "pinned"
@@ -56,6 +57,7 @@ class CompareConfig:
     horizon_s: float = VERIFY_HORIZON_S
     seed: int = 0
     noise_deg: float = 0.1
+    burst_as: str = "constant"
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -76,7 +78,7 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
 
     sizes = np.asarray(sizes, float)
     est = EstimatorConfig(noise_deg=config.noise_deg)
-    ctl = OnlineController(bm, table, OnlineConfig(seed=config.seed), est)
+    ctl = OnlineController(bm, table, OnlineConfig(seed=config.seed, burst_as=config.burst_as), est)
     pushes = [Push(kind, float(s), direction, site) for s in sizes]
     res = simulate(bm, ctl, pushes, config=SimConfig(horizon_s=config.horizon_s, nthread=1, record=False))
     return res.balanced
@@ -146,6 +148,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "site": config.site,
         "noise_deg": config.noise_deg,
         "seed": config.seed,
+        "burst_as": config.burst_as,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,

@@ -72,14 +72,19 @@ class OnlineConfig:
     Attributes:
         hold_s: how long the controller chosen for a detected impulse is held after the impulse ended.
         seed: seed of the encoder noise.
+        burst_as: what a burst (kind not yet known) is looked up as: ``constant`` (below 1.5x the frontier, the
+            default) or ``impulse`` (always the projected impulse).
     """
 
     hold_s: float = 2.0
     seed: int = 0
+    burst_as: str = "constant"
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
             raise MjBalanceError(f"online hold_s must be a finite number >= 0, got {self.hold_s!r}")
+        if self.burst_as not in ("constant", "impulse"):
+            raise MjBalanceError(f"online burst_as must be constant or impulse, got {self.burst_as!r}")
 
 
 class OnlineController(EstimatingController):
@@ -182,7 +187,9 @@ class OnlineController(EstimatingController):
             return self._lookup(case, "impulse", held[0], held[1], held[2])  # a smaller burst during the hold
         if force < SIGNIFICANT_SIGMA * est.force_std_n:
             return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
-        if force <= IMPULSE_FORCE_FACTOR * self._constant_frontier(est.site, direction):
+        if self.online.burst_as == "constant" and force <= IMPULSE_FORCE_FACTOR * self._constant_frontier(
+            est.site, direction
+        ):
             return self._lookup(case, "constant", force, direction, est.site)
         return self._lookup(case, "impulse", projected, direction, est.site)
 
@@ -211,6 +218,7 @@ def online_controller(
     noise_deg: float | None = None,
     seed: int = 0,
     hold_s: float = OnlineConfig.hold_s,
+    burst_as: str = OnlineConfig.burst_as,
     estimator: EstimatorConfig | None = None,
     **_: Any,
 ) -> OnlineController:
@@ -218,4 +226,4 @@ def online_controller(
     est = estimator or EstimatorConfig()
     if noise_deg is not None:
         est = EstimatorConfig(**{**est.__dict__, "noise_deg": float(noise_deg)})
-    return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed), est)
+    return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed, burst_as=burst_as), est)
