@@ -18,10 +18,14 @@ from __future__ import annotations
 
 import functools
 import inspect
+import os
 from collections.abc import Callable
 from typing import Any
 
-from dm_control.rl import control
+# Headless by default: dm_control picks its OpenGL backend at import (GLFW needs a display). The user's choice wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from dm_control.rl import control  # noqa: E402
 from dm_control.utils import containers
 
 from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES
