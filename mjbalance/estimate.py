@@ -698,6 +698,7 @@ def run_estimate(
     t = np.array([e.time_s for e in hist])
     est = np.array([e.force_n for e in hist])
     # the true force acting over the period that ended at each measurement (what the estimate can know)
+    assert res.push_force_n is not None  # record=True
     true = np.zeros(n)
     true[1:] = res.push_force_n[0, : n - 1]
     true_loc = [push.location_at(max(0.0, float(x) - C.CONTROL_PERIOD_S)) for x in t]

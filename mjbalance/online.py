@@ -107,6 +107,7 @@ class OnlineController(EstimatingController):
         self._none = self.table.lookup(bm, "impulse", 0.0, 1, site="head" if "head" in bm.site_names else None,
                                        height_m=None if "head" in bm.site_names else bm.com_height_m)  # fmt: skip
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._frontiers: dict[tuple[str, int], float] = {}
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
@@ -195,14 +196,14 @@ class OnlineController(EstimatingController):
 
     def _constant_frontier(self, site: str, direction: int) -> float:
         """The largest balanced constant entry at the site with entries nearest to ``site`` (0 if none)."""
-        key = ("frontier", site, direction)
-        if key not in self._cache:
+        key = (site, direction)
+        if key not in self._frontiers:
             sites = self.table.sites(self.foot, "constant")
             height = self.bm.site_height_m(site)
             near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
             es = self.table.balanced_entries(self.foot, "constant", near, direction) if near else []
-            self._cache[key] = es[-1]["size"] if es else 0.0
-        return self._cache[key]
+            self._frontiers[key] = es[-1]["size"] if es else 0.0
+        return self._frontiers[key]
 
     def policy(self, case: int, est: PushEstimate) -> np.ndarray:
         self._update_held(case, est)
