@@ -11,8 +11,9 @@ each from the previous optimum (continuation). Without, it finds the table's fro
 
 Chains run in worker processes (``ProcessPoolExecutor``, default) or Ray tasks (``backend="ray"``). Each finished
 entry is sent back through a queue; the driver alone merges it into the table and saves the file atomically, so a
-killed run keeps every finished entry. A rerun replays each chain: an attempt whose size is already in the file is
-read back instead of optimized again (the chain's steps are deterministic), so it resumes where it stopped.
+killed run keeps every finished entry (and, under a lock, re-reads the file first, so two drivers extending different
+chains of one file do not overwrite each other). A rerun replays each chain: an attempt whose size is already in the
+file is read back instead of optimized again (the chain's steps are deterministic), so it resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -120,6 +121,10 @@ def run_chain(
         return rec
 
     if spec.sizes is not None:
+        # continuation from the file: start from the largest balanced entry below the first size, if any
+        below = [r for sz, r in known.items() if r.get("all_balanced") and sz < min(spec.sizes)]
+        if below:
+            best["gains"] = np.asarray(max(below, key=lambda r: r["size"])["gains"], float)
         for s in sorted(spec.sizes):
             attempt(s)
         sink(("done", spec.key, {"stop_reason": "explicit sizes"}))
@@ -267,6 +272,10 @@ def sweep(
     todo = []
     for s in specs:
         st = table.chains.setdefault(s.key, {})
+        if s.sizes is not None and "settings" in st:
+            ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": list(s.sizes)}
+            if ext not in st.setdefault("extensions", []):
+                st["extensions"].append(ext)
         st.setdefault("settings", {"optimize": OptimizeConfig(**config_kwargs).describe(), "resolution": s.resolution,
                                    "sizes": None if s.sizes is None else list(s.sizes)})  # fmt: skip
         if st.get("done") and s.sizes is None:
@@ -278,9 +287,12 @@ def sweep(
             and int(e["direction"]) == s.direction
         }  # fmt: skip
         todo.append((s, known, st))
-    table.save(out)
+    _save_merged(table, out, [], {s.key for s in specs})
     counts = {"entries_written": 0, "chains": len(todo), "chains_done": 0, "skipped_done": len(specs) - len(todo)}
     t0 = time.perf_counter()
+
+    mine_entries: list[dict] = []
+    mine_chains: set[str] = {s.key for s, _, _ in todo}
 
     def handle(msg: tuple) -> None:
         kind, key, payload = msg
@@ -297,7 +309,10 @@ def sweep(
             st.update(payload)
             st["done"] = True
             counts["chains_done"] += 1
-        table.save(out)
+        if kind == "entry":
+            mine_entries.append(payload)
+        mine_chains.add(key)
+        _save_merged(table, out, mine_entries, mine_chains)
         if progress:
             progress({"kind": kind, "chain": key, **counts, "cost": payload.get("cost"),
                       "size": payload.get("size"), "all_balanced": payload.get("all_balanced")})  # fmt: skip
@@ -309,6 +324,33 @@ def sweep(
     else:
         _run_ray(todo, workers, address, config_kwargs, handle, extra_penalty)
     return {"out": str(out), **counts, "wall_time_s": round(time.perf_counter() - t0, 2)}
+
+
+def _save_merged(table, out: Path, mine_entries: list[dict], mine_chains: set[str]) -> None:
+    """Save ``table`` so that another driver writing the same file meanwhile loses nothing: under a lock, the file
+    is read again, this driver's entries and chains are put on top of it, and the result replaces it atomically."""
+    import fcntl
+
+    from mjbalance.table import load_table
+
+    lock = out.with_name(f".{out.name}.lock")
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            if out.exists():
+                disk = load_table(table.model, out, check_fingerprints=False)
+                for e in mine_entries:
+                    disk.put_entry(e)
+                for key in mine_chains:
+                    disk.chains[key] = table.chains.get(key, {})
+                for foot, fp in table.doc["fingerprints"].items():
+                    disk.doc["fingerprints"].setdefault(foot, fp)
+                table.doc["entries"] = disk.entries
+                table.doc["chains"] = disk.chains
+                table.doc["fingerprints"] = disk.doc["fingerprints"]
+            table.save(out)
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 class _QueueSink:

@@ -27,6 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resolution", type=positive_float, default=None, help="frontier bisection resolution (0.02)")
     p.add_argument("--horizon", type=positive_float, default=None, help="optimization horizon, s (default 2)")
     p.add_argument("--maxiter", type=int, default=None, help="SLSQP iterations per entry (default 12)")
+    p.add_argument("--ftol", type=positive_float, default=None, help="SLSQP tolerance on the scaled cost (1e-4)")
     p.add_argument("--workers", type=int, default=1, help="parallel chains (processes or Ray tasks)")
     p.add_argument("--backend", default="local", help="local (process pool) or ray")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
@@ -74,6 +75,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["horizon_s"] = args.horizon
     if args.maxiter is not None:
         cfg["maxiter"] = args.maxiter
+    if args.ftol is not None:
+        cfg["ftol"] = args.ftol
     specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION)
     bar = None
     if not args.no_progress:
