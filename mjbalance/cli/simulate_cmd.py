@@ -8,14 +8,14 @@ from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, check_threads, model_from_args, positive_float
 from mjbalance.controllers import controller_names, make_controller
 from mjbalance.io import atomic_write_npz
-from mjbalance.pushes import parse_push
+from mjbalance.pushes import parse_any_push
 from mjbalance.sim import SimConfig, simulate
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate one push under one controller")
     add_model_args(p)
-    p.add_argument("--push", required=True, help="e.g. impulse:10@head, constant:-20@chest,t=0.5")
+    p.add_argument("--push", required=True, help="e.g. impulse:10@head, constant:-20@chest,t=0.5, step:20>35@head,t=1")
     p.add_argument("--controller", default="lqr", help="lqr, table or online (where available)")
     p.add_argument("--table", default=None, help="push table JSON (default: the shipped table of the model)")
     p.add_argument("--horizon", type=positive_float, default=3.0, help="simulated time, s (default 3)")
@@ -27,8 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     bm = model_from_args(args)
-    push = parse_push(args.push)
-    bm.push_point(push.location)  # validate the location before building anything
+    push = parse_any_push(args.push)
+    for location in push.locations():  # validate the locations before building anything
+        bm.push_point(location)
     options = {"table": args.table} if args.table else {}
     if args.controller not in controller_names():
         make_controller(args.controller, bm, push)  # raises with the valid names
