@@ -19,4 +19,13 @@ for foot in pinned contact; do
       --directions +1,-1 --resolution 0.05 --maxiter 5 --workers 1 --no-progress --out "mjbalance/data/tables/$m.json"
   done
 done
+# 4. push the pinned head frontier of three_link and four_link further: explicit sizes above it, each continued from
+#    the largest balanced entry below, with 30 iterations and ftol 1e-8 (the capped runs stop on the fall-penalty
+#    plateau after one iteration)
+.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 13,13.5,14,14.5,15 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance optimize --model three_link --foot pinned --kind constant --sites head --directions +1 \
+  --sizes 38,40,42,44,46 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 13.6,14.5,15.5,16.5,17.5 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
 echo "all tables done"
