@@ -31,8 +31,8 @@ exact from below only if the optimizer found the global optimum: a controller th
 trajectory the optimizer missed, not a violation of physics. Convergence check: on one_link it recovers the exact
 bound within 1% (tests).
 
-Multi-link results are cached in ``limits_cache.json`` next to this module, keyed by model fingerprint, MuJoCo
-version and the method's configuration, and recomputed when any of them differ.
+Multi-link results are cached in ``data/limits_cache.json``, keyed by model fingerprint, MuJoCo version and the
+method's configuration and version, and recomputed (on request) when any of them differ.
 """
 
 from __future__ import annotations
@@ -56,8 +56,9 @@ from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json
 from mjbalance.models import BalanceModel, build_spec
 
-CACHE_PATH = Path(__file__).resolve().parent / "limits_cache.json"
-"""Cached trajectory-optimization bounds (recomputed when the model fingerprint or MuJoCo version differ)."""
+CACHE_PATH = C.DATA_DIR / "limits_cache.json"
+"""Cached trajectory-optimization bounds (recomputed when the model fingerprint or MuJoCo version differ); it ships
+with the package (``data/*.json``)."""
 
 KINDS: tuple[str, ...] = ("impulse", "constant")
 UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
