@@ -202,9 +202,12 @@ class PushTable:
         ]  # fmt: skip
         largest = ok[-1]["size"] if ok else None
         above = [s for s in failed if largest is None or s > largest]
+        stored = chain.get("smallest_failed")
+        if stored is not None and largest is not None and stored <= largest:
+            stored = None  # superseded by a later extension of the chain
         return {
             "largest_balanced": largest,
-            "smallest_failed": min(above) if above else chain.get("smallest_failed"),
+            "smallest_failed": min(above) if above else stored,
             "unit": PUSH_UNITS[kind],
             "done": bool(chain.get("done", False)),
             "stop_reason": chain.get("stop_reason"),

@@ -28,4 +28,8 @@ done
   --sizes 38,40,42,44,46 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
 .venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
   --sizes 13.6,14.5,15.5,16.5,17.5 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
+.venv/bin/mjbalance optimize --model two_link --foot pinned --kind constant --sites head --directions +1 \
+  --sizes 42,44,46 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/two_link.json
+.venv/bin/mjbalance optimize --model four_link --foot pinned --kind constant --sites head --directions +1 \
+  --sizes 48,55,62,70,80 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
 echo "all tables done"
