@@ -552,16 +552,21 @@ def format_table1(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+FOOT_AWARE_GRID: tuple[float, ...] = tuple(round(0.5 + 0.1 * i, 1) for i in range(11))
+"""Push sizes of the foot-aware comparison, as fractions of the table's frontier P (0.5 P ... 1.5 P)."""
+
+
 def foot_aware_comparison(
     name: str, kind: str = "impulse", direction: int = 1, site: str = "head", config: ValidateConfig = ValidateConfig()
 ) -> dict:
     """How much push capacity the pinned-foot table loses on the real foot, and how much a foot-aware entry wins back.
 
-    At the table's frontier entry (its largest balanced push, size P), the contact foot's largest push that passes
-    the contact checks (``contact_max_push``, up to 2 P) under: ``table_lookup`` (the table's gains per size, as
-    validate uses them), ``frontier_entry`` (the frontier entry's gains for every size), ``reoptimized`` (that entry
-    optimized again on the contact foot by issue 3's ``optimize_gains``, started from it) and ``foot_aware`` (the
-    same with ``contact.cop_penalty`` added). Desired states are the table's lookup for each size in every variant.
+    At the table's frontier entry (its largest balanced pinned push, size P), each variant's gains run on the contact
+    foot over the sizes ``FOOT_AWARE_GRID`` x P; ``holds_up_to`` is the largest grid size up to which every size
+    passes the contact checks. Variants: ``table_lookup`` (the table's gains per size, as validate uses them; None
+    above P), ``frontier_entry`` (the frontier entry's gains at every size), ``reoptimized`` (that entry optimized
+    again on the contact foot by issue 3's ``optimize_gains``, started from it) and ``foot_aware`` (the same with
+    ``contact.cop_penalty`` added). Desired states: the table's lookup (the frontier's above P).
     """
     from mjbalance.contact import cop_penalty
     from mjbalance.optimize import OptimizeConfig, optimize_gains
@@ -578,27 +583,40 @@ def foot_aware_comparison(
     top_gains = lookup(Push(kind, top, direction, site))
     if top_gains is None:
         raise MjBalanceError(f"the {name} table gives no gains at its own frontier {top}")
-    k_top = top_gains[0]
+    sizes = [round(f * top, 4) for f in FOOT_AWARE_GRID]
+    pushes = [Push(kind, x, direction, site) for x in sizes]
 
     def with_gains(k: np.ndarray) -> GainsFor:
         def f(p: Push):
-            g = lookup(p) if p.size <= top else lookup(Push(kind, top, direction, site))
+            g = lookup(p) if p.size <= top else top_gains
             return None if g is None else (k, g[1])
 
         return f
 
-    out: dict = {"model": name, "kind": kind, "site": site, "direction": direction, "pinned_frontier": top}
+    def scan(gains: GainsFor) -> dict:
+        vs = run_pushes(bm, gains, pushes, config)
+        ok = [v is not None and v.holds for v in vs]
+        upto = None
+        for x, good in zip(sizes, ok, strict=True):
+            if not good:
+                break
+            upto = x
+        at_p = vs[FOOT_AWARE_GRID.index(1.0)]
+        return {
+            "holds_up_to": upto,
+            "holds": ok,
+            "at_frontier": None if at_p is None else at_p.verdict,
+            "cop_margin_at_frontier_m": None if at_p is None else round(at_p.min_cop_margin_m, 5),
+        }
+
     t0 = time.perf_counter()
-    out["table_lookup"] = contact_max_push(bm, lookup, kind, site, direction, top, config=config)["max_size"]
-    out["frontier_entry"] = contact_max_push(bm, with_gains(k_top), kind, site, direction, None, config=config)
+    out: dict = {"model": name, "kind": kind, "site": site, "direction": direction, "pinned_frontier": top}
+    out.update(sizes=sizes, table_lookup=scan(lookup), frontier_entry=scan(with_gains(top_gains[0])))
     for label, extra in (("reoptimized", None), ("foot_aware", cop_penalty)):
-        res = optimize_gains(bm, Push(kind, top, direction, site), start_gains=k_top,
+        res = optimize_gains(bm, Push(kind, top, direction, site), start_gains=top_gains[0],
                              config=OptimizeConfig(nthread=config.nthread), extra_penalty=extra)  # fmt: skip
-        out[label] = contact_max_push(bm, with_gains(np.asarray(res.gains)), kind, site, direction, None,
-                                      config=config)  # fmt: skip
+        out[label] = scan(with_gains(np.asarray(res.gains)))
         out[label]["optimizer_all_balanced"] = res.all_balanced
-    for key in ("frontier_entry", "reoptimized", "foot_aware"):
-        out[key] = {k: out[key][k] for k in ("max_size", "limit", "optimizer_all_balanced") if k in out[key]}
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     return out
 
