@@ -1,6 +1,9 @@
-"""The contact verdicts the shipped report states stay true: every scenario of ``mjbalance/data/contact_validity.json``
-(written by ``mjbalance validate --foot-sweep --out mjbalance/data/contact_validity.json``) is simulated again and must give the
-same verdict, and the out-of-envelope scenarios must stay violated for the stated reason.
+"""The contact verdicts the shipped report states stay true.
+
+Every scenario of ``mjbalance/data/contact_validity.json`` (written by
+``mjbalance validate --foot-sweep --out mjbalance/data/contact_validity.json``) is simulated again and must give
+the same verdict, the stated shortest feet must still hold (and the next shorter evaluated ones still tilt), and the
+out-of-envelope scenarios must stay violated for the stated reason.
 
 A report made with other push tables or another MuJoCo than the ones installed is stale: the suite fails and says
 how to write it again (the verdicts it states are then unproven).
