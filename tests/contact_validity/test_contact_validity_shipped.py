@@ -36,12 +36,16 @@ def report():
         pytest.fail(
             f"the report was made with MuJoCo {doc['mujoco_version']}, this is {mujoco.__version__}; {REGENERATE}"
         )
-    for model, checksum in doc["table_checksums"].items():
-        t = _load_table(model)
-        now = None if t is None else t.doc.get("checksum")
-        if now != checksum:
-            pytest.fail(f"the report's {model} table ({checksum}) is not the shipped one ({now}); {REGENERATE}")
     return doc
+
+
+def _require_same_table(doc, model):
+    """A model's rows were made with its table then; fail (stale report) if the shipped table is another one."""
+    checksum = doc["table_checksums"].get(model)
+    t = _load_table(model)
+    now = None if t is None else t.doc.get("checksum")
+    if now != checksum:
+        pytest.fail(f"the report's {model} table ({checksum}) is not the shipped one ({now}); {REGENERATE}")
 
 
 def _groups(doc):
@@ -56,6 +60,7 @@ def test_stated_verdicts_still_hold(report, model):
     groups = {k: v for k, v in _groups(report).items() if k[0] == model}
     if not groups:
         pytest.skip(f"the report has no rows for {model}")
+    _require_same_table(report, model)
     config = ValidateConfig(horizon_s=report["config"]["horizon_s"], nthread=1)
     bm = load_model(model, foot="contact")
     for (_, controller), rows in groups.items():
@@ -117,6 +122,7 @@ def test_stated_shortest_feet_still_hold_and_shorter_ones_still_tilt(report):
         pytest.skip("the report has no foot sweep (write it with --foot-sweep)")
     config = ValidateConfig(horizon_s=report["config"]["horizon_s"], nthread=1)
     for model, sweep, at, below in cases:
+        _require_same_table(report, model)
         sp = sweep_pushes(model, report["foot_sweep"][model]["controller"], config)
         key = "holds" if sweep == "sole" else "heel_violated"
         now = pushes_hold(model, at["toe_m"], at["heel_m"], sp, config)
