@@ -312,7 +312,12 @@ def simulate(
             sd = sensordata
             found_rec[:, k] = sd[:, foot_sl.start]
             grf_rec[:, k] = sd[:, foot_sl.start + 1 : foot_sl.start + 4]
+            # the sensor's point is force-weighted; the centre of pressure also removes the net moment about it
+            # (contacts lie in the floor plane, so c_x = p_x - tau_y / F_z)
             cop_rec[:, k] = sd[:, foot_sl.start + 7 : foot_sl.start + 10]
+            fz = grf_rec[:, k, 2]
+            loaded = fz > 1e-9
+            cop_rec[loaded, k, 0] -= sd[loaded, foot_sl.start + 5] / fz[loaded]
             if bm.root_qpos_adr is not None:
                 foot_rec[:, k] = qpos[:, bm.root_qpos_adr]
         # failure checks at the start of each period (the state the controller sees)

@@ -141,3 +141,18 @@ def test_bad_config_and_state_are_refused(model_cache):
         simulate(bm, _lqr(bm), [])
     with pytest.raises(MjBalanceError, match="unknown site"):
         simulate(bm, _lqr(bm), [Push("impulse", 1.0, 1, "elbow")])
+
+
+def test_recorded_cop_is_the_centre_of_pressure_of_the_contact_forces(model_cache):
+    """The recorded CoP (sensor point less tau_y / F_z) matches one computed from MuJoCo's contact list."""
+    from mjbalance import contact
+
+    bm = model_cache("two_link")
+    push = parse_push("impulse:12@head")
+    result = simulate(bm, _lqr(bm), [push], config=SimConfig(horizon_s=1.0, nthread=1))
+    replay = contact.contact_trace(bm, result, [push])
+    cop = np.asarray(replay.cop_x_m)[0]
+    n = min(len(cop), result.cop.shape[1])
+    loaded = np.isfinite(cop[:n])
+    assert loaded.sum() > 50
+    assert np.abs(result.cop[0, :n, 0][loaded] - cop[:n][loaded]).max() < 1e-3
