@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     )
     out = b.to_json()
     if not args.details:
-        out["details"] = {k: v for k, v in out["details"].items() if k not in ("torques_nm", "starts", "config")}
+        out["details"] = {k: v for k, v in out["details"].items() if k not in ("feedforward_nm", "starts", "config")}
     sign = "+" if b.direction > 0 else "-"
     text = (
         f"{b.model} ({b.foot}) {b.kind} push at {b.site} toward {sign}x: bound {b.bound:.4g} {b.unit} "
