@@ -753,11 +753,11 @@ def trajopt_bound(
                      "rounds": rounds, "final_trust": trust, "last_message": str(res.message)})  # fmt: skip
         if prob.push_n(z_lo) > best:
             best, best_z = prob.push_n(z_lo), z_lo
-    pushes = [r["push"] for r in runs]
+    pushes = [r["push"] for r in runs if r["push"] > 0] or [0.0]
     details: dict[str, Any] = {
         "config": dataclasses.asdict(config),
         "starts": runs,
-        "spread_rel": (max(pushes) - min(pushes)) / max(pushes) if max(pushes) > 0 else math.nan,
+        "spread_rel": (max(pushes) - min(pushes)) / max(pushes) if max(pushes) > 0 else math.nan,  # feasible starts
         "n_variables": prob.nz,
     }
     if best_z is not None:

@@ -233,7 +233,6 @@ def test_ground_wrench_removes_the_push() -> None:
     np.testing.assert_allclose(corrected, d2.sensordata[adr : adr + 6], atol=1e-8)
 
 
-@pytest.mark.slow
 def test_trajopt_recovers_the_exact_one_link_bound(one_pinned: BalanceModel) -> None:
     """Direct shooting, one start, 1.2 s horizon (the exact lean stops by 0.94 s at 99.5% of the bound), on one_link:
     within 1% of the exact bound."""
