@@ -4,11 +4,6 @@ Standing Control".
 The public names below are the library behind the ``mjbalance`` command: whatever the command does, these do too.
 """
 
-import os
-
-# Headless by default: mujoco/dm_control renderers pick their OpenGL backend when first used; the user's choice wins.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.lqr import LqrSolution, solve_lqr
 from mjbalance.models import BalanceModel, FootGeometry, load_model

@@ -1,6 +1,10 @@
 """Controllers behind one small interface (``sim.Controller``), built by name.
 
-- ``lqr``: the paper's baseline, LQR gains for upright standing; for a constant push the desired state is still upright.
+- ``lqr``: the paper's baseline, LQR gains for upright standing, aimed at the paper's desired state for the push:
+  upright for an impulse, the leaning equilibrium for a constant push (paper Sec. 2.2, Fig. 8: the LQR trajectories
+  "move to the equilibrium state"); upright where the push is unknown, time-varying or has no equilibrium inside
+  the joint limits.
+- ``lqr_upright``: the same gains, always aimed upright.
 - ``table``: desired state and gains looked up in the push table for the (known) push (``mjbalance.table``).
 - ``online``: the push estimated online by the EKF, then looked up (``mjbalance.estimate``).
 
@@ -50,9 +54,23 @@ def make_controller(name: str, bm: BalanceModel, push: PushLike | None = None, *
 
 @register("lqr")
 def lqr_controller(bm: BalanceModel, push: PushLike | None = None, **_: Any) -> Controller:
-    """LQR for standing upright (the same gains for every push)."""
-    sol = solve_lqr(bm)
-    return LinearFeedback(gains=sol.gains, desired_state=np.zeros(2 * bm.n_joints))
+    """LQR gains aimed at the paper's desired state for ``push`` (the equilibrium for a constant push)."""
+    from mjbalance.equilibrium import NoEquilibriumError, desired_state
+    from mjbalance.pushes import Push
+
+    target = np.zeros(2 * bm.n_joints)
+    if isinstance(push, Push) and push.kind == "constant":
+        try:
+            target = desired_state(bm, push)
+        except NoEquilibriumError:
+            pass
+    return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=target)
+
+
+@register("lqr_upright")
+def lqr_upright_controller(bm: BalanceModel, push: PushLike | None = None, **_: Any) -> Controller:
+    """LQR for standing upright, whatever the push."""
+    return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=np.zeros(2 * bm.n_joints))
 
 
 def _load_optional() -> None:
