@@ -15,6 +15,7 @@ Each builder takes the model and the push the case will see (the ``table`` contr
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,32 @@ from mjbalance.lqr import solve_lqr
 from mjbalance.models import BalanceModel
 from mjbalance.pushes import PushLike
 from mjbalance.sim import Controller, LinearFeedback
+
+
+@dataclass
+class SwitchedTarget(LinearFeedback):
+    """The paper's feedback whose desired state switches from ``desired_state`` (upright) to ``after`` (the push's
+    equilibrium) when the push starts; the cost is measured from ``after``, the state the controller settles to."""
+
+    after: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    switch_time_s: float = 0.0
+
+    def reset(self, n_cases: int) -> None:
+        before = self.desired_state
+        self.desired_state = self.after
+        super().reset(n_cases)
+        self.after = self.desired_state
+        self.desired_state = np.broadcast_to(np.asarray(before, float), self.after.shape)
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        target = self.after if time_s >= self.switch_time_s - 1e-9 else self.desired_state
+        err = np.concatenate([q, qd], axis=1) - target
+        return -np.einsum("cij,cj->ci", self.gains, err)
+
+    @property
+    def cost_reference(self) -> np.ndarray:
+        return self.after
+
 
 ControllerBuilder = Callable[..., Controller]
 _BUILDERS: dict[str, ControllerBuilder] = {}
@@ -58,13 +85,14 @@ def lqr_controller(bm: BalanceModel, push: PushLike | None = None, **_: Any) -> 
     from mjbalance.equilibrium import NoEquilibriumError, desired_state
     from mjbalance.pushes import Push
 
-    target = np.zeros(2 * bm.n_joints)
-    if isinstance(push, Push) and push.kind == "constant":
+    upright = np.zeros(2 * bm.n_joints)
+    gains = solve_lqr(bm).gains
+    if isinstance(push, Push) and push.kind == "constant" and push.size > 0:
         try:
-            target = desired_state(bm, push)
+            return SwitchedTarget(gains, upright, desired_state(bm, push), push.start_s)
         except NoEquilibriumError:
             pass
-    return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=target)
+    return LinearFeedback(gains=gains, desired_state=upright)
 
 
 @register("lqr_upright")

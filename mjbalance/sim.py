@@ -248,8 +248,8 @@ def simulate(
     x0[:, :nj] = _per_case(q0, nj, n_cases, "initial angles")
     x0[:, nj:] = _per_case(qd0, nj, n_cases, "initial velocities")
     controller.reset(n_cases)
-    if cost_reference is None:
-        cost_reference = getattr(controller, "desired_state", np.zeros(2 * nj))
+    if cost_reference is None:  # the controller's own target if it has one, else upright
+        cost_reference = getattr(controller, "cost_reference", getattr(controller, "desired_state", np.zeros(2 * nj)))
     x_ref = check_state(cost_reference, nj, n_cases, "cost reference")
 
     model = bm.model

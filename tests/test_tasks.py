@@ -10,7 +10,6 @@ import mujoco
 import numpy as np
 import pytest
 from dm_control.rl import control
-from mjbalance.tasks.policies import ControllerPolicy, RandomPolicy, ZeroPolicy, run_episode
 
 from mjbalance import tasks
 from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES
@@ -19,6 +18,7 @@ from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.maxpush import max_push
 from mjbalance.pushes import Push, PushProfile
 from mjbalance.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.tasks.policies import ControllerPolicy, RandomPolicy, ZeroPolicy, run_episode
 
 SHORT_S = 0.3
 """Episode length of the per-task checks: 30 control steps."""
@@ -311,7 +311,9 @@ def test_lqr_episode_matches_sim(model, task):
     env = tasks.load(model, task, task_kwargs={"random": 5, "time_limit": horizon, "size": size, "direction": 1})
     episode = run_episode(env, ControllerPolicy(env, "lqr"))
     bm, push = env.physics.balance_model, env.task.push
-    res = simulate(bm, make_controller("lqr", bm, push), [push], config=SimConfig(horizon_s=horizon, nthread=1))
+    # the task's reward measures errors from upright (see tasks.balance), so the cost is compared from upright
+    res = simulate(bm, make_controller("lqr", bm, push), [push], cost_reference=np.zeros(2 * bm.n_joints),
+                   config=SimConfig(horizon_s=horizon, nthread=1))  # fmt: skip
     q = np.array([o["joint_angles"] for o in episode.observations])
     assert episode.fail_reason is None and not res.failed[0]
     assert q.shape == res.q[0].shape
@@ -406,6 +408,7 @@ def test_unknown_controller_policy_raises():
 def test_gymnasium_view_passes_check_env():
     pytest.importorskip("shimmy")
     from gymnasium.utils.env_checker import check_env
+
     from mjbalance.tasks.gym_env import make_gym_env
 
     env = make_gym_env("two_link", "impulse", task_kwargs={"time_limit": 0.5})
