@@ -5,7 +5,8 @@ shared, noisy machine:
 
 - ``closed_loop``: ``sim.simulate`` (the paper's feedback every 10 ms, failure checks and cost) on ``mujoco.batch``;
 - ``open_loop``: ``mujoco.rollout`` of the same number of physics steps with zero torques (the physics limit);
-- ``naive``: a plain Python loop over one ``MjData`` per case, computing the same feedback with numpy.
+- ``naive``: a plain Python loop over one ``MjData`` per case doing the same job: the same feedback with numpy, the
+  paper's cost and the failure checks every control period.
 
 Rates count physics substeps (2 ms) per second, summed over cases.
 """
@@ -22,7 +23,7 @@ import numpy as np
 from mjbalance import constants as C
 from mjbalance.lqr import solve_lqr
 from mjbalance.models import load_model
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.sim import FOOT_TIP_RAD, LinearFeedback, SimConfig, simulate
 
 
 @dataclass(frozen=True)
@@ -89,14 +90,28 @@ def run_bench(config: BenchConfig = BenchConfig()) -> dict:
         opened()
         t_open = _best(opened, config.repeats)
 
+    lo, hi = bm.joint_range_rad[:, 0], bm.joint_range_rad[:, 1]
+    body_floor = bm.sensor_slice(C.BODY_FLOOR_SENSOR).start
+    pitch_adr = None if bm.root_qpos_adr is None else bm.root_qpos_adr[2]
+
     def naive() -> None:
+        """The same job as ``simulate`` (feedback, the paper's cost, the failure checks), one case at a time."""
         d = mujoco.MjData(m)
         for c in range(config.naive_cases):
             mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)
             d.qpos[bm.qpos_adr] = q0[c]
+            mujoco.mj_forward(m, d)
+            cost, failed = 0.0, False
             for _ in range(n_ctrl):
-                x = np.concatenate([d.qpos[bm.qpos_adr], d.qvel[bm.dof_adr]])
-                d.ctrl[bm.actuator_ids] = np.clip(-gains @ x, -bm.torque_limit_nm, bm.torque_limit_nm)
+                q, qd = d.qpos[bm.qpos_adr], d.qvel[bm.dof_adr]
+                failed = failed or bool(
+                    np.any(q < lo) or np.any(q > hi) or d.sensordata[body_floor] > 0
+                    or (pitch_adr is not None and abs(d.qpos[pitch_adr]) > FOOT_TIP_RAD)
+                )  # fmt: skip
+                x = np.concatenate([q, qd])
+                tau = np.clip(-gains @ x, -bm.torque_limit_nm, bm.torque_limit_nm)
+                cost += C.CONTROL_PERIOD_S * (x @ x + C.TORQUE_COST_WEIGHT * tau @ tau)
+                d.ctrl[bm.actuator_ids] = tau
                 for _ in range(substeps):
                     mujoco.mj_step(m, d)
 
