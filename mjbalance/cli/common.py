@@ -37,3 +37,35 @@ def check_threads(n: int) -> int:
     if n < 0:
         raise MjBalanceError(f"--threads must be >= 0 (0: one per CPU), got {n}")
     return n
+
+
+def csv_list(text: str) -> list[str]:
+    """The non-empty items of a comma-separated option."""
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def csv_choices(text: str, valid: tuple[str, ...] | list[str], what: str) -> list[str]:
+    """A comma-separated option whose items must all be ``valid``; raises naming the first that is not."""
+    items = csv_list(text)
+    for item in items:
+        if item not in valid:
+            raise MjBalanceError(f"unknown {what} {item!r}; valid: {', '.join(valid)}")
+    return items
+
+
+_DIRECTIONS = {"+": 1, "+1": 1, "1": 1, "right": 1, "-": -1, "-1": -1, "left": -1}
+
+
+def direction(text: str) -> int:
+    """One push direction (argparse type): ``+``/``+1``/``right`` is +x, ``-``/``-1``/``left`` is -x."""
+    if text.strip() not in _DIRECTIONS:
+        raise argparse.ArgumentTypeError(f"direction must be + or - (or +1/-1), got {text!r}")
+    return _DIRECTIONS[text.strip()]
+
+
+def directions(text: str) -> list[int]:
+    """A comma-separated list of directions (``+1,-1`` for both)."""
+    items = csv_list(text)
+    if not items or any(d not in _DIRECTIONS for d in items):
+        raise MjBalanceError(f"--directions must be +1, -1 or both (+1,-1), got {text!r}")
+    return [_DIRECTIONS[d] for d in items]

@@ -6,7 +6,8 @@ import argparse
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import positive_float
+from mjbalance.cli.common import csv_choices, csv_list, positive_float
+from mjbalance.cli.common import directions as parse_directions
 from mjbalance.compare import CompareConfig, compare, format_table
 from mjbalance.errors import MjBalanceError
 
@@ -28,20 +29,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    models = [m.strip() for m in args.models.split(",") if m.strip()]
-    for m in models:
-        if m not in C.MODEL_NAMES:
-            raise MjBalanceError(f"unknown model {m!r}; valid: {', '.join(C.MODEL_NAMES)}")
+    models = csv_choices(args.models, C.MODEL_NAMES, "model")
     if args.table and len(models) != 1:
         raise MjBalanceError("--table needs exactly one model in --models")
-    try:
-        directions = tuple(int(d) for d in args.directions.split(","))
-    except ValueError:
-        raise MjBalanceError(f"--directions must be +1, -1 or +1,-1, got {args.directions!r}") from None
+    directions = tuple(parse_directions(args.directions))
     config = CompareConfig(
         foot=args.foot,
         site=args.site,
-        kinds=tuple(k.strip() for k in args.kinds.split(",")),
+        kinds=tuple(csv_list(args.kinds)),
         directions=directions,
         horizon_s=args.horizon,
         seed=args.seed,

@@ -5,16 +5,9 @@ from __future__ import annotations
 import argparse
 
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import add_model_args, model_from_args
+from mjbalance.cli.common import add_model_args, direction, model_from_args
 from mjbalance.errors import MjBalanceError
 from mjbalance.limits import KINDS, viability_bound
-
-
-def _direction(text: str) -> int:
-    table = {"+": 1, "+1": 1, "1": 1, "-": -1, "-1": -1}
-    if text not in table:
-        raise argparse.ArgumentTypeError(f"direction must be + or -, got {text!r}")
-    return table[text]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_model_args(p, default_foot="pinned")
     p.add_argument("--kind", required=True, help="impulse (0.1 s, N.s) or constant (N)")
     p.add_argument("--site", default="head", help="push site (head, chest, hip, knee) or BODY+HEIGHT")
-    p.add_argument("--direction", type=_direction, default=1, help="+ (toward +x, default) or -")
+    p.add_argument("--direction", type=direction, default=1, help="+ (toward +x, default) or -")
     p.add_argument("--method", default="auto", help="auto (exact for one_link, trajopt otherwise), exact, trajopt")
     p.add_argument("--no-cache", action="store_true", help="recompute a trajectory-optimization bound (minutes)")
     p.add_argument("--details", action="store_true", help="include the convergence details (and torques) in --json")

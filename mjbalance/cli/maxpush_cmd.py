@@ -5,15 +5,8 @@ from __future__ import annotations
 import argparse
 
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import add_model_args, check_threads, model_from_args, positive_float
+from mjbalance.cli.common import add_model_args, check_threads, direction, model_from_args, positive_float
 from mjbalance.errors import MjBalanceError
-
-
-def _direction(text: str) -> int:
-    table = {"+": 1, "+1": 1, "1": 1, "right": 1, "-": -1, "-1": -1, "left": -1}
-    if text not in table:
-        raise argparse.ArgumentTypeError(f"direction must be + or - (or +1/-1), got {text!r}")
-    return table[text]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +14,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_model_args(p)
     p.add_argument("--kind", required=True, help="impulse or constant")
     p.add_argument("--site", default="head", help="push site (default head)")
-    p.add_argument("--direction", type=_direction, default=1, help="+ (toward +x, default) or -")
+    p.add_argument("--direction", type=direction, default=1, help="+ (toward +x, default) or -")
     p.add_argument(
         "--controller", default="lqr", help="lqr (equilibrium target for constant pushes), lqr_upright or table"
     )

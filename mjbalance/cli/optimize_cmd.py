@@ -7,13 +7,10 @@ import sys
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import positive_float
+from mjbalance.cli.common import csv_choices, csv_list, positive_float
+from mjbalance.cli.common import directions as parse_directions
 from mjbalance.errors import MjBalanceError
 from mjbalance.pushes import PUSH_KINDS
-
-
-def _csv(text: str) -> list[str]:
-    return [t.strip() for t in text.split(",") if t.strip()]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -42,30 +39,19 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
 
     if args.model not in C.MODEL_NAMES:
         raise MjBalanceError(f"unknown model {args.model!r}; valid: {', '.join(C.MODEL_NAMES)}")
-    feet = _csv(args.foot)
-    for f in feet:
-        if f not in C.FOOT_VARIANTS:
-            raise MjBalanceError(f"unknown foot {f!r}; valid: {', '.join(C.FOOT_VARIANTS)}")
-    kinds = _csv(args.kind)
-    for k in kinds:
-        if k not in PUSH_KINDS:
-            raise MjBalanceError(f"unknown push kind {k!r}; valid: {', '.join(PUSH_KINDS)}")
-    try:
-        directions = [int(float(d)) for d in _csv(args.directions)]
-    except ValueError:
-        raise MjBalanceError(f"--directions must be +1, -1 or both, got {args.directions!r}") from None
-    if any(d not in (1, -1) for d in directions):
-        raise MjBalanceError(f"--directions must be +1, -1 or both, got {args.directions!r}")
+    feet = csv_choices(args.foot, C.FOOT_VARIANTS, "foot")
+    kinds = csv_choices(args.kind, PUSH_KINDS, "push kind")
+    directions = parse_directions(args.directions)
     from mjbalance.models import load_model
 
     bm = load_model(args.model, foot="pinned")
-    sites = _csv(args.sites)
+    sites = csv_list(args.sites)
     for s in sites:
         bm.site_id(s)
     sizes = None
     if args.sizes:
         try:
-            sizes = [float(s) for s in _csv(args.sizes)]
+            sizes = [float(s) for s in csv_list(args.sizes)]
         except ValueError:
             raise MjBalanceError(f"--sizes must be numbers, got {args.sizes!r}") from None
         if any(not s > 0 for s in sizes):

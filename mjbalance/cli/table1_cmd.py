@@ -6,11 +6,9 @@ import argparse
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.errors import MjBalanceError
-
-
-def _csv(text: str) -> list[str]:
-    return [t.strip() for t in text.split(",") if t.strip()]
+from mjbalance.cli.common import csv_choices
+from mjbalance.cli.common import directions as parse_directions
+from mjbalance.pushes import PUSH_KINDS
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,24 +27,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> tuple[list, str]:
     from mjbalance.table1 import render, table1
 
-    models = _csv(args.models)
-    for m in models:
-        if m not in C.MODEL_NAMES:
-            raise MjBalanceError(f"unknown model {m!r}; valid: {', '.join(C.MODEL_NAMES)}")
-    feet = _csv(args.feet)
-    for f in feet:
-        if f not in C.FOOT_VARIANTS:
-            raise MjBalanceError(f"unknown foot {f!r}; valid: {', '.join(C.FOOT_VARIANTS)}")
-    try:
-        directions = [int(float(d)) for d in _csv(args.directions)]
-    except ValueError:
-        raise MjBalanceError(f"--directions must be +1, -1 or both, got {args.directions!r}") from None
-    if any(d not in (1, -1) for d in directions):
-        raise MjBalanceError(f"--directions must be +1, -1 or both, got {args.directions!r}")
+    models = csv_choices(args.models, C.MODEL_NAMES, "model")
+    feet = csv_choices(args.feet, C.FOOT_VARIANTS, "foot")
+    directions = parse_directions(args.directions)
     rows = table1(
         models,
         feet,
-        _csv(args.kinds),
+        csv_choices(args.kinds, PUSH_KINDS, "push kind"),
         directions,
         table_dir=args.table_dir,
         nthread=args.threads,
