@@ -204,19 +204,23 @@ def push_schedule(
     force = np.zeros((n, n_steps))
     body = np.zeros((n, n_steps), dtype=int)
     point = np.zeros((n, n_steps, 3))
-    cache: dict[str, tuple[int, np.ndarray]] = {}
+    points: dict[str, tuple[int, np.ndarray]] = {}
+    first_case: dict[PushLike, int] = {}  # an optimization repeats each push for every perturbed gain set
     for c, push in enumerate(pushes):
         if push is None:
             continue
+        if push in first_case:
+            j = first_case[push]
+            force[c], body[c], point[c] = force[j], body[j], point[j]
+            continue
+        first_case[push] = c
         for loc in push.locations():
-            if loc not in cache:
-                cache[loc] = bm.push_point(loc)
+            if loc not in points:
+                points[loc] = bm.push_point(loc)
         for k in range(n_steps):
             t0 = k * period_s
             force[c, k] = push.mean_force_n(t0, t0 + period_s)
-            b, p = cache[push.location_at(t0)]
-            body[c, k] = b
-            point[c, k] = p
+            body[c, k], point[c, k] = points[push.location_at(t0)]
     return force, body, point
 
 
