@@ -76,7 +76,7 @@ def chain_key(foot: str, kind: str, site: str, direction: int) -> str:
     return f"{foot}/{kind}/{site}/{direction:+d}"
 
 
-def reoptimize_hint(model: str, foot: str = "pinned") -> str:
+def reoptimize_hint(model: str, foot: str = "pinned,contact") -> str:
     return f"re-optimize with: mjbalance optimize --model {model} --foot {foot} --out FILE (then pass --table FILE)"
 
 
