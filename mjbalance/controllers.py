@@ -24,7 +24,7 @@ from mjbalance.errors import MjBalanceError
 from mjbalance.lqr import solve_lqr
 from mjbalance.models import BalanceModel
 from mjbalance.pushes import PushLike
-from mjbalance.sim import Controller, LinearFeedback
+from mjbalance.sim import Controller, LinearFeedback, check_state
 
 
 @dataclass
@@ -36,11 +36,8 @@ class SwitchedTarget(LinearFeedback):
     switch_time_s: float = 0.0
 
     def reset(self, n_cases: int) -> None:
-        before = self.desired_state
-        self.desired_state = self.after
         super().reset(n_cases)
-        self.after = self.desired_state
-        self.desired_state = np.broadcast_to(np.asarray(before, float), self.after.shape)
+        self.after = check_state(self.after, self.gains.shape[-2], n_cases, "desired state after the push starts")
 
     def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         target = self.after if time_s >= self.switch_time_s - 1e-9 else self.desired_state
