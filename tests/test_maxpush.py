@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mjbalance.maxpush import balanced_sizes, bisect_max, lqr_gains_for, max_push
-from mjbalance.table import default_path, load_table
+from mjbalance.table import load_table
 
 
 @pytest.mark.parametrize("site", ["head", "chest"])
@@ -39,8 +39,6 @@ def test_upright_lqr_holds_less_than_equilibrium_lqr(model_cache):
 
 
 def test_shipped_table_one_link_pinned_constant_head_within_2_percent(model_cache):
-    if not default_path("one_link").exists():
-        pytest.skip("shipped table not generated yet")
     bm = model_cache("one_link", "pinned")
     r = max_push(bm, "constant", "head", 1, "table")
     assert r.max == pytest.approx(50.0 / 1.314, rel=0.02)
@@ -49,8 +47,6 @@ def test_shipped_table_one_link_pinned_constant_head_within_2_percent(model_cach
 
 
 def test_shipped_table_not_worse_than_lqr(model_cache):
-    if not default_path("one_link").exists():
-        pytest.skip("shipped table not generated yet")
     bm = model_cache("one_link", "pinned")
     for d in (1, -1):
         assert max_push(bm, "impulse", "head", d, "table").max >= max_push(bm, "impulse", "head", d, "lqr").max

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import mjbalance.table as table_mod
 from mjbalance.cli import main
 from mjbalance.compare import step_following
 from mjbalance.controllers import controller_names, make_controller
@@ -15,19 +16,15 @@ from mjbalance.online import OnlineConfig, OnlineController
 from mjbalance.pushes import Push, parse_any_push
 from mjbalance.sim import SimConfig, simulate
 
-table_mod = pytest.importorskip("mjbalance.table")
 
-
-def _table_or_skip(model: str, kinds: tuple[str, ...] = ("impulse", "constant")):
-    """The shipped pinned table of ``model`` (made by the push-table work); skip while it lacks head entries."""
-    try:
-        table = table_mod.cached_table(model)
-    except TableError as e:
-        pytest.skip(f"no usable shipped table for {model}: {e}")
+def _shipped_table(model: str, kinds: tuple[str, ...] = ("impulse", "constant")):
+    """The shipped pinned table of ``model``; it must hold balanced head entries of these kinds, both directions."""
+    table = table_mod.cached_table(model)
     for kind in kinds:
         for direction in (1, -1):
-            if not table.balanced_entries("pinned", kind, "head", direction):
-                pytest.skip(f"the shipped {model} table has no pinned {kind} entries at the head ({direction:+d})")
+            assert table.balanced_entries("pinned", kind, "head", direction), (
+                f"the shipped {model} table has no pinned {kind} entries at the head ({direction:+d})"
+            )
     return table
 
 
@@ -42,7 +39,7 @@ def test_registered():
 
 @pytest.mark.parametrize("push", ["constant:25@head", "constant:-25@head", "impulse:8@head"])
 def test_balances_where_the_oracle_does(one_link, push):
-    _table_or_skip("one_link")
+    _shipped_table("one_link")
     p = parse_any_push(push)
     oracle = simulate(one_link, make_controller("table", one_link, p), [p], config=SimConfig(horizon_s=3, nthread=1))
     online = simulate(one_link, make_controller("online", one_link, p), [p], config=SimConfig(horizon_s=3, nthread=1))
@@ -50,7 +47,7 @@ def test_balances_where_the_oracle_does(one_link, push):
 
 
 def test_never_reads_the_push(one_link):
-    _table_or_skip("one_link")
+    _shipped_table("one_link")
     p = Push("constant", 20.0, 1, "head")
     told = make_controller("online", one_link, p, seed=5)
     untold = make_controller("online", one_link, None, seed=5)
@@ -60,7 +57,7 @@ def test_never_reads_the_push(one_link):
 
 
 def test_constant_push_follows_the_estimate(one_link):
-    table = _table_or_skip("one_link")
+    table = _shipped_table("one_link")
     p = Push("constant", 20.0, 1, "head")
     ctl = make_controller("online", one_link, p)
     simulate(one_link, ctl, [p], config=SimConfig(horizon_s=1.5, nthread=1))
@@ -75,7 +72,7 @@ def test_constant_push_follows_the_estimate(one_link):
 
 def test_impulse_controller_is_held_then_released():
     bm = load_model("two_link", foot="pinned")
-    table = _table_or_skip("two_link", ("impulse",))
+    table = _shipped_table("two_link", ("impulse",))
     p = Push("impulse", 8.0, 1, "head")
     ctl = OnlineController(bm, table, OnlineConfig(hold_s=0.5))
     simulate(bm, ctl, [p], config=SimConfig(horizon_s=1.5, nthread=1))
@@ -100,14 +97,14 @@ def test_impulse_controller_is_held_then_released():
 @pytest.mark.parametrize("push", ["step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1"])
 def test_step_changes_are_followed_within_half_a_second(push):
     bm = load_model("two_link", foot="pinned")
-    _table_or_skip("two_link")
+    _shipped_table("two_link")
     r = step_following(bm, parse_any_push(push), change_s=1.0, horizon_s=2.5)
     assert r["oracle_balanced"] and r["online_balanced"]
     assert r["follow_time_s"] is not None and r["follow_time_s"] <= 0.5
 
 
 def test_bad_input(one_link):
-    _table_or_skip("one_link")
+    _shipped_table("one_link")
     with pytest.raises(TableError, match="is for one_link, not two_link"):
         OnlineController(load_model("two_link", foot="pinned"), table_mod.cached_table("one_link"))
     with pytest.raises(MjBalanceError, match="noise_deg must be a finite number >= 0"):
@@ -117,7 +114,7 @@ def test_bad_input(one_link):
 
 
 def test_simulate_command_runs_online(capsys):
-    _table_or_skip("one_link")
+    _shipped_table("one_link")
     rc = main(["simulate", "--model", "one_link", "--foot", "pinned", "--push", "constant:20@head",
                "--controller", "online", "--horizon", "1", "--json"])  # fmt: skip
     assert rc == 0

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from mjbalance.constants import MODEL_NAMES
 from mjbalance.controllers import make_controller
 from mjbalance.errors import TableError
 from mjbalance.models import load_model
@@ -125,9 +126,9 @@ def test_table_controller_from_a_file(small_table):
 
 
 def test_shipped_tables_load_and_hold_both_feet_of_the_head_chains():
-    for model in ("one_link", "two_link"):
-        if not default_path(model).exists():
-            pytest.skip("shipped tables not generated yet")
+    """Every shipped table loads (schema, checksum, MuJoCo version, fingerprints of this build's models)."""
+    for model in MODEL_NAMES:
+        assert default_path(model).exists(), f"the shipped table of {model} is missing"
         t = load_table(model)
         bm = load_model(model, foot="pinned")
         e = t.lookup(bm, "impulse", 5.0, 1, site="head")

@@ -14,7 +14,7 @@ from dm_control.rl import control
 from mjbalance import tasks
 from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES
 from mjbalance.controllers import controller_names, make_controller
-from mjbalance.errors import MjBalanceError, TableError
+from mjbalance.errors import MjBalanceError
 from mjbalance.maxpush import max_push
 from mjbalance.pushes import Push, PushProfile
 from mjbalance.sim import LinearFeedback, SimConfig, simulate
@@ -372,10 +372,7 @@ def test_lqr_policy_survives_half_its_max_push_and_zero_torque_falls(model):
 def test_table_policy_survives_half_its_max_push_and_zero_torque_falls(model):
     """The shipped push table (optimized for the pinned foot) as a policy on ``impulse_pinned``."""
     bm = tasks.load(model, "impulse_pinned").physics.balance_model
-    try:
-        table_max = max_push(bm, "impulse", "head", 1, controller="table", resolution=0.05, nthread=1).max
-    except TableError as e:
-        pytest.skip(f"no usable shipped table for {model}: {e}")
+    table_max = max_push(bm, "impulse", "head", 1, controller="table", resolution=0.05, nthread=1).max
     assert table_max > 1.0
     _survive_and_fall(model, "impulse_pinned", "table", table_max / 2)
 
@@ -386,10 +383,7 @@ def test_every_registered_controller_runs_as_a_policy(name):
     (half the paper's 10 N.s and below the LQR's own maximum)."""
     kwargs = {"size": 6.0, "direction": 1, "start_s": 0.2, "time_limit": 2.0}
     env = tasks.load("one_link", "impulse_pinned", task_kwargs=kwargs)
-    try:
-        episode = run_episode(env, ControllerPolicy(env, name))
-    except TableError as e:
-        pytest.skip(f"{name}: {e}")
+    episode = run_episode(env, ControllerPolicy(env, name))
     assert not episode.fell and episode.n_steps == 200
     assert np.all(np.abs(episode.actions) <= env.physics.balance_model.torque_limit_nm)
     assert np.abs(episode.actions).max() > 1.0
