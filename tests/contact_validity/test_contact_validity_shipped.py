@@ -58,8 +58,7 @@ def _groups(doc):
 @pytest.mark.parametrize("model", C.MODEL_NAMES)
 def test_stated_verdicts_still_hold(report, model):
     groups = {k: v for k, v in _groups(report).items() if k[0] == model}
-    if not groups:
-        pytest.skip(f"the report has no rows for {model}")
+    assert groups, f"the shipped report has no rows for {model} (write it with mjbalance validate --foot-sweep)"
     _require_same_table(report, model)
     config = ValidateConfig(horizon_s=report["config"]["horizon_s"], nthread=1)
     bm = load_model(model, foot="contact")
@@ -118,8 +117,7 @@ def test_stated_shortest_feet_still_hold_and_shorter_ones_still_tilt(report):
     from mjbalance.footsweep import pushes_hold, sweep_pushes
 
     cases = _sweep_cases(report)
-    if not cases:
-        pytest.skip("the report has no foot sweep (write it with --foot-sweep)")
+    assert cases, "the shipped report has no foot sweep (write it with mjbalance validate --foot-sweep --out ...)"
     config = ValidateConfig(horizon_s=report["config"]["horizon_s"], nthread=1)
     for model, sweep, at, below in cases:
         _require_same_table(report, model)
