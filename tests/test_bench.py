@@ -1,0 +1,24 @@
+"""``mjbalance bench``: the document has every rate and the speedup bound is consistent (no timing asserted)."""
+
+import math
+
+from mjbalance.bench import BenchConfig, run_bench
+
+
+def test_bench_document_small():
+    doc = run_bench(BenchConfig(n_cases=4, nthread=1, horizon_s=0.1, naive_cases=2, repeats=1))
+    for key in (
+        "closed_loop_steps_per_s",
+        "open_loop_steps_per_s",
+        "naive_steps_per_s",
+        "physics_only_steps_per_s",
+        "ratio_to_open_loop",
+        "speedup_over_naive",
+        "speedup_bound",
+        "fraction_of_speedup_bound",
+    ):
+        assert math.isfinite(doc[key]) and doc[key] > 0, key
+    assert doc["physics_steps_per_case"] == 50
+    # the bound is nthread x (physics-only rate) / (naive rate), the fraction is the speedup over the bound
+    assert math.isclose(doc["speedup_bound"], 1 * doc["physics_only_steps_per_s"] / doc["naive_steps_per_s"])
+    assert math.isclose(doc["fraction_of_speedup_bound"], doc["speedup_over_naive"] / doc["speedup_bound"])
