@@ -82,3 +82,24 @@ def _solve_lqr(name: str, torque_weight: float) -> LqrSolution:
     if not radius < 1.0:
         raise MjBalanceError(f"LQR closed loop of {bm.name} is unstable (spectral radius {radius:.4f})")
     return LqrSolution(gains=k, cost_to_go=p, a=a, b=b, closed_loop_radius=radius)
+
+
+def weighted_lqr_gains(bm: BalanceModel, state_weights: np.ndarray, torque_weights: np.ndarray) -> np.ndarray:
+    """LQR gains (n, 2n) of the upright pinned model with diagonal weights Q = T diag(state_weights) and
+    R = T diag(torque_weights) (the paper's are ones and 0.02); raises if the closed loop is not stable."""
+    sol = solve_lqr(bm)
+    a, b = sol.a, sol.b
+    n = b.shape[1]
+    qw, rw = np.asarray(state_weights, float), np.asarray(torque_weights, float)
+    if qw.shape != (2 * n,) or rw.shape != (n,) or not (np.all(qw > 0) and np.all(rw > 0)):
+        raise MjBalanceError(f"LQR weights must be {2 * n} state and {n} torque weights > 0")
+    period = C.CONTROL_PERIOD_S
+    q, r = period * np.diag(qw), period * np.diag(rw)
+    try:
+        p = scipy.linalg.solve_discrete_are(a, b, q, r)
+    except (np.linalg.LinAlgError, ValueError) as e:
+        raise MjBalanceError(f"LQR with these weights has no solution for {bm.name}: {e}") from None
+    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+    if not np.max(np.abs(np.linalg.eigvals(a - b @ k))) < 1.0:
+        raise MjBalanceError(f"LQR with these weights does not stabilize {bm.name}")
+    return k

@@ -23,6 +23,13 @@ For one push (model, foot, kind, site, direction, size p):
 - **Start (continuation).** The paper starts from the LQR gains and each size from the previous size's optimum; we
   evaluate both (in one batch) and start from the better, so an entry is never worse than LQR on its own cases.
   The result is the best point evaluated (SLSQP may end on a worse one after a failed line search).
+- **Weighted-LQR starts** (``lqr_starts`` > 0, our addition): the paper's LQR is one point of a family of
+  stabilizing gains. Before SLSQP, ``lqr_starts`` LQR gains with random diagonal weights (log-uniform, state weights
+  10^-1.5..10^2 and torque weights 10^-1.5..10^1.5 times the paper's) are evaluated on the entry's cases in one batch,
+  then ``lqr_starts`` more with the best one's weights perturbed (0.25 decades, log-normal); the best of these joins
+  the other starts. SLSQP with finite differences is local and stalls on the fall-penalty plateau beyond the
+  frontier; a start that already keeps more cases balanced moves the frontier (measured: three_link and four_link
+  impulses at the head, see ``data/tables/README.md``). Seeded by ``start_seed``, so a table is reproducible.
 - **Check.** The result's cases are simulated again over ``verify_horizon_s`` (3 s, the max-push horizon);
   ``all_balanced`` is that.
 """
@@ -67,6 +74,8 @@ class OptimizeConfig:
     bound: float = 6.0
     fall_penalty: float = FALL_PENALTY
     nthread: int = 1
+    lqr_starts: int = 0
+    start_seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("horizon_s", "verify_horizon_s", "fd_step", "ftol", "bound"):
@@ -75,9 +84,16 @@ class OptimizeConfig:
                 raise MjBalanceError(f"optimize {name} must be a finite number > 0, got {v!r}")
         if self.maxiter < 1:
             raise MjBalanceError(f"optimize maxiter must be >= 1, got {self.maxiter}")
+        if self.lqr_starts < 0:
+            raise MjBalanceError(f"optimize lqr_starts must be >= 0, got {self.lqr_starts}")
 
     def describe(self) -> dict:
-        return asdict(self)
+        """The settings a table records (the start search only when it is on, so older records stay equal)."""
+        d = asdict(self)
+        if not self.lqr_starts:
+            d.pop("lqr_starts")
+            d.pop("start_seed")
+        return d
 
 
 @dataclass(frozen=True)
@@ -228,6 +244,47 @@ def gain_scale(bm: BalanceModel) -> np.ndarray:
     return np.maximum(k, GAIN_SCALE_FLOOR * k.max(axis=1, keepdims=True))
 
 
+LQR_STATE_WEIGHT_DECADES = (-1.5, 2.0)
+"""Range of the random state weights of the weighted-LQR starts, in decades around the paper's (1)."""
+LQR_TORQUE_WEIGHT_DECADES = (-1.5, 1.5)
+"""Range of the random torque weights, in decades around the paper's (0.02)."""
+LQR_WEIGHT_STEP_DECADES = 0.25
+"""Spread of the second stage's perturbations of the best weights, in decades."""
+
+
+def weighted_lqr_start(bm: BalanceModel, count: int, seed: int, run: Callable[[np.ndarray], Evaluation]) -> np.ndarray:
+    """The best of ``2 count`` LQR gains with random diagonal weights on the entry's cases (``run`` evaluates a
+    stack of gain sets in one batch): ``count`` log-uniform draws, then ``count`` perturbations of the best draw."""
+    from mjbalance import constants as C
+    from mjbalance.lqr import weighted_lqr_gains
+
+    n = bm.n_joints
+    rng = np.random.default_rng(seed)
+
+    def gains(log_w: np.ndarray) -> np.ndarray | None:
+        try:
+            return weighted_lqr_gains(bm, 10 ** log_w[: 2 * n], C.TORQUE_COST_WEIGHT * 10 ** log_w[2 * n :])
+        except MjBalanceError:
+            return None
+
+    best_log_w, best_cost, best_k = np.zeros(3 * n), math.inf, solve_lqr(bm).gains
+    for stage in range(2):
+        if stage == 0:
+            lw = np.concatenate(
+                [rng.uniform(*LQR_STATE_WEIGHT_DECADES, (count, 2 * n)),
+                 rng.uniform(*LQR_TORQUE_WEIGHT_DECADES, (count, n))], axis=1)  # fmt: skip
+        else:
+            lw = best_log_w + LQR_WEIGHT_STEP_DECADES * rng.standard_normal((count, 3 * n))
+        ks = [(w, k) for w in lw if (k := gains(w)) is not None]
+        if not ks:
+            continue
+        ev = run(np.stack([k for _, k in ks]))
+        i = int(np.argmin(ev.cost))
+        if ev.cost[i] < best_cost:
+            best_cost, best_log_w, best_k = float(ev.cost[i]), ks[i][0], ks[i][1]
+    return best_k
+
+
 def optimize_gains(
     bm: BalanceModel,
     push: Push,
@@ -252,6 +309,10 @@ def optimize_gains(
         )
 
     starts = [k_lqr] + ([np.asarray(start_gains, float)] if start_gains is not None else [])
+    names = ["lqr", "previous"][: len(starts)]
+    if config.lqr_starts:
+        starts.append(weighted_lqr_start(bm, config.lqr_starts, config.start_seed, run))
+        names.append("lqr_weights")
     ev0 = run(np.stack(starts))
     lqr_cost, lqr_balanced = float(ev0.cost[0]), bool(ev0.balanced[0])
     i0 = int(np.argmin(ev0.cost))
@@ -306,7 +367,7 @@ def optimize_gains(
         cost=float(best["f"]),
         lqr_cost=lqr_cost,
         start_cost=start_cost,
-        started_from="lqr" if i0 == 0 else "previous",
+        started_from=names[i0],
         iterations=int(getattr(res, "nit", 0)),
         evaluations=counters["evals"],
         gain_sets_simulated=counters["sets"],

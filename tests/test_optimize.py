@@ -108,3 +108,56 @@ def test_bad_config():
         OptimizeConfig(horizon_s=0)
     with pytest.raises(ValueError, match="maxiter"):
         OptimizeConfig(maxiter=0)
+
+
+def test_weighted_lqr_gains_reduce_to_the_paper_weights(model_cache):
+    from mjbalance.errors import MjBalanceError
+    from mjbalance.lqr import weighted_lqr_gains
+
+    bm = model_cache("two_link", "pinned")
+    k = weighted_lqr_gains(bm, np.ones(4), 0.02 * np.ones(2))
+    assert np.allclose(k, solve_lqr(bm).gains, rtol=1e-9, atol=1e-9)
+    # optimal for its own weights: its cost-to-go (a Lyapunov solve, not the DARE) is below the paper's gains'
+    import scipy.linalg
+
+    sol = solve_lqr(bm)
+    qw, rw = np.array([5.0, 0.3, 2.0, 0.1]), np.array([0.05, 0.004])
+    heavy = weighted_lqr_gains(bm, qw, rw)
+    q, r = 0.01 * np.diag(qw), 0.01 * np.diag(rw)
+
+    def cost_to_go(gains):
+        acl = sol.a - sol.b @ gains
+        return scipy.linalg.solve_discrete_lyapunov(acl.T, q + gains.T @ r @ gains)
+
+    gap = cost_to_go(k) - cost_to_go(heavy)
+    assert np.linalg.eigvalsh(0.5 * (gap + gap.T)).min() > -1e-9 * np.abs(gap).max()
+    assert np.abs(heavy - k).max() > 1.0
+    with pytest.raises(MjBalanceError, match="weights"):
+        weighted_lqr_gains(bm, np.ones(3), np.ones(2))
+    with pytest.raises(MjBalanceError, match="weights"):
+        weighted_lqr_gains(bm, np.ones(4), np.array([0.02, 0.0]))
+
+
+def test_weighted_lqr_starts_join_the_starts(model_cache):
+    """With the start search on, the start is the cheapest of LQR and the search's best, all on the entry's cases;
+    the search is seeded (same seed, same gains) and its best costs no more than the paper's LQR there."""
+    from mjbalance.optimize import weighted_lqr_start
+
+    bm = model_cache("two_link", "pinned")
+    cases = push_cases(bm, Push("impulse", 12.0))
+
+    def run(ks):
+        return evaluate_gains(bm, ks, cases, H)
+
+    k1 = weighted_lqr_start(bm, 6, 3, run)
+    k2 = weighted_lqr_start(bm, 6, 3, run)
+    assert np.array_equal(k1, k2)
+    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=H, maxiter=1, lqr_starts=6, start_seed=3)
+    r = optimize_gains(bm, Push("impulse", 12.0), config=cfg)
+    ev = run(np.stack([solve_lqr(bm).gains, k1]))
+    assert r.started_from == ("lqr" if ev.cost[0] <= ev.cost[1] else "lqr_weights")
+    assert r.start_cost == pytest.approx(ev.cost.min(), rel=1e-9)
+    assert r.cost <= r.start_cost
+    assert cfg.describe()["lqr_starts"] == 6 and "lqr_starts" not in OptimizeConfig().describe()
+    with pytest.raises(ValueError, match="lqr_starts"):
+        OptimizeConfig(lqr_starts=-1)

@@ -25,6 +25,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=positive_float, default=None, help="optimization horizon, s (default 2)")
     p.add_argument("--maxiter", type=int, default=None, help="SLSQP iterations per entry (default 12)")
     p.add_argument("--ftol", type=positive_float, default=None, help="SLSQP tolerance on the scaled cost (1e-4)")
+    p.add_argument(
+        "--lqr-starts",
+        type=int,
+        default=None,
+        help="weighted-LQR starts per stage before SLSQP (default 0: LQR and the previous entry only)",
+    )
+    p.add_argument("--start-seed", type=int, default=None, help="seed of the weighted-LQR starts (default 0)")
     p.add_argument("--workers", type=int, default=1, help="parallel chains (processes or Ray tasks)")
     p.add_argument("--backend", default="local", help="local (process pool) or ray")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
@@ -63,6 +70,12 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["maxiter"] = args.maxiter
     if args.ftol is not None:
         cfg["ftol"] = args.ftol
+    if args.lqr_starts is not None:
+        if args.lqr_starts < 0:
+            raise MjBalanceError(f"--lqr-starts must be >= 0, got {args.lqr_starts}")
+        cfg["lqr_starts"] = args.lqr_starts
+    if args.start_seed is not None:
+        cfg["start_seed"] = args.start_seed
     specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION)
     bar = None
     if not args.no_progress:

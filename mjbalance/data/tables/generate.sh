@@ -32,4 +32,21 @@ done
   --sizes 42,44,46 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/two_link.json
 .venv/bin/mjbalance optimize --model four_link --foot pinned --kind constant --sites head --directions +1 \
   --sizes 48,55,62,70,80 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
+# 5. weighted-LQR starts (48 random weight sets + 48 around the best, seed 0) beside LQR and the previous entry, at
+#    sizes above the pinned head frontiers of step 4: SLSQP from the paper's LQR stalls where another stabilizing LQR
+#    already keeps more cases balanced. Two models at a time on two cores: STEP5_MODELS selects them (default all).
+for m in ${STEP5_MODELS:-$MODELS}; do
+  case $m in
+    one_link) imp=13.3,13.45; con= ;;
+    two_link) imp=15.4,16,16.6,17.2; con=48,50,52,55 ;;
+    three_link) imp=15.6,16,16.5,17,17.5,18; con=47,49,52,55 ;;
+    four_link) imp=16.5,17,17.5,18,18.5,19,19.5,20; con=60,66,72,80,90,100 ;;
+  esac
+  .venv/bin/mjbalance optimize --model "$m" --foot pinned --kind impulse --sites head --directions +1 \
+    --sizes "$imp" --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress --out "mjbalance/data/tables/$m.json"
+  if [ -n "$con" ]; then
+    .venv/bin/mjbalance optimize --model "$m" --foot pinned --kind constant --sites head --directions +1 \
+      --sizes "$con" --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress --out "mjbalance/data/tables/$m.json"
+  fi
+done
 echo "all tables done"
