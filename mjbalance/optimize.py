@@ -49,7 +49,7 @@ from mjbalance.errors import MjBalanceError
 from mjbalance.lqr import solve_lqr
 from mjbalance.models import BalanceModel
 from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, SimResult, simulate
+from mjbalance.sim import LinearFeedback, SimConfig, SimResult, check_gains, simulate
 
 N_CASES = 5
 """The paper's five push cases per optimization."""
@@ -285,14 +285,36 @@ def weighted_lqr_start(bm: BalanceModel, count: int, seed: int, run: Callable[[n
     return best_k
 
 
+def lift_gains(small_gains: np.ndarray, small_joints: tuple[str, ...], bm: BalanceModel) -> np.ndarray:
+    """A smaller model's gains (n_s, 2 n_s) on ``bm``: rows and columns matched by joint name, and each joint the
+    smaller model lacks held by its own angle and velocity gains of ``bm``'s paper LQR (a stiff joint, so the bigger
+    body moves like the smaller one: four_link with its shoulder held is three_link's body). A start, not a claim."""
+    n, ns = bm.n_joints, len(small_joints)
+    small = check_gains(np.asarray(small_gains, float), ns)
+    missing = [j for j in small_joints if j not in bm.joint_names]
+    if missing:
+        raise MjBalanceError(f"cannot lift gains: {bm.name} has no joint {', '.join(missing)}")
+    idx = [bm.joint_names.index(j) for j in small_joints]
+    k = np.zeros((n, 2 * n))
+    cols = idx + [n + i for i in idx]
+    k[np.ix_(idx, cols)] = small
+    k_lqr = solve_lqr(bm).gains
+    for j in set(range(n)) - set(idx):
+        k[j, j], k[j, n + j] = k_lqr[j, j], k_lqr[j, n + j]
+    return k
+
+
 def optimize_gains(
     bm: BalanceModel,
     push: Push,
     start_gains: np.ndarray | None = None,
     config: OptimizeConfig = OptimizeConfig(),
     extra_penalty: ExtraPenalty | None = None,
+    extra_starts: dict[str, np.ndarray] | None = None,
 ) -> OptimizeResult:
-    """Optimize all entries of K for ``push`` over its five cases (module docstring), from LQR or ``start_gains``."""
+    """Optimize all entries of K for ``push`` over its five cases (module docstring), from the cheapest of LQR,
+    ``start_gains`` (the previous entry), the weighted-LQR search and ``extra_starts`` (name -> gains, e.g. a
+    smaller model's entry lifted by ``lift_gains``)."""
     t_start = time.perf_counter()
     n = bm.n_joints
     cases = push_cases(bm, push)
@@ -310,6 +332,9 @@ def optimize_gains(
 
     starts = [k_lqr] + ([np.asarray(start_gains, float)] if start_gains is not None else [])
     names = ["lqr", "previous"][: len(starts)]
+    for name, k in (extra_starts or {}).items():
+        starts.append(check_gains(np.asarray(k, float), n))
+        names.append(name)
     if config.lqr_starts:
         starts.append(weighted_lqr_start(bm, config.lqr_starts, config.start_seed, run))
         names.append("lqr_weights")

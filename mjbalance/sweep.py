@@ -53,6 +53,9 @@ class ChainSpec:
     direction: int
     sizes: tuple[float, ...] | None = None
     resolution: float = DEFAULT_RESOLUTION
+    lift_from: str | None = None
+    """A smaller model whose shipped table entry for the same push, lifted by ``optimize.lift_gains``, joins each
+    optimization's starts (four_link from three_link: the shoulder held stiff is three_link's body)."""
 
     @property
     def key(self) -> str:
@@ -79,6 +82,28 @@ def _load(model: str, foot: str):
     return load_model(model, foot=foot)
 
 
+def _lifted_starts(spec: ChainSpec, bm) -> Callable[[float], dict]:
+    """Per size, ``{"lift:<model>": gains}`` from the smaller model's shipped table: its balanced entry at or above
+    the size, else its largest (a start only; the optimization decides)."""
+    from mjbalance.optimize import lift_gains
+    from mjbalance.table import foot_key, load_table
+
+    small = _load(spec.lift_from, spec.foot)
+    table = load_table(spec.lift_from)
+    entries = table.balanced_entries(foot_key(small), spec.kind, spec.site, spec.direction)
+    if not entries:
+        raise MjBalanceError(
+            f"--lift-from {spec.lift_from}: its table has no balanced {spec.kind} entries at {spec.site} "
+            f"(direction {spec.direction:+d}, {spec.foot})"
+        )
+
+    def f(size: float) -> dict:
+        e = next((e for e in entries if e["size"] >= size - 1e-9), entries[-1])
+        return {f"lift:{spec.lift_from}": lift_gains(np.asarray(e["gains"], float), small.joint_names, bm)}
+
+    return f
+
+
 def run_chain(
     spec: ChainSpec,
     known: dict[float, dict],
@@ -100,14 +125,18 @@ def run_chain(
     fk = foot_key(bm)
     best: dict = {"gains": None}
 
+    lifted = _lifted_starts(spec, bm) if spec.lift_from else None
+
     def attempt(size: float) -> dict | None:
         size = round(float(size), SIZE_DECIMALS)
         if size in known:
             rec = known[size]
         else:
             push = Push(spec.kind, size, spec.direction, spec.site)
+            extra = lifted(size) if lifted else None
             try:
-                r = optimize_gains(bm, push, start_gains=best["gains"], config=cfg, extra_penalty=extra_penalty)
+                r = optimize_gains(bm, push, start_gains=best["gains"], config=cfg, extra_penalty=extra_penalty,
+                                   extra_starts=extra)  # fmt: skip
             except NoEquilibriumError as e:
                 sink(("note", spec.key, {"stop_reason": str(e), "size": size}))
                 return None
@@ -188,6 +217,7 @@ def plan_chains(
     directions: Sequence[int] = (1, -1),
     sizes: Sequence[float] | None = None,
     resolution: float = DEFAULT_RESOLUTION,
+    lift_from: str | None = None,
 ) -> list[ChainSpec]:
     """Chains in the order they should run: sites, then feet, kinds and directions (head chains first)."""
     out = []
@@ -196,7 +226,7 @@ def plan_chains(
             for kind in kinds:
                 for d in directions:
                     out.append(ChainSpec(model, foot, kind, site, int(d), None if sizes is None else
-                                         tuple(float(s) for s in sizes), resolution))  # fmt: skip
+                                         tuple(float(s) for s in sizes), resolution, lift_from))  # fmt: skip
     return out
 
 
@@ -274,10 +304,14 @@ def sweep(
         st = table.chains.setdefault(s.key, {})
         if s.sizes is not None and "settings" in st:
             ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": list(s.sizes)}
+            if s.lift_from:
+                ext["lift_from"] = s.lift_from
             if ext not in st.setdefault("extensions", []):
                 st["extensions"].append(ext)
         st.setdefault("settings", {"optimize": OptimizeConfig(**config_kwargs).describe(), "resolution": s.resolution,
                                    "sizes": None if s.sizes is None else list(s.sizes)})  # fmt: skip
+        if s.lift_from and "extensions" not in st:
+            st["settings"].setdefault("lift_from", s.lift_from)
         if st.get("done") and s.sizes is None:
             continue
         known = {

@@ -161,3 +161,24 @@ def test_weighted_lqr_starts_join_the_starts(model_cache):
     assert cfg.describe()["lqr_starts"] == 6 and "lqr_starts" not in OptimizeConfig().describe()
     with pytest.raises(ValueError, match="lqr_starts"):
         OptimizeConfig(lqr_starts=-1)
+
+
+def test_lift_gains_embeds_a_smaller_model(model_cache):
+    """three_link gains on four_link: same entries by joint name, the shoulder held by four_link's own LQR angle
+    and velocity gains; the lifted controller stabilizes four_link (its body with the shoulder held is three_link's)."""
+    from mjbalance.errors import MjBalanceError
+    from mjbalance.optimize import lift_gains
+
+    b3, b4 = model_cache("three_link", "pinned"), model_cache("four_link", "pinned")
+    k3 = solve_lqr(b3).gains
+    k4 = lift_gains(k3, b3.joint_names, b4)
+    assert k4.shape == (4, 8)
+    assert np.array_equal(k4[:3, [0, 1, 2, 4, 5, 6]], k3)
+    k_lqr = solve_lqr(b4).gains
+    assert k4[3, 3] == k_lqr[3, 3] and k4[3, 7] == k_lqr[3, 7]
+    assert np.count_nonzero(k4[3]) == 2 and np.all(k4[:3, [3, 7]] == 0)
+    res = simulate(b4, LinearFeedback(k4, np.zeros(8)), [Push("impulse", 6.0)],
+                   config=SimConfig(horizon_s=2.0, nthread=1, record=True))  # fmt: skip
+    assert res.balanced[0] and np.abs(res.q[0, -1]).max() < 0.02
+    with pytest.raises(MjBalanceError, match="no joint shoulder"):
+        lift_gains(k4, b4.joint_names, b3)

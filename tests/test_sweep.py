@@ -97,3 +97,19 @@ def test_killed_run_keeps_every_entry_and_resumes(tmp_path):
     assert sorted(after) == [2.0, 4.0, 6.0, 8.0, 10.0, 12.0]
     for size, e in before.items():
         assert after[size] == e  # kept as written (not recomputed: the same wall time too)
+
+
+def test_lift_from_a_smaller_table_joins_the_starts(tmp_path):
+    """``lift_from``: each entry's starts include the smaller model's shipped entry, lifted; the chain records it."""
+    out = tmp_path / "two.json"
+    spec = ChainSpec("two_link", "pinned", "impulse", "head", 1, sizes=(4.0,), lift_from="one_link")
+    sweep([spec], out, workers=1, config_kwargs={**CFG, "maxiter": 1})
+    table = load_table("two_link", out)
+    (entry,) = table.entries
+    assert entry["started_from"] in ("lqr", "lift:one_link")
+    assert table.chains[spec.key]["settings"]["sizes"] == [4.0]
+    assert table.chains[spec.key]["settings"]["lift_from"] == "one_link"
+    r = subprocess.run([sys.executable, "-m", "mjbalance", "optimize", "--model", "two_link", "--lift-from",
+                        "three_link", "--out", str(tmp_path / "x.json")], capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 2 and "smaller model than two_link; valid: one_link" in r.stderr
+    assert "Traceback" not in r.stderr

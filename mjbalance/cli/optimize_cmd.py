@@ -32,6 +32,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="weighted-LQR starts per stage before SLSQP (default 0: LQR and the previous entry only)",
     )
     p.add_argument("--start-seed", type=int, default=None, help="seed of the weighted-LQR starts (default 0)")
+    p.add_argument(
+        "--lift-from",
+        default=None,
+        help="a smaller model whose shipped table entries, lifted (missing joints held by LQR), join the starts",
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel chains (processes or Ray tasks)")
     p.add_argument("--backend", default="local", help="local (process pool) or ray")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
@@ -76,7 +81,16 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["lqr_starts"] = args.lqr_starts
     if args.start_seed is not None:
         cfg["start_seed"] = args.start_seed
-    specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION)
+    if args.lift_from is not None:
+        if args.lift_from not in C.MODEL_NAMES or C.MODEL_NAMES.index(args.lift_from) >= C.MODEL_NAMES.index(
+            args.model
+        ):
+            smaller = C.MODEL_NAMES[: C.MODEL_NAMES.index(args.model)]
+            raise MjBalanceError(
+                f"--lift-from must be a smaller model than {args.model}; valid: {', '.join(smaller) or 'none'}"
+            )
+    specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION,
+                        args.lift_from)  # fmt: skip
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
