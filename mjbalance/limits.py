@@ -31,6 +31,18 @@ exact from below only if the optimizer found the global optimum: a controller th
 trajectory the optimizer missed, not a violation of physics. Convergence check: on one_link it recovers the exact
 bound within 1% (tests).
 
+Starts. The knot-LQR starts above (``TrajoptConfig()``, 2 s) made the shipped two_link bounds; on three_link and
+four_link they ended below what the LQR and the push table already recover (the knee sits 0.01 rad from its range
+at upright, and a 0.1 s knot-sampled LQR does not hold it there). So every multi-link bound now also starts from the
+**best verified controller** (``controller_start``: the larger of the LQR's and the push table's simulated max push,
+with that controller's gains and desired state): the torque is then clip(u_ff(knot) - K (x(t) - x_d)) every control
+period, exactly the simulator's controller when u_ff = 0, so the start is feasible up to the constraints' margins
+and the push only grows from there (``CONTROLLER_CONFIG``, 3 s, the max-push horizon). Clipping zeroes the gradient
+of a saturated torque, so this start climbs less far than an unclipped one could; the knot-LQR family keeps its
+place as a certificate where it was computed. The default bound (``viability_bound`` without a config) is the
+largest push any cached certificate recovers (``details["certificates"]``). The controller start on one_link climbs
+from the table's 13.13 N.s to the exact 13.58 N.s (tests).
+
 Multi-link results are cached in ``data/limits_cache.json``, keyed by model fingerprint, MuJoCo version and the
 method's configuration and version, and recomputed (on request) when any of them differ.
 """
@@ -383,12 +395,15 @@ class TrajoptConfig:
             little differently, then does not touch a limit the optimum rides on).
         torque_margin: the final posture must be held with at most (1 - margin) of each torque limit, so that a
             feedback controller has room to stabilize it.
-        n_starts: starts (the LQR's responses to two pushes, then perturbed ones).
+        n_starts: knot-LQR starts (the LQR's responses to two pushes, then perturbed ones); 0 for none.
         maxiter: SLSQP iterations per feasibility search.
         fd_step: forward-difference step in the scaled variables (torque / limit, push / scale).
         feasibility_tol: largest constraint violation (scaled) of an accepted trajectory.
         bisect_rel_tol: the push bisection stops when (infeasible - feasible) / feasible is below this.
         seed: random perturbation of the later starts.
+        controller_start: also start from the best verified controller (``controller_start``): its feedback acts
+            every control period, its torques clipped like the simulator's, with the feed-forward added.
+        max_rounds: most maximization rounds per start.
     """
 
     horizon_s: float = 2.0
@@ -402,11 +417,30 @@ class TrajoptConfig:
     feasibility_tol: float = 1e-4
     bisect_rel_tol: float = 0.005
     seed: int = 0
+    controller_start: bool = False
+    max_rounds: int = 14
 
     def key(self) -> str:
-        """A short hash of the settings and the method's version (a cache entry of another method is not reused)."""
+        """A short hash of the settings and the method's version (a cache entry of another method is not reused).
+        Settings added after version 3 enter the hash only when they differ from their default, so the bounds
+        cached before them keep their keys."""
         doc = {**dataclasses.asdict(self), "method_version": TRAJOPT_VERSION}
+        for name, default in _LATER_SETTINGS.items():
+            if doc[name] == default:
+                doc.pop(name)
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
+
+
+_LATER_SETTINGS = {"controller_start": False, "max_rounds": 14}
+"""Settings added after the bounds in the shipped cache were computed, with the value those bounds used."""
+
+OTHER_CERTIFICATES: tuple[TrajoptConfig, ...] = (TrajoptConfig(),)
+"""Other trajectory optimizations whose cached results also certify a push (the knot-LQR starts over 2 s, which
+made the two_link bounds first); they are read from the cache, never computed by default."""
+
+CONTROLLER_CONFIG = TrajoptConfig(horizon_s=3.0, n_starts=0, maxiter=30, controller_start=True)
+"""The default for every multi-link bound: the controller start only (over the 3 s the max-push check simulates),
+at most 14 maximization rounds of 30 SLSQP iterations (minutes per bound on one core)."""
 
 
 _PUSH_SCALE = {"impulse": 10.0, "constant": 40.0}
@@ -470,6 +504,8 @@ class _Problem:
     heel_m: float
     friction: float
     weight_n: float
+    feedback: np.ndarray | None = None
+    target: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         m = self.model
@@ -483,7 +519,11 @@ class _Problem:
         self.work = mujoco.MjData(m)
         self.lo, self.hi = self.bm.joint_range_rad[:, 0], self.bm.joint_range_rad[:, 1]
         self.tau_max = self.bm.torque_limit_nm
-        self.gains = knot_lqr_gains(self.bm, self.per_knot)
+        # knot-LQR feedback sampled at the knots (torque limits as constraints), or a controller's own feedback
+        # every control period with its torques clipped like the simulator's (``controller_start``)
+        self.every_period = self.feedback is not None
+        self.gains = knot_lqr_gains(self.bm, self.per_knot) if self.feedback is None else np.asarray(self.feedback)
+        self.target_x = np.zeros(2 * self.n) if self.target is None else np.asarray(self.target, float)
         self.sens = m.sensor("limits_grf").adr[0]
         self.qadr = np.array([m.joint(j).qposadr[0] for j in self.bm.joint_names])
         self.dadr = np.array([m.joint(j).dofadr[0] for j in self.bm.joint_names])
@@ -528,9 +568,11 @@ class _Problem:
             q[:, k], qd[:, k] = qpos[:, self.qadr], qvel[:, self.dadr]
             if k == self.nctrl:
                 break
-            if k % self.per_knot == 0:  # feedback sampled at the knots, torque held over the knot
-                x = np.concatenate([q[:, k], qd[:, k]], axis=1)
+            if self.every_period or k % self.per_knot == 0:  # knot LQR: sampled at the knots, held over the knot
+                x = np.concatenate([q[:, k], qd[:, k]], axis=1) - self.target_x
                 held = np.nan_to_num(uff[:, k] - x @ self.gains.T)
+                if self.every_period:
+                    held = np.clip(held, -self.tau_max, self.tau_max)
             tau[:, k] = held
             ctrl[:, self.act] = held
             ctrl[:, self.push_act] = force if k < self.push_ctrl else 0.0
@@ -717,42 +759,23 @@ def trajopt_bound(
     while len(starts) < config.n_starts:
         noise = np.clip(rng.normal(0.0, 0.2, prob.nz - 1), -_U_FF_MAX, _U_FF_MAX)
         starts.append(np.concatenate([[_START_FRACTIONS[-1]], noise]))
-    starts = starts[: config.n_starts]
-    s_max = _PUSH_MAX[kind] / _PUSH_SCALE[kind]
-    constraints = [{"type": "ineq", "fun": lambda z: prob.evaluate(z)[0], "jac": lambda z: prob.evaluate(z)[1:].T}]
+    jobs: list[tuple[str, _Problem, np.ndarray]] = [(f"knot_lqr:{i}", prob, z0) for i, z0 in
+                                                     enumerate(starts[: config.n_starts])]  # fmt: skip
+    controller = None
+    if config.controller_start:
+        controller = controller_start(bm, kind, location, direction)
+        if controller is not None:
+            cprob = _Problem(bm, model, kind, direction, contact, config, toe, heel, friction, weight,
+                             feedback=controller["gains"], target=controller["desired_state"])  # fmt: skip
+            z0 = np.concatenate([[controller["push"] / _PUSH_SCALE[kind]], np.zeros(cprob.nz - 1)])
+            jobs.append((f"controller:{controller['controller']}", cprob, z0))
     runs = []
-    best_z: np.ndarray | None = None
-    best = 0.0
-    for i, z0 in enumerate(starts):
-        z_lo = _feasible(prob, z0)
-        lo = float(z0[0])
-        if z_lo is None:
-            runs.append({"start": i, "push": 0.0, "feasible_start": False})
-            continue
-        # maximize the push within a trust region above the last feasible one, round after round; a round that
-        # finds nothing better shrinks the region, and the search ends when the region is below _TRUST_MIN
-        nit, trust, rounds = 0, _TRUST, 0
-        while rounds < _ROUNDS and trust - 1 >= _TRUST_MIN:
-            rounds += 1
-            prob.best = (-math.inf, None)
-            res = scipy.optimize.minimize(
-                lambda z: -z[0],
-                z_lo,
-                jac=lambda z: -np.eye(len(z))[0],
-                bounds=[(lo, min(lo * trust, s_max))] + [(-_U_FF_MAX, _U_FF_MAX)] * (prob.nz - 1),
-                constraints=constraints,
-                method="SLSQP",
-                options={"maxiter": config.maxiter, "ftol": 1e-8},
-            )
-            nit += int(res.nit)
-            if prob.best[1] is None or prob.best[0] <= lo * (1 + 1e-4):
-                trust = 1 + (trust - 1) / 3
-                continue
-            lo, z_lo = prob.best[0], prob.best[1]
-        runs.append({"start": i, "push": prob.push_n(z_lo), "feasible_start": True, "slsqp_iterations": nit,
-                     "rounds": rounds, "final_trust": trust, "last_message": str(res.message)})  # fmt: skip
-        if prob.push_n(z_lo) > best:
-            best, best_z = prob.push_n(z_lo), z_lo
+    best, best_z, best_prob = 0.0, None, None
+    for label, p, z0 in jobs:
+        run_info, z = _maximize(p, z0, config)
+        runs.append({"start": label, **run_info})
+        if z is not None and p.push_n(z) > best:
+            best, best_z, best_prob = p.push_n(z), z, p
     pushes = [r["push"] for r in runs if r["push"] > 0] or [0.0]
     details: dict[str, Any] = {
         "config": dataclasses.asdict(config),
@@ -760,11 +783,73 @@ def trajopt_bound(
         "spread_rel": (max(pushes) - min(pushes)) / max(pushes) if max(pushes) > 0 else math.nan,  # feasible starts
         "n_variables": prob.nz,
     }
-    if best_z is not None:
-        details["feedforward_nm"] = (best_z[1:].reshape(prob.nknot, prob.n) * prob.tau_max).round(4).tolist()
-        details["verification"] = replay(bm, kind, location, direction, best_z, prob)
+    if controller is not None:
+        details["controller"] = {k: v for k, v in controller.items() if k not in ("gains", "desired_state")}
+    if best_z is not None and best_prob is not None:
+        details["feedforward_nm"] = (
+            (best_z[1:].reshape(best_prob.nknot, best_prob.n) * best_prob.tau_max).round(4).tolist()
+        )
+        details["verification"] = replay(bm, kind, location, direction, best_z, best_prob)
     return Bound(best, UNITS[kind], "trajopt", bm.name, bm.foot_variant, kind, location, direction, "trajopt",
                  details)  # fmt: skip
+
+
+def _maximize(prob: _Problem, z0: np.ndarray, config: TrajoptConfig) -> tuple[dict[str, Any], np.ndarray | None]:
+    """Feasibility at z0's push, then the push maximized round after round within a trust region above the last
+    feasible one; a round that finds nothing better shrinks the region, and the search ends when the region is below
+    ``_TRUST_MIN`` or after ``config.max_rounds`` rounds. Returns (what happened, the best feasible z or None)."""
+    s_max = _PUSH_MAX[prob.kind] / _PUSH_SCALE[prob.kind]
+    constraints = [{"type": "ineq", "fun": lambda z: prob.evaluate(z)[0], "jac": lambda z: prob.evaluate(z)[1:].T}]
+    z_lo = _feasible(prob, z0)
+    lo = float(z0[0])
+    if z_lo is None:
+        return {"push": 0.0, "start_push": prob.push_n(z0), "feasible_start": False}, None
+    nit, trust, rounds, message = 0, _TRUST, 0, ""
+    while rounds < config.max_rounds and trust - 1 >= _TRUST_MIN:
+        rounds += 1
+        prob.best = (-math.inf, None)
+        res = scipy.optimize.minimize(
+            lambda z: -z[0],
+            z_lo,
+            jac=lambda z: -np.eye(len(z))[0],
+            bounds=[(lo, min(lo * trust, s_max))] + [(-_U_FF_MAX, _U_FF_MAX)] * (prob.nz - 1),
+            constraints=constraints,
+            method="SLSQP",
+            options={"maxiter": config.maxiter, "ftol": 1e-8},
+        )
+        nit += int(res.nit)
+        message = str(res.message)
+        if prob.best[1] is None or prob.best[0] <= lo * (1 + 1e-4):
+            trust = 1 + (trust - 1) / 3
+            continue
+        lo, z_lo = prob.best[0], prob.best[1]
+    info = {"push": prob.push_n(z_lo), "start_push": prob.push_n(z0), "feasible_start": True,
+            "slsqp_iterations": nit, "rounds": rounds, "final_trust": trust, "last_message": message}  # fmt: skip
+    return info, z_lo
+
+
+def controller_start(bm: BalanceModel, kind: str, location: str, direction: int) -> dict[str, Any] | None:
+    """The best verified controller for this push: the larger of the LQR's and the shipped table's max push
+    (``maxpush.max_push``, simulated), with its gains and desired state there; None if neither keeps any push."""
+    from mjbalance.maxpush import lqr_gains_for, max_push, table_gains_for
+    from mjbalance.table import cached_table
+
+    found = []
+    for name in ("lqr", "table"):
+        try:
+            r = max_push(bm, kind, location, direction, controller=name)
+        except MjBalanceError:  # e.g. no table entries at this site
+            continue
+        found.append((r.max, name))
+    if not found or max(found)[0] <= 0:
+        return None
+    size, name = max(found)
+    if name == "lqr":
+        gains, xd = lqr_gains_for(bm, kind, location, direction)(size)
+    else:
+        gains, xd = table_gains_for(bm, cached_table(bm.name), kind, location, direction)(size)
+    return {"controller": name, "push": float(size), "gains": np.asarray(gains, float),
+            "desired_state": np.asarray(xd, float), "maxes": {n: float(m) for m, n in found}}  # fmt: skip
 
 
 def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.ndarray, prob: _Problem) -> dict[str, Any]:
@@ -774,7 +859,7 @@ def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.nda
     from mjbalance.sim import SimConfig, simulate
 
     uff = prob.feedforward(z[None])[0]
-    gains, per_knot = prob.gains, prob.per_knot
+    gains, per_knot, every, target = prob.gains, prob.per_knot, prob.every_period, prob.target_x
 
     class Replay:
         def reset(self, n_cases: int) -> None:
@@ -782,9 +867,9 @@ def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.nda
 
         def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
             k = min(round(time_s / C.CONTROL_PERIOD_S), len(uff) - 1)
-            if k % per_knot == 0:  # the feedback is sampled at the knots, as in the optimization
-                self.held = uff[k] - np.concatenate([q, qd], axis=1) @ gains.T
-            return self.held
+            if every or k % per_knot == 0:  # the feedback is sampled as in the optimization
+                self.held = uff[k] - (np.concatenate([q, qd], axis=1) - target) @ gains.T
+            return self.held  # the simulator clips
 
     push = Push(kind, prob.push_n(z), direction, location)
     out = {}
@@ -829,7 +914,7 @@ def viability_bound(
     direction: int = 1,
     *,
     method: str = "auto",
-    config: TrajoptConfig = TrajoptConfig(),
+    config: TrajoptConfig | None = None,
     use_cache: bool = True,
     cache_path: Path | None = None,
     allow_compute: bool = False,
@@ -842,7 +927,9 @@ def viability_bound(
         site: a push site (``head``, ``chest``...) or ``BODY+HEIGHT``.
         direction: +1 (toward +x) or -1.
         method: ``auto`` (exact for one_link, trajopt otherwise), ``exact`` or ``trajopt``.
-        config: the trajectory optimization's settings.
+        config: the trajectory optimization's settings; default ``CONTROLLER_CONFIG``, and then any other
+            certificate already in the cache for this push (``OTHER_CERTIFICATES``) counts too: the bound is the
+            largest push that any of them recovers (``details["certificates"]`` lists them).
         use_cache: read and write the trajopt cache (``limits_cache.json``).
         cache_path: another cache file (tests).
         allow_compute: run the trajectory optimization (minutes per bound on one core) when the bound is not cached;
@@ -859,6 +946,20 @@ def viability_bound(
     if method == "exact" or (method == "auto" and bm.n_joints == 1):
         return exact_one_link(bm, kind, site, direction)
     path = cache_path or CACHE_PATH
+    if config is None:
+        bound = viability_bound(bm, kind, site, direction, method=method, config=CONTROLLER_CONFIG,
+                                use_cache=use_cache, cache_path=cache_path, allow_compute=allow_compute)  # fmt: skip
+        certificates = [{"config_key": CONTROLLER_CONFIG.key(), "start": "controller", "bound": bound.bound}]
+        if use_cache:
+            cached = _read_cache(path)
+            for other in OTHER_CERTIFICATES:
+                entry = cached.get(_cache_key(bm, kind, site, direction, other))
+                if entry is None:
+                    continue
+                certificates.append({"config_key": other.key(), "start": "knot_lqr", "bound": entry["bound"]})
+                if entry["bound"] > bound.bound:
+                    bound = Bound(**entry)
+        return dataclasses.replace(bound, details={**bound.details, "certificates": certificates})
     key = _cache_key(bm, kind, site, direction, config)
     if use_cache:
         entry = _read_cache(path).get(key)
@@ -871,10 +972,24 @@ def viability_bound(
         )
     bound = trajopt_bound(bm, kind, site, direction, config)
     if use_cache:
-        entries = _read_cache(path)
-        entries[key] = bound.to_json()
         try:
-            atomic_write_json(path, {"mujoco_version": mujoco.__version__, "entries": entries})
+            _store(path, key, bound)
         except OSError:
             pass  # a read-only install still computes; it just does not remember
     return bound
+
+
+def _store(path: Path, key: str, bound: Bound) -> None:
+    """Add one bound to the cache: under a lock, re-read the file and replace it atomically, so that processes
+    computing different bounds at once lose none."""
+    import fcntl
+
+    lock = path.with_name(f".{path.name}.lock")
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            entries = _read_cache(path)
+            entries[key] = bound.to_json()
+            atomic_write_json(path, {"mujoco_version": mujoco.__version__, "entries": entries})
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)

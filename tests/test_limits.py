@@ -332,3 +332,32 @@ def test_cli_json(capsys) -> None:
     assert out["bound"] == pytest.approx(38.0518, abs=1e-3)
     assert out["unit"] == "N" and out["method"] == "exact"
     assert cli_main(["limits", "--model", "one_link", "--kind", "kick"]) == 2
+
+
+@pytest.mark.slow
+def test_controller_start_recovers_the_exact_one_link_bound(one_pinned: BalanceModel) -> None:
+    """The default multi-link method (feed-forward on top of the best verified controller, here one_link's table at
+    13.1 N.s) climbs to the exact impulse bound within 1%, and never ends below the controller it started from."""
+    exact = viability_bound(one_pinned, "impulse", "head").bound
+    b = limits.trajopt_bound(one_pinned, "impulse", "head", 1, limits.CONTROLLER_CONFIG)
+    start = b.details["controller"]
+    assert start["controller"] == "table" and start["push"] < 0.99 * exact  # the climb is the optimizer's
+    assert b.bound == pytest.approx(exact, rel=0.01) and b.bound >= start["push"]
+    assert b.details["verification"]["pinned"]["balanced"]
+
+
+def test_bounds_cached_before_later_settings_keep_their_keys(monkeypatch) -> None:
+    """The knot-LQR bounds in the shipped cache are found under the settings they were made with (settings added
+    later enter the key only when changed), and the default bound counts them as certificates."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("recomputed a cached bound")
+
+    monkeypatch.setattr(limits, "trajopt_bound", refuse)
+    bm = load_model("two_link", "pinned")
+    knot = viability_bound(bm, "impulse", "head", 1, config=TrajoptConfig())
+    assert knot.method == "trajopt" and knot.bound > 0
+    assert TrajoptConfig(max_rounds=6).key() != TrajoptConfig().key() != limits.CONTROLLER_CONFIG.key()
+    best = viability_bound(bm, "impulse", "head", 1)
+    starts = {c["start"]: c["bound"] for c in best.details["certificates"]}
+    assert set(starts) == {"controller", "knot_lqr"} and best.bound == max(starts.values()) >= knot.bound

@@ -49,4 +49,26 @@ for m in ${STEP5_MODELS:-$MODELS}; do
       --sizes "$con" --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress --out "mjbalance/data/tables/$m.json"
   fi
 done
+# 6. the pinned head frontiers that step 5 left open (its largest size still balanced), continued the same way
+.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 16.2,16.4,16.6,16.8,17.1,17.3,17.6,17.9 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance optimize --model two_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 17.6,18.0,18.4,18.8 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/two_link.json
+.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 16.45,16.55,16.7,16.9,17.15,17.4 --maxiter 60 --ftol 1e-8 --lqr-starts 96 --start-seed 1 --workers 1 \
+  --no-progress --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance optimize --model two_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 17.4 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress --out mjbalance/data/tables/two_link.json
+for m in two_link three_link; do
+  .venv/bin/mjbalance optimize --model $m --foot pinned --kind constant --sites head --directions +1 \
+    --sizes 58,61,64,68 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+    --out mjbalance/data/tables/$m.json
+done
+# 7. four_link from three_link's entries lifted (the shoulder held by four_link's own LQR gains: the body is then
+#    three_link's), beside the other starts; run after three_link's steps (it reads three_link.json)
+.venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 14,15,16,16.3,16.45,16.7,17.2 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --lift-from three_link --workers 1 \
+  --no-progress --out mjbalance/data/tables/four_link.json
 echo "all tables done"
