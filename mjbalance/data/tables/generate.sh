@@ -66,9 +66,19 @@ for m in two_link three_link; do
     --sizes 58,61,64,68 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
     --out mjbalance/data/tables/$m.json
 done
+for args in "two_link 59.5" "three_link 56.5" "two_link 60.2" "three_link 57.2"; do
+  set -- $args
+  .venv/bin/mjbalance optimize --model $1 --foot pinned --kind constant --sites head --directions +1 --sizes $2 \
+    --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress --out mjbalance/data/tables/$1.json
+done
 # 7. four_link from three_link's entries lifted (the shoulder held by four_link's own LQR gains: the body is then
 #    three_link's), beside the other starts; run after three_link's steps (it reads three_link.json)
 .venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
   --sizes 14,15,16,16.3,16.45,16.7,17.2 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --lift-from three_link --workers 1 \
   --no-progress --out mjbalance/data/tables/four_link.json
+for sizes in 56.5,58,59 59.5; do
+  .venv/bin/mjbalance optimize --model four_link --foot pinned --kind constant --sites head --directions +1 \
+    --sizes $sizes --maxiter 30 --ftol 1e-8 --lqr-starts 48 --lift-from three_link --workers 1 --no-progress \
+    --out mjbalance/data/tables/four_link.json
+done
 echo "all tables done"
