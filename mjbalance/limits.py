@@ -404,6 +404,8 @@ class TrajoptConfig:
         controller_start: also start from the best verified controller (``controller_start``): its feedback acts
             every control period, its torques clipped like the simulator's, with the feed-forward added.
         max_rounds: most maximization rounds per start.
+        replay_accept: a push counts only if its trajectory, replayed in ``mjbalance.sim`` on the model's own foot,
+            keeps balance: the candidates are each round's optimum and the start, largest first.
     """
 
     horizon_s: float = 2.0
@@ -419,6 +421,7 @@ class TrajoptConfig:
     seed: int = 0
     controller_start: bool = False
     max_rounds: int = 14
+    replay_accept: bool = False
 
     def key(self) -> str:
         """A short hash of the settings and the method's version (a cache entry of another method is not reused).
@@ -431,14 +434,14 @@ class TrajoptConfig:
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
 
 
-_LATER_SETTINGS = {"controller_start": False, "max_rounds": 14}
+_LATER_SETTINGS = {"controller_start": False, "max_rounds": 14, "replay_accept": False}
 """Settings added after the bounds in the shipped cache were computed, with the value those bounds used."""
 
 OTHER_CERTIFICATES: tuple[TrajoptConfig, ...] = (TrajoptConfig(),)
 """Other trajectory optimizations whose cached results also certify a push (the knot-LQR starts over 2 s, which
 made the two_link bounds first); they are read from the cache, never computed by default."""
 
-CONTROLLER_CONFIG = TrajoptConfig(horizon_s=3.0, n_starts=0, maxiter=30, controller_start=True)
+CONTROLLER_CONFIG = TrajoptConfig(horizon_s=3.0, n_starts=0, maxiter=30, controller_start=True, replay_accept=True)
 """The default for every multi-link bound: the controller start only (over the 3 s the max-push check simulates),
 at most 14 maximization rounds of 30 SLSQP iterations (minutes per bound on one core)."""
 
@@ -772,7 +775,13 @@ def trajopt_bound(
     runs = []
     best, best_z, best_prob = 0.0, None, None
     for label, p, z0 in jobs:
-        run_info, z = _maximize(p, z0, config)
+        run_info, history = _maximize(p, z0, config)
+        if config.replay_accept:
+            z, checked = _replay_accepted(bm, kind, location, direction, p, [z0, *history])
+            run_info = {**run_info, "optimum_push": run_info["push"], "push": 0.0 if z is None else p.push_n(z),
+                        "replays": checked}  # fmt: skip
+        else:
+            z = history[-1] if history else None
         runs.append({"start": label, **run_info})
         if z is not None and p.push_n(z) > best:
             best, best_z, best_prob = p.push_n(z), z, p
@@ -794,16 +803,18 @@ def trajopt_bound(
                  details)  # fmt: skip
 
 
-def _maximize(prob: _Problem, z0: np.ndarray, config: TrajoptConfig) -> tuple[dict[str, Any], np.ndarray | None]:
+def _maximize(prob: _Problem, z0: np.ndarray, config: TrajoptConfig) -> tuple[dict[str, Any], list[np.ndarray]]:
     """Feasibility at z0's push, then the push maximized round after round within a trust region above the last
     feasible one; a round that finds nothing better shrinks the region, and the search ends when the region is below
-    ``_TRUST_MIN`` or after ``config.max_rounds`` rounds. Returns (what happened, the best feasible z or None)."""
+    ``_TRUST_MIN`` or after ``config.max_rounds`` rounds. Returns (what happened, the feasible z of every round,
+    increasing in push; empty if none)."""
     s_max = _PUSH_MAX[prob.kind] / _PUSH_SCALE[prob.kind]
     constraints = [{"type": "ineq", "fun": lambda z: prob.evaluate(z)[0], "jac": lambda z: prob.evaluate(z)[1:].T}]
     z_lo = _feasible(prob, z0)
     lo = float(z0[0])
     if z_lo is None:
-        return {"push": 0.0, "start_push": prob.push_n(z0), "feasible_start": False}, None
+        return {"push": 0.0, "start_push": prob.push_n(z0), "feasible_start": False}, []
+    history = [z_lo]
     nit, trust, rounds, message = 0, _TRUST, 0, ""
     while rounds < config.max_rounds and trust - 1 >= _TRUST_MIN:
         rounds += 1
@@ -823,9 +834,27 @@ def _maximize(prob: _Problem, z0: np.ndarray, config: TrajoptConfig) -> tuple[di
             trust = 1 + (trust - 1) / 3
             continue
         lo, z_lo = prob.best[0], prob.best[1]
+        history.append(z_lo)
     info = {"push": prob.push_n(z_lo), "start_push": prob.push_n(z0), "feasible_start": True,
             "slsqp_iterations": nit, "rounds": rounds, "final_trust": trust, "last_message": message}  # fmt: skip
-    return info, z_lo
+    return info, history
+
+
+def _replay_accepted(
+    bm: BalanceModel, kind: str, location: str, direction: int, prob: _Problem, candidates: list[np.ndarray]
+) -> tuple[np.ndarray | None, list[dict[str, Any]]]:
+    """The largest-push candidate whose replay in ``mjbalance.sim`` on ``bm``'s own foot keeps balance (the
+    optimization's model applies the push as an actuator; near a joint limit of an unstable robot that small
+    difference can decide), and what each replay tried gave. The start (u_ff = 0 at the controller's verified max)
+    is the simulator's own controller, so with a controller start some candidate always passes."""
+    checked = []
+    for z in sorted(candidates, key=lambda z: -float(z[0])):
+        rep = replay(bm, kind, location, direction, z, prob)
+        ok = bool(rep[bm.foot_variant]["balanced"])
+        checked.append({"push": prob.push_n(z), "balanced": ok, "fail_reason": rep[bm.foot_variant]["fail_reason"]})
+        if ok:
+            return z, checked
+    return None, checked
 
 
 def controller_start(bm: BalanceModel, kind: str, location: str, direction: int) -> dict[str, Any] | None:
@@ -928,8 +957,9 @@ def viability_bound(
         direction: +1 (toward +x) or -1.
         method: ``auto`` (exact for one_link, trajopt otherwise), ``exact`` or ``trajopt``.
         config: the trajectory optimization's settings; default ``CONTROLLER_CONFIG``, and then any other
-            certificate already in the cache for this push (``OTHER_CERTIFICATES``) counts too: the bound is the
-            largest push that any of them recovers (``details["certificates"]`` lists them).
+            certificate already in the cache for this push (``OTHER_CERTIFICATES``) counts too if its optimum
+            replays balanced in ``mjbalance.sim`` on this foot: the bound is the largest push that any of them
+            recovers (``details["certificates"]`` lists them all).
         use_cache: read and write the trajopt cache (``limits_cache.json``).
         cache_path: another cache file (tests).
         allow_compute: run the trajectory optimization (minutes per bound on one core) when the bound is not cached;
@@ -956,8 +986,11 @@ def viability_bound(
                 entry = cached.get(_cache_key(bm, kind, site, direction, other))
                 if entry is None:
                     continue
-                certificates.append({"config_key": other.key(), "start": "knot_lqr", "bound": entry["bound"]})
-                if entry["bound"] > bound.bound:
+                # the same standard as replay_accept: its optimum must keep balance replayed on this foot
+                replayed = entry["details"].get("verification", {}).get(bm.foot_variant, {}).get("balanced", False)
+                certificates.append({"config_key": other.key(), "start": "knot_lqr", "bound": entry["bound"],
+                                     "replay_balanced": bool(replayed)})  # fmt: skip
+                if replayed and entry["bound"] > bound.bound:
                     bound = Bound(**entry)
         return dataclasses.replace(bound, details={**bound.details, "certificates": certificates})
     key = _cache_key(bm, kind, site, direction, config)

@@ -359,5 +359,8 @@ def test_bounds_cached_before_later_settings_keep_their_keys(monkeypatch) -> Non
     assert knot.method == "trajopt" and knot.bound > 0
     assert TrajoptConfig(max_rounds=6).key() != TrajoptConfig().key() != limits.CONTROLLER_CONFIG.key()
     best = viability_bound(bm, "impulse", "head", 1)
-    starts = {c["start"]: c["bound"] for c in best.details["certificates"]}
-    assert set(starts) == {"controller", "knot_lqr"} and best.bound == max(starts.values()) >= knot.bound
+    starts = {c["start"]: c for c in best.details["certificates"]}
+    assert set(starts) == {"controller", "knot_lqr"}
+    assert starts["knot_lqr"]["replay_balanced"] == knot.details["verification"]["pinned"]["balanced"]
+    counted = [c["bound"] for c in starts.values() if c.get("replay_balanced", True)]
+    assert best.bound == max(counted)
