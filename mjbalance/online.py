@@ -29,6 +29,38 @@ table holds head and hip) uses the nearest site with entries, the size scaled to
 the table's largest entry uses the largest entry (the table itself refuses to extrapolate; the online controller
 must still command something) and counts it in ``beyond_table``. For one_link the estimator gives only the moment
 F*h; it is looked up as the force at the assumed site (head) with the same moment, which is exact for a rigid link.
+
+**Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0, the tables of 14 Dec 19:20 UTC;
+these explain the ratios below 0.9 that ``mjbalance compare`` reports; none is fixed by a choice here):
+
+- *Encoder noise near the knee stop* (three_link, four_link). Upright is 0.01 rad from the knee's lower limit. With
+  the table's zero-push gains fed the EKF's state and no switching at all, three_link fell 4 of 16 runs of 3 s at
+  zero push (knee std 3.9 mrad before the fall; falls at 0.25-0.6 s, while the force prior of 60 N is still being
+  learnt); four_link 1 of 16; upright LQR instead of the table gains, 4 of 8 (three_link). The gains' closed loop
+  (true state) has a lightly damped knee mode (10 Hz, |lambda| = 0.90 per period, damping ratio about 0.16) that
+  the estimate's error excites. The full online controller fell 10 of 16 (three_link) at zero push: it also acts
+  on noise-made bursts in the first 0.05 s (``SIGNIFICANT_SIGMA`` 2 instead of 0.5: 8 of 16 balanced). A smaller
+  force prior (10 N) gives 13 of 16, but one_link then loses 30 N constant pushes (4 of 4 -> 0 of 4): the prior is
+  what lets a push from t = 0 be seen at once. Bisection from zero turns any such fall into a max of about 0.
+- *Small impulses are resisted as constant pushes* (three_link, four_link, +1: about 1-7 N.s, whose 0.1 s force is
+  below ``IMPULSE_FORCE_FACTOR`` x the constant frontier; 0 of 3 balanced at 1, 3 N.s, three_link). During the
+  burst the constant entry leans into the push and bends the knee (0.15 rad at 3 N.s; the oracle's impulse entry:
+  0.03 rad). The push's end is seen late (the jump test: 0.06 s after a 30 N burst, 0.12 s after a 10 N one), and
+  the lean meanwhile pushes the robot itself. From the state at the detected end, every upright controller *with
+  the true state* (impulse entries of 4.55 and 16.5 N.s, the zero-push entry, upright LQR, the constant entry's
+  gains aimed upright) drives the knee past -0.01 rad: the fall is sealed before the desired state returns upright,
+  so smoothing that switch cannot help. The alternatives, measured on three_link, lose constant pushes instead:
+  ``burst_as="impulse"`` (also with ``impulse_max_s`` 0.15 or 0.2 s) fails 30-52 N (+1) and 5-19 N (-1) (without
+  the lean a constant -1 push hyperextends the knee past its stop); impulse gains with the lean's desired state,
+  the lean ramped in over 0.1 or 0.2 s, a 3-period jump window, and a force-variance floor during bursts did not
+  help.
+- *one_link constant pushes* need full ankle torque at once (the oracle reaches tau_max/h = 38.05 N). With zero
+  torque for a delay d and then the oracle's entry (full information), the largest balanced push is 0.968, 0.937,
+  0.906, 0.877, 0.849, 0.821 of tau_max/h for d = 0.01 ... 0.06 s: 90% needs full torque within 0.03 s. By then a
+  34.5 N push has moved the body 0.66 mrad (0.38 of one encoder's noise), and a least-squares fit of the push to
+  all angles so far reaches 0.47 standard deviations at 0.03 s, 0.9 at 0.04 s, 2.2 at 0.06 s: acting that early
+  means acting on an estimate that noise alone exceeds (either sign) with probability 0.6. Measured online at
+  34.5 N: 0 of 6 (each sign); 30-33 N: 1-5 of 6.
 """
 
 from __future__ import annotations
