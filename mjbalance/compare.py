@@ -47,6 +47,7 @@ class CompareConfig:
         seed: encoder noise seed of the online runs.
         noise_deg: encoder noise of the online runs, degrees.
         burst_as: the online controller's ``OnlineConfig.burst_as``.
+        burst_constant_cap: the online controller's ``OnlineConfig.burst_constant_cap``.
     """
 
     foot: str = "pinned"
@@ -58,6 +59,7 @@ class CompareConfig:
     seed: int = 0
     noise_deg: float = 0.1
     burst_as: str = "constant"
+    burst_constant_cap: float = 1.0
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -78,7 +80,12 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
 
     sizes = np.asarray(sizes, float)
     est = EstimatorConfig(noise_deg=config.noise_deg)
-    ctl = OnlineController(bm, table, OnlineConfig(seed=config.seed, burst_as=config.burst_as), est)
+    ctl = OnlineController(
+        bm,
+        table,
+        OnlineConfig(seed=config.seed, burst_as=config.burst_as, burst_constant_cap=config.burst_constant_cap),
+        est,
+    )
     pushes = [Push(kind, float(s), direction, site) for s in sizes]
     res = simulate(bm, ctl, pushes, config=SimConfig(horizon_s=config.horizon_s, nthread=1, record=False))
     return res.balanced
@@ -149,6 +156,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "noise_deg": config.noise_deg,
         "seed": config.seed,
         "burst_as": config.burst_as,
+        "burst_constant_cap": config.burst_constant_cap,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,

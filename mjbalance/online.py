@@ -54,6 +54,15 @@ these explain the ratios below 0.9 that ``mjbalance compare`` reports; none is f
   the lean a constant -1 push hyperextends the knee past its stop); impulse gains with the lean's desired state,
   the lean ramped in over 0.1 or 0.2 s, a 3-period jump window, and a force-variance floor during bursts did not
   help.
+- *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
+  two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
+  now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up
+  with the 52 N entry, and an 8 N.s one with the 55 N entry, fall (removing the entries above 50 N keeps both); the
+  online max for +1 impulses fell from 14.36 N.s (0.96 of the oracle, old tables) to 4.52 N.s (0.26).
+  ``burst_constant_cap`` caps the burst's constant lookup at a fraction of the frontier: measured with
+  ``mjbalance compare --burst-constant-cap C``, 0.8 changes nothing, 0.65 brings two_link's +1 impulses to 12.17
+  N.s (0.70) but costs two_link's and three_link's +1 constant pushes (0.70 -> 0.55, 0.82 -> 0.55). The default
+  stays 1.0 (no cap); the trade-off is the same design problem as the small impulses above.
 - *one_link constant pushes* need full ankle torque at once (the oracle reaches tau_max/h = 38.05 N). With zero
   torque for a delay d and then the oracle's entry (full information), the largest balanced push is 0.968, 0.937,
   0.906, 0.877, 0.849, 0.821 of tau_max/h for d = 0.01 ... 0.06 s: 90% needs full torque within 0.03 s. By then a
@@ -106,17 +115,24 @@ class OnlineConfig:
         seed: seed of the encoder noise.
         burst_as: what a burst (kind not yet known) is looked up as: ``constant`` (below 1.5x the frontier, the
             default) or ``impulse`` (always the projected impulse).
+        burst_constant_cap: a burst's constant lookup uses at most this fraction of the constant frontier (1: no
+            cap; see the measured limits in the module docstring).
     """
 
     hold_s: float = 2.0
     seed: int = 0
     burst_as: str = "constant"
+    burst_constant_cap: float = 1.0
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
             raise MjBalanceError(f"online hold_s must be a finite number >= 0, got {self.hold_s!r}")
         if self.burst_as not in ("constant", "impulse"):
             raise MjBalanceError(f"online burst_as must be constant or impulse, got {self.burst_as!r}")
+        if not (math.isfinite(self.burst_constant_cap) and 0 < self.burst_constant_cap <= IMPULSE_FORCE_FACTOR):
+            raise MjBalanceError(
+                f"online burst_constant_cap must be in (0, {IMPULSE_FORCE_FACTOR}], got {self.burst_constant_cap!r}"
+            )
 
 
 class OnlineController(EstimatingController):
@@ -220,10 +236,10 @@ class OnlineController(EstimatingController):
             return self._lookup(case, "impulse", held[0], held[1], held[2])  # a smaller burst during the hold
         if force < SIGNIFICANT_SIGMA * est.force_std_n:
             return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
-        if self.online.burst_as == "constant" and force <= IMPULSE_FORCE_FACTOR * self._constant_frontier(
-            est.site, direction
-        ):
-            return self._lookup(case, "constant", force, direction, est.site)
+        frontier = self._constant_frontier(est.site, direction)
+        if self.online.burst_as == "constant" and force <= IMPULSE_FORCE_FACTOR * frontier:
+            return self._lookup(case, "constant", min(force, self.online.burst_constant_cap * frontier), direction,
+                                est.site)  # fmt: skip
         return self._lookup(case, "impulse", projected, direction, est.site)
 
     def _constant_frontier(self, site: str, direction: int) -> float:
@@ -252,6 +268,7 @@ def online_controller(
     seed: int = 0,
     hold_s: float = OnlineConfig.hold_s,
     burst_as: str = OnlineConfig.burst_as,
+    burst_constant_cap: float = OnlineConfig.burst_constant_cap,
     estimator: EstimatorConfig | None = None,
     **_: Any,
 ) -> OnlineController:
@@ -259,4 +276,5 @@ def online_controller(
     est = estimator or EstimatorConfig()
     if noise_deg is not None:
         est = EstimatorConfig(**{**est.__dict__, "noise_deg": float(noise_deg)})
-    return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed, burst_as=burst_as), est)
+    return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed, burst_as=burst_as,
+                                                 burst_constant_cap=burst_constant_cap), est)  # fmt: skip

@@ -73,7 +73,9 @@ def test_constant_push_follows_the_estimate(one_link):
 def test_impulse_controller_is_held_then_released():
     bm = load_model("two_link", foot="pinned")
     table = _shipped_table("two_link", ("impulse",))
-    p = Push("impulse", 8.0, 1, "head")
+    # 12 N.s: a 120 N burst, above 1.5 x the constant frontier, so taken as an impulse from its onset (at 8 N.s the
+    # burst is resisted as a constant push with the 55 N entry, and the robot falls: see online.py)
+    p = Push("impulse", 12.0, 1, "head")
     ctl = OnlineController(bm, table, OnlineConfig(hold_s=0.5))
     simulate(bm, ctl, [p], config=SimConfig(horizon_s=1.5, nthread=1))
     det = ctl.estimators[0].detector
@@ -119,3 +121,28 @@ def test_simulate_command_runs_online(capsys):
                "--controller", "online", "--horizon", "1", "--json"])  # fmt: skip
     assert rc == 0
     assert '"controller": "online"' in capsys.readouterr().out
+
+
+def test_burst_constant_cap_limits_the_constant_lookup_during_a_burst():
+    """During a burst the constant entry is looked up for at most cap x the constant frontier; bad caps are refused."""
+    bm = load_model("two_link", foot="pinned")
+    seen = {}
+    for cap in (1.0, 0.6):
+        ctl = OnlineController(bm, None, OnlineConfig(burst_constant_cap=cap))
+        frontier = ctl._constant_frontier("head", 1)
+        looked = []
+        original = ctl._lookup
+
+        def spy(case, kind, size, direction, site, _orig=original, _looked=looked):
+            _looked.append((kind, size))
+            return _orig(case, kind, size, direction, site)
+
+        ctl._lookup = spy
+        simulate(bm, ctl, [Push("impulse", 8.0, 1, "head")], config=SimConfig(horizon_s=0.3, nthread=1))
+        sizes = [s for k, s in looked if k == "constant"]
+        assert sizes and max(sizes) <= cap * frontier + 1e-9
+        seen[cap] = max(sizes)
+    assert seen[0.6] < seen[1.0]  # the 80 N burst is looked up above 0.6 x the frontier without the cap
+    for bad in (0.0, -1.0, 2.0, float("nan")):
+        with pytest.raises(MjBalanceError, match="burst_constant_cap"):
+            OnlineConfig(burst_constant_cap=bad)

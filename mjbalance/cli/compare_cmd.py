@@ -22,6 +22,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--table", default=None, help="push table JSON (only with a single model)")
     p.add_argument("--noise-deg", type=float, default=0.1, help="encoder noise of the online runs, degrees")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--burst-constant-cap",
+        type=float,
+        default=None,
+        help="online: a burst's constant lookup is capped at this fraction of the constant frontier",
+    )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
     add_json_flag(p)
@@ -42,6 +48,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         seed=args.seed,
         noise_deg=args.noise_deg,
         burst_as=args.burst_as,
+        **({} if args.burst_constant_cap is None else {"burst_constant_cap": args.burst_constant_cap}),
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)
