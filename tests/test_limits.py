@@ -364,3 +364,22 @@ def test_bounds_cached_before_later_settings_keep_their_keys(monkeypatch) -> Non
     assert starts["knot_lqr"]["replay_balanced"] == knot.details["verification"]["pinned"]["balanced"]
     counted = [c["bound"] for c in starts.values() if c.get("replay_balanced", True)]
     assert best.bound == max(counted)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("model", "foot", "kind", "direction"),
+    [("two_link", "pinned", "impulse", 1), ("three_link", "pinned", "impulse", -1),
+     ("four_link", "pinned", "constant", 1), ("three_link", "contact", "impulse", 1)],
+)  # fmt: skip
+def test_no_verified_controller_exceeds_a_shipped_multi_link_bound(model, foot, kind, direction) -> None:
+    """The push table's and the LQR's max pushes, found again here by bisection in the simulator, stay at or below
+    the shipped bound, and the bound's certificate replays balanced on the same foot."""
+    from mjbalance.maxpush import max_push
+
+    bm = load_model(model, foot)
+    b = viability_bound(bm, kind, "head", direction)
+    assert b.method == "trajopt" and b.bound > 0
+    for controller in ("lqr", "table"):
+        assert max_push(bm, kind, "head", direction, controller=controller).max <= b.bound * (1 + 1e-9)
+    assert b.details["verification"][foot]["balanced"]
