@@ -81,4 +81,11 @@ for sizes in 56.5,58,59 59.5; do
     --sizes $sizes --maxiter 30 --ftol 1e-8 --lqr-starts 48 --lift-from three_link --workers 1 --no-progress \
     --out mjbalance/data/tables/four_link.json
 done
+# 8. two_link's contact head chains, continued the same way (step 2 capped them at 5 iterations)
+for args in "impulse -1 13.8,14.2,14.6" "constant +1 41,42.5,44" "constant -1 38,39,40" "impulse -1 14.4" \
+            "constant -1 40.6,41.6" "constant +1 45.5,47" "constant +1 48.5,50,52"; do
+  set -- $args
+  .venv/bin/mjbalance optimize --model two_link --foot contact --kind $1 --sites head --directions $2 --sizes $3 \
+    --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress --out mjbalance/data/tables/two_link.json
+done
 echo "all tables done"
