@@ -59,6 +59,11 @@ class MaxPushResult:
     resolution: float
     simulations: int
     horizon_s: float
+    final_deviation_rad: float | None = None
+    """At the horizon, the largest joint distance from the desired state of the max-size case (None when max is 0).
+    "Balanced" means nothing failed within the horizon; a large value here says the case may still be falling."""
+    final_speed_rad_s: float | None = None
+    """At the horizon, the largest joint speed of the max-size case."""
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -228,6 +233,7 @@ def max_push(
     else:
         lo, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
                                   nthread=nthread)  # fmt: skip
+    deviation, speed = _final_state(bm, kind, site, direction, gains_for, lo, horizon_s) if lo > 0 else (None, None)
     return MaxPushResult(
         model=bm.name,
         foot=foot_key(bm),
@@ -241,7 +247,21 @@ def max_push(
         resolution=resolution,
         simulations=sims,
         horizon_s=horizon_s,
+        final_deviation_rad=deviation,
+        final_speed_rad_s=speed,
     )
+
+
+def _final_state(bm, kind, site, direction, gains_for, size, horizon_s) -> tuple[float | None, float | None]:
+    """(largest |q - q_d|, largest |qdot|) at the horizon of the case at ``size`` (one more simulation)."""
+    g = gains_for(float(size))
+    if g is None:
+        return None, None
+    res = simulate(bm, LinearFeedback(gains=g[0], desired_state=g[1]), [Push(kind, float(size), direction, site)],
+                   config=SimConfig(horizon_s=horizon_s, nthread=1, record=False))  # fmt: skip
+    n = bm.n_joints
+    q, qd = res.final_qpos[0][bm.qpos_adr], res.final_qvel[0][bm.dof_adr]
+    return float(np.abs(q - np.asarray(g[1])[:n]).max()), float(np.abs(qd).max())
 
 
 def _bisect_between(bm, kind, site, direction, gains_for, lo, hi, resolution, horizon_s, nthread):

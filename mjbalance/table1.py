@@ -84,7 +84,9 @@ def table1(
                         try:
                             r = max_push(bm, kind, site, d, "lqr" if controller == "lqr" else "table", table,
                                          nthread=nthread)  # fmt: skip
-                            row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None)
+                            row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None,
+                                       final_deviation_rad=r.final_deviation_rad,
+                                       final_speed_rad_s=r.final_speed_rad_s)  # fmt: skip
                         except MjBalanceError as e:
                             row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None,
                                        error=str(e))  # fmt: skip

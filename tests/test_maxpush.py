@@ -67,3 +67,26 @@ def test_cli_json_and_errors():
     assert r.returncode == 2 and "unknown site" in r.stderr and r.stderr.count("\n") == 1
     r = _cli("--model", "one_link", "--kind", "sideways")
     assert r.returncode == 2 and "unknown push kind" in r.stderr
+
+
+def test_max_push_reports_the_state_at_the_horizon():
+    """The max-size case's distance from x_d and speed at the horizon, as an independent replay of it gives them
+    (the leaning equilibrium of a constant push, so the desired state's angles are what is measured from)."""
+    from mjbalance.equilibrium import desired_state
+    from mjbalance.lqr import solve_lqr
+    from mjbalance.maxpush import max_push
+    from mjbalance.models import load_model
+    from mjbalance.pushes import Push
+    from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+    bm = load_model("two_link", "pinned")
+    r = max_push(bm, "constant", "head", 1, controller="lqr", resolution=0.05, horizon_s=1.5)
+    push = Push("constant", r.max, 1, "head")
+    xd = desired_state(bm, push)
+    res = simulate(bm, LinearFeedback(solve_lqr(bm).gains, xd), [push],
+                   config=SimConfig(horizon_s=1.5, nthread=1, record=True))  # fmt: skip
+    assert res.balanced[0]
+    assert r.final_deviation_rad == pytest.approx(np.abs(res.q[0, -1] - xd[:2]).max(), rel=1e-9)
+    assert r.final_speed_rad_s == pytest.approx(np.abs(res.qd[0, -1]).max(), rel=1e-9)
+    # x_d leans, so measuring from upright instead would give another number (the check above can tell them apart)
+    assert abs(np.abs(res.q[0, -1]).max() - r.final_deviation_rad) > 1e-3
