@@ -471,9 +471,7 @@ region's growth by 3: 30%, 10%, 3.3%, 1.1%)."""
 def knot_lqr_gains(bm: BalanceModel, per_knot: int) -> np.ndarray:
     """LQR gain of the pinned model sampled once per knot (``per_knot`` control periods, torque held), with the
     paper's weights per unit time; it stabilizes the upright robot at the knot rate."""
-    import scipy.linalg
-
-    from mjbalance.lqr import linearize
+    from mjbalance.lqr import dlqr, linearize
 
     a, b = linearize(bm)
     ak, bk = np.eye(len(a)), np.zeros_like(b)
@@ -481,8 +479,7 @@ def knot_lqr_gains(bm: BalanceModel, per_knot: int) -> np.ndarray:
         ak, bk = a @ ak, a @ bk + b
     dt = per_knot * C.CONTROL_PERIOD_S
     q, r = dt * np.eye(len(a)), C.TORQUE_COST_WEIGHT * dt * np.eye(b.shape[1])
-    p = scipy.linalg.solve_discrete_are(ak, bk, q, r)
-    return np.linalg.solve(r + bk.T @ p @ bk, bk.T @ p @ ak)
+    return dlqr(ak, bk, q, r)[0]
 
 
 @dataclass

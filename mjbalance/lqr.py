@@ -76,12 +76,18 @@ def _solve_lqr(name: str, torque_weight: float) -> LqrSolution:
     period = C.CONTROL_PERIOD_S
     q = period * np.eye(2 * n)
     r = torque_weight * period * np.eye(n)
-    p = scipy.linalg.solve_discrete_are(a, b, q, r)
-    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
-    radius = float(np.max(np.abs(np.linalg.eigvals(a - b @ k))))
+    k, p, radius = dlqr(a, b, q, r)
     if not radius < 1.0:
         raise MjBalanceError(f"LQR closed loop of {bm.name} is unstable (spectral radius {radius:.4f})")
     return LqrSolution(gains=k, cost_to_go=p, a=a, b=b, closed_loop_radius=radius)
+
+
+def dlqr(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Discrete LQR of x+ = A x + B u with stage cost x'Qx + u'Ru: gains K (u = -K x), cost-to-go P (DARE) and the
+    closed loop's spectral radius."""
+    p = scipy.linalg.solve_discrete_are(a, b, q, r)
+    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+    return k, p, float(np.max(np.abs(np.linalg.eigvals(a - b @ k))))
 
 
 def weighted_lqr_gains(bm: BalanceModel, state_weights: np.ndarray, torque_weights: np.ndarray) -> np.ndarray:
@@ -96,10 +102,9 @@ def weighted_lqr_gains(bm: BalanceModel, state_weights: np.ndarray, torque_weigh
     period = C.CONTROL_PERIOD_S
     q, r = period * np.diag(qw), period * np.diag(rw)
     try:
-        p = scipy.linalg.solve_discrete_are(a, b, q, r)
+        k, _, radius = dlqr(a, b, q, r)
     except (np.linalg.LinAlgError, ValueError) as e:
         raise MjBalanceError(f"LQR with these weights has no solution for {bm.name}: {e}") from None
-    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
-    if not np.max(np.abs(np.linalg.eigvals(a - b @ k))) < 1.0:
+    if not radius < 1.0:
         raise MjBalanceError(f"LQR with these weights does not stabilize {bm.name}")
     return k
