@@ -7,8 +7,8 @@ shared, noisy machine:
 - ``open_loop``: ``mujoco.rollout`` of the same number of physics steps with zero torques (the physics limit);
 - ``naive``: a plain Python loop over one ``MjData`` per case doing the same job: the same feedback with numpy, the
   paper's cost and the failure checks every control period;
-- ``physics_only``: ``mj_step(m, d, nstep)`` on one ``MjData`` and one thread with no controller at all, the same
-  number of steps per case as ``naive``.
+- ``physics_only``: the naive loop's own controls replayed open loop with ``mujoco.rollout`` on one thread: the same
+  trajectories (so the same contacts and solver work) with no Python between steps.
 
 No implementation of the closed loop on ``nthread`` threads can be faster than ``nthread`` copies of
 ``physics_only``, so ``speedup_bound = nthread * physics_only / naive`` is the largest ``speedup_over_naive`` this
@@ -126,8 +126,6 @@ def run_bench(config: BenchConfig = BenchConfig()) -> dict:
                 for _ in range(substeps):
                     mujoco.mj_step(m, d)
 
-    # physics_only: the naive loop's own controls replayed open loop on one thread (the same trajectories, so the
-    # same contacts and solver work), with no Python between steps
     ctrl_log = np.zeros((config.naive_cases, n_ctrl, m.nu))
     naive(ctrl_log)
     replay_control = np.repeat(ctrl_log, substeps, axis=1)

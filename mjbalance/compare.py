@@ -23,6 +23,7 @@ from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatorConfig
 from mjbalance.maxpush import RESOLUTION, VERIFY_HORIZON_S, max_push
 from mjbalance.models import load_model
+from mjbalance.online import OnlineConfig, OnlineController
 from mjbalance.pushes import PUSH_KINDS, PUSH_UNITS, Push
 from mjbalance.sim import SimConfig, simulate
 
@@ -58,8 +59,8 @@ class CompareConfig:
     horizon_s: float = VERIFY_HORIZON_S
     seed: int = 0
     noise_deg: float = 0.1
-    burst_as: str = "constant"
-    burst_constant_cap: float = 1.0
+    burst_as: str = OnlineConfig.burst_as
+    burst_constant_cap: float = OnlineConfig.burst_constant_cap
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -72,11 +73,11 @@ class CompareConfig:
             raise MjBalanceError("compare needs 0 < resolution < 1 and a horizon > 0 s")
         if self.noise_deg < 0:
             raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
+        OnlineConfig(burst_as=self.burst_as, burst_constant_cap=self.burst_constant_cap)  # its checks, up front
 
 
 def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
     """Whether the online controller keeps each size balanced (all sizes in one batch)."""
-    from mjbalance.online import OnlineConfig, OnlineController
 
     sizes = np.asarray(sizes, float)
     est = EstimatorConfig(noise_deg=config.noise_deg)

@@ -146,3 +146,9 @@ def test_burst_constant_cap_limits_the_constant_lookup_during_a_burst():
     for bad in (0.0, -1.0, 2.0, float("nan")):
         with pytest.raises(MjBalanceError, match="burst_constant_cap"):
             OnlineConfig(burst_constant_cap=bad)
+
+
+def test_compare_refuses_a_bad_burst_cap_before_simulating(capsys):
+    assert main(["compare", "--models", "one_link", "--burst-constant-cap", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "burst_constant_cap must be in (0, 1.5]" in err and "Traceback" not in err

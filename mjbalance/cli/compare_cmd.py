@@ -25,8 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--burst-constant-cap",
         type=float,
-        default=None,
-        help="online: a burst's constant lookup is capped at this fraction of the constant frontier",
+        default=CompareConfig.burst_constant_cap,
+        help="online: a burst's constant lookup is capped at this fraction of the constant frontier (1: no cap)",
     )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         seed=args.seed,
         noise_deg=args.noise_deg,
         burst_as=args.burst_as,
-        **({} if args.burst_constant_cap is None else {"burst_constant_cap": args.burst_constant_cap}),
+        burst_constant_cap=args.burst_constant_cap,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)

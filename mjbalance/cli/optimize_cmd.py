@@ -76,9 +76,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.ftol is not None:
         cfg["ftol"] = args.ftol
     if args.lqr_starts is not None:
-        if args.lqr_starts < 0:
-            raise MjBalanceError(f"--lqr-starts must be >= 0, got {args.lqr_starts}")
-        cfg["lqr_starts"] = args.lqr_starts
+        cfg["lqr_starts"] = args.lqr_starts  # OptimizeConfig refuses a negative count
     if args.start_seed is not None:
         cfg["start_seed"] = args.start_seed
     if args.lift_from is not None:
