@@ -770,18 +770,19 @@ def trajopt_bound(
             z0 = np.concatenate([[controller["push"] / _PUSH_SCALE[kind]], np.zeros(cprob.nz - 1)])
             jobs.append((f"controller:{controller['controller']}", cprob, z0))
     runs = []
-    best, best_z, best_prob = 0.0, None, None
+    best, best_z, best_prob, best_replay = 0.0, None, None, None
     for label, p, z0 in jobs:
         run_info, history = _maximize(p, z0, config)
+        rep = None
         if config.replay_accept:
-            z, checked = _replay_accepted(bm, kind, location, direction, p, [z0, *history])
+            z, rep, checked = _replay_accepted(bm, kind, location, direction, p, [z0, *history])
             run_info = {**run_info, "optimum_push": run_info["push"], "push": 0.0 if z is None else p.push_n(z),
                         "replays": checked}  # fmt: skip
         else:
             z = history[-1] if history else None
         runs.append({"start": label, **run_info})
         if z is not None and p.push_n(z) > best:
-            best, best_z, best_prob = p.push_n(z), z, p
+            best, best_z, best_prob, best_replay = p.push_n(z), z, p, rep
     pushes = [r["push"] for r in runs if r["push"] > 0] or [0.0]
     details: dict[str, Any] = {
         "config": dataclasses.asdict(config),
@@ -795,7 +796,7 @@ def trajopt_bound(
         details["feedforward_nm"] = (
             (best_z[1:].reshape(best_prob.nknot, best_prob.n) * best_prob.tau_max).round(4).tolist()
         )
-        details["verification"] = replay(bm, kind, location, direction, best_z, best_prob)
+        details["verification"] = best_replay or replay(bm, kind, location, direction, best_z, best_prob)
     return Bound(best, UNITS[kind], "trajopt", bm.name, bm.foot_variant, kind, location, direction, "trajopt",
                  details)  # fmt: skip
 
@@ -839,19 +840,19 @@ def _maximize(prob: _Problem, z0: np.ndarray, config: TrajoptConfig) -> tuple[di
 
 def _replay_accepted(
     bm: BalanceModel, kind: str, location: str, direction: int, prob: _Problem, candidates: list[np.ndarray]
-) -> tuple[np.ndarray | None, list[dict[str, Any]]]:
+) -> tuple[np.ndarray | None, dict[str, Any] | None, list[dict[str, Any]]]:
     """The largest-push candidate whose replay in ``mjbalance.sim`` on ``bm``'s own foot keeps balance (the
     optimization's model applies the push as an actuator; near a joint limit of an unstable robot that small
-    difference can decide), and what each replay tried gave. The start (u_ff = 0 at the controller's verified max)
-    is the simulator's own controller, so with a controller start some candidate always passes."""
+    difference can decide), its replay, and what each replay tried gave. The start (u_ff = 0 at the controller's
+    verified max) is the simulator's own controller, so with a controller start some candidate always passes."""
     checked = []
     for z in sorted(candidates, key=lambda z: -float(z[0])):
         rep = replay(bm, kind, location, direction, z, prob)
         ok = bool(rep[bm.foot_variant]["balanced"])
         checked.append({"push": prob.push_n(z), "balanced": ok, "fail_reason": rep[bm.foot_variant]["fail_reason"]})
         if ok:
-            return z, checked
-    return None, checked
+            return z, rep, checked
+    return None, None, checked
 
 
 def controller_start(bm: BalanceModel, kind: str, location: str, direction: int) -> dict[str, Any] | None:

@@ -302,16 +302,13 @@ def sweep(
     todo = []
     for s in specs:
         st = table.chains.setdefault(s.key, {})
+        lift = {"lift_from": s.lift_from} if s.lift_from else {}
         if s.sizes is not None and "settings" in st:
-            ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": list(s.sizes)}
-            if s.lift_from:
-                ext["lift_from"] = s.lift_from
+            ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": list(s.sizes), **lift}
             if ext not in st.setdefault("extensions", []):
                 st["extensions"].append(ext)
         st.setdefault("settings", {"optimize": OptimizeConfig(**config_kwargs).describe(), "resolution": s.resolution,
-                                   "sizes": None if s.sizes is None else list(s.sizes)})  # fmt: skip
-        if s.lift_from and "extensions" not in st:
-            st["settings"].setdefault("lift_from", s.lift_from)
+                                   "sizes": None if s.sizes is None else list(s.sizes), **lift})  # fmt: skip
         if st.get("done") and s.sizes is None:
             continue
         known = {
