@@ -99,11 +99,30 @@ def test_killed_run_keeps_every_entry_and_resumes(tmp_path):
         assert after[size] == e  # kept as written (not recomputed: the same wall time too)
 
 
-def test_lift_from_a_smaller_table_joins_the_starts(tmp_path):
-    """``lift_from``: each entry's starts include the smaller model's shipped entry, lifted; the chain records it."""
+def test_lift_from_a_smaller_table_joins_the_starts(tmp_path, monkeypatch):
+    """``lift_from``: each entry's starts include the smaller model's shipped entry (the balanced one at or above the
+    size), lifted; the chain records it."""
+    import mjbalance.optimize as opt
+    from mjbalance.models import load_model
+    from mjbalance.table import foot_key
+
+    seen = []
+    real = opt.optimize_gains
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("extra_starts"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(opt, "optimize_gains", spy)
     out = tmp_path / "two.json"
     spec = ChainSpec("two_link", "pinned", "impulse", "head", 1, sizes=(4.0,), lift_from="one_link")
     sweep([spec], out, workers=1, config_kwargs={**CFG, "maxiter": 1})
+    one = load_model("one_link", "pinned")
+    small = next(e for e in load_table("one_link").balanced_entries(foot_key(one), "impulse", "head", 1)
+                 if e["size"] >= 4.0)  # fmt: skip
+    (extra,) = seen
+    want = opt.lift_gains(np.asarray(small["gains"]), one.joint_names, load_model("two_link", "pinned"))
+    assert set(extra) == {"lift:one_link"} and np.array_equal(extra["lift:one_link"], want)
     table = load_table("two_link", out)
     (entry,) = table.entries
     assert entry["started_from"] in ("lqr", "lift:one_link")
