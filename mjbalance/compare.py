@@ -4,10 +4,12 @@ For each model, push kind and direction at one site (the head by default), the l
 balanced:
 
 - ``lqr`` and ``oracle`` (the ``table`` controller, told the true push): ``mjbalance.maxpush.max_push``.
-- ``online``: the same rule by batched bisection (``online_max_push``): a grid of sizes up to
-  ``ONLINE_GRID_TOP`` x the oracle's max in one batch, then bisection below the first failing size to ``resolution``
-  (the largest balanced size below the first failure counts, as in ``maxpush``). Each case has its own encoder
-  noise (seeded); the online controller never sees the true push.
+- ``online``: the same rule (``online_max_push``; recovered means no failure and at rest at the end of the 6 s
+  horizon, as in ``maxpush``), on a coarser grid because every online case runs the estimator bank in Python: a
+  grid of ``ONLINE_GRID_POINTS`` sizes up to ``ONLINE_GRID_TOP`` x the larger of the oracle's and LQR's max in
+  one batch, then bisection to ``resolution`` between the last recovered grid size and the first failed one.
+  Every grid size below the answer is recovered; the grid is 5.5% of the top apart, where ``maxpush``'s is 1%.
+  Each case has its own encoder noise (seeded); the online controller never sees the true push.
 
 The ratio online / oracle is the issue's target (at least 0.9 for every model and kind).
 """
@@ -21,7 +23,7 @@ import numpy as np
 
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatorConfig
-from mjbalance.maxpush import RESOLUTION, VERIFY_HORIZON_S, max_push
+from mjbalance.maxpush import RESOLUTION, VERIFY_HORIZON_S, max_push, verify_config
 from mjbalance.models import load_model
 from mjbalance.online import OnlineConfig, OnlineController
 from mjbalance.pushes import PUSH_KINDS, PUSH_UNITS, Push
@@ -31,8 +33,10 @@ TARGET_RATIO = 0.9
 """The issue's target: online keeps at least 90% of the oracle's max push."""
 ONLINE_GRID_TOP = 1.1
 """The first online grid reaches this multiple of the oracle's max (the online controller may do a bit better)."""
+ONLINE_GRID_POINTS = 20
+"""Sizes of the first online grid (one batch), evenly spaced up to its top."""
 ONLINE_CANDIDATES = 8
-"""Sizes per online batch (each case runs the estimator bank in Python, so batches stay small)."""
+"""Sizes per online bisection batch (each case runs the estimator bank in Python, so batches stay small)."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +81,8 @@ class CompareConfig:
 
 
 def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
-    """Whether the online controller keeps each size balanced (all sizes in one batch)."""
+    """Whether the online controller recovers each size (``maxpush``'s rule: no failure, at rest at the end; all
+    sizes in one batch)."""
 
     sizes = np.asarray(sizes, float)
     est = EstimatorConfig(noise_deg=config.noise_deg)
@@ -88,14 +93,14 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
         est,
     )
     pushes = [Push(kind, float(s), direction, site) for s in sizes]
-    res = simulate(bm, ctl, pushes, config=SimConfig(horizon_s=config.horizon_s, nthread=1, record=False))
-    return res.balanced
+    return simulate(bm, ctl, pushes, config=verify_config(config.horizon_s)).balanced
 
 
 def online_max_push(bm, kind: str, site: str, direction: int, table, upper: float, config: CompareConfig) -> dict:
-    """The online controller's max push by batched bisection below ``ONLINE_GRID_TOP`` x ``upper``."""
+    """The online controller's max push: the grid below ``ONLINE_GRID_TOP`` x ``upper``, then bisection below its
+    first failure (module docstring)."""
     sims = 0
-    grid = np.linspace(0.0, ONLINE_GRID_TOP * upper, ONLINE_CANDIDATES + 1)[1:]
+    grid = np.linspace(0.0, ONLINE_GRID_TOP * upper, ONLINE_GRID_POINTS + 1)[1:]
     ok = online_balanced(bm, kind, site, direction, grid, table, config)
     sims += len(grid)
     if ok.all():

@@ -66,7 +66,7 @@ import scipy.optimize
 from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json
-from mjbalance.models import BalanceModel, build_spec
+from mjbalance.models import BalanceModel, add_push_actuator, build_spec
 
 CACHE_PATH = C.DATA_DIR / "limits_cache.json"
 """Cached trajectory-optimization bounds (recomputed when the model fingerprint or MuJoCo version differ); it ships
@@ -697,19 +697,7 @@ def _trajopt_model(bm: BalanceModel, location: str) -> mujoco.MjModel:
         sensor.type = kind
         sensor.objtype = mujoco.mjtObj.mjOBJ_SITE
         sensor.objname = "limits_floor"
-    ref = spec.worldbody.add_site()
-    ref.name = "limits_ref"
-    body_id, point = bm.push_point(location)
-    target = spec.body(bm.model.body(body_id).name).add_site()
-    target.name = "limits_push"
-    target.pos = point
-    act = spec.add_actuator()
-    act.name = "limits_push"
-    act.trntype = mujoco.mjtTrn.mjTRN_SITE
-    act.target = "limits_push"
-    act.refsite = "limits_ref"
-    act.gear = [1, 0, 0, 0, 0, 0]
-    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+    add_push_actuator(spec, bm, location, "limits_push", "limits_ref")
     return spec.compile()
 
 

@@ -18,7 +18,8 @@ import scipy.linalg
 
 from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
-from mjbalance.models import BalanceModel, load_model
+from mjbalance.models import BalanceModel, add_push_actuator, build_spec, load_model
+from mjbalance.pushes import Push
 
 
 @dataclass(frozen=True)
@@ -39,13 +40,26 @@ class LqrSolution:
     closed_loop_radius: float
 
 
-def linearize(bm: BalanceModel, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-    """(A, B) of one control period on the pinned model, about the stand pose with zero torque."""
+def linearize(bm: BalanceModel, eps: float = 1e-6, state: np.ndarray | None = None,
+              push: Push | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(A, B) of one control period on the pinned model, about the stand pose with zero torque, or about ``state``
+    (q, qdot) under a constant ``push``, the joints holding their static torques there (``equilibrium.static_torques``:
+    at a constant push's desired state, the point the closed loop settles at)."""
     if bm.foot_variant != "pinned":
         bm = load_model(bm.name, foot="pinned")
-    m = bm.model
+    force = 0.0 if push is None or push.kind != "constant" else float(push.force_n)
+    m = bm.model if force == 0.0 else _push_model(bm.name, push.location)
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)
+    n = bm.n_joints
+    if state is not None:
+        x = np.asarray(state, float)
+        d.qpos[bm.qpos_adr], d.qvel[bm.dof_adr] = x[:n], x[n:]
+        if force != 0.0:
+            from mjbalance.equilibrium import static_torques
+
+            d.ctrl[bm.actuator_ids] = static_torques(bm, x[:n], force, push.location)
+            d.ctrl[m.actuator(_PUSH_ACTUATOR).id] = force
     mujoco.mj_forward(m, d)
     nv, nu = m.nv, m.nu
     a1 = np.zeros((2 * nv, 2 * nv))
@@ -58,6 +72,64 @@ def linearize(bm: BalanceModel, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarr
     # reorder actuators and dofs to the model's joint order (they already are; kept explicit)
     dofs = np.concatenate([bm.dof_adr, nv + bm.dof_adr])
     return a[np.ix_(dofs, dofs)], b[np.ix_(dofs, bm.actuator_ids)]
+
+
+_PUSH_ACTUATOR = "lqr_push"
+
+
+@functools.lru_cache(maxsize=16)
+def _push_model(name: str, location: str) -> mujoco.MjModel:
+    """The pinned model with a constant push at ``location`` as a world-x force actuator (``add_push_actuator``)."""
+    spec = build_spec(name, "pinned")
+    add_push_actuator(spec, load_model(name, foot="pinned"), location, _PUSH_ACTUATOR, _PUSH_ACTUATOR + "_ref")
+    return spec.compile()
+
+
+def closed_loop_radius(a: np.ndarray, b: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """Spectral radius of A - B K for each gain set (..., n, 2n): below 1 the feedback is locally stable at the
+    control period; above 1 the state grows near the linearization point (the optimized gains of this kind swing at
+    half the control rate, an eigenvalue below -1, held to a limit cycle by the torque limits)."""
+    k = np.asarray(gains, float)
+    return np.abs(np.linalg.eigvals(a - b @ k)).max(axis=-1)
+
+
+def closed_loop_equilibrium(bm: BalanceModel, gains: np.ndarray, desired_state: np.ndarray, push: Push) -> np.ndarray:
+    """The posture q* (n,) where tau = -K (x - x_d) holds the robot at rest under a constant ``push``:
+    -K_q (q* - q_d) = the static torques at q* (``equilibrium.static_torques``). At x_d itself the feedback gives
+    zero torque, so with more than one joint the closed loop settles a little off x_d (measured: 0.01-0.02 rad).
+    Solved by ``scipy.optimize.root`` from q_d; raises ``MjBalanceError`` when it does not converge."""
+    from mjbalance.equilibrium import static_torques
+
+    n = bm.n_joints
+    k = np.asarray(gains, float)[:, :n]
+    qd = np.asarray(desired_state, float)[:n]
+    sol = scipy.optimize.root(lambda q: static_torques(bm, q, push.force_n, push.location) + k @ (q - qd), qd)
+    if not sol.success:
+        raise MjBalanceError(f"no closed-loop equilibrium found for {bm.name} under {push}: {sol.message}")
+    return sol.x
+
+
+def radius_function(bm: BalanceModel, push: Push, desired_state: np.ndarray):
+    """gains (m, n, 2n) -> closed-loop spectral radius (m,) where each gain set holds the robot at rest: upright for
+    an impulse (one linearization), the set's own ``closed_loop_equilibrium`` under a constant push (NaN where
+    none is found, which counts as unstable)."""
+    n = bm.n_joints
+    if push.kind != "constant" or push.size == 0:
+        a, b = linearize(bm)
+        return lambda gains: closed_loop_radius(a, b, gains)
+
+    def f(gains: np.ndarray) -> np.ndarray:
+        out = np.full(len(gains), np.nan)
+        for i, k in enumerate(np.asarray(gains, float)):
+            try:
+                q = closed_loop_equilibrium(bm, k, desired_state, push)
+            except MjBalanceError:
+                continue
+            a, b = linearize(bm, state=np.concatenate([q, np.zeros(n)]), push=push)
+            out[i] = closed_loop_radius(a, b, k)
+        return out
+
+    return f
 
 
 def solve_lqr(bm: BalanceModel, torque_weight: float = C.TORQUE_COST_WEIGHT) -> LqrSolution:

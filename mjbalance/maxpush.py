@@ -1,24 +1,31 @@
-"""The largest push a controller keeps balanced (paper Table 1), found by batched bisection in simulation.
+"""The largest push a controller keeps balanced (paper Table 1), found by batched simulation.
 
-Each round simulates ``candidates`` sizes evenly spaced in the current bracket (lo balanced, hi not) in one batch;
-the new bracket is (largest balanced size below the first failing one, that failing one). Rounds stop when
-hi - lo <= ``resolution`` x lo (1%). Before that, hi is found by doubling from a guess. The answer is lo.
+**Recovered** means: nothing failed within ``VERIFY_HORIZON_S`` (6 s) and the robot is at rest at the end, every
+joint slower than ``sim.REST_SPEED_RAD_S`` (0.1 rad/s) over the last ``REST_WINDOW_S`` (0.5 s)
+(``SimConfig.rest_window_s``). Without the rest test a case still falling or swinging at the horizon counted:
+at 3 s, one_link's LQR "max" impulse to the left was 0.78 rad out at 2 rad/s and hit the ankle's range at 3.01 s.
+
+**The max** is the largest size s such that every size on a grid of spacing ``resolution`` x s up to s is
+recovered, refined to ``resolution`` (1%) between the last recovered grid size and the first failed one. A
+controller need not be monotone in the push (a table entry is used for sizes between its five optimized cases,
+and an optimized gain can lose a small push it was not optimized for), so every size below the answer is checked,
+all in one batch, not only the ones a bisection visits.
 
 - ``lqr``: the paper's LQR baseline: LQR gains with the paper's desired state, upright for an impulse and the
   leaning equilibrium for a constant push (section 2.2: its trajectories "move to the equilibrium state"; with it
-  two_link handles 35.6 N at the head, the paper's 35 N).
+  two_link handles 35.6 N at the head, the paper's 35 N). The top of the grid comes from a batched bisection
+  (each round ``candidates`` sizes evenly spaced in the bracket; before that, doubling from a guess).
 - ``lqr_upright``: LQR gains with the upright desired state for every push (``controllers.lqr``); against a
   constant push this holds only about half as much (the steady lean adds to the ankle torque).
 - ``table``: each candidate size uses the table entry the lookup gives for that size (``table.PushTable.lookup``);
   sizes above the table's largest entry have no controller and count as not balanced, so the table's max is at most
-  its frontier (the largest size whose optimization kept every case balanced, found by ``sweep``). A grid of sizes
-  up to the largest entry is simulated in one batch; if all balance the max is the largest entry (and
-  ``smallest_failed`` is where the optimization failed), else bisection below the first failing size.
+  its largest entry, the top of the grid (``smallest_failed`` is then where the optimization failed).
 - any callable ``gains_for(size) -> (gains, desired_state)`` for other uses (e.g. a single optimized entry).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,8 +42,11 @@ RESOLUTION = 0.01
 """Relative resolution of the answer (the issue's 1%)."""
 CANDIDATES = 16
 """Sizes simulated per round (one batch)."""
-VERIFY_HORIZON_S = 3.0
-"""Simulated time per candidate: the push and the recovery; the same as the optimizer's final check."""
+VERIFY_HORIZON_S = 6.0
+"""Simulated time per candidate: the push, the recovery and the rest window (the optimizer's cost runs over 3 s;
+slow recoveries take longer to come to rest: two_link's table on the contact foot at its max impulse needs 5 s)."""
+REST_WINDOW_S = 0.5
+"""The last part of the horizon over which a recovered case must be at rest (``SimConfig.rest_window_s``)."""
 GUESS = {"impulse": 8.0, "constant": 30.0}
 """Where the search for a failing size starts (N.s, N)."""
 MAX_SIZE = {"impulse": 200.0, "constant": 2000.0}
@@ -60,13 +70,18 @@ class MaxPushResult:
     simulations: int
     horizon_s: float
     final_deviation_rad: float | None = None
-    """At the horizon, the largest joint distance from the desired state of the max-size case (None when max is 0).
-    "Balanced" means nothing failed within the horizon; a large value here says the case may still be falling."""
+    """At the horizon, the largest joint distance from the desired state of the max-size case (None when max is 0):
+    the case is at rest there (it was recovered), so this is how far from x_d it came to rest."""
     final_speed_rad_s: float | None = None
     """At the horizon, the largest joint speed of the max-size case."""
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+def verify_config(horizon_s: float = VERIFY_HORIZON_S, nthread: int = 1) -> SimConfig:
+    """The simulation that decides "recovered": the horizon, with the rest window at its end."""
+    return SimConfig(horizon_s=horizon_s, nthread=nthread, record=False, rest_window_s=min(REST_WINDOW_S, horizon_s))
 
 
 def balanced_sizes(
@@ -79,7 +94,7 @@ def balanced_sizes(
     horizon_s: float = VERIFY_HORIZON_S,
     nthread: int = 1,
 ) -> np.ndarray:
-    """Whether each size is kept balanced, all sizes in one batch (a size without a controller is not)."""
+    """Whether each size is recovered (module docstring), all in one batch (a size without a controller is not)."""
     pushes, ks, xds, idx = [], [], [], []
     ok = np.zeros(len(sizes), dtype=bool)
     for i, s in enumerate(sizes):
@@ -93,7 +108,7 @@ def balanced_sizes(
     if not idx:
         return ok
     ctrl = LinearFeedback(gains=np.stack(ks), desired_state=np.stack(xds))
-    res = simulate(bm, ctrl, pushes, config=SimConfig(horizon_s=horizon_s, nthread=nthread, record=False))
+    res = simulate(bm, ctrl, pushes, config=verify_config(horizon_s, nthread))
     ok[idx] = res.balanced
     return ok
 
@@ -196,7 +211,8 @@ def max_push(
     horizon_s: float = VERIFY_HORIZON_S,
     nthread: int = 1,
 ) -> MaxPushResult:
-    """The largest push of ``kind`` at ``site`` the controller keeps balanced (``lqr`` or ``table``), to 1%."""
+    """The largest push of ``kind`` at ``site`` the controller recovers (``lqr`` or ``table``), to 1% (module
+    docstring: every size below it on a 1% grid is recovered too)."""
     from mjbalance.table import cached_table, foot_key
 
     if controller in ("lqr", "lqr_upright"):
@@ -216,23 +232,29 @@ def max_push(
         frontier_failed = t.frontier(key, kind, site, direction)["smallest_failed"]
     else:
         raise MjBalanceError(f"unknown controller {controller!r} for maxpush; valid: lqr, lqr_upright, table")
-    if upper is not None:
-        # every size of a grid up to the largest entry, each with its own entry, in one batch; bisect below the
-        # first failure if there is one
-        grid = np.linspace(0.0, upper, CANDIDATES + 1)[1:]
+    hi = None
+    sims = 0
+    if upper is None:
+        upper, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
+                                     nthread=nthread)  # fmt: skip
+    elif controller == "table":
+        hi = frontier_failed
+    lo = 0.0
+    if upper > 0:
+        # every size on a grid of spacing resolution x upper, each with its own controller, in one batch; bisect
+        # below the first failure if there is one
+        n = math.ceil(1.0 / resolution - 1e-9)
+        grid = upper * np.arange(1, n + 1) / n
         ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
-        sims = len(grid)
+        sims += len(grid)
         if ok.all():
-            lo, hi = float(upper), frontier_failed
+            lo = float(upper)
         else:
             first = int(np.argmin(ok))
             lo0 = float(grid[first - 1]) if first > 0 else 0.0
             lo, hi, s2 = _bisect_between(bm, kind, site, direction, gains_for, lo0, float(grid[first]), resolution,
                                          horizon_s, nthread)  # fmt: skip
             sims += s2
-    else:
-        lo, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
-                                  nthread=nthread)  # fmt: skip
     deviation, speed = _final_state(bm, kind, site, direction, gains_for, lo, horizon_s) if lo > 0 else (None, None)
     return MaxPushResult(
         model=bm.name,
@@ -258,7 +280,7 @@ def _final_state(bm, kind, site, direction, gains_for, size, horizon_s) -> tuple
     if g is None:
         return None, None
     res = simulate(bm, LinearFeedback(gains=g[0], desired_state=g[1]), [Push(kind, float(size), direction, site)],
-                   config=SimConfig(horizon_s=horizon_s, nthread=1, record=False))  # fmt: skip
+                   config=verify_config(horizon_s))  # fmt: skip
     n = bm.n_joints
     q, qd = res.final_qpos[0][bm.qpos_adr], res.final_qvel[0][bm.dof_adr]
     return float(np.abs(q - np.asarray(g[1])[:n]).max()), float(np.abs(qd).max())

@@ -323,6 +323,26 @@ def build_spec(name: str, foot_variant: str = "contact", foot: FootGeometry | No
     return spec
 
 
+def add_push_actuator(spec: mujoco.MjSpec, bm: BalanceModel, location: str, name: str, ref_name: str) -> None:
+    """Add a push to ``spec`` as an actuator: a world-x force (ctrl, N) at the push point of ``location`` that moves
+    with its body (a site transmission ``name`` on a site ``name`` there, with the world site ``ref_name`` as its
+    reference frame). MuJoCo's derivatives (``mjd_transitionFD``) then see the push's moment arm change with the
+    posture, which a fixed ``xfrc_applied`` would not."""
+    ref = spec.worldbody.add_site()
+    ref.name = ref_name
+    body_id, point = bm.push_point(location)
+    target = spec.body(bm.model.body(body_id).name).add_site()
+    target.name = name
+    target.pos = point
+    act = spec.add_actuator()
+    act.name = name
+    act.trntype = mujoco.mjtTrn.mjTRN_SITE
+    act.target = name
+    act.refsite = ref_name
+    act.gear = [1, 0, 0, 0, 0, 0]
+    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+
+
 SETTLE_TIME_S = 1.0
 """Time the upright robot stands on its foot at load to find the sole's resting penetration (soft contact)."""
 

@@ -30,8 +30,17 @@ For one push (model, foot, kind, site, direction, size p):
   the other starts. SLSQP with finite differences is local and stalls on the fall-penalty plateau beyond the
   frontier; a start that already keeps more cases balanced moves the frontier (measured: three_link and four_link
   impulses at the head, see ``data/tables/README.md``). Seeded by ``start_seed``, so a table is reproducible.
-- **Check.** The result's cases are simulated again over ``verify_horizon_s`` (3 s, the max-push horizon);
-  ``all_balanced`` is that.
+- **Local stability** (``max_radius``, our addition): the spectral radius of A - B K where the gains hold the robot
+  at rest (the control-period linearization, ``lqr.linearize``: upright for an impulse; for a constant push the
+  gains' own ``lqr.closed_loop_equilibrium`` under the push, with the static torques) must not exceed
+  ``max_radius`` (0.999). Gains above it add ``P (1 + 100 (radius - max_radius))`` per
+  gain set, P the fall penalty (the radius is continuous in K, so the gradient points back). Without it the
+  optimizer accepted gains with an eigenvalue below -1 that balance for 3 s while swinging at half the control rate,
+  held by the torque limits (measured: three_link's pinned head impulse entries of 12.2 to 16.55 N.s, radius up to
+  2.3), which never come to rest. ``max_radius`` 0 turns the term off (the tables made before it).
+- **Check.** The result's cases are simulated again over ``verify_horizon_s`` (6 s, the max-push horizon) with the
+  max push's rest test (every joint slower than ``sim.REST_SPEED_RAD_S`` over the last ``rest_window_s``);
+  ``all_balanced`` is that, and the radius within ``max_radius``. The entry records ``closed_loop_radius``.
 """
 
 from __future__ import annotations
@@ -46,7 +55,7 @@ import scipy.optimize
 
 from mjbalance.equilibrium import desired_state
 from mjbalance.errors import MjBalanceError
-from mjbalance.lqr import solve_lqr
+from mjbalance.lqr import radius_function, solve_lqr
 from mjbalance.models import BalanceModel
 from mjbalance.pushes import Push
 from mjbalance.sim import LinearFeedback, SimConfig, SimResult, check_gains, simulate
@@ -59,6 +68,11 @@ FALL_PENALTY = 1.0
 GAIN_SCALE_FLOOR = 0.1
 """Scale of a gain relative to the largest LQR gain of its row, for gains that LQR sets near zero."""
 
+MAX_RADIUS = 0.999
+"""Largest closed-loop spectral radius at the desired state an optimized entry may have (module docstring)."""
+STABILITY_PENALTY_SLOPE = 100.0
+"""Growth of the stability penalty per unit of radius above ``max_radius``, in fall penalties."""
+
 ExtraPenalty = Callable[[BalanceModel, SimResult], np.ndarray]
 
 
@@ -67,7 +81,9 @@ class OptimizeConfig:
     """Settings of one optimization (every choice the paper leaves open, see the module docstring)."""
 
     horizon_s: float = 3.0
-    verify_horizon_s: float = 3.0
+    verify_horizon_s: float = 6.0
+    rest_window_s: float = 0.5
+    max_radius: float = MAX_RADIUS
     maxiter: int = 12
     fd_step: float = 1e-3
     ftol: float = 1e-4
@@ -86,6 +102,12 @@ class OptimizeConfig:
             raise MjBalanceError(f"optimize maxiter must be >= 1, got {self.maxiter}")
         if self.lqr_starts < 0:
             raise MjBalanceError(f"optimize lqr_starts must be >= 0, got {self.lqr_starts}")
+        if not (math.isfinite(self.rest_window_s) and 0 <= self.rest_window_s <= self.verify_horizon_s):
+            raise MjBalanceError(
+                f"optimize rest_window_s must be within 0..verify_horizon_s, got {self.rest_window_s!r}"
+            )
+        if not (math.isfinite(self.max_radius) and self.max_radius >= 0):
+            raise MjBalanceError(f"optimize max_radius must be >= 0 (0: no stability term), got {self.max_radius!r}")
 
     def describe(self) -> dict:
         """The settings a table records (the start search only when it is on, so older records stay equal)."""
@@ -125,6 +147,7 @@ class Evaluation:
     balanced: np.ndarray
     case_failed: np.ndarray
     fail_reason: list[list[str]]
+    closed_loop_radius: np.ndarray | None = None
 
 
 def fall_penalty_nm2s(bm: BalanceModel, horizon_s: float, weight: float = FALL_PENALTY) -> float:
@@ -167,11 +190,17 @@ def evaluate_gains(
     fall_penalty: float = FALL_PENALTY,
     nthread: int = 1,
     extra_penalty: ExtraPenalty | None = None,
+    rest_window_s: float = 0.0,
+    radius_of: Callable[[np.ndarray], np.ndarray] | None = None,
+    max_radius: float = 0.0,
 ) -> Evaluation:
     """Simulate every gain set in ``gains`` (m, n, 2n) on every case in ONE batch; sum the penalized cost per set.
 
     Each failed case adds ``P (1 + remaining / horizon)`` with P from ``fall_penalty_nm2s`` and ``remaining`` the
-    time left after the failure (``crossing_time_s``, continuous in the gains for joint-limit failures).
+    time left after the failure (``crossing_time_s``, continuous in the gains for joint-limit failures). With
+    ``rest_window_s`` a case must also be at rest at the end (``SimConfig``). With ``radius_of`` (gains -> closed-loop
+    radius, ``lqr.radius_function``) and ``max_radius`` > 0, a set whose radius exceeds it (or has none) adds the
+    stability penalty and is not balanced.
     """
     k = np.asarray(gains, float)
     m, c = k.shape[0], len(cases.pushes)
@@ -179,7 +208,8 @@ def evaluate_gains(
     pushes = list(cases.pushes) * m
     q0 = np.tile(cases.q0, (m, 1))
     ctrl = LinearFeedback(gains=kk, desired_state=cases.desired_state)
-    cfg = SimConfig(horizon_s=horizon_s, nthread=nthread, record=True, stop_on_failure=True)
+    cfg = SimConfig(horizon_s=horizon_s, nthread=nthread, record=True, stop_on_failure=True,
+                    rest_window_s=rest_window_s)  # fmt: skip
     res = simulate(bm, ctrl, pushes, q0=q0, cost_reference=cases.desired_state, config=cfg)
     p_fall = fall_penalty_nm2s(bm, horizon_s, fall_penalty)
     remaining = np.clip(horizon_s - crossing_time_s(bm, res), 0.0, horizon_s) / horizon_s
@@ -188,12 +218,22 @@ def evaluate_gains(
         per_case = per_case + np.asarray(extra_penalty(bm, res), float).reshape(-1)
     failed = res.failed.reshape(m, c)
     reasons = [res.fail_reason[i * c : (i + 1) * c] for i in range(m)]
+    cost = per_case.reshape(m, c).sum(axis=1)
+    radius = np.full(m, np.nan)
+    stable = np.ones(m, dtype=bool)
+    if radius_of is not None:
+        radius = np.asarray(radius_of(k), float)
+        if max_radius > 0:
+            excess = np.nan_to_num(radius - max_radius, nan=1.0)
+            stable = excess <= 0
+            cost = cost + np.where(stable, 0.0, p_fall * (1.0 + STABILITY_PENALTY_SLOPE * excess))
     return Evaluation(
-        cost=per_case.reshape(m, c).sum(axis=1),
+        cost=cost,
         raw_cost=res.cost.reshape(m, c).sum(axis=1),
-        balanced=~failed.any(axis=1),
+        balanced=~failed.any(axis=1) & stable,
         case_failed=failed,
         fail_reason=reasons,
+        closed_loop_radius=radius,
     )
 
 
@@ -216,6 +256,7 @@ class OptimizeResult:
     all_balanced: bool
     lqr_balanced: bool
     fail_reasons: list[str] = field(default_factory=list)
+    closed_loop_radius: float | None = None
 
     def record(self) -> dict:
         """JSON-ready record."""
@@ -235,6 +276,7 @@ class OptimizeResult:
             "all_balanced": self.all_balanced,
             "lqr_balanced": self.lqr_balanced,
             "fail_reasons": self.fail_reasons,
+            "closed_loop_radius": self.closed_loop_radius,
         }
 
 
@@ -322,13 +364,16 @@ def optimize_gains(
     scale = gain_scale(bm)
     n_par = scale.size
     counters = {"evals": 0, "sets": 0, "batches": 0}
+    radius_of = radius_function(bm, push, cases.desired_state) if config.max_radius > 0 else None
 
-    def run(ks: np.ndarray, horizon: float | None = None) -> Evaluation:
+    def run(ks: np.ndarray, verify: bool = False) -> Evaluation:
         counters["batches"] += 1
         counters["sets"] += len(ks)
         return evaluate_gains(
-            bm, ks, cases, horizon or config.horizon_s, config.fall_penalty, config.nthread, extra_penalty
-        )
+            bm, ks, cases, config.verify_horizon_s if verify else config.horizon_s, config.fall_penalty,
+            config.nthread, extra_penalty, rest_window_s=config.rest_window_s if verify else 0.0,
+            radius_of=radius_of, max_radius=config.max_radius,
+        )  # fmt: skip
 
     starts = [k_lqr] + ([np.asarray(start_gains, float)] if start_gains is not None else [])
     names = ["lqr", "previous"][: len(starts)]
@@ -384,8 +429,13 @@ def optimize_gains(
         options={"maxiter": config.maxiter, "ftol": config.ftol},
     )
     k_best = best["k"]
-    check = run(k_best[None], config.verify_horizon_s)
+    check = run(k_best[None], verify=True)
     failed_reasons = sorted({r for r in check.fail_reason[0] if r})
+    radius = None if radius_of is None else float(check.closed_loop_radius[0])
+    if radius is not None and not radius <= config.max_radius:
+        failed_reasons.append("closed_loop_radius")
+    if radius is not None and not math.isfinite(radius):
+        radius = None  # no closed-loop equilibrium found (JSON has no NaN)
     return OptimizeResult(
         gains=k_best,
         desired_state=cases.desired_state,
@@ -402,4 +452,5 @@ def optimize_gains(
         all_balanced=bool(check.balanced[0]),
         lqr_balanced=lqr_balanced,
         fail_reasons=failed_reasons,
+        closed_loop_radius=radius,
     )

@@ -13,7 +13,10 @@ and why the case failed:
   a joint stop never holds the robot up);
 - ``body_touched_floor``: a geom other than the foot touched the floor;
 - ``foot_tipped``: the foot's pitch passed ``FOOT_TIP_RAD`` (far above the small tilts the contact checks report);
-- ``mujoco_warning:<KIND>`` / ``diverged``: MuJoCo raised a warning or the state went non-finite.
+- ``mujoco_warning:<KIND>`` / ``diverged``: MuJoCo raised a warning or the state went non-finite;
+- ``not_at_rest`` (only with ``SimConfig.rest_window_s > 0``): nothing else failed, but some joint moved faster than
+  ``rest_speed_rad_s`` during the last ``rest_window_s`` of the horizon: the robot had not come to rest, so it may
+  still be falling or swinging (a max-push verification must not count such a case as recovered).
 
 A failed case stops stepping; it never stops the others.
 """
@@ -36,6 +39,9 @@ from mjbalance.models import BalanceModel
 from mjbalance.pushes import PushLike
 
 FOOT_TIP_RAD = 0.5
+REST_SPEED_RAD_S = 0.1
+"""Default ``SimConfig.rest_speed_rad_s``: every joint slower than this over the whole rest window counts as at
+rest. A fall that has begun, or a sustained swing, exceeds it within the window."""
 """Foot pitch (about 29 degrees) at which the foot has clearly tipped over: a fall, not a small tilt."""
 
 _WARNING_NAMES = [mujoco.mjtWarning(i).name.removeprefix("mjWARN_") for i in range(int(mujoco.mjtWarning.mjNWARNING))]
@@ -116,18 +122,28 @@ class SimConfig:
         nthread: MuJoCo threads (0: one per CPU).
         record: keep the per-step trajectory (off for optimization, which needs only costs and failures).
         stop_on_failure: stop stepping a case once it failed (its cost then sums up to the failure).
+        rest_window_s: if > 0, a case must also be at rest over this last part of the horizon (``not_at_rest``).
+        rest_speed_rad_s: the largest joint speed that counts as at rest.
     """
 
     horizon_s: float = 3.0
     nthread: int = 0
     record: bool = True
     stop_on_failure: bool = True
+    rest_window_s: float = 0.0
+    rest_speed_rad_s: float = REST_SPEED_RAD_S
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.horizon_s) or self.horizon_s <= 0:
             raise MjBalanceError(f"horizon must be a finite number of seconds > 0, got {self.horizon_s!r}")
         if self.nthread < 0:
             raise MjBalanceError(f"nthread must be >= 0, got {self.nthread}")
+        if not (math.isfinite(self.rest_window_s) and 0 <= self.rest_window_s <= self.horizon_s):
+            raise MjBalanceError(
+                f"rest window must be within 0..horizon ({self.horizon_s} s), got {self.rest_window_s!r}"
+            )
+        if not (math.isfinite(self.rest_speed_rad_s) and self.rest_speed_rad_s > 0):
+            raise MjBalanceError(f"rest speed must be a finite number of rad/s > 0, got {self.rest_speed_rad_s!r}")
 
 
 @dataclass
@@ -299,6 +315,8 @@ def simulate(
         found_rec = np.zeros(shape)
     w_tau = C.TORQUE_COST_WEIGHT
     active = np.arange(n_cases)
+    rest_from = n_steps - round(config.rest_window_s / period) if config.rest_window_s > 0 else n_steps + 1
+    peak_speed = np.zeros(n_cases)  # largest joint speed within the rest window
 
     def fail(ids: np.ndarray, reason: str | list[str], t: float) -> None:
         for j, i in enumerate(ids):
@@ -345,6 +363,11 @@ def simulate(
             if warn.any():
                 ids = np.nonzero(warn.any(axis=1))[0]
                 fail(active[ids], [f"mujoco_warning:{_WARNING_NAMES[np.argmax(warn[i])]}" for i in ids], t)
+            if k >= rest_from:
+                peak_speed[active] = np.maximum(peak_speed[active], np.abs(qd[active]).max(axis=1))
+                if k == n_steps:
+                    moving = active[peak_speed[active] > config.rest_speed_rad_s]
+                    fail(moving, "not_at_rest", t)
             if config.stop_on_failure:
                 active = active[~failed[active]]
         if k == n_steps:

@@ -74,7 +74,7 @@ def test_extra_penalty_hook_gets_recorded_cases(model_cache):
 
 def test_optimize_improves_on_lqr_and_records_everything(model_cache):
     bm = model_cache("one_link", "pinned")
-    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=H, maxiter=4)
+    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=3.0, maxiter=4)
     r = optimize_gains(bm, Push("impulse", 10.0), config=cfg)
     assert r.cost <= r.lqr_cost and r.cost < r.lqr_cost * 0.999  # SLSQP finds a better K than LQR
     assert r.all_balanced and r.lqr_balanced and r.started_from == "lqr"
@@ -92,7 +92,7 @@ def test_optimize_improves_on_lqr_and_records_everything(model_cache):
 
 def test_continuation_starts_from_the_better_of_lqr_and_previous(model_cache):
     bm = model_cache("one_link", "pinned")
-    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=H, maxiter=3)
+    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=3.0, maxiter=3)
     first = optimize_gains(bm, Push("impulse", 10.0), config=cfg)
     second = optimize_gains(bm, Push("impulse", 10.0), start_gains=first.gains, config=cfg)
     assert second.started_from == "previous"
@@ -152,7 +152,7 @@ def test_weighted_lqr_starts_join_the_starts(model_cache):
     k1 = weighted_lqr_start(bm, 6, 3, run)
     k2 = weighted_lqr_start(bm, 6, 3, run)
     assert np.array_equal(k1, k2)
-    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=H, maxiter=1, lqr_starts=6, start_seed=3)
+    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=3.0, maxiter=1, lqr_starts=6, start_seed=3)
     r = optimize_gains(bm, Push("impulse", 12.0), config=cfg)
     ev = run(np.stack([solve_lqr(bm).gains, k1]))
     assert r.started_from == ("lqr" if ev.cost[0] <= ev.cost[1] else "lqr_weights")

@@ -13,7 +13,7 @@ import pytest
 from mjbalance.sweep import ChainSpec, plan_chains, sweep
 from mjbalance.table import load_table
 
-CFG = {"horizon_s": 0.5, "verify_horizon_s": 0.5, "maxiter": 2}
+CFG = {"horizon_s": 0.5, "verify_horizon_s": 3.0, "maxiter": 2}  # verified to rest (3 s)
 
 
 def _specs():

@@ -37,6 +37,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="a smaller model whose shipped table entries, lifted (missing joints held by LQR), join the starts",
     )
+    p.add_argument(
+        "--max-radius",
+        type=float,
+        default=None,
+        help="largest closed-loop spectral radius at the desired state (default 0.999; 0: no stability term)",
+    )
+    p.add_argument(
+        "--recheck",
+        action="store_true",
+        help="verify the chains' existing entries again under the current check (to rest over 6 s, radius within "
+        "--max-radius) instead of optimizing; updates their all_balanced flags",
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel chains (processes or Ray tasks)")
     p.add_argument("--backend", default="local", help="local (process pool) or ray")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
@@ -79,6 +91,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["lqr_starts"] = args.lqr_starts  # OptimizeConfig refuses a negative count
     if args.start_seed is not None:
         cfg["start_seed"] = args.start_seed
+    if args.max_radius is not None:
+        cfg["max_radius"] = args.max_radius  # OptimizeConfig refuses a negative one
     if args.lift_from is not None:
         if args.lift_from not in C.MODEL_NAMES or C.MODEL_NAMES.index(args.lift_from) >= C.MODEL_NAMES.index(
             args.model
@@ -89,6 +103,16 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
             )
     specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION,
                         args.lift_from)  # fmt: skip
+    if args.recheck:
+        from mjbalance.optimize import OptimizeConfig
+        from mjbalance.sweep import recheck
+
+        OptimizeConfig(**cfg)
+        doc = recheck(specs, args.out, cfg)
+        lines = [f"{args.out}: {doc['checked']} entries verified again, {len(doc['changed'])} changed"]
+        lines += [f"  {c['chain']} {c['size']}: balanced {c['all_balanced']} ({', '.join(c['fail_reasons']) or 'ok'})"
+                  for c in doc["changed"]]  # fmt: skip
+        return doc, "\n".join(lines)
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
