@@ -37,7 +37,8 @@ at upright, and a 0.1 s knot-sampled LQR does not hold it there). So every multi
 **best verified controller** (``controller_start``: the larger of the LQR's and the push table's simulated max push,
 with that controller's gains and desired state): the torque is then clip(u_ff(knot) - K (x(t) - x_d)) every control
 period, exactly the simulator's controller when u_ff = 0, so the start is feasible up to the constraints' margins
-and the push only grows from there (``CONTROLLER_CONFIG``, 3 s, the max-push horizon). Clipping zeroes the gradient
+and the push only grows from there (``CONTROLLER_CONFIG``, 3 s, constraint (ii) asking for rest at its end; the
+max push itself now runs 6 s with a rest window, see ``maxpush``). Clipping zeroes the gradient
 of a saturated torque, so this start climbs less far than an unclipped one could; the knot-LQR family keeps its
 place as a certificate where it was computed. The default bound (``viability_bound`` without a config) is the
 largest push any cached certificate recovers (``details["certificates"]``). The controller start on one_link climbs
@@ -442,8 +443,8 @@ OTHER_CERTIFICATES: tuple[TrajoptConfig, ...] = (TrajoptConfig(),)
 made the two_link bounds first); they are read from the cache, never computed by default."""
 
 CONTROLLER_CONFIG = TrajoptConfig(horizon_s=3.0, n_starts=0, maxiter=30, controller_start=True, replay_accept=True)
-"""The default for every multi-link bound: the controller start only (over the 3 s the max-push check simulates),
-at most 14 maximization rounds of 30 SLSQP iterations (minutes per bound on one core)."""
+"""The default for every multi-link bound: the controller start only (over 3 s, at rest at the end), at most 14
+maximization rounds of 30 SLSQP iterations (minutes per bound on one core)."""
 
 
 _PUSH_SCALE = {"impulse": 10.0, "constant": 40.0}
@@ -933,6 +934,7 @@ def viability_bound(
     use_cache: bool = True,
     cache_path: Path | None = None,
     allow_compute: bool = False,
+    refresh: bool = False,
 ) -> Bound:
     """The largest push of ``kind`` at ``site`` in ``direction`` that any controller could recover on ``bm``.
 
@@ -951,6 +953,9 @@ def viability_bound(
         allow_compute: run the trajectory optimization (minutes per bound on one core) when the bound is not cached;
             by default (with ``method="auto"``) an uncached trajopt bound raises ``MjBalanceError``, so that a table
             of many bounds stays fast; ``method="trajopt"`` always computes what is not cached.
+        refresh: compute the trajopt bound again even if cached (after the tables changed, the controller start
+            may start higher); the cache keeps whichever of the two certificates recovers the larger push (both
+            are trajectories that keep balance, so the older one stays valid).
     """
     if kind not in KINDS:
         raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
@@ -964,7 +969,8 @@ def viability_bound(
     path = cache_path or CACHE_PATH
     if config is None:
         bound = viability_bound(bm, kind, site, direction, method=method, config=CONTROLLER_CONFIG,
-                                use_cache=use_cache, cache_path=cache_path, allow_compute=allow_compute)  # fmt: skip
+                                use_cache=use_cache, cache_path=cache_path, allow_compute=allow_compute,
+                                refresh=refresh)  # fmt: skip
         certificates = [{"config_key": CONTROLLER_CONFIG.key(), "start": "controller", "bound": bound.bound}]
         if use_cache:
             cached = _read_cache(path)
@@ -980,16 +986,17 @@ def viability_bound(
                     bound = Bound(**entry)
         return dataclasses.replace(bound, details={**bound.details, "certificates": certificates})
     key = _cache_key(bm, kind, site, direction, config)
-    if use_cache:
-        entry = _read_cache(path).get(key)
-        if entry is not None:
-            return Bound(**entry)
-    if not allow_compute and method == "auto":
+    entry = _read_cache(path).get(key) if use_cache else None
+    if entry is not None and not refresh:
+        return Bound(**entry)
+    if not (allow_compute or refresh) and method == "auto":
         raise MjBalanceError(
             f"no cached {kind} bound for {bm.name} ({bm.foot_variant}, fingerprint {bm.fingerprint}) at {site}; "
             f"compute it with: mjbalance limits --model {bm.name} --kind {kind} --site {site}"
         )
     bound = trajopt_bound(bm, kind, site, direction, config)
+    if entry is not None and entry["bound"] >= bound.bound:
+        return Bound(**entry)  # refreshed, and the cached certificate still recovers more
     if use_cache:
         try:
             _store(path, key, bound)

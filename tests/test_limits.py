@@ -317,6 +317,22 @@ def test_cache_is_keyed_by_version_and_fingerprint(tmp_path, monkeypatch) -> Non
     assert len(calls) == 3 and calls[-1] == other.fingerprint != bm.fingerprint
 
 
+def test_refresh_recomputes_and_keeps_the_larger_certificate(tmp_path, monkeypatch) -> None:
+    values = iter([20.0, 15.0, 25.0])
+
+    def fake(bm, kind, site, direction, config):
+        return Bound(next(values), "N", "trajopt", bm.name, bm.foot_variant, kind, site, direction, "trajopt")
+
+    monkeypatch.setattr(limits, "trajopt_bound", fake)
+    path = tmp_path / "cache.json"
+    bm = load_model("two_link", "pinned")
+    assert viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True).bound == 20.0
+    assert viability_bound(bm, "constant", "head", cache_path=path, refresh=True).bound == 20.0  # 15 computed
+    assert viability_bound(bm, "constant", "head", cache_path=path).bound == 20.0
+    assert viability_bound(bm, "constant", "head", cache_path=path, refresh=True).bound == 25.0
+    assert viability_bound(bm, "constant", "head", cache_path=path).bound == 25.0
+
+
 def test_bad_input_raises(one_pinned: BalanceModel) -> None:
     with pytest.raises(MjBalanceError, match="valid: impulse, constant"):
         viability_bound(one_pinned, "kick", "head")

@@ -18,6 +18,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--direction", type=direction, default=1, help="+ (toward +x, default) or -")
     p.add_argument("--method", default="auto", help="auto (exact for one_link, trajopt otherwise), exact, trajopt")
     p.add_argument("--no-cache", action="store_true", help="recompute a trajectory-optimization bound (minutes)")
+    p.add_argument(
+        "--refresh",
+        action="store_true",
+        help="compute a cached trajectory-optimization bound again (after the tables changed); keeps the larger",
+    )
     p.add_argument("--details", action="store_true", help="include the convergence details (and torques) in --json")
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -28,7 +33,14 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(KINDS)}")
     bm = model_from_args(args)
     b = viability_bound(
-        bm, args.kind, args.site, args.direction, method=args.method, use_cache=not args.no_cache, allow_compute=True
+        bm,
+        args.kind,
+        args.site,
+        args.direction,
+        method=args.method,
+        use_cache=not args.no_cache,
+        allow_compute=True,
+        refresh=args.refresh,
     )
     out = b.to_json()
     if not args.details:

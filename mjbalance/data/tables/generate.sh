@@ -88,4 +88,20 @@ for args in "impulse -1 13.8,14.2,14.6" "constant +1 41,42.5,44" "constant -1 38
   .venv/bin/mjbalance optimize --model two_link --foot contact --kind $1 --sites head --directions $2 --sizes $3 \
     --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress --out mjbalance/data/tables/two_link.json
 done
+# 9. every entry verified again under the check made after steps 1-8 (its five cases to rest over 6 s, and the
+#    closed-loop spectral radius where the gains hold the robot at most 0.999): entries that swing at half the
+#    control rate or drift are marked not balanced (their earlier flag is kept as optimized_balanced)
+for m in $MODELS; do
+  .venv/bin/mjbalance optimize --model "$m" --sites head,chest --recheck --out "mjbalance/data/tables/$m.json"
+done
+# 10. the chains step 9 emptied or left with holes, re-optimized with the stability term (the default since step 9)
+.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 11.35,11.85,12.35,12.85,13.35,13.85,14.35,14.85,15.35,15.85,16.35,16.85,17.35 --maxiter 30 --ftol 1e-8 \
+  --lqr-starts 48 --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance optimize --model two_link --foot pinned --kind constant --sites head --directions +1 \
+  --sizes 55.5,56,56.5,57,57.5,58.5,59,60 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/two_link.json
+.venv/bin/mjbalance optimize --model two_link --foot contact --kind impulse --sites head --directions +1 \
+  --sizes 14.2,14.6,15.0,15.4 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/two_link.json
 echo "all tables done"
