@@ -20,14 +20,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--table", default=None, help="push table JSON (default: the shipped table of the model)")
     p.add_argument("--resolution", type=positive_float, default=0.01, help="relative resolution (default 0.01)")
-    p.add_argument("--horizon", type=positive_float, default=3.0, help="simulated time per candidate, s")
+    p.add_argument(
+        "--horizon",
+        type=positive_float,
+        default=None,
+        help="simulated time per candidate, s (default 6; the robot must be at rest over its last 0.5 s)",
+    )
     p.add_argument("--threads", type=int, default=1)
     add_json_flag(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance.maxpush import max_push
+    from mjbalance.maxpush import VERIFY_HORIZON_S, max_push
     from mjbalance.pushes import PUSH_KINDS
 
     if args.kind not in PUSH_KINDS:
@@ -35,7 +40,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     bm = model_from_args(args)
     bm.push_point(args.site)
     r = max_push(bm, args.kind, args.site, args.direction, args.controller, args.table, args.resolution,
-                 args.horizon, check_threads(args.threads))  # fmt: skip
+                 args.horizon or VERIFY_HORIZON_S, check_threads(args.threads))  # fmt: skip
     out = r.as_dict()
     text = (f"{r.model} ({r.foot}) {r.controller}: largest {r.kind} push at {r.site} toward "
             f"{'+x' if r.direction > 0 else '-x'} kept balanced: {r.max:.4g} {r.unit} "

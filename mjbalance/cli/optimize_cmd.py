@@ -22,7 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--directions", default="+1,-1", help="+1, -1 or both")
     p.add_argument("--sizes", default=None, help="sizes to optimize (comma-separated); default: up to the frontier")
     p.add_argument("--resolution", type=positive_float, default=None, help="frontier bisection resolution (0.02)")
-    p.add_argument("--horizon", type=positive_float, default=None, help="optimization horizon, s (default 2)")
+    p.add_argument("--horizon", type=positive_float, default=None, help="optimization horizon, s (default 3)")
     p.add_argument("--maxiter", type=int, default=None, help="SLSQP iterations per entry (default 12)")
     p.add_argument("--ftol", type=positive_float, default=None, help="SLSQP tolerance on the scaled cost (1e-4)")
     p.add_argument(

@@ -104,4 +104,18 @@ done
 .venv/bin/mjbalance optimize --model two_link --foot contact --kind impulse --sites head --directions +1 \
   --sizes 14.2,14.6,15.0,15.4 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
   --out mjbalance/data/tables/two_link.json
+.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
+  --sizes 16.05,16.25 --maxiter 60 --ftol 1e-8 --lqr-starts 96 --start-seed 1 --workers 1 --no-progress \
+  --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance optimize --model two_link --foot contact --kind impulse --sites head --directions +1 \
+  --sizes 15.8,16.2,16.6,17.0 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/two_link.json
+# 11. entries between existing ones where the max push's 1% grid found sizes that the entry above loses (a table
+#     entry holds its own five cases, not every size below it)
+.venv/bin/mjbalance optimize --model two_link --foot contact --kind impulse --sites head --directions +1 \
+  --sizes 12.3,12.6,12.9,13.2,13.5,15.2,15.6,16.0 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/two_link.json
+.venv/bin/mjbalance optimize --model three_link --foot contact --kind constant --sites head --directions +1 \
+  --sizes 36.1,36.4,36.8 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/three_link.json
 echo "all tables done"
