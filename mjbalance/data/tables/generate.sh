@@ -118,4 +118,7 @@ done
 .venv/bin/mjbalance optimize --model three_link --foot contact --kind constant --sites head --directions +1 \
   --sizes 36.1,36.4,36.8 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
   --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance optimize --model two_link --foot contact --kind impulse --sites head --directions +1 \
+  --sizes 13.7,13.9,14.05,15.3 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
+  --out mjbalance/data/tables/two_link.json
 echo "all tables done"
