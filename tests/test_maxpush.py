@@ -16,7 +16,7 @@ def test_one_link_constant_lqr_reaches_the_static_bound(model_cache, site):
     # with the equilibrium as desired state the ankle saturates from the start: the static bound tau_max / h
     bm = model_cache("one_link", "pinned")
     bound = bm.torque_limit_nm[0] / bm.site_height_m(site)
-    r = max_push(bm, "constant", site, 1, "lqr")  # 3 s: a push 0.1% over the bound falls slower than that
+    r = max_push(bm, "constant", site, 1, "lqr")  # 6 s to rest: a push 0.1% over the bound has fallen by then
     assert r.max == pytest.approx(bound, rel=0.02) and r.max <= bound * 1.001
     assert r.unit == "N" and r.smallest_failed > r.max
 
