@@ -1,7 +1,7 @@
 """The largest push a controller keeps balanced (paper Table 1), found by batched simulation.
 
 **Recovered** means: nothing failed within ``VERIFY_HORIZON_S`` (6 s) and the robot is at rest at the end, every
-joint slower than ``sim.REST_SPEED_RAD_S`` (0.1 rad/s) over the last ``REST_WINDOW_S`` (0.5 s)
+joint's RMS speed below ``sim.REST_SPEED_RAD_S`` (0.1 rad/s) over the last ``REST_WINDOW_S`` (0.5 s)
 (``SimConfig.rest_window_s``). Without the rest test a case still falling or swinging at the horizon counted:
 at 3 s, one_link's LQR "max" impulse to the left was 0.78 rad out at 2 rad/s and hit the ankle's range at 3.01 s.
 

@@ -14,9 +14,12 @@ and why the case failed:
 - ``body_touched_floor``: a geom other than the foot touched the floor;
 - ``foot_tipped``: the foot's pitch passed ``FOOT_TIP_RAD`` (far above the small tilts the contact checks report);
 - ``mujoco_warning:<KIND>`` / ``diverged``: MuJoCo raised a warning or the state went non-finite;
-- ``not_at_rest`` (only with ``SimConfig.rest_window_s > 0``): nothing else failed, but some joint moved faster than
-  ``rest_speed_rad_s`` during the last ``rest_window_s`` of the horizon: the robot had not come to rest, so it may
-  still be falling or swinging (a max-push verification must not count such a case as recovered).
+- ``not_at_rest`` (only with ``SimConfig.rest_window_s > 0``): nothing else failed, but the RMS speed of some joint
+  over the last ``rest_window_s`` of the horizon exceeded ``rest_speed_rad_s``: the robot had not come to rest, so
+  it may still be falling, drifting or swinging (a max-push verification must not count such a case as recovered).
+  RMS, not the peak: a controller fed noisy encoders jitters (measured: the online controller on three_link at
+  rest, single samples up to 0.094 rad/s), while a fall or a swing at half the control rate (0.5 rad/s and more)
+  keeps its speed over the whole window.
 
 A failed case stops stepping; it never stops the others.
 """
@@ -40,8 +43,8 @@ from mjbalance.pushes import PushLike
 
 FOOT_TIP_RAD = 0.5
 REST_SPEED_RAD_S = 0.1
-"""Default ``SimConfig.rest_speed_rad_s``: every joint slower than this over the whole rest window counts as at
-rest. A fall that has begun, or a sustained swing, exceeds it within the window."""
+"""Default ``SimConfig.rest_speed_rad_s``: every joint's RMS speed over the rest window below this counts as at
+rest. A fall that has begun, or a sustained swing, exceeds it."""
 """Foot pitch (about 29 degrees) at which the foot has clearly tipped over: a fall, not a small tilt."""
 
 _WARNING_NAMES = [mujoco.mjtWarning(i).name.removeprefix("mjWARN_") for i in range(int(mujoco.mjtWarning.mjNWARNING))]
@@ -123,7 +126,7 @@ class SimConfig:
         record: keep the per-step trajectory (off for optimization, which needs only costs and failures).
         stop_on_failure: stop stepping a case once it failed (its cost then sums up to the failure).
         rest_window_s: if > 0, a case must also be at rest over this last part of the horizon (``not_at_rest``).
-        rest_speed_rad_s: the largest joint speed that counts as at rest.
+        rest_speed_rad_s: the largest RMS joint speed over the rest window that counts as at rest.
     """
 
     horizon_s: float = 3.0
@@ -316,7 +319,7 @@ def simulate(
     w_tau = C.TORQUE_COST_WEIGHT
     active = np.arange(n_cases)
     rest_from = n_steps - round(config.rest_window_s / period) if config.rest_window_s > 0 else n_steps + 1
-    peak_speed = np.zeros(n_cases)  # largest joint speed within the rest window
+    speed2 = np.zeros((n_cases, nj))  # per joint, the sum of squared speeds over the rest window's samples
 
     def fail(ids: np.ndarray, reason: str | list[str], t: float) -> None:
         for j, i in enumerate(ids):
@@ -364,10 +367,10 @@ def simulate(
                 ids = np.nonzero(warn.any(axis=1))[0]
                 fail(active[ids], [f"mujoco_warning:{_WARNING_NAMES[np.argmax(warn[i])]}" for i in ids], t)
             if k >= rest_from:
-                peak_speed[active] = np.maximum(peak_speed[active], np.abs(qd[active]).max(axis=1))
+                speed2[active] += np.nan_to_num(qd[active], nan=np.inf) ** 2
                 if k == n_steps:
-                    moving = active[peak_speed[active] > config.rest_speed_rad_s]
-                    fail(moving, "not_at_rest", t)
+                    rms = np.sqrt(speed2[active] / (n_steps - rest_from + 1)).max(axis=1)
+                    fail(active[rms > config.rest_speed_rad_s], "not_at_rest", t)
             if config.stop_on_failure:
                 active = active[~failed[active]]
         if k == n_steps:

@@ -24,7 +24,8 @@ def test_rest_window_fails_a_case_still_moving_at_the_end(model_cache):
     short = simulate(bm, ctrl, pushes, config=SimConfig(horizon_s=0.2, nthread=1, rest_window_s=0.1))
     assert short.fail_reason == ["not_at_rest"] and short.fail_time_s[0] == pytest.approx(0.2)
     plain = simulate(bm, ctrl, pushes, config=SimConfig(horizon_s=0.2, nthread=1, record=True))
-    assert plain.balanced[0] and np.abs(plain.qd[0, -11:]).max() > REST_SPEED_RAD_S  # what the window saw
+    rms = np.sqrt(np.mean(plain.qd[0, -11:] ** 2, axis=0)).max()  # the window's 11 samples, as the simulator sees
+    assert plain.balanced[0] and rms > REST_SPEED_RAD_S
     long = simulate(bm, ctrl, pushes, config=SimConfig(horizon_s=4.0, nthread=1, rest_window_s=0.5))
     assert long.balanced[0]
     with pytest.raises(MjBalanceError, match="rest window"):
