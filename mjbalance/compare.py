@@ -53,6 +53,7 @@ class CompareConfig:
         noise_deg: encoder noise of the online runs, degrees.
         burst_as: the online controller's ``OnlineConfig.burst_as``.
         burst_constant_cap: the online controller's ``OnlineConfig.burst_constant_cap``.
+        limit_margin_rad: the online controller's ``OnlineConfig.limit_margin_rad``.
     """
 
     foot: str = "pinned"
@@ -65,6 +66,7 @@ class CompareConfig:
     noise_deg: float = 0.1
     burst_as: str = OnlineConfig.burst_as
     burst_constant_cap: float = OnlineConfig.burst_constant_cap
+    limit_margin_rad: float = OnlineConfig.limit_margin_rad
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -77,7 +79,8 @@ class CompareConfig:
             raise MjBalanceError("compare needs 0 < resolution < 1 and a horizon > 0 s")
         if self.noise_deg < 0:
             raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
-        OnlineConfig(burst_as=self.burst_as, burst_constant_cap=self.burst_constant_cap)  # its checks, up front
+        OnlineConfig(burst_as=self.burst_as, burst_constant_cap=self.burst_constant_cap,
+                     limit_margin_rad=self.limit_margin_rad)  # its checks, up front  # fmt: skip
 
 
 def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
@@ -89,7 +92,12 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
     ctl = OnlineController(
         bm,
         table,
-        OnlineConfig(seed=config.seed, burst_as=config.burst_as, burst_constant_cap=config.burst_constant_cap),
+        OnlineConfig(
+            seed=config.seed,
+            burst_as=config.burst_as,
+            burst_constant_cap=config.burst_constant_cap,
+            limit_margin_rad=config.limit_margin_rad,
+        ),  # fmt: skip
         est,
     )
     pushes = [Push(kind, float(s), direction, site) for s in sizes]
@@ -163,6 +171,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "seed": config.seed,
         "burst_as": config.burst_as,
         "burst_constant_cap": config.burst_constant_cap,
+        "limit_margin_rad": config.limit_margin_rad,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,

@@ -99,6 +99,15 @@ SIGNIFICANT_SIGMA = 0.5
 full ankle torque the wrong way (measured: one_link, 30 N, 5 falls in 32 encoder-noise draws; with 0, 0.5, 1.5
 sigma: 13, 15, 13 of 16 balanced at 30 N and 7, 7, 1 of 16 at 32 N)."""
 
+LIMIT_MARGIN_RAD = 0.04
+"""Default ``OnlineConfig.limit_margin_rad``. The table's upright desired state puts three_link's and four_link's
+knee 0.01 rad from its range, which the oracle (true state) holds but the online controller, acting on an estimate
+with a few mrad of encoder noise, pushes past: the robot "falls" at once (leaving a range is a failure). Aiming 0.04
+rad inside every range, measured on three_link (16 encoder-noise draws, 3 s): a 3 N constant push balanced 7 of 16
+with the table's x_d, 14 with a 0.02 rad margin, 16 with 0.04, 15 with 0.06; a 3 N.s impulse 0 of 16 with the
+table's x_d, 12 with 0.04 and 14 with 0.06 (0.04 is the default, the better of the two for constant pushes).
+Joints whose x_d is already farther inside (every other joint at upright) are unchanged."""
+
 CONFIDENT_STD_FRACTION = 0.2
 CONFIDENT_STD_N = 2.0
 """During a constant push the controller follows the estimate only while its standard deviation is below
@@ -117,18 +126,23 @@ class OnlineConfig:
             default) or ``impulse`` (always the projected impulse).
         burst_constant_cap: a burst's constant lookup uses at most this fraction of the constant frontier (1: no
             cap; see the measured limits in the module docstring).
+        limit_margin_rad: the looked-up desired angles are moved at least this far inside every joint range
+            (``LIMIT_MARGIN_RAD``; 0: the table's own).
     """
 
     hold_s: float = 2.0
     seed: int = 0
     burst_as: str = "constant"
     burst_constant_cap: float = 1.0
+    limit_margin_rad: float = LIMIT_MARGIN_RAD
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
             raise MjBalanceError(f"online hold_s must be a finite number >= 0, got {self.hold_s!r}")
         if self.burst_as not in ("constant", "impulse"):
             raise MjBalanceError(f"online burst_as must be constant or impulse, got {self.burst_as!r}")
+        if not (math.isfinite(self.limit_margin_rad) and 0 <= self.limit_margin_rad < 0.5):
+            raise MjBalanceError(f"online limit_margin_rad must be in [0, 0.5), got {self.limit_margin_rad!r}")
         if not (math.isfinite(self.burst_constant_cap) and 0 < self.burst_constant_cap <= IMPULSE_FORCE_FACTOR):
             raise MjBalanceError(
                 f"online burst_constant_cap must be in (0, {IMPULSE_FORCE_FACTOR}], got {self.burst_constant_cap!r}"
@@ -156,6 +170,8 @@ class OnlineController(EstimatingController):
                                        height_m=None if "head" in bm.site_names else bm.com_height_m)  # fmt: skip
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._frontiers: dict[tuple[str, int], float] = {}
+        margin = min(config.limit_margin_rad, 0.5 * float(np.min(np.diff(bm.joint_range_rad, axis=1))))
+        self._q_lo, self._q_hi = bm.joint_range_rad[:, 0] + margin, bm.joint_range_rad[:, 1] - margin
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
@@ -256,6 +272,10 @@ class OnlineController(EstimatingController):
     def policy(self, case: int, est: PushEstimate) -> np.ndarray:
         self._update_held(case, est)
         gains, xd = self.choose(case, est)
+        if self.online.limit_margin_rad > 0:
+            n = self.bm.n_joints
+            xd = np.array(xd, float)
+            xd[:n] = np.clip(xd[:n], self._q_lo, self._q_hi)
         return -gains @ (np.concatenate([est.q, est.qd]) - xd)
 
 

@@ -152,3 +152,23 @@ def test_compare_refuses_a_bad_burst_cap_before_simulating(capsys):
     assert main(["compare", "--models", "one_link", "--burst-constant-cap", "2"]) == 2
     err = capsys.readouterr().err
     assert "burst_constant_cap must be in (0, 1.5]" in err and "Traceback" not in err
+
+
+def test_limit_margin_keeps_the_knee_target_inside_its_range():
+    """three_link's upright knee is 0.01 rad from its range; the online controller aims 0.04 rad inside it, and
+    under encoder noise that keeps more small pushes balanced than the table's own x_d (seeded, the same draws)."""
+    from mjbalance.estimate import EstimatorConfig
+
+    bm = load_model("three_link", "pinned")
+    knee = bm.joint_names.index("knee")
+    lo = bm.joint_range_rad[knee, 0]
+    pushes = [Push("constant", 3.0, 1, "head")] * 8
+    counts = {}
+    for margin in (0.0, 0.04):
+        ctl = OnlineController(bm, None, OnlineConfig(seed=0, limit_margin_rad=margin), EstimatorConfig())
+        res = simulate(bm, ctl, pushes, config=SimConfig(horizon_s=1.0, nthread=1))
+        counts[margin] = int(res.balanced.sum())
+        assert ctl._q_lo[knee] == pytest.approx(lo + margin)
+    assert counts[0.04] > counts[0.0]
+    with pytest.raises(MjBalanceError, match="limit_margin_rad"):
+        OnlineConfig(limit_margin_rad=-0.01)

@@ -28,6 +28,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=CompareConfig.burst_constant_cap,
         help="online: a burst's constant lookup is capped at this fraction of the constant frontier (1: no cap)",
     )
+    p.add_argument(
+        "--limit-margin",
+        type=float,
+        default=CompareConfig.limit_margin_rad,
+        help="online: desired angles at least this far inside every joint range, rad (default 0.04; 0: the table's)",
+    )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
     add_json_flag(p)
@@ -49,6 +55,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         noise_deg=args.noise_deg,
         burst_as=args.burst_as,
         burst_constant_cap=args.burst_constant_cap,
+        limit_margin_rad=args.limit_margin,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)
