@@ -46,6 +46,15 @@ def test_shipped_table_one_link_pinned_constant_head_within_2_percent(model_cach
     assert r.max <= t.frontier("pinned", "constant", "head", 1)["largest_balanced"] + 1e-9
 
 
+@pytest.mark.parametrize("direction", [1, -1])
+def test_shipped_table_one_link_pinned_constant_chest_within_2_percent_below_the_bound(model_cache, direction):
+    """The issue's lower site: within 2% of tau_max / h at the chest, computed from the model, and not above it."""
+    bm = model_cache("one_link", "pinned")
+    bound = bm.torque_limit_nm[0] / bm.site_height_m("chest")
+    r = max_push(bm, "constant", "chest", direction, "table")
+    assert bound * 0.98 <= r.max <= bound
+
+
 def test_shipped_table_not_worse_than_lqr(model_cache):
     bm = model_cache("one_link", "pinned")
     for d in (1, -1):

@@ -121,4 +121,8 @@ done
 .venv/bin/mjbalance optimize --model two_link --foot contact --kind impulse --sites head --directions +1 \
   --sizes 13.7,13.9,14.05,15.3 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --workers 1 --no-progress \
   --out mjbalance/data/tables/two_link.json
+# one_link's pinned chest constant entries at 47.65 N (step 3) lie above tau_max / h = 47.64 N and step 9 marks them
+# not balanced; these sizes, just below the bound, put the chest frontier back within 2% of it
+.venv/bin/mjbalance optimize --model one_link --foot pinned --kind constant --sites chest --directions +1,-1 \
+  --sizes 46.8,47.2,47.5 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/one_link.json
 echo "all tables done"
