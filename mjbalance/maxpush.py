@@ -43,8 +43,9 @@ RESOLUTION = 0.01
 CANDIDATES = 16
 """Sizes simulated per round (one batch)."""
 VERIFY_HORIZON_S = 6.0
-"""Simulated time per candidate: the push, the recovery and the rest window (the optimizer's cost runs over 3 s;
-slow recoveries take longer to come to rest: two_link's table on the contact foot at its max impulse needs 5 s)."""
+"""Simulated time per candidate: the push, the recovery and the rest window. The optimizer's cost runs over 3 s, and
+slow recoveries take longer to come to rest (measured: the tables of 14 Dec 19:30 UTC on two_link's contact foot at
+14.97 N.s still moved at 0.22 rad/s at 3 s, and at 0.05 rad/s at 6 s)."""
 REST_WINDOW_S = 0.5
 """The last part of the horizon over which a recovered case must be at rest (``SimConfig.rest_window_s``)."""
 GUESS = {"impulse": 8.0, "constant": 30.0}
