@@ -327,6 +327,30 @@ def weighted_lqr_start(bm: BalanceModel, count: int, seed: int, run: Callable[[n
     return best_k
 
 
+def verify_gains(
+    bm: BalanceModel,
+    gains: np.ndarray,
+    cases: PushCases,
+    config: OptimizeConfig,
+    radius_of: Callable[[np.ndarray], np.ndarray] | None = None,
+    extra_penalty: ExtraPenalty | None = None,
+) -> tuple[bool, list[str], float | None]:
+    """The check of one gain set (module docstring): (all balanced, the failure reasons, the closed-loop radius or
+    None). ``radius_of`` as ``evaluate_gains``; with ``max_radius`` > 0 it is made here when not given."""
+    if radius_of is None and config.max_radius > 0:
+        radius_of = radius_function(bm, cases.pushes[-1], cases.desired_state)
+    ev = evaluate_gains(bm, np.asarray(gains, float)[None], cases, config.verify_horizon_s, config.fall_penalty,
+                        config.nthread, extra_penalty, rest_window_s=config.rest_window_s, radius_of=radius_of,
+                        max_radius=config.max_radius)  # fmt: skip
+    reasons = sorted({r for r in ev.fail_reason[0] if r})
+    radius = None if radius_of is None else float(ev.closed_loop_radius[0])
+    if radius is not None and not radius <= config.max_radius:
+        reasons.append("closed_loop_radius")
+    if radius is not None and not math.isfinite(radius):
+        radius = None  # no closed-loop equilibrium found (JSON has no NaN)
+    return bool(ev.balanced[0]), reasons, radius
+
+
 def lift_gains(small_gains: np.ndarray, small_joints: tuple[str, ...], bm: BalanceModel) -> np.ndarray:
     """A smaller model's gains (n_s, 2 n_s) on ``bm``: rows and columns matched by joint name, and each joint the
     smaller model lacks held by its own angle and velocity gains of ``bm``'s paper LQR (a stiff joint, so the bigger
@@ -366,14 +390,11 @@ def optimize_gains(
     counters = {"evals": 0, "sets": 0, "batches": 0}
     radius_of = radius_function(bm, push, cases.desired_state) if config.max_radius > 0 else None
 
-    def run(ks: np.ndarray, verify: bool = False) -> Evaluation:
+    def run(ks: np.ndarray) -> Evaluation:
         counters["batches"] += 1
         counters["sets"] += len(ks)
-        return evaluate_gains(
-            bm, ks, cases, config.verify_horizon_s if verify else config.horizon_s, config.fall_penalty,
-            config.nthread, extra_penalty, rest_window_s=config.rest_window_s if verify else 0.0,
-            radius_of=radius_of, max_radius=config.max_radius,
-        )  # fmt: skip
+        return evaluate_gains(bm, ks, cases, config.horizon_s, config.fall_penalty, config.nthread, extra_penalty,
+                              radius_of=radius_of, max_radius=config.max_radius)  # fmt: skip
 
     starts = [k_lqr] + ([np.asarray(start_gains, float)] if start_gains is not None else [])
     names = ["lqr", "previous"][: len(starts)]
@@ -429,13 +450,9 @@ def optimize_gains(
         options={"maxiter": config.maxiter, "ftol": config.ftol},
     )
     k_best = best["k"]
-    check = run(k_best[None], verify=True)
-    failed_reasons = sorted({r for r in check.fail_reason[0] if r})
-    radius = None if radius_of is None else float(check.closed_loop_radius[0])
-    if radius is not None and not radius <= config.max_radius:
-        failed_reasons.append("closed_loop_radius")
-    if radius is not None and not math.isfinite(radius):
-        radius = None  # no closed-loop equilibrium found (JSON has no NaN)
+    counters["batches"] += 1
+    counters["sets"] += 1
+    all_balanced, failed_reasons, radius = verify_gains(bm, k_best, cases, config, radius_of, extra_penalty)
     return OptimizeResult(
         gains=k_best,
         desired_state=cases.desired_state,
@@ -449,7 +466,7 @@ def optimize_gains(
         batches=counters["batches"],
         wall_time_s=time.perf_counter() - t_start,
         status=str(res.message),
-        all_balanced=bool(check.balanced[0]),
+        all_balanced=all_balanced,
         lqr_balanced=lqr_balanced,
         fail_reasons=failed_reasons,
         closed_loop_radius=radius,

@@ -470,8 +470,7 @@ def recheck(specs: Sequence[ChainSpec], out: str | Path, config_kwargs: dict | N
     ``max_radius``), without optimizing. Each entry's ``all_balanced``, ``fail_reasons`` and ``closed_loop_radius``
     are replaced, the flag it had before is kept as ``optimized_balanced`` and the check's settings as ``rechecked``.
     The table is saved once, under the same lock as ``sweep``. Returns counts and the entries whose flag changed."""
-    from mjbalance.lqr import radius_function
-    from mjbalance.optimize import OptimizeConfig, evaluate_gains, push_cases
+    from mjbalance.optimize import OptimizeConfig, push_cases, verify_gains
     from mjbalance.table import foot_key, load_table
 
     cfg = OptimizeConfig(**(config_kwargs or {}))
@@ -494,19 +493,10 @@ def recheck(specs: Sequence[ChainSpec], out: str | Path, config_kwargs: dict | N
                 cases = push_cases(bm, push)
             except NoEquilibriumError:
                 continue
-            radius_of = radius_function(bm, push, cases.desired_state) if cfg.max_radius > 0 else None
-            ev = evaluate_gains(bm, np.asarray(e["gains"], float)[None], cases, cfg.verify_horizon_s,
-                                cfg.fall_penalty, cfg.nthread, rest_window_s=cfg.rest_window_s, radius_of=radius_of,
-                                max_radius=cfg.max_radius)  # fmt: skip
-            reasons = sorted({r for r in ev.fail_reason[0] if r})
-            radius = None if radius_of is None else float(ev.closed_loop_radius[0])
-            if radius is not None and not radius <= cfg.max_radius:
-                reasons.append("closed_loop_radius")
-            if radius is not None and not np.isfinite(radius):
-                radius = None  # no closed-loop equilibrium found (JSON has no NaN)
+            balanced, reasons, radius = verify_gains(bm, np.asarray(e["gains"], float), cases, cfg)
             new = dict(e)
             new.setdefault("optimized_balanced", bool(e.get("all_balanced")))
-            new.update(all_balanced=bool(ev.balanced[0]), fail_reasons=reasons, closed_loop_radius=radius,
+            new.update(all_balanced=balanced, fail_reasons=reasons, closed_loop_radius=radius,
                        rechecked=settings)  # fmt: skip
             updated.append(new)
             if new["all_balanced"] != bool(e.get("all_balanced")):
