@@ -348,6 +348,16 @@ def test_cli_json(capsys) -> None:
     assert out["bound"] == pytest.approx(38.0518, abs=1e-3)
     assert out["unit"] == "N" and out["method"] == "exact"
     assert cli_main(["limits", "--model", "one_link", "--kind", "kick"]) == 2
+    assert cli_main(["limits", "--model", "one_link", "--kind", "impulse", "--knot-lqr"]) == 2
+    capsys.readouterr()
+    # the shipped knot-LQR certificate of two_link (cached), which the default bound also counts
+    assert cli_main(["limits", "--model", "two_link", "--kind", "impulse", "--knot-lqr", "--details", "--json"]) == 0
+    knot = json.loads(capsys.readouterr().out)
+    assert cli_main(["limits", "--model", "two_link", "--kind", "impulse", "--json"]) == 0
+    default = json.loads(capsys.readouterr().out)
+    assert not knot["details"]["config"].get("controller_start", False)
+    counted = [c["bound"] for c in default["details"]["certificates"] if c["start"] == "knot_lqr"]
+    assert counted == [pytest.approx(knot["bound"])] and default["bound"] >= knot["bound"] > 0
 
 
 @pytest.mark.slow

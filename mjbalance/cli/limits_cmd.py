@@ -7,7 +7,7 @@ import argparse
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, direction, model_from_args
 from mjbalance.errors import MjBalanceError
-from mjbalance.limits import KINDS, viability_bound
+from mjbalance.limits import KINDS, OTHER_CERTIFICATES, viability_bound
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +23,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="compute a cached trajectory-optimization bound again (after the tables changed); keeps the larger",
     )
+    p.add_argument(
+        "--knot-lqr",
+        action="store_true",
+        help="compute (or read) the knot-LQR certificate (several starts, 2 s; limits.OTHER_CERTIFICATES) instead of "
+        "the default bound; the default bound then counts it if its optimum replays balanced",
+    )
     p.add_argument("--details", action="store_true", help="include the convergence details (and torques) in --json")
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -32,12 +38,15 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.kind not in KINDS:
         raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(KINDS)}")
     bm = model_from_args(args)
+    if args.knot_lqr and bm.n_joints == 1:
+        raise MjBalanceError("--knot-lqr is for two_link to four_link (one_link's bound is exact)")
     b = viability_bound(
         bm,
         args.kind,
         args.site,
         args.direction,
-        method=args.method,
+        method="trajopt" if args.knot_lqr else args.method,
+        config=OTHER_CERTIFICATES[0] if args.knot_lqr else None,
         use_cache=not args.no_cache,
         allow_compute=True,
         refresh=args.refresh,
