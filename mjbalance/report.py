@@ -174,7 +174,8 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
         table.append(line)
     errors = sorted({f"{r['model']} {r['foot']} {r['controller']}: {r['error']}" for r in rows if r.get("error")})
     md = [
-        "The largest push kept balanced at the head, found by simulation (bisection to 1%, `mjbalance.maxpush`), "
+        "The largest push recovered at the head, found by simulation (`mjbalance.maxpush`: no failure within 6 s "
+        "and at rest over its last 0.5 s, for every size on a 1% grid up to the max, refined to 1%), "
         "beside the paper's Table 1 (optimized controller, pushes to the right; for two_link constant pushes also "
         "section 2.2's LQR / optimized range). `-` means not computed (see the notes below).",
         "",
