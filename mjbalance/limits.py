@@ -44,6 +44,13 @@ place as a certificate where it was computed. The default bound (``viability_bou
 largest push any cached certificate recovers (``details["certificates"]``). The controller start on one_link climbs
 from the table's 13.13 N.s to the exact 13.58 N.s (tests).
 
+Every shipped multi-link head bound (two_link to four_link, both feet, both kinds and directions) has both
+certificates cached (``mjbalance limits ... --knot-lqr`` computes the knot-LQR one). Measured on 14 Dec 2026: the
+knot-LQR optimum raised three bounds, all pinned impulses to the left (two_link 15.16 -> 15.53 N.s, three_link 13.75
+-> 13.80, four_link 11.94 -> 13.97); on the pinned foot to the right it stayed below the controller start (three_link
+14.73 vs 16.55 N.s, four_link 13.62 vs 16.7); it found nothing for three_link's and four_link's constant pushes to
+the left; and on the contact foot its optimum never replayed balanced, so there the controller start alone counts.
+
 Multi-link results are cached in ``data/limits_cache.json``, keyed by model fingerprint, MuJoCo version and the
 method's configuration and version, and recomputed (on request) when any of them differ.
 """
