@@ -42,10 +42,10 @@ from mjbalance.models import BalanceModel
 from mjbalance.pushes import PushLike
 
 FOOT_TIP_RAD = 0.5
+"""Foot pitch (about 29 degrees) at which the foot has clearly tipped over: a fall, not a small tilt."""
 REST_SPEED_RAD_S = 0.1
 """Default ``SimConfig.rest_speed_rad_s``: every joint's RMS speed over the rest window below this counts as at
 rest. A fall that has begun, or a sustained swing, exceeds it."""
-"""Foot pitch (about 29 degrees) at which the foot has clearly tipped over: a fall, not a small tilt."""
 
 _WARNING_NAMES = [mujoco.mjtWarning(i).name.removeprefix("mjWARN_") for i in range(int(mujoco.mjtWarning.mjNWARNING))]
 
