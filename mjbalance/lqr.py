@@ -43,8 +43,8 @@ class LqrSolution:
 def linearize(bm: BalanceModel, eps: float = 1e-6, state: np.ndarray | None = None,
               push: Push | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """(A, B) of one control period on the pinned model, about the stand pose with zero torque, or about ``state``
-    (q, qdot) under a constant ``push``, the joints holding their static torques there (``equilibrium.static_torques``:
-    at a constant push's desired state, the point the closed loop settles at)."""
+    (q, qdot) under a constant ``push``, the joints holding their static torques there (``equilibrium.static_torques``,
+    so that at rest the state is an equilibrium; ``closed_loop_equilibrium`` finds the one a gain set settles at)."""
     if bm.foot_variant != "pinned":
         bm = load_model(bm.name, foot="pinned")
     force = 0.0 if push is None or push.kind != "constant" else float(push.force_n)

@@ -5,8 +5,9 @@ joint's RMS speed below ``sim.REST_SPEED_RAD_S`` (0.1 rad/s) over the last ``RES
 (``SimConfig.rest_window_s``). Without the rest test a case still falling or swinging at the horizon counted:
 at 3 s, one_link's LQR "max" impulse to the left was 0.78 rad out at 2 rad/s and hit the ankle's range at 3.01 s.
 
-**The max** is the largest size s such that every size on a grid of spacing ``resolution`` x s up to s is
-recovered, refined to ``resolution`` (1%) between the last recovered grid size and the first failed one. A
+**The max** is the largest size s such that every size up to s on a grid of spacing ``resolution`` x the grid's top
+(the bisection's answer for LQR, the largest entry for a table) is recovered, refined to ``resolution`` (1%)
+between the last recovered grid size and the first failed one. A
 controller need not be monotone in the push (a table entry is used for sizes between its five optimized cases,
 and an optimized gain can lose a small push it was not optimized for), so every size below the answer is checked,
 all in one batch, not only the ones a bisection visits.
