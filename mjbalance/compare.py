@@ -23,7 +23,7 @@ import numpy as np
 
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatorConfig
-from mjbalance.maxpush import RESOLUTION, VERIFY_HORIZON_S, max_push, verify_config
+from mjbalance.maxpush import RESOLUTION, VERIFY_HORIZON_S, grid_max, max_push, verify_config
 from mjbalance.models import load_model
 from mjbalance.online import OnlineConfig, OnlineController
 from mjbalance.pushes import PUSH_KINDS, PUSH_UNITS, Push
@@ -107,24 +107,9 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
 def online_max_push(bm, kind: str, site: str, direction: int, table, upper: float, config: CompareConfig) -> dict:
     """The online controller's max push: the grid below ``ONLINE_GRID_TOP`` x ``upper``, then bisection below its
     first failure (module docstring)."""
-    sims = 0
     grid = np.linspace(0.0, ONLINE_GRID_TOP * upper, ONLINE_GRID_POINTS + 1)[1:]
-    ok = online_balanced(bm, kind, site, direction, grid, table, config)
-    sims += len(grid)
-    if ok.all():
-        return {"max": float(grid[-1]), "smallest_failed": None, "simulations": sims}
-    first = int(np.argmin(ok))
-    lo = float(grid[first - 1]) if first > 0 else 0.0
-    hi = float(grid[first])
-    while hi - lo > config.resolution * max(lo, 1e-6) and hi - lo > 1e-6:
-        grid = np.linspace(lo, hi, ONLINE_CANDIDATES + 2)[1:-1]
-        ok = online_balanced(bm, kind, site, direction, grid, table, config)
-        sims += len(grid)
-        first = int(np.argmin(ok)) if not ok.all() else len(grid)
-        if first > 0:
-            lo = float(grid[first - 1])
-        if first < len(grid):
-            hi = float(grid[first])
+    lo, hi, sims = grid_max(lambda sizes: online_balanced(bm, kind, site, direction, sizes, table, config), grid,
+                            config.resolution, ONLINE_CANDIDATES)  # fmt: skip
     return {"max": lo, "smallest_failed": hi, "simulations": sims}
 
 

@@ -48,6 +48,8 @@ def linearize(bm: BalanceModel, eps: float = 1e-6, state: np.ndarray | None = No
     if bm.foot_variant != "pinned":
         bm = load_model(bm.name, foot="pinned")
     force = 0.0 if push is None or push.kind != "constant" else float(push.force_n)
+    if force != 0.0 and state is None:
+        raise MjBalanceError("linearize under a constant push needs the state to linearize about")
     m = bm.model if force == 0.0 else _push_model(bm.name, push.location)
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)

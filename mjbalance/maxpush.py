@@ -154,17 +154,9 @@ def bisect_max(
                 first = int(np.argmin(ok))
                 lo = float(grid[first - 1]) if first > 0 else lo
                 hi = float(grid[first])
-    while hi - lo > resolution * max(lo, 1e-6) and hi - lo > 1e-6:
-        grid = np.linspace(lo, hi, candidates + 2)[1:-1]
-        ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
-        sims += len(grid)
-        if ok.all():
-            lo = float(grid[-1])
-        else:
-            first = int(np.argmin(ok))
-            lo = float(grid[first - 1]) if first > 0 else lo
-            hi = float(grid[first])
-    return lo, hi, sims
+    lo, hi, s2 = _bisect(lambda sizes: balanced_sizes(bm, kind, site, direction, sizes, gains_for, horizon_s, nthread),
+                         lo, hi, resolution, candidates)  # fmt: skip
+    return lo, hi, sims + s2
 
 
 def lqr_gains_for(bm: BalanceModel, kind: str = "impulse", site: str = "head", direction: int = 1,
@@ -234,29 +226,24 @@ def max_push(
         frontier_failed = t.frontier(key, kind, site, direction)["smallest_failed"]
     else:
         raise MjBalanceError(f"unknown controller {controller!r} for maxpush; valid: lqr, lqr_upright, table")
-    hi = None
     sims = 0
     if upper is None:
         upper, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
                                      nthread=nthread)  # fmt: skip
-    elif controller == "table":
+    else:
         hi = frontier_failed
     lo = 0.0
     if upper > 0:
         # every size on a grid of spacing resolution x upper, each with its own controller, in one batch; bisect
         # below the first failure if there is one
         n = math.ceil(1.0 / resolution - 1e-9)
-        grid = upper * np.arange(1, n + 1) / n
-        ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
-        sims += len(grid)
-        if ok.all():
-            lo = float(upper)
-        else:
-            first = int(np.argmin(ok))
-            lo0 = float(grid[first - 1]) if first > 0 else 0.0
-            lo, hi, s2 = _bisect_between(bm, kind, site, direction, gains_for, lo0, float(grid[first]), resolution,
-                                         horizon_s, nthread)  # fmt: skip
-            sims += s2
+        lo, failed, s2 = grid_max(
+            lambda sizes: balanced_sizes(bm, kind, site, direction, sizes, gains_for, horizon_s, nthread),
+            upper * np.arange(1, n + 1) / n,
+            resolution,
+        )
+        sims += s2
+        hi = hi if failed is None else failed
     deviation, speed = _final_state(bm, kind, site, direction, gains_for, lo, horizon_s) if lo > 0 else (None, None)
     return MaxPushResult(
         model=bm.name,
@@ -288,18 +275,35 @@ def _final_state(bm, kind, site, direction, gains_for, size, horizon_s) -> tuple
     return float(np.abs(q - np.asarray(g[1])[:n]).max()), float(np.abs(qd).max())
 
 
-def _bisect_between(bm, kind, site, direction, gains_for, lo, hi, resolution, horizon_s, nthread):
+def grid_max(
+    recovered: Callable[[np.ndarray], np.ndarray], grid: np.ndarray, resolution: float, candidates: int = CANDIDATES
+) -> tuple[float, float | None, int]:
+    """(largest size below the first failure on ``grid``, that failure or None, simulations): the whole grid in one
+    batch (``recovered(sizes) -> bool array``), then bisection between the last recovered grid size and the first
+    failed one, ``candidates`` sizes per batch, to ``resolution`` (the module's rule for the max)."""
+    ok = recovered(grid)
+    sims = len(grid)
+    if ok.all():
+        return float(grid[-1]), None, sims
+    first = int(np.argmin(ok))
+    lo, hi, s2 = _bisect(recovered, float(grid[first - 1]) if first > 0 else 0.0, float(grid[first]), resolution,
+                         candidates)  # fmt: skip
+    return lo, hi, sims + s2
+
+
+def _bisect(recovered, lo: float, hi: float, resolution: float, candidates: int) -> tuple[float, float, int]:
+    """Narrow (lo recovered, hi not) to ``resolution``: ``candidates`` sizes evenly spaced inside per batch, the new
+    bracket the last recovered size before the first failure and that failure."""
     sims = 0
     while hi - lo > resolution * max(lo, 1e-6) and hi - lo > 1e-6:
-        grid = np.linspace(lo, hi, CANDIDATES + 2)[1:-1]
-        ok = balanced_sizes(bm, kind, site, direction, grid, gains_for, horizon_s, nthread)
-        sims += len(grid)
-        first = int(np.argmin(ok)) if not ok.all() else len(grid)
-        lo = float(grid[first - 1]) if first > 0 else lo
-        if first < len(grid):
-            hi = float(grid[first])
-        else:
-            lo = float(grid[-1])
+        sizes = np.linspace(lo, hi, candidates + 2)[1:-1]
+        ok = recovered(sizes)
+        sims += len(sizes)
+        first = int(np.argmin(ok)) if not ok.all() else len(sizes)
+        if first > 0:
+            lo = float(sizes[first - 1])
+        if first < len(sizes):
+            hi = float(sizes[first])
     return lo, hi, sims
 
 

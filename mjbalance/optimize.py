@@ -36,8 +36,8 @@ For one push (model, foot, kind, site, direction, size p):
   ``max_radius`` (0.999). Gains above it add ``P (1 + 100 (radius - max_radius))`` per
   gain set, P the fall penalty (the radius is continuous in K, so the gradient points back). Without it the
   optimizer accepted gains with an eigenvalue below -1 that balance for 3 s while swinging at half the control rate,
-  held by the torque limits (measured: three_link's pinned head impulse entries of 12.2 to 16.55 N.s, radius up to
-  2.3), which never come to rest. ``max_radius`` 0 turns the term off (the tables made before it).
+  held by the torque limits (measured: three_link's pinned head impulse entries of 11.76 to 16.55 N.s, radius
+  1.007 to 2.84), which never come to rest. ``max_radius`` 0 turns the term off (the tables made before it).
 - **Check.** The result's cases are simulated again over ``verify_horizon_s`` (6 s, the max-push horizon) with the
   max push's rest test (every joint's RMS speed below ``sim.REST_SPEED_RAD_S`` over the last ``rest_window_s``);
   ``all_balanced`` is that, and the radius within ``max_radius``. The entry records ``closed_loop_radius``.

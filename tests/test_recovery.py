@@ -34,26 +34,23 @@ def test_rest_window_fails_a_case_still_moving_at_the_end(model_cache):
         SimConfig(rest_speed_rad_s=0.0)
 
 
-def test_max_is_below_every_failing_size(model_cache):
-    """A controller that loses a band of sizes below its bisection answer: the max stops below the band."""
+def test_max_is_below_every_failing_size(model_cache, monkeypatch):
+    """A controller that loses a band of sizes far below its bisection answer: the max stops below the band. The
+    band lies between the 0.5 N.s steps of the bisection's first grid, so a bisection alone steps over it."""
+    import mjbalance.maxpush as mp
+
     bm = model_cache("one_link", "pinned")
     lqr = lqr_gains_for(bm)
-    band = (4.0, 4.3)
+    band = (4.1, 4.4)
 
     def gains_for(size):
         k, xd = lqr(size)
         return (np.zeros_like(k), xd) if band[0] <= size <= band[1] else (k, xd)
 
-    import mjbalance.maxpush as mp
-
-    whole = max_push(bm, "impulse", "head", 1, "lqr", horizon_s=3.0).max
-    assert whole > 10  # LQR alone holds far more than the band
-    orig = mp.lqr_gains_for
-    try:
-        mp.lqr_gains_for = lambda *a, **k: gains_for
-        r = max_push(bm, "impulse", "head", 1, "lqr", horizon_s=3.0)
-    finally:
-        mp.lqr_gains_for = orig
+    lo, _, _ = mp.bisect_max(bm, "impulse", "head", 1, gains_for, horizon_s=3.0)
+    assert lo > 10  # bisection alone never sees the band
+    monkeypatch.setattr(mp, "lqr_gains_for", lambda *a, **k: gains_for)
+    r = max_push(bm, "impulse", "head", 1, "lqr", horizon_s=3.0)
     assert band[0] * 0.98 <= r.max < band[0] and band[0] <= r.smallest_failed <= band[1]
 
 

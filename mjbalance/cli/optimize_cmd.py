@@ -104,10 +104,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION,
                         args.lift_from)  # fmt: skip
     if args.recheck:
-        from mjbalance.optimize import OptimizeConfig
         from mjbalance.sweep import recheck
 
-        OptimizeConfig(**cfg)
         doc = recheck(specs, args.out, cfg)
         lines = [f"{args.out}: {doc['checked']} entries verified again, {len(doc['changed'])} changed"]
         lines += [f"  {c['chain']} {c['size']}: balanced {c['all_balanced']} ({', '.join(c['fail_reasons']) or 'ok'})"
