@@ -76,12 +76,16 @@ def desired_state(bm: BalanceModel, push: Push) -> np.ndarray:
     return x
 
 
-def equilibrium_posture(bm: BalanceModel, force_n: float, location: str) -> np.ndarray:
-    """Joint angles (n,) of the equilibrium under a constant horizontal force ``force_n`` (signed) at ``location``."""
+def equilibrium_posture(
+    bm: BalanceModel, force_n: float, location: str, margin_rad: float = LIMIT_MARGIN_RAD
+) -> np.ndarray:
+    """Joint angles (n,) of the equilibrium under a constant horizontal force ``force_n`` (signed) at ``location``,
+    at least ``margin_rad`` inside every joint range (with force 0: upright, or where upright is closer than that
+    to a range, the least-effort posture with zero ankle torque that is not)."""
     bm.push_point(location)  # validates the location
     pb = _pinned(bm.name)
-    lo = pb.joint_range_rad[:, 0] + LIMIT_MARGIN_RAD
-    hi = pb.joint_range_rad[:, 1] - LIMIT_MARGIN_RAD
+    lo = pb.joint_range_rad[:, 0] + margin_rad
+    hi = pb.joint_range_rad[:, 1] - margin_rad
     tau_max = pb.torque_limit_nm
     what = f"{bm.name}: constant push {force_n:+g} N at {location}"
     if bm.n_joints == 1:
@@ -97,7 +101,7 @@ def equilibrium_posture(bm: BalanceModel, force_n: float, location: str) -> np.n
     if not (np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9)):
         raise NoEquilibriumError(
             f"{what}: the equilibrium {np.round(q, 4).tolist()} rad lies outside the joint limits "
-            f"(less {LIMIT_MARGIN_RAD} rad margin)"
+            f"(less {margin_rad} rad margin)"
         )
     if abs(tau[0]) > 1e-4 * max(1.0, abs(force_n)) or np.any(np.abs(tau) > tau_max + 1e-6):
         raise NoEquilibriumError(f"{what}: no posture with zero ankle torque within the torque bounds")

@@ -30,18 +30,21 @@ the table's largest entry uses the largest entry (the table itself refuses to ex
 must still command something) and counts it in ``beyond_table``. For one_link the estimator gives only the moment
 F*h; it is looked up as the force at the assumed site (head) with the same moment, which is exact for a rigid link.
 
-**Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0, the tables of 14 Dec 19:20 UTC;
-these explain the ratios below 0.9 that ``mjbalance compare`` reports; none is fixed by a choice here):
+**Where the robot rests** (``LIMIT_MARGIN_RAD``, ``OnlineController.rest_target``): every desired state the
+controller uses is the one whose closed loop comes to rest, under the push it believes in, at the least-effort
+posture with zero ankle torque at least 0.04 rad inside every joint range. Upright entries rest there under no push,
+or under a small steady push the filter sees inside the detector's dead band (below 4 N: a -3 N push at four_link's
+head otherwise rests the knee past its stop); constant entries under the push they were looked up for.
 
-- *Encoder noise near the knee stop* (three_link, four_link). Upright is 0.01 rad from the knee's lower limit. With
-  the table's zero-push gains fed the EKF's state and no switching at all, three_link fell 4 of 16 runs of 3 s at
-  zero push (knee std 3.9 mrad before the fall; falls at 0.25-0.6 s, while the force prior of 60 N is still being
-  learnt); four_link 1 of 16; upright LQR instead of the table gains, 4 of 8 (three_link). The gains' closed loop
-  (true state) has a lightly damped knee mode (10 Hz, |lambda| = 0.90 per period, damping ratio about 0.16) that
-  the estimate's error excites. The full online controller fell 10 of 16 (three_link) at zero push: it also acts
-  on noise-made bursts in the first 0.05 s (``SIGNIFICANT_SIGMA`` 2 instead of 0.5: 8 of 16 balanced). A smaller
-  force prior (10 N) gives 13 of 16, but one_link then loses 30 N constant pushes (4 of 4 -> 0 of 4): the prior is
-  what lets a push from t = 0 be seen at once. Bisection from zero turns any such fall into a max of about 0.
+**Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
+that ``mjbalance compare`` reports; none is fixed by a choice here):
+
+- *Encoder noise near the knee stop* (three_link, four_link; mostly fixed on 15 Dec). Upright is 0.01 rad from the
+  knee's lower limit, and the gains' closed loop has a lightly damped knee mode (10 Hz, |lambda| = 0.90 per period)
+  that the estimate's error excites. Before the rest target and ``SIGNIFICANT_SIGMA_LINKS``, the online controller
+  fell at no push in 4 of 16 runs (three_link, 6 s) and in every one of 48 (four_link, after 2-4 s, with the
+  then desired state clipped into the ranges); now 48 of 48 hold on each. A small push still ends some runs: a 5 N
+  constant push to -x at four_link's head 2 of 6 (knee, 0.2-0.4 s, while the filter tells the push from noise).
 - *Small impulses are resisted as constant pushes* (three_link, four_link, +1: about 1-7 N.s, whose 0.1 s force is
   below ``IMPULSE_FORCE_FACTOR`` x the constant frontier; 0 of 3 balanced at 1, 3 N.s, three_link). During the
   burst the constant entry leans into the push and bends the knee (0.15 rad at 3 N.s; the oracle's impulse entry:
@@ -83,6 +86,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.controllers import register
+from mjbalance.equilibrium import NoEquilibriumError, equilibrium_posture, static_torques
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
 from mjbalance.models import BalanceModel
@@ -94,19 +98,41 @@ constant push (the entry at the frontier): the estimate overshoots the true forc
 
 
 SIGNIFICANT_SIGMA = 0.5
-"""During a burst the estimate is acted on only once it is this many standard deviations from zero: in the first
-0.05 s the force's prior uncertainty (60 N) dominates, and acting on a noise-made estimate of the wrong sign put the
-full ankle torque the wrong way (measured: one_link, 30 N, 5 falls in 32 encoder-noise draws; with 0, 0.5, 1.5
-sigma: 13, 15, 13 of 16 balanced at 30 N and 7, 7, 1 of 16 at 32 N)."""
+"""one_link: during a burst the estimate is acted on only once it is this many standard deviations from zero. In the
+first 0.05 s the force's prior uncertainty (60 N) dominates, and acting on a noise-made estimate of the wrong sign
+put the full ankle torque the wrong way (measured: one_link, 30 N, 5 falls in 32 encoder-noise draws; with 0, 0.5,
+1.5 sigma: 13, 15, 13 of 16 balanced at 30 N and 7, 7, 1 of 16 at 32 N). One encoder must see a constant push at
+once (one_link's limit in the module docstring), so one_link acts on weak evidence."""
+
+SIGNIFICANT_SIGMA_LINKS = 3.0
+"""Two links and more: a burst is acted on only at this many standard deviations. Their encoders pin the force down
+within 0.05-0.1 s (a 30 N push at three_link's head: 30.1 +/- 1.4 N after 0.08 s), but in the first periods the
+prior's 60 N standard deviation turns encoder noise into estimates of tens of newtons, and at 0.5 sigma the
+controller leaned into them. Measured (three_link, rest target on, 16 encoder-noise draws, 6 s, +1 at the head):
+constant 1, 2, 3, 5 N balanced 13, 12, 14, 15 of 16 at 0.5 sigma and 16 of 16 each at 3 sigma; at no push 45 of 48
+at 0.5 sigma, 47 at 3."""
+
+
+REST_FORCE_STEP_N = 0.25
+"""A small push seen while no push is detected (inside the estimator's dead band) moves the rest target
+(``OnlineController.rest_target``) in steps of this force, so the rest postures are solved once per step."""
 
 LIMIT_MARGIN_RAD = 0.04
-"""Default ``OnlineConfig.limit_margin_rad``. The table's upright desired state puts three_link's and four_link's
-knee 0.01 rad from its range, which the oracle (true state) holds but the online controller, acting on an estimate
-with a few mrad of encoder noise, pushes past: the robot "falls" at once (leaving a range is a failure). Aiming 0.04
-rad inside every range, measured on three_link (16 encoder-noise draws, 3 s): a 3 N constant push balanced 7 of 16
-with the table's x_d, 14 with a 0.02 rad margin, 16 with 0.04, 15 with 0.06; a 3 N.s impulse 0 of 16 with the
-table's x_d, 12 with 0.04 and 14 with 0.06 (0.04 is the default, the better of the two for constant pushes).
-Joints whose x_d is already farther inside (every other joint at upright) are unchanged."""
+"""Default ``OnlineConfig.limit_margin_rad``: where the closed loop comes to rest after an impulse (or with no push),
+at least this far inside every joint range. The table's upright desired state puts three_link's and four_link's knee
+0.01 rad from its range. The oracle (true state) holds it; the online controller, acting on an estimate with a few
+mrad of encoder noise, pushes the knee past it (leaving a range is a failure). So an upright x_d is replaced by
+``OnlineController.rest_target``: the desired state whose closed loop comes to rest, under no push, at the least-effort
+posture with zero ankle torque at least this far inside every range (``equilibrium.equilibrium_posture``).
+Constant entries keep the table's x_d, the equilibrium under their push, whose closed-loop rest posture is at least
+0.02 rad inside every range (measured over every shipped entry).
+
+Clipping x_d into the ranges instead (what this package did before) moves the *target*, not the rest point: with
+-K (x - x_d) a non-equilibrium x_d settles elsewhere, and for four_link's zero-push gains the closed loop then rests
+with the knee at -0.0086 rad, 1.4 mrad from its stop. Measured at zero push (0.01 N), 48 encoder-noise draws, 6 s,
+0.1 degree: clipped, three_link 27 and four_link 0 of 48 balanced (knee, after 2-4 s); with the rest target, 47 and 48.
+Joints already farther inside (one_link, two_link: upright is) are unchanged."""
+
 
 CONFIDENT_STD_FRACTION = 0.2
 CONFIDENT_STD_N = 2.0
@@ -126,8 +152,8 @@ class OnlineConfig:
             default) or ``impulse`` (always the projected impulse).
         burst_constant_cap: a burst's constant lookup uses at most this fraction of the constant frontier (1: no
             cap; see the measured limits in the module docstring).
-        limit_margin_rad: the looked-up desired angles are moved at least this far inside every joint range
-            (``LIMIT_MARGIN_RAD``; 0: the table's own).
+        limit_margin_rad: an upright desired state is replaced by the one whose closed loop rests at least this far
+            inside every joint range (``LIMIT_MARGIN_RAD``; 0: the table's own).
     """
 
     hold_s: float = 2.0
@@ -170,8 +196,10 @@ class OnlineController(EstimatingController):
                                        height_m=None if "head" in bm.site_names else bm.com_height_m)  # fmt: skip
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._frontiers: dict[tuple[str, int], float] = {}
-        margin = min(config.limit_margin_rad, 0.5 * float(np.min(np.diff(bm.joint_range_rad, axis=1))))
-        self._q_lo, self._q_hi = bm.joint_range_rad[:, 0] + margin, bm.joint_range_rad[:, 1] - margin
+        self._rest_site = "head" if "head" in bm.site_names else bm.site_names[0]
+        self.rest_posture = equilibrium_posture(bm, 0.0, self._rest_site, margin_rad=config.limit_margin_rad)
+        self._rest_targets: dict[bytes, np.ndarray] = {}
+        self.significant_sigma = SIGNIFICANT_SIGMA if bm.n_joints == 1 else SIGNIFICANT_SIGMA_LINKS
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
@@ -201,7 +229,11 @@ class OnlineController(EstimatingController):
                 return self._none.gains, np.zeros(2 * self.bm.n_joints)
             self.beyond_table[case] += 1
             e = self.table.lookup(self.bm, kind, es[-1]["size"], direction, site=near)
-        hit = (e.gains, e.desired_state)
+        xd = e.desired_state
+        if kind == "constant":  # rest inside the ranges under the push looked up (LIMIT_MARGIN_RAD)
+            target = self.rest_target(e.gains, direction * size, site)
+            xd = xd if target is None else target
+        hit = (e.gains, xd)
         self._cache[key] = hit
         return hit
 
@@ -250,7 +282,7 @@ class OnlineController(EstimatingController):
         projected = max(est.size, force * C.IMPULSE_DURATION_S)
         if held is not None and projected < held[0]:
             return self._lookup(case, "impulse", held[0], held[1], held[2])  # a smaller burst during the hold
-        if force < SIGNIFICANT_SIGMA * est.force_std_n:
+        if force < self.significant_sigma * est.force_std_n:
             return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
         frontier = self._constant_frontier(est.site, direction)
         if self.online.burst_as == "constant" and force <= IMPULSE_FORCE_FACTOR * frontier:
@@ -269,13 +301,35 @@ class OnlineController(EstimatingController):
             self._frontiers[key] = es[-1]["size"] if es else 0.0
         return self._frontiers[key]
 
+    def rest_target(self, gains: np.ndarray, force_n: float = 0.0, site: str | None = None) -> np.ndarray | None:
+        """The desired state (2n,) with which tau = -K (x - x_d) holds the robot at rest, under a constant
+        ``force_n`` at ``site`` (default none), at the least-effort posture q_r with zero ankle torque at least
+        ``limit_margin_rad`` inside every range: -K_q (q_r - q_d) = the static torques at q_r, so
+        q_d = q_r + K_q^-1 tau_static(q_r). Zeros (the table's upright) when q_r is upright; None when no such
+        posture exists (the caller keeps the table's x_d). The force is rounded to ``REST_FORCE_STEP_N``."""
+        site = site or self._rest_site
+        force = round(force_n / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
+        key = (gains.tobytes(), force, site)
+        if key not in self._rest_targets:
+            n = self.bm.n_joints
+            try:
+                q_rest = equilibrium_posture(self.bm, force, site, margin_rad=self.online.limit_margin_rad)
+            except NoEquilibriumError:
+                q_rest = None
+            target = None if q_rest is None else np.zeros(2 * n)
+            if q_rest is not None and np.any(q_rest):
+                target[:n] = q_rest + np.linalg.solve(gains[:, :n], static_torques(self.bm, q_rest, force, site))
+            self._rest_targets[key] = target
+        return self._rest_targets[key]
+
     def policy(self, case: int, est: PushEstimate) -> np.ndarray:
         self._update_held(case, est)
         gains, xd = self.choose(case, est)
-        if self.online.limit_margin_rad > 0:
-            n = self.bm.n_joints
-            xd = np.array(xd, float)
-            xd[:n] = np.clip(xd[:n], self._q_lo, self._q_hi)
+        if not np.any(xd):  # upright: rest inside the ranges (LIMIT_MARGIN_RAD), under a small push if one is seen
+            band = self.estimators[case].detector.band_n(est.force_std_n)
+            small = self.significant_sigma * est.force_std_n <= abs(est.force_n) <= band
+            target = self.rest_target(gains, est.force_n if small else 0.0, est.site)
+            xd = xd if target is None else target
         return -gains @ (np.concatenate([est.q, est.qd]) - xd)
 
 

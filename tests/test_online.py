@@ -65,9 +65,17 @@ def test_constant_push_follows_the_estimate(one_link):
     assert est.phase == "constant" and est.size == pytest.approx(20.0, rel=0.05)
     gains, xd = ctl.choose(0, est)
     want = table.lookup(one_link, "constant", est.size, 1, site="head")
-    assert np.allclose(xd, want.desired_state) and np.array_equal(gains, want.gains)
-    # the paper's eq. (4) lean, which the table's desired state is held to
-    assert xd[0] > 0
+    assert np.array_equal(gains, want.gains)
+    # the desired state is the rest target under the estimated force (rounded to REST_FORCE_STEP_N): for one link
+    # the paper's eq. (4) lean, which the table's interpolated desired state follows too
+    from mjbalance.equilibrium import one_link_angle_rad
+    from mjbalance.online import REST_FORCE_STEP_N
+
+    force = round(est.size / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
+    g = -float(one_link.model.opt.gravity[2])
+    lean = one_link_angle_rad(force, one_link.site_height_m("head"), one_link.body_mass_kg, one_link.com_height_m, g)
+    assert xd[0] == pytest.approx(lean, rel=1e-9) and xd[0] > 0
+    assert np.allclose(xd, want.desired_state, atol=1e-3)
 
 
 def test_impulse_controller_is_held_then_released():
@@ -154,21 +162,65 @@ def test_compare_refuses_a_bad_burst_cap_before_simulating(capsys):
     assert "burst_constant_cap must be in (0, 1.5]" in err and "Traceback" not in err
 
 
-def test_limit_margin_keeps_the_knee_target_inside_its_range():
-    """three_link's upright knee is 0.01 rad from its range; the online controller aims 0.04 rad inside it, and
-    under encoder noise that keeps more small pushes balanced than the table's own x_d (seeded, the same draws)."""
-    from mjbalance.estimate import EstimatorConfig
+def test_rest_target_is_where_the_closed_loop_rests_inside_the_ranges():
+    """three_link's upright knee is 0.01 rad from its range. The online controller replaces an upright x_d by the
+    one whose closed loop rests at the least-effort posture 0.04 rad inside every range: checked against an
+    independent root solve of -K_q (q - q_d) = static torques (``lqr.closed_loop_equilibrium``), and the posture has
+    zero static ankle torque."""
+    from mjbalance.equilibrium import static_torques
+    from mjbalance.lqr import closed_loop_equilibrium
 
-    bm = load_model("three_link", "pinned")
-    knee = bm.joint_names.index("knee")
-    lo = bm.joint_range_rad[knee, 0]
-    pushes = [Push("constant", 3.0, 1, "head")] * 8
-    counts = {}
-    for margin in (0.0, 0.04):
-        ctl = OnlineController(bm, None, OnlineConfig(seed=0, limit_margin_rad=margin), EstimatorConfig())
-        res = simulate(bm, ctl, pushes, config=SimConfig(horizon_s=1.0, nthread=1))
-        counts[margin] = int(res.balanced.sum())
-        assert ctl._q_lo[knee] == pytest.approx(lo + margin)
-    assert counts[0.04] > counts[0.0]
+    for name in ("three_link", "four_link"):
+        bm = load_model(name, "pinned")
+        ctl = OnlineController(bm, None, OnlineConfig(seed=0, limit_margin_rad=0.04))
+        q_rest = ctl.rest_posture
+        lo, hi = bm.joint_range_rad[:, 0], bm.joint_range_rad[:, 1]
+        assert np.all(q_rest >= lo + 0.04 - 1e-9) and np.all(q_rest <= hi - 0.04 + 1e-9)
+        assert abs(static_torques(bm, q_rest, 0.0, "head")[0]) < 1e-6
+        for gains in (ctl._none.gains, ctl.table.lookup(bm, "impulse", 8.0, 1, site="head").gains):
+            xd = ctl.rest_target(gains)
+            assert np.any(xd) and not np.any(xd[bm.n_joints :])
+            q_eq = closed_loop_equilibrium(bm, gains, xd, Push("constant", 0.0, 1, "head"))
+            np.testing.assert_allclose(q_eq, q_rest, atol=1e-7)
+    # where upright is already inside the margin the table's x_d is kept
+    bm = load_model("two_link", "pinned")
+    ctl = OnlineController(bm, None, OnlineConfig(seed=0))
+    assert not np.any(ctl.rest_target(ctl._none.gains))
     with pytest.raises(MjBalanceError, match="limit_margin_rad"):
         OnlineConfig(limit_margin_rad=-0.01)
+
+
+def test_rest_target_follows_a_push_inside_the_dead_band():
+    """A -3 N push at four_link's head is inside the estimator's 4 N dead band (no push detected). Under it the
+    zero-push rest target lets the knee rest past its stop (-0.0102 rad against -0.01); the rest target for the
+    estimated force rests it 0.04 rad inside (independent root solve, ``lqr.closed_loop_equilibrium``)."""
+    from mjbalance.lqr import closed_loop_equilibrium
+
+    bm = load_model("four_link", "pinned")
+    ctl = OnlineController(bm, None, OnlineConfig(seed=0))
+    knee = bm.joint_names.index("knee")
+    lo = bm.joint_range_rad[knee, 0]
+    push = Push("constant", 3.0, -1, "head")
+    gains = ctl._none.gains
+    q_blind = closed_loop_equilibrium(bm, gains, ctl.rest_target(gains), push)
+    q_aware = closed_loop_equilibrium(bm, gains, ctl.rest_target(gains, -3.0, "head"), push)
+    assert q_blind[knee] < lo
+    assert q_aware[knee] == pytest.approx(lo + 0.04, abs=1e-6)
+
+
+def test_multi_link_bursts_wait_for_three_sigma():
+    """With two links and more the controller acts on a burst only at 3 standard deviations: at 0.5 sigma the
+    prior's 60 N uncertainty turns encoder noise into leans that fell three_link at 1-2 N pushes within 0.5 s
+    (seeded, the same draws)."""
+    from mjbalance.online import SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS
+
+    bm = load_model("three_link", "pinned")
+    pushes = [Push("constant", 2.0, 1, "head")] * 16
+    counts = {}
+    for sigma in (SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS):
+        ctl = OnlineController(bm, None, OnlineConfig(seed=0))
+        assert ctl.significant_sigma == SIGNIFICANT_SIGMA_LINKS
+        ctl.significant_sigma = sigma
+        counts[sigma] = int(simulate(bm, ctl, pushes, config=SimConfig(horizon_s=1.0, nthread=1)).balanced.sum())
+    assert counts[SIGNIFICANT_SIGMA_LINKS] == len(pushes) and counts[SIGNIFICANT_SIGMA] < len(pushes)
+    assert OnlineController(load_model("one_link", "pinned"), None).significant_sigma == SIGNIFICANT_SIGMA
