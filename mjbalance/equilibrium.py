@@ -141,6 +141,9 @@ def _least_effort(
         except np.linalg.LinAlgError:
             break
         q = q + np.clip(step, -0.3, 0.3)
+    passive = np.max(np.abs(static_torques(pb, q, force_n, location))) < 1e-9
+    if passive and np.all(q >= lo) and np.all(q <= hi):
+        return q  # every static torque zero inside the limits: no posture takes less effort
     starts = [np.clip(q, lo, hi), np.zeros(pb.n_joints)]
     best = None
     for q0 in starts:

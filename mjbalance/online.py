@@ -77,6 +77,7 @@ that ``mjbalance compare`` reports; none is fixed by a choice here):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,7 +90,7 @@ from mjbalance.controllers import register
 from mjbalance.equilibrium import NoEquilibriumError, equilibrium_posture, static_torques
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
-from mjbalance.models import BalanceModel
+from mjbalance.models import BalanceModel, load_model
 
 IMPULSE_FORCE_FACTOR = 1.5
 """During a burst, an estimated force up to this multiple of the table's constant frontier is still treated as a
@@ -312,10 +313,7 @@ class OnlineController(EstimatingController):
         key = (gains.tobytes(), force, site)
         if key not in self._rest_targets:
             n = self.bm.n_joints
-            try:
-                q_rest = equilibrium_posture(self.bm, force, site, margin_rad=self.online.limit_margin_rad)
-            except NoEquilibriumError:
-                q_rest = None
+            q_rest = _rest_posture(self.bm.name, force, site, self.online.limit_margin_rad)
             target = None if q_rest is None else np.zeros(2 * n)
             if q_rest is not None and np.any(q_rest):
                 target[:n] = q_rest + np.linalg.solve(gains[:, :n], static_torques(self.bm, q_rest, force, site))
@@ -352,3 +350,17 @@ def online_controller(
         est = EstimatorConfig(**{**est.__dict__, "noise_deg": float(noise_deg)})
     return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed, burst_as=burst_as,
                                                  burst_constant_cap=burst_constant_cap), est)  # fmt: skip
+
+
+@functools.lru_cache(maxsize=4096)
+def _rest_posture(model: str, force_n: float, site: str, margin_rad: float) -> np.ndarray | None:
+    """``equilibrium_posture`` of the pinned model (it does not depend on the gains), or None where there is none."""
+    try:
+        return equilibrium_posture(_pinned_model(model), force_n, site, margin_rad=margin_rad)
+    except NoEquilibriumError:
+        return None
+
+
+@functools.lru_cache(maxsize=8)
+def _pinned_model(model: str) -> BalanceModel:
+    return load_model(model, foot="pinned")
