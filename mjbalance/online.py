@@ -43,7 +43,8 @@ that ``mjbalance compare`` reports; none is fixed by a choice here):
   knee's lower limit, and the gains' closed loop has a lightly damped knee mode (10 Hz, |lambda| = 0.90 per period)
   that the estimate's error excites. Before the rest target and ``SIGNIFICANT_SIGMA_LINKS``, the online controller
   fell at no push in 4 of 16 runs (three_link, 6 s) and in every one of 48 (four_link, after 2-4 s, with the
-  then desired state clipped into the ranges); now 48 of 48 hold on each. A small push still ends some runs: a 5 N
+  then desired state clipped into the ranges). Now (0.01 N, 48 draws, 6 s) three_link holds 47 of 48 (one knee
+  fall at 0.18 s, while the 60 N force prior is learnt) and four_link 48 of 48. A small push still ends some runs: a 5 N
   constant push to -x at four_link's head 2 of 6 (knee, 0.2-0.4 s, while the filter tells the push from noise).
 - *Small impulses are resisted as constant pushes* (three_link, four_link, +1: about 1-7 N.s, whose 0.1 s force is
   below ``IMPULSE_FORCE_FACTOR`` x the constant frontier; 0 of 3 balanced at 1, 3 N.s, three_link). During the
@@ -56,7 +57,10 @@ that ``mjbalance compare`` reports; none is fixed by a choice here):
   ``burst_as="impulse"`` (also with ``impulse_max_s`` 0.15 or 0.2 s) fails 30-52 N (+1) and 5-19 N (-1) (without
   the lean a constant -1 push hyperextends the knee past its stop); impulse gains with the lean's desired state,
   the lean ramped in over 0.1 or 0.2 s, a 3-period jump window, and a force-variance floor during bursts did not
-  help.
+  help. Measured again on 15 Dec with the rest target and 3 sigma (three_link, 16 or 8 draws, 6 s): as constant,
+  2 and 3 N.s held 3 and 2 of 16; with ``burst_as="impulse"`` 1-8 N.s held 16 of 16 each, but 30, 40, 50 N
+  constant pushes 0 of 16 (ankle or hip, 0.6-0.8 s), and so did impulse gains for only the first 0.1, 0.15 or 0.2 s
+  of the burst (0 of 8 at 30 N). Upright LQR during the burst, or LQR or the zero-push entry after it, did worse.
 - *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
   two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up

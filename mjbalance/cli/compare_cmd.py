@@ -32,7 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--limit-margin",
         type=float,
         default=CompareConfig.limit_margin_rad,
-        help="online: desired angles at least this far inside every joint range, rad (default 0.04; 0: the table's)",
+        help="online: the closed loop rests at least this far inside every joint range, rad (default 0.04; 0: at "
+        "most on the range)",
     )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
