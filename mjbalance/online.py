@@ -61,6 +61,16 @@ that ``mjbalance compare`` reports; none is fixed by a choice here):
   2 and 3 N.s held 3 and 2 of 16; with ``burst_as="impulse"`` 1-8 N.s held 16 of 16 each, but 30, 40, 50 N
   constant pushes 0 of 16 (ankle or hip, 0.6-0.8 s), and so did impulse gains for only the first 0.1, 0.15 or 0.2 s
   of the burst (0 of 8 at 30 N). Upright LQR during the burst, or LQR or the zero-push entry after it, did worse.
+  The lag is what kills: with the *true state* and the kind known, the constant entry until the push's true end
+  (0.1 s) and the impulse entry after it keeps 2 and 3 N.s; switching 0.03 s later (about the soonest the end can
+  be seen) loses 2, 3 and 5 N.s. And no fixed burst controller serves both kinds through a 0.04 s lag: with the true
+  state, switching at 0.14 s to the right entry for the kind, the constant entry's gains with its lean scaled by
+  0, 0.25, 0.5, 0.75, 1 (or the impulse entry's gains with it) lose some of 20-50 N constant pushes or 2-5 N.s
+  impulses at every scale (three_link, +1).
+- *Constant entries that a short delay breaks* (three_link, +1, 31-37 N). The table's entries near 35 N hold
+  their push from t = 0 but not after a 0.03 s delay: with the true state and the true push, the zero-push entry
+  for 0.03 s and then the 35 N entry falls (hip, 0.95 s), while without the delay it holds. The online controller
+  needs about that long to tell the push from noise, and loses 35 N (0 of 8 runs) while it holds 45 N (6 of 8).
 - *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
   two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up
