@@ -76,10 +76,13 @@ that ``mjbalance compare`` reports; none is fixed by a choice here):
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up
   with the 52 N entry, and an 8 N.s one with the 55 N entry, fall (removing the entries above 50 N keeps both); the
   online max for +1 impulses fell from 14.36 N.s (0.96 of the oracle, old tables) to 4.52 N.s (0.26).
-  ``burst_constant_cap`` caps the burst's constant lookup at a fraction of the frontier: measured with
-  ``mjbalance compare --burst-constant-cap C``, 0.8 changes nothing, 0.65 brings two_link's +1 impulses to 12.17
-  N.s (0.70) but costs two_link's and three_link's +1 constant pushes (0.70 -> 0.55, 0.82 -> 0.55). The default
-  stays 1.0 (no cap); the trade-off is the same design problem as the small impulses above.
+  ``burst_constant_cap`` caps the burst's constant lookup at a fraction of the frontier. Under the last stop's
+  rules 0.65 brought two_link's +1 impulses to 0.70 of the oracle but cost +1 constant pushes. Measured again on
+  15 Dec with the rest target (``mjbalance compare --models M --burst-constant-cap C --json``, every row of every
+  model): 0.8 changes nothing; 0.65 raises two_link's +1 impulses from 5.74 to 13.40 N.s (0.33 -> 0.77 of the
+  oracle) and four_link's from 7.35 to 8.99 N.s (+1) and from 2.11 to >= 4.45 N.s (-1, the grid's top), and leaves
+  every other row (one_link, three_link, all constant pushes) the same to the digit. So the default is now
+  ``BURST_CONSTANT_CAP`` = 0.65.
 - *one_link constant pushes* need full ankle torque at once (the oracle reaches tau_max/h = 38.05 N). With zero
   torque for a delay d and then the oracle's entry (full information), the largest balanced push is 0.968, 0.937,
   0.906, 0.877, 0.849, 0.821 of tau_max/h for d = 0.01 ... 0.06 s: 90% needs full torque within 0.03 s. By then a
@@ -128,6 +131,11 @@ constant 1, 2, 3, 5 N balanced 13, 12, 14, 15 of 16 at 0.5 sigma and 16 of 16 ea
 at 0.5 sigma, 47 at 3."""
 
 
+BURST_CONSTANT_CAP = 0.65
+"""Default ``OnlineConfig.burst_constant_cap``: a burst is looked up as a constant push of at most this fraction of
+the table's constant frontier (the entries near the frontier lean far into a push that may be an impulse; the
+measurements are in the module docstring)."""
+
 REST_FORCE_STEP_N = 0.25
 """A small push seen while no push is detected (inside the estimator's dead band) moves the rest target
 (``OnlineController.rest_target``) in steps of this force, so the rest postures are solved once per step."""
@@ -165,16 +173,17 @@ class OnlineConfig:
         seed: seed of the encoder noise.
         burst_as: what a burst (kind not yet known) is looked up as: ``constant`` (below 1.5x the frontier, the
             default) or ``impulse`` (always the projected impulse).
-        burst_constant_cap: a burst's constant lookup uses at most this fraction of the constant frontier (1: no
-            cap; see the measured limits in the module docstring).
-        limit_margin_rad: an upright desired state is replaced by the one whose closed loop rests at least this far
-            inside every joint range (``LIMIT_MARGIN_RAD``; 0: the table's own).
+        burst_constant_cap: a burst's constant lookup uses at most this fraction of the constant frontier
+            (``BURST_CONSTANT_CAP``; 1: no cap; see the measured limits in the module docstring).
+        limit_margin_rad: every desired state is replaced by the one whose closed loop rests at least this far
+            inside every joint range under the believed push (``LIMIT_MARGIN_RAD``, ``rest_target``; 0: rests may
+            touch a range).
     """
 
     hold_s: float = 2.0
     seed: int = 0
     burst_as: str = "constant"
-    burst_constant_cap: float = 1.0
+    burst_constant_cap: float = BURST_CONSTANT_CAP
     limit_margin_rad: float = LIMIT_MARGIN_RAD
 
     def __post_init__(self) -> None:

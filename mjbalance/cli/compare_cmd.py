@@ -26,7 +26,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--burst-constant-cap",
         type=float,
         default=CompareConfig.burst_constant_cap,
-        help="online: a burst's constant lookup is capped at this fraction of the constant frontier (1: no cap)",
+        help="online: a burst's constant lookup is capped at this fraction of the constant frontier (default 0.65; "
+        "1: no cap)",
     )
     p.add_argument(
         "--limit-margin",
