@@ -71,6 +71,12 @@ that ``mjbalance compare`` reports; none is fixed by a choice here):
   their push from t = 0 but not after a 0.03 s delay: with the true state and the true push, the zero-push entry
   for 0.03 s and then the 35 N entry falls (hip, 0.95 s), while without the delay it holds. The online controller
   needs about that long to tell the push from noise, and loses 35 N (0 of 8 runs) while it holds 45 N (6 of 8).
+- *Encoder noise at full ankle torque* (two_link, +1 constant, 36-45 N; 0.55 of the oracle). The force estimate is
+  good (36.1 +/- 0.3 N after 0.35 s) and the looked-up entry does not change, yet with the ankle torque held at its
+  limit the noisy state estimate lets the hip drift until it falls after 1-2 s. With the same controller and
+  filter, 3 runs each: noise-free encoders hold 36, 40, 45 N (3 of 3); 0.02 degree holds 36 and 40 N; 0.1 degree
+  holds none of them. A delay of 0.03 or 0.05 s before the 34 N entry (true state) does not fail, so it is not
+  the late start.
 - *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
   two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up
