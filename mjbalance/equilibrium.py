@@ -108,6 +108,16 @@ def equilibrium_posture(
     return q
 
 
+@functools.lru_cache(maxsize=4096)
+def cached_equilibrium_posture(model: str, force_n: float, location: str, margin_rad: float) -> np.ndarray | None:
+    """``equilibrium_posture`` of the pinned ``model``, cached by its arguments (callers that solve the same
+    posture many times, such as the online controller's rest targets), or None where there is none."""
+    try:
+        return equilibrium_posture(_pinned(model), force_n, location, margin_rad=margin_rad)
+    except NoEquilibriumError:
+        return None
+
+
 def _body_z(pb: BalanceModel, body: int) -> float:
     d = pb._stand_data
     return float(d.xpos[body][2] - pb.ankle_pos[2])

@@ -100,7 +100,6 @@ that ``mjbalance compare`` reports; none is fixed by a choice here):
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,10 +109,10 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.controllers import register
-from mjbalance.equilibrium import NoEquilibriumError, equilibrium_posture, static_torques
+from mjbalance.equilibrium import cached_equilibrium_posture, equilibrium_posture, static_torques
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
-from mjbalance.models import BalanceModel, load_model
+from mjbalance.models import BalanceModel
 
 IMPULSE_FORCE_FACTOR = 1.5
 """During a burst, an estimated force up to this multiple of the table's constant frontier is still treated as a
@@ -147,20 +146,19 @@ REST_FORCE_STEP_N = 0.25
 (``OnlineController.rest_target``) in steps of this force, so the rest postures are solved once per step."""
 
 LIMIT_MARGIN_RAD = 0.04
-"""Default ``OnlineConfig.limit_margin_rad``: where the closed loop comes to rest after an impulse (or with no push),
-at least this far inside every joint range. The table's upright desired state puts three_link's and four_link's knee
-0.01 rad from its range. The oracle (true state) holds it; the online controller, acting on an estimate with a few
-mrad of encoder noise, pushes the knee past it (leaving a range is a failure). So an upright x_d is replaced by
-``OnlineController.rest_target``: the desired state whose closed loop comes to rest, under no push, at the least-effort
-posture with zero ankle torque at least this far inside every range (``equilibrium.equilibrium_posture``).
-Constant entries keep the table's x_d, the equilibrium under their push, whose closed-loop rest posture is at least
-0.02 rad inside every range (measured over every shipped entry).
+"""Default ``OnlineConfig.limit_margin_rad``: where the closed loop comes to rest, at least this far inside every
+joint range. The table's upright desired state puts three_link's and four_link's knee 0.01 rad from its range. The
+oracle (true state) holds it; the online controller, acting on an estimate with a few mrad of encoder noise, pushes
+the knee past it (leaving a range is a failure). So every looked-up x_d is replaced by
+``OnlineController.rest_target``: the desired state whose closed loop comes to rest, under the push the controller
+believes in, at the least-effort posture with zero ankle torque at least this far inside every range
+(``equilibrium.equilibrium_posture``). Where no such posture exists the table's x_d is kept.
 
 Clipping x_d into the ranges instead (what this package did before) moves the *target*, not the rest point: with
 -K (x - x_d) a non-equilibrium x_d settles elsewhere, and for four_link's zero-push gains the closed loop then rests
 with the knee at -0.0086 rad, 1.4 mrad from its stop. Measured at zero push (0.01 N), 48 encoder-noise draws, 6 s,
-0.1 degree: clipped, three_link 27 and four_link 0 of 48 balanced (knee, after 2-4 s); with the rest target, 47 and 48.
-Joints already farther inside (one_link, two_link: upright is) are unchanged."""
+0.1 degree, 3 sigma: clipped, three_link 27 and four_link 0 of 48 balanced (knee, after 2-4 s); with the rest
+target, 47 and 48. Where upright is already that far inside (one_link, two_link) nothing changes at no push."""
 
 
 CONFIDENT_STD_FRACTION = 0.2
@@ -228,7 +226,7 @@ class OnlineController(EstimatingController):
         self._frontiers: dict[tuple[str, int], float] = {}
         self._rest_site = "head" if "head" in bm.site_names else bm.site_names[0]
         self.rest_posture = equilibrium_posture(bm, 0.0, self._rest_site, margin_rad=config.limit_margin_rad)
-        self._rest_targets: dict[bytes, np.ndarray] = {}
+        self._rest_targets: dict[tuple, np.ndarray | None] = {}
         self.significant_sigma = SIGNIFICANT_SIGMA if bm.n_joints == 1 else SIGNIFICANT_SIGMA_LINKS
 
     def reset_policy(self, n_cases: int) -> None:
@@ -342,7 +340,7 @@ class OnlineController(EstimatingController):
         key = (gains.tobytes(), force, site)
         if key not in self._rest_targets:
             n = self.bm.n_joints
-            q_rest = _rest_posture(self.bm.name, force, site, self.online.limit_margin_rad)
+            q_rest = cached_equilibrium_posture(self.bm.name, force, site, self.online.limit_margin_rad)
             target = None if q_rest is None else np.zeros(2 * n)
             if q_rest is not None and np.any(q_rest):
                 target[:n] = q_rest + np.linalg.solve(gains[:, :n], static_torques(self.bm, q_rest, force, site))
@@ -379,17 +377,3 @@ def online_controller(
         est = EstimatorConfig(**{**est.__dict__, "noise_deg": float(noise_deg)})
     return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed, burst_as=burst_as,
                                                  burst_constant_cap=burst_constant_cap), est)  # fmt: skip
-
-
-@functools.lru_cache(maxsize=4096)
-def _rest_posture(model: str, force_n: float, site: str, margin_rad: float) -> np.ndarray | None:
-    """``equilibrium_posture`` of the pinned model (it does not depend on the gains), or None where there is none."""
-    try:
-        return equilibrium_posture(_pinned_model(model), force_n, site, margin_rad=margin_rad)
-    except NoEquilibriumError:
-        return None
-
-
-@functools.lru_cache(maxsize=8)
-def _pinned_model(model: str) -> BalanceModel:
-    return load_model(model, foot="pinned")
