@@ -137,9 +137,11 @@ def _least_effort(
 
     # start from the passive posture found by Newton on all torques (it is the answer when inside the limits)
     q = np.zeros(pb.n_joints)
+    passive = False
     for _ in range(50):
         t = static_torques(pb, q, force_n, location)
         if np.max(np.abs(t)) < 1e-10:
+            passive = True
             break
         jac = np.empty((pb.n_joints, pb.n_joints))
         for j in range(pb.n_joints):
@@ -151,7 +153,6 @@ def _least_effort(
         except np.linalg.LinAlgError:
             break
         q = q + np.clip(step, -0.3, 0.3)
-    passive = np.max(np.abs(static_torques(pb, q, force_n, location))) < 1e-9
     if passive and np.all(q >= lo) and np.all(q <= hi):
         return q  # every static torque zero inside the limits: no posture takes less effort
     starts = [np.clip(q, lo, hi), np.zeros(pb.n_joints)]

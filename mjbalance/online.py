@@ -37,7 +37,7 @@ or under a small steady push the filter sees inside the detector's dead band (be
 head otherwise rests the knee past its stop); constant entries under the push they were looked up for.
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
-that ``mjbalance compare`` reports; none is fixed by a choice here):
+that ``mjbalance compare`` reports; the first is mostly fixed by the rest target, no setting here fixes the others):
 
 - *Encoder noise near the knee stop* (three_link, four_link; mostly fixed on 15 Dec). Upright is 0.01 rad from the
   knee's lower limit, and the gains' closed loop has a lightly damped knee mode (10 Hz, |lambda| = 0.90 per period)
