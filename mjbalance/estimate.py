@@ -23,9 +23,12 @@ extended Kalman filters (filterpy's ``ExtendedKalmanFilter``) estimates the join
 **Sudden changes** (onset, end, step): the random walk is slow (0.5 N/sqrt(s), so the estimate averages out the
 encoder noise), so each filter also tests, before every update, the sum of its last ``jump_window`` (6) force
 corrections K_F y against their standard deviation (a one-degree-of-freedom test along the direction in which a
-push change shows); past the threshold (two-sided p = 1e-4) the force and velocity variances are raised so the
-filter re-learns the push within about 0.1 s. (An omnibus NIS test is available as ``jump_test="nis"``; measured, it
-false-alarmed on the real foot's model error: three_link, 0.79 s.)
+push change shows). Past the threshold (two-sided p = 1e-4) the change happened some periods ago, so the filter
+goes back to the most likely change time among ``jump_replay_lags`` (6 to 36 periods, picked by the likelihood of the
+measurements since), raises the force variance there and filters the stored torques and angles again
+(``JUMP_REPLAY_LAGS``); with no lags it raises the force and velocity variances at the jump instead. (An omnibus NIS
+test is available as ``jump_test="nis"``; measured, it false-alarmed on the real foot's model
+error: three_link, 0.79 s.)
 
 **Impulse or constant** (``PushDetector``): a push starts when the estimated force leaves a dead band
 (``onset_force_n``, 4 N). If it falls back into the band, or swings through zero, within ``impulse_max_s`` (0.3 s)
@@ -41,6 +44,7 @@ single encoder sees the end of the burst too late).
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, field
 
@@ -62,6 +66,16 @@ MIN_BURST_PERIODS = 3
 MIN_SWING_IMPULSE_NS = 1.0
 """Only an impulse of at least this size is followed by a correction swing worth ignoring (``refractory_s``); a
 smaller "impulse" is usually early noise, and ignoring the opposite onset after it would hide a real push."""
+
+JUMP_REPLAY_LAGS = (6, 9, 12, 15, 18, 21, 24, 30, 36)
+"""Default ``EstimatorConfig.jump_replay_lags``: when the jump test fires, the push changed some periods ago (a
+15 N step on one_link is seen about 0.2 s late), so the filter goes back that many periods, raises the force
+variance there and filters the stored measurements again, keeping the lag whose measurements are most likely (a
+generalized likelihood ratio over the change time). Raising the variances *now* instead (what ``()`` does) makes
+the velocities already wrong by the time the force is re-learnt, and the estimate swings for about 0.5 s. Measured
+(``compare.step_following``, online controller, seed 0, change at 1 s; 15>30, 30>15, 10>-10, -10>-20 N at the
+head): time to stay within 5% on one_link 0.78, 0.70, 0.89, 0.68 s without replay, 0.25, 0.46, 0.50, 0.42 s with
+it; two_link to four_link 0.23-0.39 s without, see the module docstring with."""
 
 FD_EPS = 1e-6
 """Finite-difference step of ``mjd_transitionFD`` (the same as the LQR linearization)."""
@@ -99,6 +113,10 @@ class EstimatorConfig:
         impulse_max_s: a burst that ends within this time is an impulse; longer is a constant push.
         refractory_s: after an impulse ends, the filter corrects its velocities with a short swing of the force
             estimate the other way; onsets of the opposite sign within this time are taken as that transient.
+        jump_replay_lags: on a jump, re-filter from this many periods back, the lag chosen by likelihood
+            (``JUMP_REPLAY_LAGS``); empty: raise the variances at the jump instead.
+        replay_velocity_std_rad_s: with replay, the velocity variances at the chosen lag are raised to at least
+            this (the change may have come a few periods before the lag).
     """
 
     noise_deg: float = 0.1
@@ -118,6 +136,8 @@ class EstimatorConfig:
     onset_sigma: float = 0.0
     impulse_max_s: float = 0.3
     refractory_s: float = 0.2
+    jump_replay_lags: tuple[int, ...] = JUMP_REPLAY_LAGS
+    replay_velocity_std_rad_s: float = 0.01
 
     def __post_init__(self) -> None:
         for name in (
@@ -131,6 +151,7 @@ class EstimatorConfig:
             "refractory_s",
             "jump_force_std_n",
             "jump_velocity_std_rad_s",
+            "replay_velocity_std_rad_s",
         ):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
@@ -143,6 +164,11 @@ class EstimatorConfig:
             raise MjBalanceError(f"unknown estimator jump_test {self.jump_test!r}; valid: force, nis")
         if self.jump_window < 1 or not 0 < self.jump_probability < 1:
             raise MjBalanceError("estimator jump_window must be >= 1 and jump_probability in (0, 1)")
+        if not all(isinstance(lag, int) and lag >= 1 for lag in self.jump_replay_lags):
+            raise MjBalanceError(
+                "estimator jump_replay_lags must be whole numbers of periods >= 1 (or empty), "
+                f"got {self.jump_replay_lags!r}"
+            )
         if self.sites is not None and not self.sites:
             raise MjBalanceError("estimator sites must name at least one site (or be None for all)")
 
@@ -278,6 +304,11 @@ class SiteFilter:
         self.ekf.P = np.diag(p0)
         self._nis: list[tuple[float, float]] = []
         self.jumped = False
+        keep = max(self.config.jump_replay_lags, default=0)
+        self._hist: collections.deque = collections.deque(maxlen=keep)
+        self.replays: list[tuple[int, int]] = []
+        """(period of the jump, lag chosen) for every replay, periods counted from the first ``step``."""
+        self._periods = 0
 
     # --- the model -------------------------------------------------------------------------------------------
     def push_dofs(self, q: np.ndarray) -> np.ndarray:
@@ -336,9 +367,14 @@ class SiteFilter:
         """Predict over one period with the applied torques, update with the encoder angles; the log-likelihood.
 
         Before the update the jump test of ``EstimatorConfig.jump_test`` runs over the last ``jump_window``
-        periods; a jump raises the force and velocity variances (see ``EstimatorConfig``).
+        periods; a jump re-filters from the most likely change time (``_replay``), or without replay lags raises
+        the force and velocity variances now (see ``EstimatorConfig``).
         """
         ekf = self.ekf
+        self._periods += 1
+        lags = self.config.jump_replay_lags
+        if lags:
+            self._hist.append([ekf.x.copy(), ekf.P.copy(), np.array(tau_applied, float), np.array(z, float), 0.0])
         ekf.predict(np.asarray(tau_applied, float))
         zc = np.asarray(z, float).reshape(-1, 1)
         h = self._h
@@ -360,22 +396,61 @@ class SiteFilter:
             jump = stat > self._jump_threshold
         else:
             jump = False
-        if jump:
-            i = 2 * self.n
-            floor = (self.scale * self.config.jump_force_std_n) ** 2
-            if ekf.P[i, i] < floor:
-                ekf.P[i, i] = floor
-            vfloor = self.config.jump_velocity_std_rad_s**2
-            for j in range(self.n, 2 * self.n):
-                if ekf.P[j, j] < vfloor:
-                    ekf.P[j, j] = vfloor
+        if jump and lags:
             self._nis.clear()
             self.jumped = True
-        ekf.update(zc, lambda _x: h, lambda x: h @ x)
-        y = ekf.y
-        s = ekf.S
+            return self._replay()
+        if jump:
+            self._inflate(self.config.jump_velocity_std_rad_s)
+            self._nis.clear()
+            self.jumped = True
+        ll = self._update(zc)
+        if lags:
+            self._hist[-1][4] = ll
+        return ll
+
+    def _inflate(self, velocity_std_rad_s: float) -> None:
+        """Raise the force variance (and the velocities', to at least ``velocity_std_rad_s``) after a jump."""
+        p = self.ekf.P
+        i = 2 * self.n
+        p[i, i] = max(p[i, i], (self.scale * self.config.jump_force_std_n) ** 2)
+        for j in range(self.n, 2 * self.n):
+            p[j, j] = max(p[j, j], velocity_std_rad_s**2)
+
+    def _update(self, zc: np.ndarray) -> float:
+        """The EKF update with the encoder angles; the measurement's log-likelihood."""
+        h = self._h
+        self.ekf.update(zc, lambda _x: h, lambda x: h @ x)
+        y, s = self.ekf.y, self.ekf.S
         _, logdet = np.linalg.slogdet(s)
         return -0.5 * float((y.T @ np.linalg.solve(s, y)).item()) - 0.5 * logdet - 0.5 * self.n * math.log(2 * math.pi)
+
+    def _replay(self) -> float:
+        """A jump with ``jump_replay_lags``: for each lag L, go back to the filter as it was L periods ago, raise the
+        force variance there (the push changed then) and filter the stored torques and angles again; keep the lag
+        whose measurements since the oldest lag are most likely (the stored log-likelihoods before L, the replayed
+        ones after). The velocities need little raise (``replay_velocity_std_rad_s``): at the change they were still
+        right. Returns the current period's log-likelihood."""
+        ekf = self.ekf
+        hist = list(self._hist)  # [x, P before the period, torques, angles, log-likelihood], the current one last
+        oldest = min(max(self.config.jump_replay_lags), len(hist))
+        best = None
+        for lag in sorted({min(lag, oldest) for lag in self.config.jump_replay_lags}):
+            ekf.x, ekf.P = hist[-lag][0].copy(), hist[-lag][1].copy()
+            self._inflate(self.config.replay_velocity_std_rad_s)
+            replayed = []
+            for _, _, tau, z, _ in hist[-lag:]:
+                before = (ekf.x.copy(), ekf.P.copy())
+                ekf.predict(tau)
+                replayed.append((*before, self._update(z.reshape(-1, 1))))
+            score = sum(r[4] for r in hist[len(hist) - oldest : len(hist) - lag]) + sum(r[2] for r in replayed)
+            if best is None or score > best[0]:
+                best = (score, ekf.x.copy(), ekf.P.copy(), replayed, lag)
+        _, ekf.x, ekf.P, replayed, lag = best
+        for r, (x, p, ll) in zip(hist[-lag:], replayed, strict=True):
+            r[0], r[1], r[4] = x, p, ll  # the replayed periods as the filter now saw them
+        self.replays.append((self._periods, lag))
+        return replayed[-1][2]
 
     @property
     def x(self) -> np.ndarray:

@@ -10,7 +10,7 @@ from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimator, run_estimate, settle_time_s
 from mjbalance.models import load_model
-from mjbalance.pushes import Push, knots_profile, parse_push
+from mjbalance.pushes import Push, knots_profile, parse_any_push, parse_push
 from mjbalance.sim import SimConfig, simulate
 
 HEAD_PUSH_N = 30.0
@@ -118,6 +118,40 @@ def test_nees_catches_a_filter_that_trusts_its_encoders_too_much():
     assert anees.mean() > 3 * hi
 
 
+def _one_link_step(lags: tuple[int, ...] | None = None) -> EstimatingController:
+    """one_link under a 15 -> 30 N step at the head at 1 s, the compensating controller, seed 0."""
+    bm = load_model("one_link", foot="pinned")
+    config = EstimatorConfig() if lags is None else EstimatorConfig(jump_replay_lags=lags)
+    ctl = EstimatingController(bm, config, seed=0)
+    simulate(bm, ctl, [parse_any_push("step:15>30@head,t=1")], config=SimConfig(horizon_s=1.6, nthread=1))
+    return ctl
+
+
+def test_replay_finds_when_the_push_changed():
+    ctl = _one_link_step()
+    replays = ctl.estimators[0].filters[0].replays
+    after = [(p, lag) for p, lag in replays if p * C.CONTROL_PERIOD_S > 1.0]
+    assert after, "the step was not detected"
+    period, lag = after[0]
+    detected_s, change_s = period * C.CONTROL_PERIOD_S, (period - lag) * C.CONTROL_PERIOD_S
+    # measured: seen at 1.20 s, placed at 0.99 s (lag 21); without replay the variances are raised at 1.20 s
+    assert detected_s - 1.0 >= 0.1
+    assert abs(change_s - 1.0) <= 0.04
+
+
+def test_replay_follows_a_step_sooner_than_raising_the_variances_at_the_jump():
+    def follow_s(ctl):
+        est = ctl.history[0]
+        t = np.array([e.time_s for e in est])
+        f = np.array([e.force_n for e in est])
+        after = t > 1.0
+        return settle_time_s(t[after], f[after], np.full(after.sum(), 30.0)) - 1.0
+
+    with_replay, without = follow_s(_one_link_step()), follow_s(_one_link_step(lags=()))
+    # measured: 0.25 s and 0.59 s
+    assert with_replay <= 0.5 < without
+
+
 def test_settle_time():
     t = np.arange(5) * 0.1
     assert settle_time_s(t, np.array([0, 10, 19.5, 20, 20.5]), np.array([0, 20, 20, 20, 20.0])) == pytest.approx(0.2)
@@ -132,6 +166,8 @@ def test_bad_input():
         PushEstimator(bm, EstimatorConfig(sites=("head", "elbow")))
     with pytest.raises(MjBalanceError, match="valid: head, chest, hip"):
         run_estimate(bm, parse_push("constant:10@elbow"))
+    with pytest.raises(MjBalanceError, match="jump_replay_lags must be whole numbers"):
+        EstimatorConfig(jump_replay_lags=(6, 0))
     with pytest.raises(MjBalanceError, match="encoder noise"):
         EstimatingController(bm, encoder_noise_deg=-1.0)
     with pytest.raises(MjBalanceError, match="unknown estimate controller"):

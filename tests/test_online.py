@@ -104,10 +104,20 @@ def test_impulse_controller_is_held_then_released():
     assert np.array_equal(g_after, ctl._none.gains)
 
 
-@pytest.mark.parametrize("push", ["step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1"])
-def test_step_changes_are_followed_within_half_a_second(push):
-    bm = load_model("two_link", foot="pinned")
-    _shipped_table("two_link")
+STEPS = ("step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1", "step:-10>-20@head,t=1")
+"""The issue's step changes: size up, size down, direction, size up to the left (``compare.step_following``)."""
+
+
+@pytest.mark.parametrize(
+    "model, push",
+    [(m, p) for m in ("one_link", "two_link") for p in STEPS]
+    # three_link and four_link: the oracle itself falls at 30 -> 15 N and at the reversal (knee)
+    + [(m, p) for m in ("three_link", "four_link") for p in (STEPS[0], STEPS[3])],
+)
+def test_step_changes_are_followed_within_half_a_second(model, push):
+    """Measured (seed 0): one_link 0.25, 0.46, 0.50, 0.42 s; two_link 0.14-0.25 s; three_link, four_link 0.20 s."""
+    bm = load_model(model, foot="pinned")
+    _shipped_table(model)
     r = step_following(bm, parse_any_push(push), change_s=1.0, horizon_s=2.5)
     assert r["oracle_balanced"] and r["online_balanced"]
     assert r["follow_time_s"] is not None and r["follow_time_s"] <= 0.5
