@@ -432,6 +432,7 @@ class SiteFilter:
         ones after). The velocities need little raise (``replay_velocity_std_rad_s``): at the change they were still
         right. Returns the current period's log-likelihood."""
         ekf = self.ekf
+        predicted = (ekf.x.copy(), ekf.P.copy())
         hist = list(self._hist)  # [x, P before the period, torques, angles, log-likelihood], the current one last
         oldest = min(max(self.config.jump_replay_lags), len(hist))
         best = None
@@ -439,13 +440,24 @@ class SiteFilter:
             ekf.x, ekf.P = hist[-lag][0].copy(), hist[-lag][1].copy()
             self._inflate(self.config.replay_velocity_std_rad_s)
             replayed = []
-            for _, _, tau, z, _ in hist[-lag:]:
-                before = (ekf.x.copy(), ekf.P.copy())
-                ekf.predict(tau)
-                replayed.append((*before, self._update(z.reshape(-1, 1))))
+            try:
+                for _, _, tau, z, _ in hist[-lag:]:
+                    before = (ekf.x.copy(), ekf.P.copy())
+                    ekf.predict(tau)
+                    replayed.append((*before, self._update(z.reshape(-1, 1))))
+            except (np.linalg.LinAlgError, ValueError):
+                continue  # a filter far off (a wrong site's, after a fall) may not survive a replay
             score = sum(r[4] for r in hist[len(hist) - oldest : len(hist) - lag]) + sum(r[2] for r in replayed)
+            if not (math.isfinite(score) and np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P))):
+                continue
             if best is None or score > best[0]:
                 best = (score, ekf.x.copy(), ekf.P.copy(), replayed, lag)
+        if best is None:  # no replay survived: raise the variances now, as without replay
+            ekf.x, ekf.P = predicted
+            self._inflate(self.config.jump_velocity_std_rad_s)
+            ll = self._update(hist[-1][3].reshape(-1, 1))
+            hist[-1][4] = ll
+            return ll
         _, ekf.x, ekf.P, replayed, lag = best
         for r, (x, p, ll) in zip(hist[-lag:], replayed, strict=True):
             r[0], r[1], r[4] = x, p, ll  # the replayed periods as the filter now saw them

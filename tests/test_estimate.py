@@ -152,6 +152,23 @@ def test_replay_follows_a_step_sooner_than_raising_the_variances_at_the_jump():
     assert with_replay <= 0.5 < without
 
 
+def test_a_replay_that_fails_falls_back_to_raising_the_variances():
+    """A filter far off (a wrong site's after a fall: measured, three_link's chest filter at 1466 N and 12 rad/s)
+    must not raise inside the replay; with every lag failing, the variances are raised at the jump instead."""
+    bm = load_model("two_link", foot="pinned")
+    f = PushEstimator(bm).filters[0]
+    tau = np.zeros(bm.n_joints)
+    for _ in range(40):
+        f.step(tau, np.zeros(bm.n_joints))
+    for r in f._hist:
+        r[1] = np.full_like(r[1], np.nan)  # every stored covariance unusable
+    f.ekf.predict(tau)
+    ll = f._replay()
+    assert np.isfinite(ll) and np.all(np.isfinite(f.x))
+    assert f.replays == []
+    assert f.force_std_n >= EstimatorConfig().jump_force_std_n * 0.5  # raised now (then updated once)
+
+
 def test_settle_time():
     t = np.arange(5) * 0.1
     assert settle_time_s(t, np.array([0, 10, 19.5, 20, 20.5]), np.array([0, 20, 20, 20, 20.0])) == pytest.approx(0.2)
