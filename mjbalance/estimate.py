@@ -67,6 +67,10 @@ MIN_SWING_IMPULSE_NS = 1.0
 """Only an impulse of at least this size is followed by a correction swing worth ignoring (``refractory_s``); a
 smaller "impulse" is usually early noise, and ignoring the opposite onset after it would hide a real push."""
 
+LOST_LOG_LIKELIHOOD = -1000.0
+"""Log-likelihood booked for a period in which a filter went singular and was restarted (a well-tracking filter
+books about +6 per joint and period at 0.1 degree), so the bank does not pick it while it re-learns."""
+
 JUMP_REPLAY_LAGS = (6, 9, 12, 15, 18, 21, 24, 30, 36)
 """Default ``EstimatorConfig.jump_replay_lags``: when the jump test fires, the push changed some periods ago (a
 15 N step on one_link is seen about 0.2 s late), so the filter goes back that many periods, raises the force
@@ -274,6 +278,8 @@ class SiteFilter:
             self._act_of_dof[j] = pm.actuator_ids[j]
         dim_x = 2 * n + 1
         self.ekf = _MujocoEKF(dim_x, n, self._fx)
+        self.restarts = 0
+        """How often the bank restarted this filter after it went singular (``PushEstimator.observe``)."""
         self._h = np.hstack([np.eye(n), np.zeros((n, n + 1))])
         period = C.CONTROL_PERIOD_S
         self.ekf.Q = np.diag(
@@ -596,7 +602,16 @@ class PushEstimator:
         if self._started:
             tau = np.zeros(self.pm.n_joints) if tau_applied is None else np.asarray(tau_applied, float).ravel()
             for i, f in enumerate(self.filters):
-                ll = f.step(tau, z)
+                try:
+                    ll = f.step(tau, z)
+                    if not (math.isfinite(ll) and np.all(np.isfinite(f.ekf.x)) and np.all(np.isfinite(f.ekf.P))):
+                        raise ValueError("non-finite filter state")
+                except (np.linalg.LinAlgError, ValueError):
+                    # a filter far off (a wrong site's, after a fall) can go singular: start it again from the
+                    # measured angles at rest with the prior push, and count this period as very unlikely for it
+                    f.reset(z)
+                    f.restarts += 1
+                    ll = LOST_LOG_LIKELIHOOD
                 self._score[i] = self._decay * self._score[i] + ll
         self._started = True
         prob = self.site_probabilities()

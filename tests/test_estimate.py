@@ -169,6 +169,16 @@ def test_a_replay_that_fails_falls_back_to_raising_the_variances():
     assert f.force_std_n >= EstimatorConfig().jump_force_std_n * 0.5  # raised now (then updated once)
 
 
+def test_a_filter_that_goes_singular_is_restarted():
+    bm = load_model("two_link", foot="pinned")
+    est = PushEstimator(bm)
+    est.observe(0.0, np.zeros(bm.n_joints), None)
+    est.filters[1].ekf.P[:] = np.nan  # one filter of the bank lost (measured: a wrong site's after a fall)
+    e = est.observe(0.01, np.zeros(bm.n_joints), np.zeros(bm.n_joints))
+    assert est.filters[1].restarts == 1 and np.all(np.isfinite(est.filters[1].ekf.P))
+    assert e.site != est.filters[1].location and np.isfinite(e.force_n)
+
+
 def test_settle_time():
     t = np.arange(5) * 0.1
     assert settle_time_s(t, np.array([0, 10, 19.5, 20, 20.5]), np.array([0, 20, 20, 20, 20.0])) == pytest.approx(0.2)
