@@ -54,6 +54,7 @@ class CompareConfig:
         burst_as: the online controller's ``OnlineConfig.burst_as``.
         burst_constant_cap: the online controller's ``OnlineConfig.burst_constant_cap``.
         limit_margin_rad: the online controller's ``OnlineConfig.limit_margin_rad``.
+        burst_entries: the online controller's ``OnlineConfig.burst_entries``.
     """
 
     foot: str = "pinned"
@@ -67,6 +68,7 @@ class CompareConfig:
     burst_as: str = OnlineConfig.burst_as
     burst_constant_cap: float = OnlineConfig.burst_constant_cap
     limit_margin_rad: float = OnlineConfig.limit_margin_rad
+    burst_entries: bool = OnlineConfig.burst_entries
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -97,6 +99,7 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
             burst_as=config.burst_as,
             burst_constant_cap=config.burst_constant_cap,
             limit_margin_rad=config.limit_margin_rad,
+            burst_entries=config.burst_entries,
         ),  # fmt: skip
         est,
     )
@@ -157,6 +160,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "burst_as": config.burst_as,
         "burst_constant_cap": config.burst_constant_cap,
         "limit_margin_rad": config.limit_margin_rad,
+        "burst_entries": config.burst_entries,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,

@@ -118,6 +118,24 @@ def cached_equilibrium_posture(model: str, force_n: float, location: str, margin
         return None
 
 
+def rest_desired_state(
+    bm: BalanceModel, gains: np.ndarray, force_n: float, location: str, margin_rad: float
+) -> np.ndarray | None:
+    """The desired state (2n,) with which tau = -K (x - x_d) holds the robot at rest under a constant ``force_n`` at
+    ``location``, at the least-effort posture q_r ``margin_rad`` inside every range (``equilibrium_posture``):
+    -K_q (q_r - q_d) = the static torques at q_r, so q_d = q_r + K_q^-1 tau_static(q_r). Zeros when q_r is
+    upright; None when there is no such posture."""
+    n = bm.n_joints
+    q_rest = cached_equilibrium_posture(bm.name, float(force_n), location, float(margin_rad))
+    if q_rest is None:
+        return None
+    target = np.zeros(2 * n)
+    if np.any(q_rest):
+        k_q = np.asarray(gains, float)[:, :n]
+        target[:n] = q_rest + np.linalg.solve(k_q, static_torques(bm, q_rest, float(force_n), location))
+    return target
+
+
 def _body_z(pb: BalanceModel, body: int) -> float:
     d = pb._stand_data
     return float(d.xpos[body][2] - pb.ankle_pos[2])

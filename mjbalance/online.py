@@ -109,7 +109,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.controllers import register
-from mjbalance.equilibrium import cached_equilibrium_posture, equilibrium_posture, static_torques
+from mjbalance.equilibrium import equilibrium_posture, rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
 from mjbalance.models import BalanceModel
@@ -182,6 +182,9 @@ class OnlineConfig:
         limit_margin_rad: every desired state is replaced by the one whose closed loop rests at least this far
             inside every joint range under the believed push (``LIMIT_MARGIN_RAD``, ``rest_target``; 0: rests may
             touch a range).
+        burst_entries: during a burst, use the table's burst entries (``mjbalance.burst``) where it has them: the
+            entry at or above the estimated force, and above the largest the burst taken as an impulse. False (or a
+            table without them): ``burst_as`` and ``burst_constant_cap`` decide.
     """
 
     hold_s: float = 2.0
@@ -189,6 +192,7 @@ class OnlineConfig:
     burst_as: str = "constant"
     burst_constant_cap: float = BURST_CONSTANT_CAP
     limit_margin_rad: float = LIMIT_MARGIN_RAD
+    burst_entries: bool = True
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
@@ -312,11 +316,44 @@ class OnlineController(EstimatingController):
             return self._lookup(case, "impulse", held[0], held[1], held[2])  # a smaller burst during the hold
         if force < self.significant_sigma * est.force_std_n:
             return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
+        if self.online.burst_entries:
+            chosen = self._burst_lookup(case, force, direction, est.site, projected)
+            if chosen is not None:
+                return chosen
         frontier = self._constant_frontier(est.site, direction)
         if self.online.burst_as == "constant" and force <= IMPULSE_FORCE_FACTOR * frontier:
             return self._lookup(case, "constant", min(force, self.online.burst_constant_cap * frontier), direction,
                                 est.site)  # fmt: skip
         return self._lookup(case, "impulse", projected, direction, est.site)
+
+    def _burst_lookup(
+        self, case: int, force: float, direction: int, site: str, projected_ns: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The burst entry at or above ``force`` at the nearest site with burst entries (the force scaled to the same
+        ankle moment), with its desired state (``burst.burst_desired_state``); above the largest entry the projected
+        impulse's entry; None where the table has no burst entries that way."""
+        from mjbalance.burst import burst_desired_state
+
+        sites = self.table.burst_sites(self.foot)
+        if not sites:
+            return None
+        height = self.bm.site_height_m(site)
+        near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height))
+        es = self.table.burst_entries(self.foot, near, direction)
+        if not es:
+            return None
+        f_near = force * height / self.bm.site_height_m(near)
+        e = next((e for e in es if e["size"] >= f_near - 1e-9), None)
+        if e is None:  # beyond every burst entry: a force that no constant entry would hold through the burst
+            return self._lookup(case, "impulse", projected_ns, direction, site)
+        key = ("burst", near, direction, e["size"])
+        hit = self._cache.get(key)
+        if hit is None:
+            gains = np.asarray(e["gains"], float)
+            xd = burst_desired_state(self.bm, gains, float(e["lean_fraction"]), direction * e["size"], near,
+                                     self.online.limit_margin_rad)  # fmt: skip
+            hit = self._cache[key] = (gains, xd)
+        return hit
 
     def _constant_frontier(self, site: str, direction: int) -> float:
         """The largest balanced constant entry at the site with entries nearest to ``site`` (0 if none)."""
@@ -339,12 +376,7 @@ class OnlineController(EstimatingController):
         force = round(force_n / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
         key = (gains.tobytes(), force, site)
         if key not in self._rest_targets:
-            n = self.bm.n_joints
-            q_rest = cached_equilibrium_posture(self.bm.name, force, site, self.online.limit_margin_rad)
-            target = None if q_rest is None else np.zeros(2 * n)
-            if q_rest is not None and np.any(q_rest):
-                target[:n] = q_rest + np.linalg.solve(gains[:, :n], static_torques(self.bm, q_rest, force, site))
-            self._rest_targets[key] = target
+            self._rest_targets[key] = rest_desired_state(self.bm, gains, force, site, self.online.limit_margin_rad)
         return self._rest_targets[key]
 
     def policy(self, case: int, est: PushEstimate) -> np.ndarray:

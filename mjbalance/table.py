@@ -76,6 +76,11 @@ def chain_key(foot: str, kind: str, site: str, direction: int) -> str:
     return f"{foot}/{kind}/{site}/{direction:+d}"
 
 
+def burst_key(foot: str, site: str, direction: int) -> str:
+    """Key of a burst chain in the table's ``bursts`` section, e.g. ``pinned/head/+1``."""
+    return f"{foot}/{site}/{int(direction):+d}"
+
+
 def reoptimize_hint(model: str, foot: str = "pinned,contact") -> str:
     return f"re-optimize with: mjbalance optimize --model {model} --foot {foot} --out FILE (then pass --table FILE)"
 
@@ -159,6 +164,32 @@ class PushTable:
         atomic_write_json(path, self.doc)
         self.path = path
         return path
+
+    # --- burst entries (``mjbalance.burst``) ---------------------------------------------------------------------
+    def put_burst(self, foot: str, site: str, direction: int, record: dict, settings: dict) -> None:
+        """Add or replace the burst entry of the same size in the chain (foot, site, direction)."""
+        chain = self.doc.setdefault("bursts", {}).setdefault(burst_key(foot, site, direction), {"entries": []})
+        chain["settings"] = settings
+        size = round(float(record["size"]), SIZE_DECIMALS)
+        chain["entries"] = sorted([e for e in chain["entries"] if e["size"] != size] + [dict(record, size=size)],
+                                  key=lambda e: e["size"])  # fmt: skip
+
+    def finish_bursts(self, foot: str, site: str, direction: int, stop_reason: str | None) -> None:
+        chain = self.doc.setdefault("bursts", {}).setdefault(burst_key(foot, site, direction), {"entries": []})
+        chain["done"], chain["stop_reason"] = True, stop_reason
+
+    def burst_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:
+        """The burst entries of one chain by increasing force (only those whose cases all kept balance)."""
+        chain = self.doc.get("bursts", {}).get(burst_key(foot, site, direction), {})
+        return [e for e in chain.get("entries", []) if e.get("all_balanced") or not balanced_only]
+
+    def burst_sites(self, foot: str) -> list[str]:
+        sites = set()
+        for key, chain in self.doc.get("bursts", {}).items():
+            f, s, _ = key.rsplit("/", 2)
+            if f == foot and any(e.get("all_balanced") for e in chain.get("entries", [])):
+                sites.add(s)
+        return sorted(sites)
 
     # --- queries -----------------------------------------------------------------------------------------------
     def check_model(self, bm: BalanceModel) -> str:

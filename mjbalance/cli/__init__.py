@@ -21,6 +21,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "simulate",
     "bench",
     "optimize",
+    "burst",
     "maxpush",
     "table1",
     "validate",

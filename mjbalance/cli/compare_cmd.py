@@ -36,6 +36,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="online: the closed loop rests at least this far inside every joint range, rad (default 0.04; 0: at "
         "most on the range)",
     )
+    p.add_argument(
+        "--no-burst-entries",
+        action="store_true",
+        help="online: ignore the table's burst entries (mjbalance.burst); --burst-as and the cap decide instead",
+    )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
     add_json_flag(p)
@@ -58,6 +63,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         burst_as=args.burst_as,
         burst_constant_cap=args.burst_constant_cap,
         limit_margin_rad=args.limit_margin,
+        burst_entries=not args.no_burst_entries,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)
