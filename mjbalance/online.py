@@ -10,8 +10,11 @@ What is looked up, by the estimator's phase:
 
 - ``none`` (no push detected): the table's smallest impulse entry at the head, upright (as the ``table`` controller
   does for a zero push).
-- ``burst`` (a push began; impulse or constant not yet known): while the estimated force is within the table's
-  constant frontier (a force the robot could bear for good), the constant entry for that force: a constant push
+- ``burst`` (a push began; impulse or constant not yet known): where the table has **burst entries**
+  (``mjbalance.burst``; shipped for three_link and four_link, pinned foot, head, +x), the burst entry at or above
+  the estimated force: gains and a lean optimized over both outcomes and the late switch to the right entry; a force
+  above the largest burst entry is taken as an impulse (below). Without burst entries: while the estimated force is
+  within the table's constant frontier (a force the robot could bear for good), the constant entry for that force: a constant push
   is resisted from its first instant, as the oracle does (measured: impulse gains for the first 0.25 s of a 30 N
   push on one_link let the lean run away). Well above the frontier (``IMPULSE_FORCE_FACTOR``) no constant push can
   be balanced, so it is taken as an impulse: the impulse entry for the larger of the impulse delivered so far

@@ -17,6 +17,7 @@ from mjbalance.lqr import closed_loop_equilibrium
 from mjbalance.models import load_model
 from mjbalance.online import OnlineConfig, OnlineController
 from mjbalance.pushes import Push
+from mjbalance.sim import simulate
 
 
 @pytest.fixture(scope="module")
@@ -134,3 +135,26 @@ def test_cli_bad_input(argv, message, capsys, tmp_path):
     assert main(["burst", *argv, "--out", str(tmp_path / "t.json")]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_shipped_burst_entry_holds_both_outcomes_where_the_constant_entry_does_not():
+    """three_link's shipped 20 N burst entry, simulated again on its true-state cases (6 s, the max-push rule); the
+    table's 20 N constant entry with its full lean in its place loses every impulse case (measured: knee)."""
+    from mjbalance.maxpush import verify_config
+
+    bm = load_model("three_link", foot="pinned")
+    t = table_mod.cached_table("three_link")
+    e = next(e for e in t.burst_entries("pinned", "head", 1) if e["size"] == 20.0)
+    cases = burst_cases(bm, t, 20.0, 1, "head", BurstConfig(noise_draws=0))
+    c = len(cases.pushes)
+
+    def balanced(gains, lean):
+        xb = burst_desired_state(bm, gains, lean, 20.0, "head", burst.BURST_MARGIN_RAD)
+        ctl = BurstSwitch([gains] * c, [xb] * c, cases.switch_s, cases.post_gains, cases.post_desired)
+        return simulate(bm, ctl, list(cases.pushes), config=verify_config(6.0, 1)).balanced
+
+    assert balanced(np.asarray(e["gains"]), e["lean_fraction"]).all()
+    constant = t.lookup(bm, "constant", 20.0, 1, site="head").gains
+    held = balanced(constant, 1.0)
+    kinds = np.array([p.kind for p in cases.pushes])
+    assert not held[kinds == "impulse"].all()

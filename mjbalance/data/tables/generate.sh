@@ -125,4 +125,12 @@ done
 # not balanced; these sizes, just below the bound, put the chest frontier back within 2% of it
 .venv/bin/mjbalance optimize --model one_link --foot pinned --kind constant --sites chest --directions +1,-1 \
   --sizes 46.8,47.2,47.5 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/one_link.json
+# 12. burst entries (mjbalance.burst): gains for the first instants of a push whose kind is not known yet, for the
+#     online controller; pinned foot, head, +x, where the detection delay cost the online controller most
+#     (three_link, four_link small impulses). Each entry optimized independently from the impulse and constant
+#     entries' gains (30 SLSQP iterations, true state plus two noisy-estimate copies), 5 N apart.
+.venv/bin/mjbalance burst --model three_link --foot pinned --site head --directions +1 --no-progress \
+  --out mjbalance/data/tables/three_link.json
+.venv/bin/mjbalance burst --model four_link --foot pinned --site head --directions +1 --no-progress \
+  --out mjbalance/data/tables/four_link.json
 echo "all tables done"
