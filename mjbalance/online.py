@@ -14,11 +14,11 @@ What is looked up, by the estimator's phase:
   (``mjbalance.burst``; shipped for three_link and four_link, pinned foot, head, +x), the burst entry at or above
   the estimated force: gains and a lean optimized over both outcomes and the late switch to the right entry; a force
   above the largest burst entry is taken as an impulse (below). Without burst entries: while the estimated force is
-  within the table's constant frontier (a force the robot could bear for good), the constant entry for that force: a constant push
-  is resisted from its first instant, as the oracle does (measured: impulse gains for the first 0.25 s of a 30 N
-  push on one_link let the lean run away). Well above the frontier (``IMPULSE_FORCE_FACTOR``) no constant push can
-  be balanced, so it is taken as an impulse: the impulse entry for the larger of the impulse delivered so far
-  (the running integral of the estimate) and the estimated force times the paper's 0.1 s impulse duration (what
+  within the table's constant frontier (a force the robot could bear for good), the constant entry for that force: a
+  constant push is resisted from its first instant, as the oracle does (measured: impulse gains for the first 0.25 s
+  of a 30 N push on one_link let the lean run away). Well above the frontier (``IMPULSE_FORCE_FACTOR``) no constant
+  push can be balanced, so it is taken as an impulse: the impulse entry for the larger of the impulse delivered so
+  far (the running integral of the estimate) and the estimated force times the paper's 0.1 s impulse duration (what
   the burst will deliver if it is an impulse of the paper's kind), so the impulse gains fit from the onset.
 - ``impulse`` (the burst ended within ``impulse_max_s``): the controller chosen for the detected impulse is **held for
   ``hold_s``** (default 2 s, about the time the table's impulse controllers take to bring the robot back upright),
