@@ -11,7 +11,7 @@ What is looked up, by the estimator's phase:
 - ``none`` (no push detected): the table's smallest impulse entry at the head, upright (as the ``table`` controller
   does for a zero push).
 - ``burst`` (a push began; impulse or constant not yet known): where the table has **burst entries**
-  (``mjbalance.burst``; shipped for three_link and four_link, pinned foot, head, +x), the burst entry at or above
+  (``mjbalance.burst``; shipped for three_link, pinned foot, head, +x), the burst entry at or above
   the estimated force: gains and a lean optimized over both outcomes and the late switch to the right entry; a force
   above the largest burst entry is taken as an impulse (below). Without burst entries: while the estimated force is
   within the table's constant frontier (a force the robot could bear for good), the constant entry for that force: a

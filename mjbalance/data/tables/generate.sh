@@ -131,6 +131,7 @@ done
 #     entries' gains (30 SLSQP iterations, true state plus two noisy-estimate copies), 5 N apart.
 .venv/bin/mjbalance burst --model three_link --foot pinned --site head --directions +1 --no-progress \
   --out mjbalance/data/tables/three_link.json
-.venv/bin/mjbalance burst --model four_link --foot pinned --site head --directions +1 --no-progress \
-  --out mjbalance/data/tables/four_link.json
+#     four_link is not given them: its chain (5-35 N balanced) lowered the online controller's +x maxima (compare:
+#     impulse 8.27 N.s, constant 30.1 N with them; 9 and 12 N.s impulses held 6 of 8 noise draws with them, 8 of 8
+#     without), see mjbalance/data/tables/README.md
 echo "all tables done"
