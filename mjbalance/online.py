@@ -49,7 +49,16 @@ that ``mjbalance compare`` reports; the first is mostly fixed by the rest target
   then desired state clipped into the ranges). Now (0.01 N, 48 draws, 6 s) three_link holds 47 of 48 (one knee
   fall at 0.18 s, while the 60 N force prior is learnt) and four_link 48 of 48. A small push still ends some runs: a 5 N
   constant push to -x at four_link's head 2 of 6 (knee, 0.2-0.4 s, while the filter tells the push from noise).
-- *Small impulses are resisted as constant pushes* (three_link, four_link, +1: about 1-7 N.s, whose 0.1 s force is
+- *Burst entries* (15 Dec, ``mjbalance.burst``; shipped for three_link, pinned, head, +x). ``mjbalance compare
+  --models three_link --directions +1`` (seed 0, with the estimator's replay): impulse 15.10 N.s (0.94 of the
+  oracle), constant 12.39 N (0.22); with ``--no-burst-entries`` 2.98 N.s (0.19) and 31.11 N (0.55). They fix the
+  small impulses below (2, 3, 5, 8 N.s: 8 of 8 draws each, against 4, 6, 7, 8 of 8 without), and cost the constant
+  pushes: above the largest entry (25 N) a burst is taken as an impulse, and 20 and 25 N held 7 and 1 of 8 draws
+  (the burst entries were optimized on the true state and two white-noise copies of it; the estimate's error is
+  correlated). No entry above 25 N holds both outcomes of its force through the detection delay (30, 35 N: hip).
+  four_link's chain (5-35 N) lowered its +x maxima (impulse 8.27 N.s, constant 30.1 N) and is not shipped.
+- *Small impulses are resisted as constant pushes* (three_link, four_link, +1, without burst entries: about 1-7 N.s,
+  whose 0.1 s force is
   below ``IMPULSE_FORCE_FACTOR`` x the constant frontier; 0 of 3 balanced at 1, 3 N.s, three_link). During the
   burst the constant entry leans into the push and bends the knee (0.15 rad at 3 N.s; the oracle's impulse entry:
   0.03 rad). The push's end is seen late (the jump test: 0.06 s after a 30 N burst, 0.12 s after a 10 N one), and
