@@ -324,12 +324,10 @@ def burst_chain(
 ) -> dict:
     """Optimize a chain of burst entries (module docstring) into the table file, saving it after every entry (a
     rerun reads back the sizes already there and goes on). Returns the chain's summary."""
-    from mjbalance.table import foot_key, load_table
+    from mjbalance.table import load_table
 
     table = load_table(bm.name, table_path)
-    foot = table.check_model(bm)
-    if foot != foot_key(bm):
-        raise MjBalanceError(f"table foot {foot} does not match the model's {foot_key(bm)}")
+    foot = table.check_model(bm)  # the model's foot key; raises for a table of another body or foot
     frontier = table.frontier(foot, "constant", site, direction)["largest_balanced"]
     if not frontier:
         raise TableError(f"table has no balanced constant entries at {site} (direction {direction:+d}, {foot})")
