@@ -42,7 +42,7 @@ from mjbalance import constants as C
 from mjbalance.equilibrium import rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.models import BalanceModel
-from mjbalance.optimize import crossing_time_s, fall_penalty_nm2s, gain_scale
+from mjbalance.optimize import gain_scale, penalized_case_costs
 from mjbalance.pushes import Push
 from mjbalance.sim import SimConfig, simulate
 
@@ -202,7 +202,7 @@ class _Run:
                            np.tile(c.post_desired, (m, 1)), np.tile(c.state_noise, (m, 1, 1)))  # fmt: skip
 
     def cost(self, zs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(cost per set, failed (sets, cases)) over ``horizon_s``, fall penalty as in ``optimize.evaluate_gains``."""
+        """(cost per set, failed (sets, cases)) over ``horizon_s`` (``optimize.penalized_case_costs``)."""
         self.sets += len(zs)
         self.batches += 1
         cfg = self.config
@@ -210,9 +210,7 @@ class _Run:
         res = simulate(self.bm, ctl, list(self.cases.pushes) * len(zs), cost_reference=ctl.xp,
                        config=SimConfig(horizon_s=cfg.horizon_s, nthread=cfg.nthread, record=True,
                                         stop_on_failure=True))  # fmt: skip
-        p_fall = fall_penalty_nm2s(self.bm, cfg.horizon_s, cfg.fall_penalty)
-        remaining = np.clip(cfg.horizon_s - crossing_time_s(self.bm, res), 0.0, cfg.horizon_s) / cfg.horizon_s
-        per_case = np.nan_to_num(res.cost, nan=0.0) + np.where(res.failed, p_fall * (1.0 + remaining), 0.0)
+        per_case = penalized_case_costs(self.bm, res, cfg.horizon_s, cfg.fall_penalty)
         c = len(self.cases.pushes)
         return per_case.reshape(len(zs), c).sum(axis=1), res.failed.reshape(len(zs), c)
 

@@ -182,6 +182,14 @@ def crossing_time_s(bm: BalanceModel, res: SimResult) -> np.ndarray:
     return out
 
 
+def penalized_case_costs(bm: BalanceModel, res: SimResult, horizon_s: float, fall_penalty: float) -> np.ndarray:
+    """Per case: the paper's cost, plus ``P (1 + remaining / horizon)`` for a failed case (P from
+    ``fall_penalty_nm2s``, ``remaining`` the time left after ``crossing_time_s``)."""
+    p_fall = fall_penalty_nm2s(bm, horizon_s, fall_penalty)
+    remaining = np.clip(horizon_s - crossing_time_s(bm, res), 0.0, horizon_s) / horizon_s
+    return np.nan_to_num(res.cost, nan=0.0) + np.where(res.failed, p_fall * (1.0 + remaining), 0.0)
+
+
 def evaluate_gains(
     bm: BalanceModel,
     gains: np.ndarray,
@@ -212,8 +220,7 @@ def evaluate_gains(
                     rest_window_s=rest_window_s)  # fmt: skip
     res = simulate(bm, ctrl, pushes, q0=q0, cost_reference=cases.desired_state, config=cfg)
     p_fall = fall_penalty_nm2s(bm, horizon_s, fall_penalty)
-    remaining = np.clip(horizon_s - crossing_time_s(bm, res), 0.0, horizon_s) / horizon_s
-    per_case = np.nan_to_num(res.cost, nan=0.0) + np.where(res.failed, p_fall * (1.0 + remaining), 0.0)
+    per_case = penalized_case_costs(bm, res, horizon_s, fall_penalty)
     if extra_penalty is not None:
         per_case = per_case + np.asarray(extra_penalty(bm, res), float).reshape(-1)
     failed = res.failed.reshape(m, c)
