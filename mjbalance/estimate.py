@@ -402,14 +402,13 @@ class SiteFilter:
             jump = stat > self._jump_threshold
         else:
             jump = False
-        if jump and lags:
-            self._nis.clear()
-            self.jumped = True
-            return self._replay()
         if jump:
-            self._inflate(self.config.jump_velocity_std_rad_s)
             self._nis.clear()
             self.jumped = True
+            ll = self._replay() if lags else None
+            if ll is not None:
+                return ll
+            self._inflate(self.config.jump_velocity_std_rad_s)  # no replay (or none survived): raise them now
         ll = self._update(zc)
         if lags:
             self._hist[-1][4] = ll
@@ -431,12 +430,13 @@ class SiteFilter:
         _, logdet = np.linalg.slogdet(s)
         return -0.5 * float((y.T @ np.linalg.solve(s, y)).item()) - 0.5 * logdet - 0.5 * self.n * math.log(2 * math.pi)
 
-    def _replay(self) -> float:
+    def _replay(self) -> float | None:
         """A jump with ``jump_replay_lags``: for each lag L, go back to the filter as it was L periods ago, raise the
         force variance there (the push changed then) and filter the stored torques and angles again; keep the lag
         whose measurements since the oldest lag are most likely (the stored log-likelihoods before L, the replayed
         ones after). The velocities need little raise (``replay_velocity_std_rad_s``): at the change they were still
-        right. Returns the current period's log-likelihood."""
+        right. Returns the current period's log-likelihood, or None when no lag's replay survived (the filter is
+        left as predicted)."""
         ekf = self.ekf
         predicted = (ekf.x.copy(), ekf.P.copy())
         hist = list(self._hist)  # [x, P before the period, torques, angles, log-likelihood], the current one last
@@ -458,12 +458,9 @@ class SiteFilter:
                 continue
             if best is None or score > best[0]:
                 best = (score, ekf.x.copy(), ekf.P.copy(), replayed, lag)
-        if best is None:  # no replay survived: raise the variances now, as without replay
+        if best is None:  # no replay survived: back to the predicted filter, for ``step`` to go on without
             ekf.x, ekf.P = predicted
-            self._inflate(self.config.jump_velocity_std_rad_s)
-            ll = self._update(hist[-1][3].reshape(-1, 1))
-            hist[-1][4] = ll
-            return ll
+            return None
         _, ekf.x, ekf.P, replayed, lag = best
         for r, (x, p, ll) in zip(hist[-lag:], replayed, strict=True):
             r[0], r[1], r[4] = x, p, ll  # the replayed periods as the filter now saw them

@@ -162,11 +162,16 @@ def test_a_replay_that_fails_falls_back_to_raising_the_variances():
         f.step(tau, np.zeros(bm.n_joints))
     for r in f._hist:
         r[1] = np.full_like(r[1], np.nan)  # every stored covariance unusable
-    f.ekf.predict(tau)
-    ll = f._replay()
+    std_before = f.force_std_n
+    ll = f.step(tau, np.full(bm.n_joints, 0.05))  # a 0.05 rad jump of every encoder: the jump test fires
+    assert f.jumped and f.replays == []
     assert np.isfinite(ll) and np.all(np.isfinite(f.x))
-    assert f.replays == []
-    assert f.force_std_n >= EstimatorConfig().jump_force_std_n * 0.5  # raised now (then updated once)
+    assert std_before < 5.0 <= f.force_std_n  # raised at the jump (then updated once), as without replay
+    healthy = PushEstimator(bm).filters[0]  # the same jump with a usable history is replayed
+    for _ in range(40):
+        healthy.step(tau, np.zeros(bm.n_joints))
+    healthy.step(tau, np.full(bm.n_joints, 0.05))
+    assert healthy.replays
 
 
 def test_a_filter_that_goes_singular_is_restarted():
