@@ -120,6 +120,7 @@ from typing import Any
 import numpy as np
 
 from mjbalance import constants as C
+from mjbalance.burst import burst_desired_state
 from mjbalance.controllers import register
 from mjbalance.equilibrium import equilibrium_posture, rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
@@ -344,8 +345,6 @@ class OnlineController(EstimatingController):
         """The burst entry at or above ``force`` at the nearest site with burst entries (the force scaled to the same
         ankle moment), with its desired state (``burst.burst_desired_state``); above the largest entry the projected
         impulse's entry; None where the table has no burst entries that way."""
-        from mjbalance.burst import burst_desired_state
-
         sites = self.table.burst_sites(self.foot)
         if not sites:
             return None
@@ -379,11 +378,9 @@ class OnlineController(EstimatingController):
         return self._frontiers[key]
 
     def rest_target(self, gains: np.ndarray, force_n: float = 0.0, site: str | None = None) -> np.ndarray | None:
-        """The desired state (2n,) with which tau = -K (x - x_d) holds the robot at rest, under a constant
-        ``force_n`` at ``site`` (default none), at the least-effort posture q_r with zero ankle torque at least
-        ``limit_margin_rad`` inside every range: -K_q (q_r - q_d) = the static torques at q_r, so
-        q_d = q_r + K_q^-1 tau_static(q_r). Zeros (the table's upright) when q_r is upright; None when no such
-        posture exists (the caller keeps the table's x_d). The force is rounded to ``REST_FORCE_STEP_N``."""
+        """``equilibrium.rest_desired_state`` at ``limit_margin_rad`` under ``force_n`` at ``site`` (default: no
+        push), the force rounded to ``REST_FORCE_STEP_N`` and the result cached per gain set; None when no such
+        posture exists (the caller keeps the table's x_d)."""
         site = site or self._rest_site
         force = round(force_n / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
         key = (gains.tobytes(), force, site)
