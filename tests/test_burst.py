@@ -91,11 +91,16 @@ def test_a_chain_writes_entries_and_a_rerun_reads_them_back(tmp_path, monkeypatc
         burst.burst_chain(two_link, path, 1, "head", cfg)
     saved = table_mod.load_table("two_link", path).burst_entries("pinned", "head", 1, balanced_only=False)
     assert [e["size"] for e in saved] == [10.0, 20.0]  # both finished entries survived, the file still loads
-    calls.clear()
-    monkeypatch.setattr(burst, "optimize_burst", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    asked = []
+
+    def stop_at_once(*a, **k):
+        asked.append(a[2])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(burst, "optimize_burst", stop_at_once)
     with pytest.raises(KeyboardInterrupt):
-        burst.burst_chain(two_link, path, 1, "head", cfg)  # 10 and 20 N read back, the next size is optimized
-    assert not calls
+        burst.burst_chain(two_link, path, 1, "head", cfg)
+    assert asked == [30.0]  # 10 and 20 N read back from the file, not optimized again
 
 
 def test_online_uses_the_burst_entry_at_or_above_the_force(tmp_path, two_link):
@@ -116,9 +121,7 @@ def test_online_uses_the_burst_entry_at_or_above_the_force(tmp_path, two_link):
     g_imp, _ = ctl._burst_lookup(0, 25.0, 1, "head", 2.5)  # above every burst entry: the impulse's entry
     assert np.array_equal(g_imp, t.lookup(two_link, "impulse", 2.5, 1, site="head").gains)
     assert ctl._burst_lookup(0, 12.0, -1, "head", 1.2) is None  # no entries that way: the old rule decides
-    off = OnlineController(two_link, path, OnlineConfig(burst_entries=False))
-    off.reset(1)
-    assert off.online.burst_entries is False
+    # burst_entries=False is exercised by test_online's three-sigma test (it fails if the flag is ignored)
 
 
 @pytest.mark.parametrize(
