@@ -46,9 +46,6 @@ from mjbalance.optimize import gain_scale, penalized_case_costs
 from mjbalance.pushes import Push
 from mjbalance.sim import SimConfig, simulate
 
-BURST_MARGIN_RAD = 0.04
-"""Rest targets' margin inside the joint ranges (the online controller's ``LIMIT_MARGIN_RAD``)."""
-
 
 @dataclass(frozen=True)
 class BurstConfig:
@@ -64,7 +61,7 @@ class BurstConfig:
     ftol: float = 1e-8
     bound: float = 6.0
     fall_penalty: float = 1.0
-    margin_rad: float = BURST_MARGIN_RAD
+    margin_rad: float = C.REST_MARGIN_RAD
     step_n: float = 5.0
     max_fails: int = 2
     continuation: bool = False

@@ -50,3 +50,7 @@ DATA_DIR: Path = _PACKAGE_DIR / "data"
 """Shipped data (push tables, golden values)."""
 TABLES_DIR: Path = DATA_DIR / "tables"
 """Shipped push tables, one JSON file per model: ``<model>.json``."""
+
+REST_MARGIN_RAD = 0.04
+"""How far inside every joint range the online controller's closed loop comes to rest (``online.LIMIT_MARGIN_RAD``,
+where it is measured) and where the burst entries' rest targets lie (``burst.BurstConfig.margin_rad``)."""

@@ -158,7 +158,7 @@ REST_FORCE_STEP_N = 0.25
 """A small push seen while no push is detected (inside the estimator's dead band) moves the rest target
 (``OnlineController.rest_target``) in steps of this force, so the rest postures are solved once per step."""
 
-LIMIT_MARGIN_RAD = 0.04
+LIMIT_MARGIN_RAD = C.REST_MARGIN_RAD
 """Default ``OnlineConfig.limit_margin_rad``: where the closed loop comes to rest, at least this far inside every
 joint range. The table's upright desired state puts three_link's and four_link's knee 0.01 rad from its range. The
 oracle (true state) holds it; the online controller, acting on an estimate with a few mrad of encoder noise, pushes

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mjbalance import burst
+from mjbalance import constants as C
 from mjbalance import table as table_mod
 from mjbalance.burst import BurstConfig, BurstSwitch, burst_cases, burst_desired_state
 from mjbalance.equilibrium import equilibrium_posture
@@ -44,7 +45,7 @@ def test_the_lean_fraction_blends_two_rest_postures(two_link):
     push: checked by the independent closed-loop root solve."""
     table = table_mod.cached_table("two_link")
     gains = table.lookup(two_link, "constant", 20.0, 1, site="head").gains
-    margin = burst.BURST_MARGIN_RAD
+    margin = C.REST_MARGIN_RAD
     for lean, force in ((0.0, 0.0), (1.0, 20.0)):
         xd = burst_desired_state(two_link, gains, lean, 20.0, "head", margin)
         rest = closed_loop_equilibrium(two_link, gains, xd, Push("constant", force, 1, "head"))
@@ -152,7 +153,7 @@ def test_a_shipped_burst_entry_holds_both_outcomes_where_the_constant_entry_does
     c = len(cases.pushes)
 
     def balanced(gains, lean):
-        xb = burst_desired_state(bm, gains, lean, 20.0, "head", burst.BURST_MARGIN_RAD)
+        xb = burst_desired_state(bm, gains, lean, 20.0, "head", C.REST_MARGIN_RAD)
         ctl = BurstSwitch([gains] * c, [xb] * c, cases.switch_s, cases.post_gains, cases.post_desired)
         return simulate(bm, ctl, list(cases.pushes), config=verify_config(6.0, 1)).balanced
 
