@@ -17,7 +17,7 @@ The ratio online / oracle is the issue's target (at least 0.9 for every model an
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -55,6 +55,7 @@ class CompareConfig:
         burst_constant_cap: the online controller's ``OnlineConfig.burst_constant_cap``.
         limit_margin_rad: the online controller's ``OnlineConfig.limit_margin_rad``.
         burst_entries: the online controller's ``OnlineConfig.burst_entries``.
+        limit_guard: the online controller with its default ``OnlineConfig.limit_guard`` (True) or none (False).
     """
 
     foot: str = "pinned"
@@ -69,6 +70,7 @@ class CompareConfig:
     burst_constant_cap: float = OnlineConfig.burst_constant_cap
     limit_margin_rad: float = OnlineConfig.limit_margin_rad
     burst_entries: bool = OnlineConfig.burst_entries
+    limit_guard: bool = True
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -100,6 +102,7 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
             burst_constant_cap=config.burst_constant_cap,
             limit_margin_rad=config.limit_margin_rad,
             burst_entries=config.burst_entries,
+            limit_guard=OnlineConfig.limit_guard if config.limit_guard else None,
         ),  # fmt: skip
         est,
     )
@@ -161,6 +164,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "burst_constant_cap": config.burst_constant_cap,
         "limit_margin_rad": config.limit_margin_rad,
         "burst_entries": config.burst_entries,
+        "limit_guard": asdict(OnlineConfig.limit_guard) if config.limit_guard else None,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,

@@ -8,12 +8,16 @@
 - ``table``: desired state and gains looked up in the push table for the (known) push (``mjbalance.table``).
 - ``online``: the push estimated online by the EKF, then looked up (``mjbalance.estimate``).
 
+``LimitGuard`` is a torque term a controller may add on top of its feedback: a one-sided spring-damper near the
+paper's state constraints (the online controller uses it, ``mjbalance.online``).
+
 Each builder takes the model and the push the case will see (the ``table`` controller reads it as an oracle; the
 ``online`` one must not) and returns a batched controller for one case.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +51,38 @@ class SwitchedTarget(LinearFeedback):
     @property
     def cost_reference(self) -> np.ndarray:
         return self.after
+
+
+@dataclass(frozen=True)
+class LimitGuard:
+    """A one-sided spring-damper that keeps each joint off its state constraint (leaving one is a failure).
+
+    Where the angle predicted ``lookahead_s`` ahead, p = q + lookahead_s * qd, comes within ``band_rad`` of a limit,
+    the joint gets ``stiffness_nm_per_rad`` times that intrusion, pushing back:
+
+        tau_j = k max(0, lo_j + band - p_j) - k max(0, p_j - (hi_j - band))
+
+    that is stiffness k and damping k * lookahead_s, engaged only inside the band, zero everywhere else. So it leaves
+    every rest posture farther than ``band_rad`` inside the ranges where it was (the online controller rests 0.04 rad
+    inside, ``constants.REST_MARGIN_RAD``), and upright, 0.01 rad from the knee's stop, is outside the default band.
+    """
+
+    stiffness_nm_per_rad: float = 1000.0
+    lookahead_s: float = 0.05
+    band_rad: float = 0.005
+
+    def __post_init__(self) -> None:
+        for name in ("stiffness_nm_per_rad", "lookahead_s", "band_rad"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise MjBalanceError(f"limit guard {name} must be a finite number >= 0, got {v!r}")
+
+    def torques(self, q: np.ndarray, qd: np.ndarray, joint_range_rad: np.ndarray) -> np.ndarray:
+        """Guard torques (N.m) for angles ``q`` and speeds ``qd`` (..., n) and ranges ``joint_range_rad`` (n, 2)."""
+        p = np.asarray(q, float) + self.lookahead_s * np.asarray(qd, float)
+        lo = joint_range_rad[:, 0] + self.band_rad
+        hi = joint_range_rad[:, 1] - self.band_rad
+        return self.stiffness_nm_per_rad * (np.maximum(0.0, lo - p) - np.maximum(0.0, p - hi))
 
 
 ControllerBuilder = Callable[..., Controller]

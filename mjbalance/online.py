@@ -39,6 +39,19 @@ posture with zero ankle torque at least 0.04 rad inside every joint range. Uprig
 or under a small steady push the filter sees inside the detector's dead band (below 4 N: a -3 N push at four_link's
 head otherwise rests the knee past its stop); constant entries under the push they were looked up for.
 
+**Joint-limit guard** (``OnlineConfig.limit_guard``, ``controllers.LimitGuard``; our addition, 15 Dec): on top of
+the feedback, a one-sided spring-damper (1000 N.m/rad, looking 0.05 s ahead) that engages only within 0.005 rad of
+a state constraint. The rest target keeps where the robot *rests* off the knee's stop; the guard keeps the
+*transients* off it: after a small impulse, and while a small push is told from noise, the table's gains on the
+estimated state swing three_link's and four_link's knee a few mrad past -0.01 rad (four_link, 2 N.s at the head, 8
+draws: 2 held, knee, 0.5-0.7 s; with the guard 8 of 8). ``mjbalance compare`` with and without it (seed 0):
+four_link +x impulse 1.32 -> 16.53 N.s (0.08 -> 0.99 of the oracle), -x constant 3.24 -> >= 22.6 N (0.16 -> >= 1.1),
++x constant 37.8 -> 39.3 N; three_link +x constant 12.4 -> 23.5 N (0.22 -> 0.42); three_link's impulses and
+one_link's and two_link's rows unchanged (their ranges are far from where they move). The settings, measured: a
+band of 0.015 rad, which upright is inside, pushes the knee from the first instant and cost three_link's +x impulses
+(15.10 -> 2.31 N.s); 3000 N.m/rad (with that band) lost four_link's 1.35-3 N.s impulses at the ankle instead (4-6
+of 8 held). The oracle has no guard: it is the paper's controller as the table gives it.
+
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first is mostly fixed by the rest target, no setting here fixes the others):
 
@@ -121,7 +134,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.burst import burst_desired_state
-from mjbalance.controllers import register
+from mjbalance.controllers import LimitGuard, register
 from mjbalance.equilibrium import equilibrium_posture, rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
@@ -198,6 +211,8 @@ class OnlineConfig:
         burst_entries: during a burst, use the table's burst entries (``mjbalance.burst``) where it has them: the
             entry at or above the estimated force, and above the largest the burst taken as an impulse. False (or a
             table without them): ``burst_as`` and ``burst_constant_cap`` decide.
+        limit_guard: added to the feedback on the estimated state (``controllers.LimitGuard``; module docstring,
+            "Joint-limit guard"); None: the feedback alone.
     """
 
     hold_s: float = 2.0
@@ -206,6 +221,7 @@ class OnlineConfig:
     burst_constant_cap: float = BURST_CONSTANT_CAP
     limit_margin_rad: float = LIMIT_MARGIN_RAD
     burst_entries: bool = True
+    limit_guard: LimitGuard | None = LimitGuard()
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
@@ -396,7 +412,10 @@ class OnlineController(EstimatingController):
             small = self.significant_sigma * est.force_std_n <= abs(est.force_n) <= band
             target = self.rest_target(gains, est.force_n if small else 0.0, est.site)
             xd = xd if target is None else target
-        return -gains @ (np.concatenate([est.q, est.qd]) - xd)
+        tau = -gains @ (np.concatenate([est.q, est.qd]) - xd)
+        if self.online.limit_guard is not None:
+            tau = tau + self.online.limit_guard.torques(est.q, est.qd, self.bm.joint_range_rad)
+        return tau
 
 
 @register("online")

@@ -221,17 +221,54 @@ def test_rest_target_follows_a_push_inside_the_dead_band():
 def test_multi_link_bursts_wait_for_three_sigma():
     """With two links and more the controller acts on a burst only at 3 standard deviations: at 0.5 sigma the
     prior's 60 N uncertainty turns encoder noise into leans that fell three_link at 1-2 N pushes within 0.5 s
-    (seeded, the same draws). Measured with the constant entries during the burst (``burst_entries=False``): with
-    the shipped burst entries, 0.5 sigma holds all 16 as well."""
+    (seeded, the same draws). Measured with the constant entries during the burst (``burst_entries=False``) and
+    without the joint-limit guard (``limit_guard=None``): with the shipped burst entries, or with the guard, 0.5 sigma
+    holds all 16 as well."""
     from mjbalance.online import SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS
 
     bm = load_model("three_link", "pinned")
     pushes = [Push("constant", 2.0, 1, "head")] * 16
     counts = {}
     for sigma in (SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS):
-        ctl = OnlineController(bm, None, OnlineConfig(seed=0, burst_entries=False))
+        ctl = OnlineController(bm, None, OnlineConfig(seed=0, burst_entries=False, limit_guard=None))
         assert ctl.significant_sigma == SIGNIFICANT_SIGMA_LINKS
         ctl.significant_sigma = sigma
         counts[sigma] = int(simulate(bm, ctl, pushes, config=SimConfig(horizon_s=1.0, nthread=1)).balanced.sum())
     assert counts[SIGNIFICANT_SIGMA_LINKS] == len(pushes) and counts[SIGNIFICANT_SIGMA] < len(pushes)
     assert OnlineController(load_model("one_link", "pinned"), None).significant_sigma == SIGNIFICANT_SIGMA
+
+
+def test_limit_guard_is_a_one_sided_spring_damper_inside_its_band():
+    """tau = k max(0, lo + band - p) - k max(0, p - hi + band), p = q + T qd: zero inside, linear in the intrusion."""
+    from mjbalance.controllers import LimitGuard
+
+    guard = LimitGuard(stiffness_nm_per_rad=1000.0, lookahead_s=0.05, band_rad=0.005)
+    ranges = np.array([[-0.52, 0.79], [-0.01, 1.87]])
+    inside = guard.torques(np.array([0.0, 0.03]), np.array([0.5, 0.1]), ranges)
+    np.testing.assert_array_equal(inside, [0.0, 0.0])
+    # knee at -0.004 moving down at 0.2 rad/s: predicted -0.014, 0.009 past lo + band = -0.005
+    tau = guard.torques(np.array([0.0, -0.004]), np.array([0.0, -0.2]), ranges)
+    np.testing.assert_allclose(tau, [0.0, 1000.0 * 0.009], atol=1e-9)
+    # the ankle predicted 0.02 past hi - band pushes back (negative); upright is outside the default band
+    tau = guard.torques(np.array([0.785, 0.0]), np.array([0.6, 0.0]), ranges)
+    np.testing.assert_allclose(tau, [-1000.0 * (0.785 + 0.03 - 0.785), 0.0], atol=1e-9)
+    np.testing.assert_array_equal(LimitGuard().torques(np.zeros(2), np.zeros(2), ranges), [0.0, 0.0])
+    with pytest.raises(MjBalanceError, match="stiffness_nm_per_rad"):
+        LimitGuard(stiffness_nm_per_rad=-1.0)
+
+
+@pytest.mark.slow
+def test_limit_guard_keeps_four_link_small_impulses_off_the_knee_stop():
+    """four_link, 2 N.s at the head, 0.1 degree encoders, 8 seeded draws, 6 s: without the guard the recovery
+    overshoots the knee past its stop (-0.01 rad, 0.5-0.7 s) in most draws; with it every draw is recovered."""
+    from mjbalance.maxpush import verify_config
+
+    bm = load_model("four_link", "pinned")
+    pushes = [Push("impulse", 2.0, 1, "head")] * 8
+    held, reasons = {}, {}
+    for guarded in (True, False):
+        config = OnlineConfig(seed=0) if guarded else OnlineConfig(seed=0, limit_guard=None)
+        r = simulate(bm, OnlineController(bm, None, config), pushes, config=verify_config(6.0))
+        held[guarded], reasons[guarded] = int(r.balanced.sum()), set(r.fail_reason) - {""}
+    assert held[True] == len(pushes), reasons[True]
+    assert held[False] <= len(pushes) // 2 and reasons[False] == {"joint_limit:knee"}

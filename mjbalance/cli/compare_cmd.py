@@ -41,6 +41,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="online: ignore the table's burst entries (mjbalance.burst); --burst-as and the cap decide instead",
     )
+    p.add_argument(
+        "--no-limit-guard",
+        action="store_true",
+        help="online: no joint-limit guard (controllers.LimitGuard) on top of the feedback",
+    )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
     add_json_flag(p)
@@ -64,6 +69,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         burst_constant_cap=args.burst_constant_cap,
         limit_margin_rad=args.limit_margin,
         burst_entries=not args.no_burst_entries,
+        limit_guard=not args.no_limit_guard,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)
