@@ -10,10 +10,11 @@ What is looked up, by the estimator's phase:
 
 - ``none`` (no push detected): the table's smallest impulse entry at the head, upright (as the ``table`` controller
   does for a zero push).
-- ``burst`` (a push began; impulse or constant not yet known): where the table has **burst entries**
-  (``mjbalance.burst``; shipped for three_link, pinned foot, head, +x), the burst entry at or above
-  the estimated force: gains and a lean optimized over both outcomes and the late switch to the right entry; a force
-  above the largest burst entry is taken as an impulse (below). Without burst entries: while the estimated force is
+- ``burst`` (a push began; impulse or constant not yet known): with ``OnlineConfig.burst_entries`` (off by
+  default since the joint-limit guard, measured below) and a table that has **burst entries** (``mjbalance.burst``;
+  shipped for three_link, pinned foot, head, +x), the burst entry at or above the estimated force: gains and a lean
+  optimized over both outcomes and the late switch to the right entry; a force above the largest burst entry is
+  taken as an impulse (below). Otherwise: while the estimated force is
   within the table's constant frontier (a force the robot could bear for good), the constant entry for that force: a
   constant push is resisted from its first instant, as the oracle does (measured: impulse gains for the first 0.25 s
   of a 30 N push on one_link let the lean run away). Well above the frontier (``IMPULSE_FORCE_FACTOR``) no constant
@@ -50,7 +51,9 @@ four_link +x impulse 1.32 -> 16.53 N.s (0.08 -> 0.99 of the oracle), -x constant
 one_link's and two_link's rows unchanged (their ranges are far from where they move). The settings, measured: a
 band of 0.015 rad, which upright is inside, pushes the knee from the first instant and cost three_link's +x impulses
 (15.10 -> 2.31 N.s); 3000 N.m/rad (with that band) lost four_link's 1.35-3 N.s impulses at the ankle instead (4-6
-of 8 held). The oracle has no guard: it is the paper's controller as the table gives it.
+of 8 held). The oracle has no guard: it is the paper's controller as the table gives it. Given the guard (true
+state, ``maxpush``), its maxima do not rise: four_link's stay the same (each is its table's largest balanced
+entry) and three_link's +x impulse falls (16.05 -> 14.03 N.s), so the guard does not flatter the ratio.
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first is mostly fixed by the rest target, no setting here fixes the others):
@@ -64,12 +67,17 @@ that ``mjbalance compare`` reports; the first is mostly fixed by the rest target
   constant push to -x at four_link's head 2 of 6 (knee, 0.2-0.4 s, while the filter tells the push from noise).
 - *Burst entries* (15 Dec, ``mjbalance.burst``; shipped for three_link, pinned, head, +x). ``mjbalance compare
   --models three_link --directions +1`` (seed 0, with the estimator's replay): impulse 15.10 N.s (0.94 of the
-  oracle), constant 12.39 N (0.22); with ``--no-burst-entries`` 2.98 N.s (0.19) and 31.11 N (0.55). They fix the
+  oracle), constant 12.39 N (0.22); without them 2.98 N.s (0.19) and 31.11 N (0.55). They fix the
   small impulses below (2, 3, 5, 8 N.s: 8 of 8 draws each, against 4, 6, 7, 8 of 8 without), and cost the constant
   pushes: above the largest entry (25 N) a burst is taken as an impulse, and 20 and 25 N held 7 and 1 of 8 draws
   (the burst entries were optimized on the true state and two white-noise copies of it; the estimate's error is
   correlated). No entry above 25 N holds both outcomes of its force through the detection delay (30, 35 N: hip).
   four_link's chain (5-35 N) lowered its +x maxima (impulse 8.27 N.s, constant 30.1 N) and is not shipped.
+  **With the joint-limit guard they are no longer worth it**, so ``OnlineConfig.burst_entries`` is off by default
+  (``mjbalance compare --burst-entries`` turns them on): three_link +x with the guard, with and without them,
+  impulse 15.10 and 15.20 N.s (0.94, 0.95), constant 23.52 and 31.11 N (0.42, 0.55). The guard fixes the small
+  impulses they were made for. With the guard, four_link's chains (+x 5-35 N, -x 5-20 N, not shipped) were not
+  measured again.
 - *Small impulses are resisted as constant pushes* (three_link, four_link, +1, without burst entries: about 1-7 N.s,
   whose 0.1 s force is
   below ``IMPULSE_FORCE_FACTOR`` x the constant frontier; 0 of 3 balanced at 1, 3 N.s, three_link). During the
@@ -209,8 +217,9 @@ class OnlineConfig:
             inside every joint range under the believed push (``LIMIT_MARGIN_RAD``, ``rest_target``; 0: rests may
             touch a range).
         burst_entries: during a burst, use the table's burst entries (``mjbalance.burst``) where it has them: the
-            entry at or above the estimated force, and above the largest the burst taken as an impulse. False (or a
-            table without them): ``burst_as`` and ``burst_constant_cap`` decide.
+            entry at or above the estimated force, and above the largest the burst taken as an impulse. False (the
+            default; measured in the module docstring) or a table without them: ``burst_as`` and
+            ``burst_constant_cap`` decide.
         limit_guard: added to the feedback on the estimated state (``controllers.LimitGuard``; module docstring,
             "Joint-limit guard"); None: the feedback alone.
     """
@@ -220,7 +229,7 @@ class OnlineConfig:
     burst_as: str = "constant"
     burst_constant_cap: float = BURST_CONSTANT_CAP
     limit_margin_rad: float = LIMIT_MARGIN_RAD
-    burst_entries: bool = True
+    burst_entries: bool = False
     limit_guard: LimitGuard | None = LimitGuard()
 
     def __post_init__(self) -> None:

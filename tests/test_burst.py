@@ -114,7 +114,7 @@ def test_online_uses_the_burst_entry_at_or_above_the_force(tmp_path, two_link):
         t.put_burst("pinned", "head", 1, {"size": size, "gains": gains.tolist(), "lean_fraction": lean,
                                           "all_balanced": True}, {})  # fmt: skip
     t.save(path)
-    ctl = OnlineController(two_link, path, OnlineConfig())
+    ctl = OnlineController(two_link, path, OnlineConfig(burst_entries=True))
     ctl.reset(1)
     g, xd = ctl._burst_lookup(0, 12.0, 1, "head", 1.2)
     assert g[0, n] == 20.0

@@ -37,9 +37,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "most on the range)",
     )
     p.add_argument(
-        "--no-burst-entries",
+        "--burst-entries",
         action="store_true",
-        help="online: ignore the table's burst entries (mjbalance.burst); --burst-as and the cap decide instead",
+        help="online: during a burst use the table's burst entries (mjbalance.burst) where it has them (default: "
+        "--burst-as and the cap decide)",
     )
     p.add_argument(
         "--no-limit-guard",
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         burst_as=args.burst_as,
         burst_constant_cap=args.burst_constant_cap,
         limit_margin_rad=args.limit_margin,
-        burst_entries=not args.no_burst_entries,
+        burst_entries=args.burst_entries,
         limit_guard=not args.no_limit_guard,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)

@@ -134,4 +134,6 @@ done
 #     four_link is not given them: its chain (5-35 N balanced) lowered the online controller's +x maxima (compare:
 #     impulse 8.27 N.s, constant 30.1 N with them; 9 and 12 N.s impulses held 6 of 8 noise draws with them, 8 of 8
 #     without), see mjbalance/data/tables/README.md
+#     Since the online controller's joint-limit guard it uses burst entries only when asked
+#     (OnlineConfig.burst_entries, compare --burst-entries): with the guard they measured worse (tables README).
 echo "all tables done"
