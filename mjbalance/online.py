@@ -65,6 +65,8 @@ that ``mjbalance compare`` reports; the first is mostly fixed by the rest target
   then desired state clipped into the ranges). Now (0.01 N, 48 draws, 6 s) three_link holds 47 of 48 (one knee
   fall at 0.18 s, while the 60 N force prior is learnt) and four_link 48 of 48. A small push still ends some runs: a 5 N
   constant push to -x at four_link's head 2 of 6 (knee, 0.2-0.4 s, while the filter tells the push from noise).
+  With the joint-limit guard, 3.3, 4 and 5 N there hold 6, 4 and 6 of 6 (the two 4 N misses are not at rest at
+  6 s: 4 N is the estimator's dead band, so the push flickers in and out of view).
 - *Burst entries* (15 Dec, ``mjbalance.burst``; shipped for three_link, pinned, head, +x). ``mjbalance compare
   --models three_link --directions +1`` (seed 0, with the estimator's replay): impulse 15.10 N.s (0.94 of the
   oracle), constant 12.39 N (0.22); without them 2.98 N.s (0.19) and 31.11 N (0.55). They fix the
@@ -78,28 +80,27 @@ that ``mjbalance compare`` reports; the first is mostly fixed by the rest target
   impulse 15.10 and 15.20 N.s (0.94, 0.95), constant 23.52 and 31.11 N (0.42, 0.55). The guard fixes the small
   impulses they were made for. With the guard, four_link's chains (+x 5-35 N, -x 5-20 N, not shipped) were not
   measured again.
-- *Small impulses are resisted as constant pushes* (three_link, four_link, +1, without burst entries: about 1-7 N.s,
-  whose 0.1 s force is
-  below ``IMPULSE_FORCE_FACTOR`` x the constant frontier; 0 of 3 balanced at 1, 3 N.s, three_link). During the
-  burst the constant entry leans into the push and bends the knee (0.15 rad at 3 N.s; the oracle's impulse entry:
-  0.03 rad). The push's end is seen late (the jump test: 0.06 s after a 30 N burst, 0.12 s after a 10 N one), and
-  the lean meanwhile pushes the robot itself. From the state at the detected end, every upright controller *with
-  the true state* (impulse entries of 4.55 and 16.5 N.s, the zero-push entry, upright LQR, the constant entry's
-  gains aimed upright) drives the knee past -0.01 rad: the fall is sealed before the desired state returns upright,
-  so smoothing that switch cannot help. The alternatives, measured on three_link, lose constant pushes instead:
-  ``burst_as="impulse"`` (also with ``impulse_max_s`` 0.15 or 0.2 s) fails 30-52 N (+1) and 5-19 N (-1) (without
-  the lean a constant -1 push hyperextends the knee past its stop); impulse gains with the lean's desired state,
-  the lean ramped in over 0.1 or 0.2 s, a 3-period jump window, and a force-variance floor during bursts did not
-  help. Measured again on 15 Dec with the rest target and 3 sigma (three_link, 16 or 8 draws, 6 s): as constant,
-  2 and 3 N.s held 3 and 2 of 16; with ``burst_as="impulse"`` 1-8 N.s held 16 of 16 each, but 30, 40, 50 N
-  constant pushes 0 of 16 (ankle or hip, 0.6-0.8 s), and so did impulse gains for only the first 0.1, 0.15 or 0.2 s
-  of the burst (0 of 8 at 30 N). Upright LQR during the burst, or LQR or the zero-push entry after it, did worse.
-  The lag is what kills: with the *true state* and the kind known, the constant entry until the push's true end
-  (0.1 s) and the impulse entry after it keeps 2 and 3 N.s; switching 0.03 s later (about the soonest the end can
-  be seen) loses 2, 3 and 5 N.s. And no fixed burst controller serves both kinds through a 0.04 s lag: with the true
-  state, switching at 0.14 s to the right entry for the kind, the constant entry's gains with its lean scaled by
-  0, 0.25, 0.5, 0.75, 1 (or the impulse entry's gains with it) lose some of 20-50 N constant pushes or 2-5 N.s
-  impulses at every scale (three_link, +1).
+- *Small impulses are resisted as constant pushes* (three_link, four_link, +1, without burst entries and without the
+  joint-limit guard, which now keeps them: four_link 1.35, 2 and 3 N.s, 6 of 6 draws each; about 1-7 N.s, whose 0.1 s
+  force is below ``IMPULSE_FORCE_FACTOR`` x the constant frontier; 0 of 3 balanced at 1, 3 N.s, three_link). During
+  the burst the constant entry leans into the push and bends the knee (0.15 rad at 3 N.s; the oracle's impulse entry:
+  0.03 rad). The push's end is seen late (the jump test: 0.06 s after a 30 N burst, 0.12 s after a 10 N one), and the
+  lean meanwhile pushes the robot itself. From the state at the detected end, every upright controller *with the true
+  state* (impulse entries of 4.55 and 16.5 N.s, the zero-push entry, upright LQR, the constant entry's gains aimed
+  upright) drives the knee past -0.01 rad: the fall is sealed before the desired state returns upright, so smoothing
+  that switch cannot help. The alternatives, measured on three_link, lose constant pushes instead:
+  ``burst_as="impulse"`` (also with ``impulse_max_s`` 0.15 or 0.2 s) fails 30-52 N (+1) and 5-19 N (-1) (without the
+  lean a constant -1 push hyperextends the knee past its stop); impulse gains with the lean's desired state, the lean
+  ramped in over 0.1 or 0.2 s, a 3-period jump window, and a force-variance floor during bursts did not help. Measured
+  again on 15 Dec with the rest target and 3 sigma (three_link, 16 or 8 draws, 6 s): as constant, 2 and 3 N.s held 3
+  and 2 of 16; with ``burst_as="impulse"`` 1-8 N.s held 16 of 16 each, but 30, 40, 50 N constant pushes 0 of 16 (ankle
+  or hip, 0.6-0.8 s), and so did impulse gains for only the first 0.1, 0.15 or 0.2 s of the burst (0 of 8 at 30 N).
+  Upright LQR during the burst, or LQR or the zero-push entry after it, did worse. The lag is what kills: with the
+  *true state* and the kind known, the constant entry until the push's true end (0.1 s) and the impulse entry after it
+  keeps 2 and 3 N.s; switching 0.03 s later (about the soonest the end can be seen) loses 2, 3 and 5 N.s. And no fixed
+  burst controller serves both kinds through a 0.04 s lag: with the true state, switching at 0.14 s to the right entry
+  for the kind, the constant entry's gains with its lean scaled by 0, 0.25, 0.5, 0.75, 1 (or the impulse entry's gains
+  with it) lose some of 20-50 N constant pushes or 2-5 N.s impulses at every scale (three_link, +1).
 - *Constant entries that a short delay breaks* (three_link, +1, 31-37 N). The table's entries near 35 N hold
   their push from t = 0 but not after a 0.03 s delay: with the true state and the true push, the zero-push entry
   for 0.03 s and then the 35 N entry falls (hip, 0.95 s), while without the delay it holds. The online controller
