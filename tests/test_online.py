@@ -172,6 +172,29 @@ def test_compare_refuses_a_bad_burst_cap_before_simulating(capsys):
     assert "burst_constant_cap must be in (0, 1.5]" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize(
+    "flags, guard, bursts", [([], True, False), (["--no-limit-guard", "--burst-entries"], False, True)]
+)
+def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bursts):
+    """``--no-limit-guard`` and ``--burst-entries`` reach the OnlineConfig of every online run (the controller is
+    captured, not simulated)."""
+    import mjbalance.compare as compare_mod
+    from mjbalance.controllers import LimitGuard
+
+    seen = []
+
+    class Captured(OnlineController):
+        def __init__(self, bm, table, config=None, estimator=None):
+            seen.append(config)
+            raise KeyboardInterrupt  # stop before simulating (the command reports the interruption)
+
+    monkeypatch.setattr(compare_mod, "OnlineController", Captured)
+    monkeypatch.setattr(compare_mod, "max_push", lambda *a, **k: type("R", (), {"max": 1.0})())
+    assert main(["compare", "--models", "one_link", "--kinds", "impulse", "--directions", "+1", *flags]) != 0
+    assert seen and seen[0].burst_entries is bursts
+    assert seen[0].limit_guard == (LimitGuard() if guard else None)
+
+
 def test_rest_target_is_where_the_closed_loop_rests_inside_the_ranges():
     """three_link's upright knee is 0.01 rad from its range. The online controller replaces an upright x_d by the
     one whose closed loop rests at the least-effort posture 0.04 rad inside every range: checked against an
