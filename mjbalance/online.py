@@ -240,6 +240,10 @@ class OnlineConfig:
             raise MjBalanceError(f"online burst_as must be constant or impulse, got {self.burst_as!r}")
         if not (math.isfinite(self.limit_margin_rad) and 0 <= self.limit_margin_rad < 0.5):
             raise MjBalanceError(f"online limit_margin_rad must be in [0, 0.5), got {self.limit_margin_rad!r}")
+        if self.limit_guard is not None and not isinstance(self.limit_guard, LimitGuard):
+            raise MjBalanceError(
+                f"online limit_guard must be a controllers.LimitGuard or None, got {self.limit_guard!r}"
+            )
         if not (math.isfinite(self.burst_constant_cap) and 0 < self.burst_constant_cap <= IMPULSE_FORCE_FACTOR):
             raise MjBalanceError(
                 f"online burst_constant_cap must be in (0, {IMPULSE_FORCE_FACTOR}], got {self.burst_constant_cap!r}"

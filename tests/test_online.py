@@ -278,6 +278,8 @@ def test_limit_guard_is_a_one_sided_spring_damper_inside_its_band():
     np.testing.assert_array_equal(LimitGuard().torques(np.zeros(2), np.zeros(2), ranges), [0.0, 0.0])
     with pytest.raises(MjBalanceError, match="stiffness_nm_per_rad"):
         LimitGuard(stiffness_nm_per_rad=-1.0)
+    with pytest.raises(MjBalanceError, match="limit_guard must be a controllers.LimitGuard or None"):
+        OnlineConfig(limit_guard=1000.0)
 
 
 @pytest.mark.slow
