@@ -40,20 +40,21 @@ posture with zero ankle torque at least 0.04 rad inside every joint range. Uprig
 or under a small steady push the filter sees inside the detector's dead band (below 4 N: a -3 N push at four_link's
 head otherwise rests the knee past its stop); constant entries under the push they were looked up for.
 
-**Joint-limit guard** (``OnlineConfig.limit_guard``, ``controllers.LimitGuard``; our addition, 15 Dec): on top of
-the feedback, a one-sided spring-damper (1000 N.m/rad, looking 0.05 s ahead) that engages only within 0.005 rad of
-a state constraint. The rest target keeps where the robot *rests* off the knee's stop; the guard keeps the
-*transients* off it: after a small impulse, and while a small push is told from noise, the table's gains on the
-estimated state swing three_link's and four_link's knee a few mrad past -0.01 rad (four_link, 2 N.s at the head, 8
-draws: 2 held, knee, 0.5-0.7 s; with the guard 8 of 8). ``mjbalance compare`` with and without it (seed 0):
-four_link +x impulse 1.32 -> 16.53 N.s (0.08 -> 0.99 of the oracle), -x constant 3.24 -> >= 22.6 N (0.16 -> >= 1.1),
-+x constant 37.8 -> 39.3 N; three_link +x constant 12.4 -> 23.5 N (0.22 -> 0.42); three_link's impulses and
-one_link's and two_link's rows unchanged (their ranges are far from where they move). The settings, measured: a
-band of 0.015 rad, which upright is inside, pushes the knee from the first instant and cost three_link's +x impulses
-(15.10 -> 2.31 N.s); 3000 N.m/rad (with that band) lost four_link's 1.35-3 N.s impulses at the ankle instead (4-6
-of 8 held). The oracle has no guard: it is the paper's controller as the table gives it. Given the guard (true
-state, ``maxpush``), its maxima do not rise: four_link's stay the same (each is its table's largest balanced
-entry) and three_link's +x impulse falls (16.05 -> 14.03 N.s), so the guard does not flatter the ratio.
+**Joint-limit guard** (``OnlineConfig.limit_guard``, ``controllers.LimitGuard``; our addition, 15 Dec): on top of the
+feedback, a one-sided spring-damper (1000 N.m/rad, looking 0.05 s ahead) that engages only within 0.005 rad of a state
+constraint. The rest target keeps where the robot *rests* off the knee's stop; the guard keeps the *transients* off
+it: after a small impulse, and while a small push is told from noise, the table's gains on the estimated state swing
+three_link's and four_link's knee a few mrad past -0.01 rad (four_link, 2 N.s at the head, 8 draws: 2 held, knee,
+0.5-0.7 s; with the guard 8 of 8). ``mjbalance compare`` with and without it (seed 0): four_link +x impulse 1.32 ->
+16.53 N.s (0.08 -> 0.99 of the oracle), -x constant 3.24 -> >= 22.6 N (0.16 -> >= 1.1), +x constant 37.8 -> 39.3 N;
+three_link +x constant 12.4 -> 23.5 N (0.22 -> 0.42, with its burst entries, then on; without them, now the default,
+31.1 N, 0.55); three_link's impulses and one_link's and two_link's rows unchanged (their ranges are far from where
+they move). The settings, measured: a band of 0.015 rad, which upright is inside, pushes the knee from the first
+instant and cost three_link's +x impulses (15.10 -> 2.31 N.s); 3000 N.m/rad (with that band) lost four_link's 1.35-3
+N.s impulses at the ankle instead (4-6 of 8 held). The oracle has no guard: it is the paper's controller as the table
+gives it. Given the guard (true state, ``maxpush``), its maxima do not rise: four_link's stay the same (each is its
+table's largest balanced entry) and three_link's +x impulse falls (16.05 -> 14.03 N.s), so the guard does not flatter
+the ratio.
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first is mostly fixed by the rest target, no setting here fixes the others):
