@@ -443,12 +443,24 @@ def online_controller(
     hold_s: float = OnlineConfig.hold_s,
     burst_as: str = OnlineConfig.burst_as,
     burst_constant_cap: float = OnlineConfig.burst_constant_cap,
+    limit_margin_rad: float = OnlineConfig.limit_margin_rad,
+    burst_entries: bool = OnlineConfig.burst_entries,
+    limit_guard: LimitGuard | None = OnlineConfig.limit_guard,
     estimator: EstimatorConfig | None = None,
     **_: Any,
 ) -> OnlineController:
-    """The online controller (the ``push`` argument is ignored: the controller must estimate it)."""
+    """The online controller (the ``push`` argument is ignored: the controller must estimate it); the settings are
+    ``OnlineConfig``'s."""
     est = estimator or EstimatorConfig()
     if noise_deg is not None:
         est = EstimatorConfig(**{**est.__dict__, "noise_deg": float(noise_deg)})
-    return OnlineController(bm, table, OnlineConfig(hold_s=hold_s, seed=seed, burst_as=burst_as,
-                                                 burst_constant_cap=burst_constant_cap), est)  # fmt: skip
+    config = OnlineConfig(
+        hold_s=hold_s,
+        seed=seed,
+        burst_as=burst_as,
+        burst_constant_cap=burst_constant_cap,
+        limit_margin_rad=limit_margin_rad,
+        burst_entries=burst_entries,
+        limit_guard=limit_guard,
+    )
+    return OnlineController(bm, table, config, est)

@@ -280,6 +280,10 @@ def test_limit_guard_is_a_one_sided_spring_damper_inside_its_band():
         LimitGuard(stiffness_nm_per_rad=-1.0)
     with pytest.raises(MjBalanceError, match="limit_guard must be a controllers.LimitGuard or None"):
         OnlineConfig(limit_guard=1000.0)
+    bm = load_model("one_link", "pinned")
+    assert make_controller("online", bm).online.limit_guard == LimitGuard()
+    built = make_controller("online", bm, limit_guard=None, burst_entries=True, limit_margin_rad=0.02)
+    assert (built.online.limit_guard, built.online.burst_entries, built.online.limit_margin_rad) == (None, True, 0.02)
 
 
 @pytest.mark.slow
