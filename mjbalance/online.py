@@ -57,7 +57,8 @@ table's largest balanced entry) and three_link's +x impulse falls (16.05 -> 14.0
 the ratio.
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
-that ``mjbalance compare`` reports; the first is mostly fixed by the rest target, no setting here fixes the others):
+that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
+joint-limit guard, and burst entries are off by default; no setting here fixes the others):
 
 - *Encoder noise near the knee stop* (three_link, four_link; mostly fixed on 15 Dec). Upright is 0.01 rad from the
   knee's lower limit, and the gains' closed loop has a lightly damped knee mode (10 Hz, |lambda| = 0.90 per period)
@@ -136,7 +137,7 @@ that ``mjbalance compare`` reports; the first is mostly fixed by the rest target
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -249,6 +250,9 @@ class OnlineConfig:
             raise MjBalanceError(
                 f"online burst_constant_cap must be in (0, {IMPULSE_FORCE_FACTOR}], got {self.burst_constant_cap!r}"
             )
+
+
+_ONLINE_FIELDS = frozenset(f.name for f in fields(OnlineConfig))
 
 
 class OnlineController(EstimatingController):
@@ -439,28 +443,13 @@ def online_controller(
     push: Any = None,
     table: str | Path | Any | None = None,
     noise_deg: float | None = None,
-    seed: int = 0,
-    hold_s: float = OnlineConfig.hold_s,
-    burst_as: str = OnlineConfig.burst_as,
-    burst_constant_cap: float = OnlineConfig.burst_constant_cap,
-    limit_margin_rad: float = OnlineConfig.limit_margin_rad,
-    burst_entries: bool = OnlineConfig.burst_entries,
-    limit_guard: LimitGuard | None = OnlineConfig.limit_guard,
     estimator: EstimatorConfig | None = None,
-    **_: Any,
+    **options: Any,
 ) -> OnlineController:
-    """The online controller (the ``push`` argument is ignored: the controller must estimate it); the settings are
-    ``OnlineConfig``'s."""
+    """The online controller (the ``push`` argument is ignored: the controller must estimate it). ``options`` that
+    name an ``OnlineConfig`` field set it (``seed``, ``limit_guard``, ...); the others are other controllers'."""
     est = estimator or EstimatorConfig()
     if noise_deg is not None:
         est = EstimatorConfig(**{**est.__dict__, "noise_deg": float(noise_deg)})
-    config = OnlineConfig(
-        hold_s=hold_s,
-        seed=seed,
-        burst_as=burst_as,
-        burst_constant_cap=burst_constant_cap,
-        limit_margin_rad=limit_margin_rad,
-        burst_entries=burst_entries,
-        limit_guard=limit_guard,
-    )
+    config = OnlineConfig(**{k: v for k, v in options.items() if k in _ONLINE_FIELDS})
     return OnlineController(bm, table, config, est)

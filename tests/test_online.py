@@ -272,18 +272,25 @@ def test_limit_guard_is_a_one_sided_spring_damper_inside_its_band():
     # knee at -0.004 moving down at 0.2 rad/s: predicted -0.014, 0.009 past lo + band = -0.005
     tau = guard.torques(np.array([0.0, -0.004]), np.array([0.0, -0.2]), ranges)
     np.testing.assert_allclose(tau, [0.0, 1000.0 * 0.009], atol=1e-9)
-    # the ankle predicted 0.02 past hi - band pushes back (negative); upright is outside the default band
+    # the ankle at 0.785 rising at 0.6 rad/s: predicted 0.815, 0.03 past hi - band = 0.785, pushes back (negative)
     tau = guard.torques(np.array([0.785, 0.0]), np.array([0.6, 0.0]), ranges)
-    np.testing.assert_allclose(tau, [-1000.0 * (0.785 + 0.03 - 0.785), 0.0], atol=1e-9)
+    np.testing.assert_allclose(tau, [-1000.0 * 0.03, 0.0], atol=1e-9)
+    # upright is outside the default band
     np.testing.assert_array_equal(LimitGuard().torques(np.zeros(2), np.zeros(2), ranges), [0.0, 0.0])
     with pytest.raises(MjBalanceError, match="stiffness_nm_per_rad"):
         LimitGuard(stiffness_nm_per_rad=-1.0)
     with pytest.raises(MjBalanceError, match="limit_guard must be a controllers.LimitGuard or None"):
         OnlineConfig(limit_guard=1000.0)
-    bm = load_model("one_link", "pinned")
-    assert make_controller("online", bm).online.limit_guard == LimitGuard()
-    built = make_controller("online", bm, limit_guard=None, burst_entries=True, limit_margin_rad=0.02)
-    assert (built.online.limit_guard, built.online.burst_entries, built.online.limit_margin_rad) == (None, True, 0.02)
+
+
+def test_the_registry_builder_sets_every_online_config_field(one_link):
+    from mjbalance.controllers import LimitGuard
+
+    assert make_controller("online", one_link).online == OnlineConfig()
+    assert make_controller("online", one_link).online.limit_guard == LimitGuard()
+    built = make_controller("online", one_link, limit_guard=None, burst_entries=True, limit_margin_rad=0.02, seed=3,
+                            horizon_s=2.0)  # fmt: skip
+    assert built.online == OnlineConfig(limit_guard=None, burst_entries=True, limit_margin_rad=0.02, seed=3)
 
 
 @pytest.mark.slow
