@@ -56,6 +56,7 @@ class CompareConfig:
         limit_margin_rad: the online controller's ``OnlineConfig.limit_margin_rad``.
         burst_entries: the online controller's ``OnlineConfig.burst_entries``.
         limit_guard: the online controller with its default ``OnlineConfig.limit_guard`` (True) or none (False).
+        predict_horizon_s: the online controller's ``OnlineConfig.predict_horizon_s`` (0: no predicted choice).
     """
 
     foot: str = "pinned"
@@ -71,6 +72,7 @@ class CompareConfig:
     limit_margin_rad: float = OnlineConfig.limit_margin_rad
     burst_entries: bool = OnlineConfig.burst_entries
     limit_guard: bool = True
+    predict_horizon_s: float = OnlineConfig.predict_horizon_s
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -84,7 +86,8 @@ class CompareConfig:
         if self.noise_deg < 0:
             raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
         OnlineConfig(burst_as=self.burst_as, burst_constant_cap=self.burst_constant_cap,
-                     limit_margin_rad=self.limit_margin_rad)  # its checks, up front  # fmt: skip
+                     limit_margin_rad=self.limit_margin_rad,
+                     predict_horizon_s=self.predict_horizon_s)  # its checks, up front  # fmt: skip
 
 
 def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
@@ -103,6 +106,7 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
             limit_margin_rad=config.limit_margin_rad,
             burst_entries=config.burst_entries,
             limit_guard=OnlineConfig.limit_guard if config.limit_guard else None,
+            predict_horizon_s=config.predict_horizon_s,
         ),  # fmt: skip
         est,
     )
@@ -165,6 +169,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "limit_margin_rad": config.limit_margin_rad,
         "burst_entries": config.burst_entries,
         "limit_guard": asdict(OnlineConfig.limit_guard) if config.limit_guard else None,
+        "predict_horizon_s": config.predict_horizon_s,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,

@@ -56,6 +56,33 @@ gives it. Given the guard (true state, ``maxpush``), its maxima do not rise: fou
 table's largest balanced entry) and three_link's +x impulse falls (16.05 -> 14.03 N.s), so the guard does not flatter
 the ratio.
 
+**Predicted choice** (``OnlineConfig.predict_horizon_s``, ``mjbalance.predict``; our addition, 15 Dec). The table's
+constant entries are optimized for a push known from its first instant, the robot upright and at rest. Started 0.03-0.1
+s late, from a state the push has already moved, the entry at the estimate can run into a state it does not leave:
+two_link, 35 N at the head, the ankle torque held at its limit and the hip stuck near -0.12 rad until it falls after 3
+s, while the oracle's same entry, on time, swings the hip through and rests. (The encoder noise acts through that late
+and rough start, detection at 3 sigma and the force misjudged by 1-5 N in the first 0.1 s, not through the state
+estimate, which is within 1 mrad there: *encoder noise at full ankle torque* below.) So for a constant push, and for a
+burst looked up as one, the controller does not take the entry on faith: it simulates candidates from the *estimated*
+state, on the filter's pinned model, for ``predict_horizon_s`` (2 s), and takes the one whose closed loop is best
+(``predict.best_candidate``): kept balance under the most hypotheses, then under the push staying, then the latest
+failure, then the least cost. Candidates: the entry at the estimate, and up to ``PREDICT_CANDIDATES`` balanced constant
+entries from ``PREDICT_FLOOR`` x the estimate up, each with the rest target (above) for the estimated force. Hypotheses:
+the push stays (constant, at the estimate); during a burst also the push ends 0.1 s after its onset, the controller
+switching to the impulse entry ``IMPULSE_END_LAG_S`` after that (when it would see the end), and the impulse entry is a
+candidate too. All candidates x hypotheses are one batched ``simulate``. The choice is made again when the estimate
+moves by ``RESELECT_FRACTION``, when the last choice was predicted to fall under some hypothesis, and every
+``RESELECT_MAX_S`` while the robot moves, never more often than ``RESELECT_MIN_S``. After a detected impulse the held
+entry is chosen the same way, among the entry at the estimated size and up to ``PREDICT_CANDIDATES`` impulse entries
+spread over the chain, with no push, once per impulse and again while the choice is predicted to fall (the estimated
+size is rough: the integral runs until the end is seen). **Sites that disagree**: in a burst's first periods two filters
+of the bank can both be sure of opposite directions (two_link, -33 N at the head: at 0.04-0.07 s the hip's filter, then
+the likelier, says +33 N, the head's -31 N); a burst is acted on only when no filter with probability
+``AGREE_MIN_PROBABILITY`` or more is significantly sure of the other direction. What it fixes and what it does not
+(``mjbalance compare``, seed 0) is in the measured limits below. Tried and dropped: judging each candidate also from 4
+draws of the filter's covariance (two_link, 45-56 N: no push held that the plain prediction loses, 52 N lost, 2.5x
+slower).
+
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
 joint-limit guard, and burst entries are off by default; no setting here fixes the others):
@@ -146,10 +173,12 @@ import numpy as np
 from mjbalance import constants as C
 from mjbalance.burst import burst_desired_state
 from mjbalance.controllers import LimitGuard, register
-from mjbalance.equilibrium import equilibrium_posture, rest_desired_state
+from mjbalance.equilibrium import cached_equilibrium_posture, equilibrium_posture, rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
-from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate
+from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate, pinned_model
 from mjbalance.models import BalanceModel
+from mjbalance.predict import Candidate, Hypothesis, best_candidate, predict
+from mjbalance.pushes import Push
 
 IMPULSE_FORCE_FACTOR = 1.5
 """During a burst, an estimated force up to this multiple of the table's constant frontier is still treated as a
@@ -173,10 +202,44 @@ constant 1, 2, 3, 5 N balanced 13, 12, 14, 15 of 16 at 0.5 sigma and 16 of 16 ea
 at 0.5 sigma, 47 at 3."""
 
 
+AGREE_MIN_PROBABILITY = 0.05
+"""A burst is acted on only when no filter of the bank with at least this posterior probability is significantly
+(``SIGNIFICANT_SIGMA_LINKS``) sure of the other direction (``OnlineController._sites_agree``)."""
+
 BURST_CONSTANT_CAP = 0.65
 """Default ``OnlineConfig.burst_constant_cap``: a burst is looked up as a constant push of at most this fraction of
 the table's constant frontier (the entries near the frontier lean far into a push that may be an impulse; the
 measurements are in the module docstring)."""
+
+PREDICT_HORIZON_S = 2.0
+"""Default ``OnlineConfig.predict_horizon_s``: how far ahead the candidate controllers are simulated
+(``mjbalance.predict``; module docstring, "Predicted choice"). 2 s covers the lean and the saturated-ankle phase
+in which the table's entries, started late, fall (two_link, 35-60 N: at 0.7-1.7 s)."""
+
+PREDICT_CANDIDATES = 8
+"""At most this many table entries are predicted per choice: the entry at the estimate, the largest eligible
+one and entries evenly spread between them (by their order in the table)."""
+
+PREDICT_FLOOR = 0.9
+"""Candidate entries start at this fraction of the estimated size (an entry just below the estimate may hold it
+better from the state reached; the estimate itself is uncertain by a few percent)."""
+
+IMPULSE_END_LAG_S = 0.06
+"""How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
+10 N one): the predicted impulse hypothesis switches to the impulse entry then, as the controller will."""
+
+RESELECT_FRACTION = 0.03
+"""The choice is predicted again when the estimated force moved by more than this fraction since the last one..."""
+
+RESELECT_MIN_S = 0.05
+"""...and at least this long after it (the estimate settles within 0.1-0.3 s; each choice is one batch)."""
+
+RESELECT_MAX_S = 0.1
+"""...and, while the robot moves (a joint faster than ``RESELECT_MOVING_RAD_S``), at least this often: a prediction
+from an early estimate can be wrong, and the state it leads to shows it."""
+
+RESELECT_MOVING_RAD_S = 0.05
+"""Joint speed (estimated) above which the robot is not at rest for ``RESELECT_MAX_S``."""
 
 REST_FORCE_STEP_N = 0.25
 """A small push seen while no push is detected (inside the estimator's dead band) moves the rest target
@@ -225,6 +288,9 @@ class OnlineConfig:
             ``burst_constant_cap`` decide.
         limit_guard: added to the feedback on the estimated state (``controllers.LimitGuard``; module docstring,
             "Joint-limit guard"); None: the feedback alone.
+        predict_horizon_s: a constant push or a burst looked up as one is given the table entry that its predicted
+            closed loop, from the estimated state, shows best (``mjbalance.predict``; module docstring,
+            "Predicted choice"), simulated this far ahead; 0: the entry at the estimate, unpredicted.
     """
 
     hold_s: float = 2.0
@@ -234,6 +300,7 @@ class OnlineConfig:
     limit_margin_rad: float = LIMIT_MARGIN_RAD
     burst_entries: bool = False
     limit_guard: LimitGuard | None = LimitGuard()
+    predict_horizon_s: float = PREDICT_HORIZON_S
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
@@ -245,6 +312,10 @@ class OnlineConfig:
         if self.limit_guard is not None and not isinstance(self.limit_guard, LimitGuard):
             raise MjBalanceError(
                 f"online limit_guard must be a controllers.LimitGuard or None, got {self.limit_guard!r}"
+            )
+        if not (math.isfinite(self.predict_horizon_s) and 0 <= self.predict_horizon_s <= 10):
+            raise MjBalanceError(
+                f"online predict_horizon_s must be in [0, 10] s (0: no prediction), got {self.predict_horizon_s!r}"
             )
         if not (math.isfinite(self.burst_constant_cap) and 0 < self.burst_constant_cap <= IMPULSE_FORCE_FACTOR):
             raise MjBalanceError(
@@ -280,12 +351,16 @@ class OnlineController(EstimatingController):
         self.rest_posture = equilibrium_posture(bm, 0.0, self._rest_site, margin_rad=config.limit_margin_rad)
         self._rest_targets: dict[tuple, np.ndarray | None] = {}
         self.significant_sigma = SIGNIFICANT_SIGMA if bm.n_joints == 1 else SIGNIFICANT_SIGMA_LINKS
+        self._predict_model = pinned_model(bm)
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
         self._held: list[tuple[float, int, str, float] | None] = [None] * n_cases
         self.beyond_table = [0] * n_cases
         self.choices: list[list[tuple[float, str, float, int, str]]] = [[] for _ in range(n_cases)]
+        self._predicted: list[tuple[tuple, float, float, tuple[np.ndarray, np.ndarray], bool] | None] = [None] * n_cases
+        self.predictions = [0] * n_cases
+        self._impulse_choice: list[tuple[tuple, float, tuple[np.ndarray, np.ndarray], bool] | None] = [None] * n_cases
 
     def _lookup(self, case: int, kind: str, size: float, direction: int, site: str) -> tuple[np.ndarray, np.ndarray]:
         """Entry for a push at ``site``; a site without entries uses the nearest site (by height) that has them,
@@ -336,12 +411,17 @@ class OnlineController(EstimatingController):
     def choose(self, case: int, est: PushEstimate) -> tuple[np.ndarray, np.ndarray]:
         """Gains and desired state for one case's estimate (module docstring)."""
         phase = est.phase
+        if phase not in ("burst", "constant"):
+            self._predicted[case] = None  # a later push is predicted afresh
         held = self._active_hold(case, est.time_s)
         if phase == "impulse":
             if held is None:
                 phase = "none"
             else:
-                return self._lookup(case, "impulse", held[0], held[1], held[2])
+                choice = self._lookup(case, "impulse", held[0], held[1], held[2])
+                if self.online.predict_horizon_s > 0:
+                    choice = self._predicted_impulse(case, est, held, choice)
+                return choice
         confident = est.force_std_n <= CONFIDENT_STD_FRACTION * abs(est.force_n) + CONFIDENT_STD_N
         last = self._last_constant[case]
         if not confident and last is not None:
@@ -353,6 +433,8 @@ class OnlineController(EstimatingController):
             return self._none.gains, np.zeros(2 * self.bm.n_joints)
         if phase == "constant":
             choice = self._lookup(case, "constant", est.size, est.direction, est.site)
+            if self.online.predict_horizon_s > 0:
+                choice = self._predicted_choice(case, est, choice, est.size, est.direction, None)
             self._last_constant[case] = choice
             return choice
         self._last_constant[case] = None
@@ -362,7 +444,7 @@ class OnlineController(EstimatingController):
         projected = max(est.size, force * C.IMPULSE_DURATION_S)
         if held is not None and projected < held[0]:
             return self._lookup(case, "impulse", held[0], held[1], held[2])  # a smaller burst during the hold
-        if force < self.significant_sigma * est.force_std_n:
+        if force < self.significant_sigma * est.force_std_n or not self._sites_agree(case, direction):
             return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
         if self.online.burst_entries:
             chosen = self._burst_lookup(case, force, direction, est.site, projected)
@@ -370,9 +452,134 @@ class OnlineController(EstimatingController):
                 return chosen
         frontier = self._constant_frontier(est.site, direction)
         if self.online.burst_as == "constant" and force <= IMPULSE_FORCE_FACTOR * frontier:
-            return self._lookup(case, "constant", min(force, self.online.burst_constant_cap * frontier), direction,
-                                est.site)  # fmt: skip
+            capped = min(force, self.online.burst_constant_cap * frontier)
+            choice = self._lookup(case, "constant", capped, direction, est.site)
+            if self.online.predict_horizon_s > 0:
+                choice = self._predicted_choice(case, est, choice, force, direction, (capped, projected))
+            return choice
+        self._predicted[case] = None
         return self._lookup(case, "impulse", projected, direction, est.site)
+
+    def _predicted_choice(
+        self,
+        case: int,
+        est: PushEstimate,
+        choice: tuple[np.ndarray, np.ndarray],
+        force_n: float,
+        direction: int,
+        burst: tuple[float, float] | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate whose predicted closed loop is best (module docstring, "Predicted choice"); ``choice`` (the
+        entry at the estimate) is the first candidate. ``burst``: (capped force, projected impulse) while the kind
+        is not known, which adds the impulse hypothesis and candidates; None for a known constant push."""
+        key = ("burst" if burst else "constant", direction, est.site)
+        last = self._predicted[case]
+        if last is not None and last[0] == key:
+            age = est.time_s - last[2]
+            moving = float(np.max(np.abs(est.qd))) > RESELECT_MOVING_RAD_S
+            again = abs(force_n - last[1]) > RESELECT_FRACTION * last[1] or not last[4]
+            if age < RESELECT_MIN_S or not (again or (moving and age >= RESELECT_MAX_S)):
+                return last[3]
+        pb, site = self._predict_model, est.site
+        n = pb.n_joints
+        sizes = [force_n] if burst is None else sorted({burst[0], force_n})
+        options = [choice]
+        for f in sizes:
+            for entry_gains in self._candidate_gains(f, direction, site):
+                target = self.rest_target(entry_gains, direction * f, site)
+                if target is not None:
+                    options.append((entry_gains, target))
+        hypotheses = [Hypothesis(Push("constant", force_n, direction, site),
+                                 self.rest_target_posture(direction * force_n, site))]  # fmt: skip
+        if burst is not None:  # the impulse entry as a candidate, and the push ending 0.1 s after its onset
+            imp_gains, _ = self._lookup(case, "impulse", burst[1], direction, site)
+            upright = self.rest_target(imp_gains)
+            impulse_choice = (imp_gains, np.zeros(2 * n) if upright is None else upright)
+            options.append(impulse_choice)
+            start = self.estimators[case].detector.burst_start_s
+            remaining = max(start + C.IMPULSE_DURATION_S - est.time_s, C.CONTROL_PERIOD_S)
+            ending = Push("impulse", force_n * remaining, direction, site, duration_s=remaining)
+            upright_rest = np.concatenate([self.rest_posture, np.zeros(n)])
+            hypotheses.append(Hypothesis(ending, upright_rest, remaining + IMPULSE_END_LAG_S,
+                                         Candidate(*impulse_choice)))  # fmt: skip
+        safe = True
+        if len(options) > 1:
+            p = predict(pb, [Candidate(g, x) for g, x in options], hypotheses, est.q, est.qd,
+                        self.online.predict_horizon_s)  # fmt: skip
+            best = best_candidate(p, np.arange(len(hypotheses)) == 0)  # the push staying must not be lost
+            choice, safe = options[best], bool(p.survived[best] == len(hypotheses))
+            self.predictions[case] += 1
+        self._predicted[case] = (key, force_n, est.time_s, choice, safe)  # not safe: predicted again soon
+        return choice
+
+    def _predicted_impulse(
+        self, case: int, est: PushEstimate, held: tuple[float, int, str, float], choice: tuple[np.ndarray, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """After a detected impulse: the impulse entry (of the whole chain, ``PREDICT_CANDIDATES`` spread over it,
+        and ``choice``, the entry at the estimated size, first) whose predicted recovery from the estimated state,
+        with no push, is best. The estimated size is rough (the integral runs until the end is seen), the state
+        reached is what counts. Predicted once per impulse, and again while the choice is predicted to fall."""
+        last = self._impulse_choice[case]
+        if last is not None and last[0] == held:
+            if last[3] or est.time_s - last[1] < RESELECT_MAX_S:
+                return last[2]
+        n = self.bm.n_joints
+        sites = self.table.sites(self.foot, "impulse")
+        height = self.bm.site_height_m(held[2])
+        near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
+        es = self.table.balanced_entries(self.foot, "impulse", near, held[1]) if near else []
+        if len(es) > PREDICT_CANDIDATES:
+            es = [es[i] for i in np.unique(np.round(np.linspace(0, len(es) - 1, PREDICT_CANDIDATES)).astype(int))]
+        options = [choice] + [(np.asarray(e["gains"], float), np.zeros(2 * n)) for e in es]
+        safe = True
+        if len(options) > 1:
+            cands = []
+            for g, _ in options:  # the desired state ``policy`` will use: the rest target of the gains, no push
+                target = self.rest_target(g)
+                cands.append(Candidate(g, np.zeros(2 * n) if target is None else target))
+            rest = Hypothesis(None, np.concatenate([self.rest_posture, np.zeros(n)]))
+            p = predict(self._predict_model, cands, [rest], est.q, est.qd, self.online.predict_horizon_s)
+            best = best_candidate(p)
+            choice, safe = options[best], bool(p.survived[best] == 1)
+            self.predictions[case] += 1
+        self._impulse_choice[case] = (held, est.time_s, choice, safe)
+        return choice
+
+    def _candidate_gains(self, force_n: float, direction: int, site: str) -> list[np.ndarray]:
+        """Gains of up to ``PREDICT_CANDIDATES`` balanced constant entries from ``PREDICT_FLOOR`` x the force up
+        (at the nearest site with entries, the force scaled to the same ankle moment), spread evenly."""
+        sites = self.table.sites(self.foot, "constant")
+        if not sites:
+            return []
+        height = self.bm.site_height_m(site)
+        near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height))
+        f_near = force_n * height / self.bm.site_height_m(near)
+        es = [e for e in self.table.balanced_entries(self.foot, "constant", near, direction)
+              if e["size"] >= PREDICT_FLOOR * f_near]  # fmt: skip
+        if len(es) > PREDICT_CANDIDATES:
+            idx = np.unique(np.round(np.linspace(0, len(es) - 1, PREDICT_CANDIDATES)).astype(int))
+            es = [es[i] for i in idx]
+        return [np.asarray(e["gains"], float) for e in es]
+
+    def rest_target_posture(self, force_n: float, site: str) -> np.ndarray:
+        """The state (2n,) the closed loop should rest at under ``force_n`` at ``site``: the least-effort posture
+        ``limit_margin_rad`` inside the ranges (upright's rest posture where there is none)."""
+        q = cached_equilibrium_posture(self.bm.name, float(force_n), site, self.online.limit_margin_rad)
+        q = self.rest_posture if q is None else q
+        return np.concatenate([q, np.zeros(self.bm.n_joints)])
+
+    def _sites_agree(self, case: int, direction: int) -> bool:
+        """Whether no filter of the bank that is at all likely (``AGREE_MIN_PROBABILITY``) sees a significant push
+        the other way: in a burst's first periods the head's and the hip's filters of two_link can both be
+        confident of opposite signs, and the likelier one is the wrong one for some periods (module docstring)."""
+        bank = self.estimators[case]
+        if len(bank.filters) < 2:
+            return True
+        prob = bank.site_probabilities()
+        for f, p in zip(bank.filters, prob, strict=True):
+            if p >= AGREE_MIN_PROBABILITY and -direction * f.force_n > self.significant_sigma * f.force_std_n:
+                return False
+        return True
 
     def _burst_lookup(
         self, case: int, force: float, direction: int, site: str, projected_ns: float

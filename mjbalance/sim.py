@@ -26,9 +26,10 @@ A failed case stops stepping; it never stops the others.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -208,6 +209,24 @@ def _batch(model: mujoco.MjModel, n_cases: int, nthread: int) -> mujoco.batch.Ba
     return batch
 
 
+_IN_USE: set[int] = set()
+"""ids of the batches a ``simulate`` call is stepping now."""
+
+
+@contextlib.contextmanager
+def _claimed_batch(model: mujoco.MjModel, n_cases: int, nthread: int) -> Iterator[mujoco.batch.Batch]:
+    """The persistent batch for this model and size, or a fresh one while that one is stepping: a controller may
+    itself simulate (``online``'s predicted choice) with the same model and number of cases."""
+    batch = _batch(model, n_cases, nthread)
+    if id(batch) in _IN_USE:
+        batch = mujoco.batch.Batch(model, n_cases, nthread, persistent=True)
+    _IN_USE.add(id(batch))
+    try:
+        yield batch
+    finally:
+        _IN_USE.discard(id(batch))
+
+
 def _default_threads() -> int:
     return max(1, min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1, 8))
 
@@ -284,144 +303,144 @@ def simulate(
     force, push_body, push_point = push_schedule(bm, pushes, n_steps, period)
     has_push = np.any(force != 0, axis=1)
 
-    batch = _batch(model, n_cases, config.nthread or _default_threads())
-    batch.reset(keyframe=model.key(C.STAND_KEY).id, stage=mujoco.mjtStage.mjSTAGE_NONE)
-    qpos, qvel, ctrl = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
-    xfrc = batch.bind("xfrc_applied")
-    qpos[:, bm.qpos_adr] = x0[:, :nj]
-    qvel[:, bm.dof_adr] = x0[:, nj:]
-    xfrc[:] = 0.0
-    batch.forward()
-    sensordata = batch.bind("sensordata")
-    if has_push.any():
-        xpos, xmat, xipos = batch.bind("xpos"), batch.bind("xmat"), batch.bind("xipos")
-    warnings0 = batch.warning[:, :, 0].copy()
-
-    lo, hi = bm.joint_range_rad[:, 0], bm.joint_range_rad[:, 1]
-    tau_max = bm.torque_limit_nm
-    pitch_adr = None if bm.root_qpos_adr is None else bm.root_qpos_adr[2]
-    foot_sl = bm.sensor_slice(C.FOOT_FLOOR_SENSOR)
-    body_floor_adr = bm.sensor_slice(C.BODY_FLOOR_SENSOR).start
-    act = bm.actuator_ids
-
-    cost = np.zeros(n_cases)
-    failed = np.zeros(n_cases, dtype=bool)
-    fail_time = np.full(n_cases, np.nan)
-    reasons = [""] * n_cases
-    rec = config.record
-    if rec:
-        shape = (n_cases, n_steps + 1)
-        q_rec, qd_rec = np.zeros((*shape, nj)), np.zeros((*shape, nj))
-        tau_rec = np.zeros((n_cases, n_steps, nj))
-        foot_rec = np.zeros((*shape, 3))
-        cop_rec, grf_rec = np.zeros((*shape, 3)), np.zeros((*shape, 3))
-        found_rec = np.zeros(shape)
-    w_tau = C.TORQUE_COST_WEIGHT
-    active = np.arange(n_cases)
-    rest_from = n_steps - round(config.rest_window_s / period) if config.rest_window_s > 0 else n_steps + 1
-    speed2 = np.zeros((n_cases, nj))  # per joint, the sum of squared speeds over the rest window's samples
-
-    def fail(ids: np.ndarray, reason: str | list[str], t: float) -> None:
-        for j, i in enumerate(ids):
-            if not failed[i]:
-                failed[i] = True
-                fail_time[i] = t
-                reasons[i] = reason if isinstance(reason, str) else reason[j]
-
-    for k in range(n_steps + 1):
-        t = k * period
-        q = qpos[:, bm.qpos_adr]
-        qd = qvel[:, bm.dof_adr]
-        if rec:
-            q_rec[:, k], qd_rec[:, k] = q, qd
-            sd = sensordata
-            found_rec[:, k] = sd[:, foot_sl.start]
-            grf_rec[:, k] = sd[:, foot_sl.start + 1 : foot_sl.start + 4]
-            # the sensor's point is force-weighted; the centre of pressure also removes the net moment about it
-            # (contacts lie in the floor plane, so c_x = p_x - tau_y / F_z)
-            cop_rec[:, k] = sd[:, foot_sl.start + 7 : foot_sl.start + 10]
-            fz = grf_rec[:, k, 2]
-            loaded = fz > 1e-9
-            cop_rec[loaded, k, 0] -= sd[loaded, foot_sl.start + 5] / fz[loaded]
-            if bm.root_qpos_adr is not None:
-                foot_rec[:, k] = qpos[:, bm.root_qpos_adr]
-        # failure checks at the start of each period (the state the controller sees)
-        if len(active):
-            qa = q[active]
-            bad = ~np.all(np.isfinite(qa), axis=1) | ~np.all(np.isfinite(qd[active]), axis=1)
-            if bad.any():
-                fail(active[bad], "diverged", t)
-            out = (qa < lo) | (qa > hi)
-            if out.any():
-                ids = np.nonzero(out.any(axis=1))[0]
-                fail(active[ids], [f"joint_limit:{bm.joint_names[np.argmax(out[i])]}" for i in ids], t)
-            touch = sensordata[active, body_floor_adr] > 0
-            if touch.any():
-                fail(active[touch], "body_touched_floor", t)
-            if pitch_adr is not None:
-                tip = np.abs(qpos[active, pitch_adr]) > FOOT_TIP_RAD
-                if tip.any():
-                    fail(active[tip], "foot_tipped", t)
-            warn = batch.warning[active, :, 0] > warnings0[active]
-            if warn.any():
-                ids = np.nonzero(warn.any(axis=1))[0]
-                fail(active[ids], [f"mujoco_warning:{_WARNING_NAMES[np.argmax(warn[i])]}" for i in ids], t)
-            if k >= rest_from:
-                speed2[active] += np.nan_to_num(qd[active], nan=np.inf) ** 2
-                if k == n_steps:
-                    rms = np.sqrt(speed2[active] / (n_steps - rest_from + 1)).max(axis=1)
-                    fail(active[rms > config.rest_speed_rad_s], "not_at_rest", t)
-            if config.stop_on_failure:
-                active = active[~failed[active]]
-        if k == n_steps:
-            break
-        # control: zero-order hold over the substeps
-        tau = np.clip(np.nan_to_num(controller.torques(t, q, qd)), -tau_max, tau_max)
-        ctrl[:, act] = tau
-        err = np.concatenate([q, qd], axis=1) - x_ref
-        step_cost = period * (np.sum(err**2, axis=1) + w_tau * np.sum(tau**2, axis=1))
-        live = np.zeros(n_cases, dtype=bool)
-        live[active] = True
-        cost += np.where(live, np.nan_to_num(step_cost, nan=0.0, posinf=0.0), 0.0)
-        if rec:
-            tau_rec[:, k] = tau
-        # pushes: force at the point = force at the CoM + moment (r - xipos) x F
+    with _claimed_batch(model, n_cases, config.nthread or _default_threads()) as batch:
+        batch.reset(keyframe=model.key(C.STAND_KEY).id, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        qpos, qvel, ctrl = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
+        xfrc = batch.bind("xfrc_applied")
+        qpos[:, bm.qpos_adr] = x0[:, :nj]
+        qvel[:, bm.dof_adr] = x0[:, nj:]
+        xfrc[:] = 0.0
+        batch.forward()
+        sensordata = batch.bind("sensordata")
         if has_push.any():
-            xfrc[:] = 0.0
-            on = np.nonzero(force[:, k])[0]
-            if len(on):
-                b = push_body[on, k]
-                world = xpos[on, b] + np.einsum("cij,cj->ci", xmat[on, b].reshape(-1, 3, 3), push_point[on, k])
-                r = world - xipos[on, b]
-                f = force[on, k]
-                xfrc[on, b, 0] = f
-                xfrc[on, b, 4] = r[:, 2] * f
-                xfrc[on, b, 5] = -r[:, 1] * f
-        if not len(active):
-            continue
-        try:
-            if len(active) == n_cases:
-                batch.step(nstep=substeps)
-            else:
-                batch.step(ids=active, nstep=substeps)
-        except mujoco.batch.SimulationError as e:
-            fail(np.asarray(e.ids), [f"mujoco_error:{batch.error(int(i))}" for i in e.ids], t)
-            active = active[~failed[active]]
+            xpos, xmat, xipos = batch.bind("xpos"), batch.bind("xmat"), batch.bind("xipos")
+        warnings0 = batch.warning[:, :, 0].copy()
 
-    result = SimResult(
-        time_s=np.arange(n_steps + 1) * period,
-        cost=cost,
-        failed=failed,
-        fail_time_s=fail_time,
-        fail_reason=reasons,
-        warnings={
-            _WARNING_NAMES[i]: int(n) for i, n in enumerate((batch.warning[:, :, 0] - warnings0).sum(axis=0)) if n
-        },
-    )
-    result.final_qpos, result.final_qvel = qpos.copy(), qvel.copy()
-    if rec:
-        result.q, result.qd, result.tau = q_rec, qd_rec, tau_rec
-        result.push_force_n = force
-        result.foot_pose = foot_rec
-        result.cop, result.ground_force_n, result.contact_found = cop_rec, grf_rec, found_rec
-    return result
+        lo, hi = bm.joint_range_rad[:, 0], bm.joint_range_rad[:, 1]
+        tau_max = bm.torque_limit_nm
+        pitch_adr = None if bm.root_qpos_adr is None else bm.root_qpos_adr[2]
+        foot_sl = bm.sensor_slice(C.FOOT_FLOOR_SENSOR)
+        body_floor_adr = bm.sensor_slice(C.BODY_FLOOR_SENSOR).start
+        act = bm.actuator_ids
+
+        cost = np.zeros(n_cases)
+        failed = np.zeros(n_cases, dtype=bool)
+        fail_time = np.full(n_cases, np.nan)
+        reasons = [""] * n_cases
+        rec = config.record
+        if rec:
+            shape = (n_cases, n_steps + 1)
+            q_rec, qd_rec = np.zeros((*shape, nj)), np.zeros((*shape, nj))
+            tau_rec = np.zeros((n_cases, n_steps, nj))
+            foot_rec = np.zeros((*shape, 3))
+            cop_rec, grf_rec = np.zeros((*shape, 3)), np.zeros((*shape, 3))
+            found_rec = np.zeros(shape)
+        w_tau = C.TORQUE_COST_WEIGHT
+        active = np.arange(n_cases)
+        rest_from = n_steps - round(config.rest_window_s / period) if config.rest_window_s > 0 else n_steps + 1
+        speed2 = np.zeros((n_cases, nj))  # per joint, the sum of squared speeds over the rest window's samples
+
+        def fail(ids: np.ndarray, reason: str | list[str], t: float) -> None:
+            for j, i in enumerate(ids):
+                if not failed[i]:
+                    failed[i] = True
+                    fail_time[i] = t
+                    reasons[i] = reason if isinstance(reason, str) else reason[j]
+
+        for k in range(n_steps + 1):
+            t = k * period
+            q = qpos[:, bm.qpos_adr]
+            qd = qvel[:, bm.dof_adr]
+            if rec:
+                q_rec[:, k], qd_rec[:, k] = q, qd
+                sd = sensordata
+                found_rec[:, k] = sd[:, foot_sl.start]
+                grf_rec[:, k] = sd[:, foot_sl.start + 1 : foot_sl.start + 4]
+                # the sensor's point is force-weighted; the centre of pressure also removes the net moment about it
+                # (contacts lie in the floor plane, so c_x = p_x - tau_y / F_z)
+                cop_rec[:, k] = sd[:, foot_sl.start + 7 : foot_sl.start + 10]
+                fz = grf_rec[:, k, 2]
+                loaded = fz > 1e-9
+                cop_rec[loaded, k, 0] -= sd[loaded, foot_sl.start + 5] / fz[loaded]
+                if bm.root_qpos_adr is not None:
+                    foot_rec[:, k] = qpos[:, bm.root_qpos_adr]
+            # failure checks at the start of each period (the state the controller sees)
+            if len(active):
+                qa = q[active]
+                bad = ~np.all(np.isfinite(qa), axis=1) | ~np.all(np.isfinite(qd[active]), axis=1)
+                if bad.any():
+                    fail(active[bad], "diverged", t)
+                out = (qa < lo) | (qa > hi)
+                if out.any():
+                    ids = np.nonzero(out.any(axis=1))[0]
+                    fail(active[ids], [f"joint_limit:{bm.joint_names[np.argmax(out[i])]}" for i in ids], t)
+                touch = sensordata[active, body_floor_adr] > 0
+                if touch.any():
+                    fail(active[touch], "body_touched_floor", t)
+                if pitch_adr is not None:
+                    tip = np.abs(qpos[active, pitch_adr]) > FOOT_TIP_RAD
+                    if tip.any():
+                        fail(active[tip], "foot_tipped", t)
+                warn = batch.warning[active, :, 0] > warnings0[active]
+                if warn.any():
+                    ids = np.nonzero(warn.any(axis=1))[0]
+                    fail(active[ids], [f"mujoco_warning:{_WARNING_NAMES[np.argmax(warn[i])]}" for i in ids], t)
+                if k >= rest_from:
+                    speed2[active] += np.nan_to_num(qd[active], nan=np.inf) ** 2
+                    if k == n_steps:
+                        rms = np.sqrt(speed2[active] / (n_steps - rest_from + 1)).max(axis=1)
+                        fail(active[rms > config.rest_speed_rad_s], "not_at_rest", t)
+                if config.stop_on_failure:
+                    active = active[~failed[active]]
+            if k == n_steps:
+                break
+            # control: zero-order hold over the substeps
+            tau = np.clip(np.nan_to_num(controller.torques(t, q, qd)), -tau_max, tau_max)
+            ctrl[:, act] = tau
+            err = np.concatenate([q, qd], axis=1) - x_ref
+            step_cost = period * (np.sum(err**2, axis=1) + w_tau * np.sum(tau**2, axis=1))
+            live = np.zeros(n_cases, dtype=bool)
+            live[active] = True
+            cost += np.where(live, np.nan_to_num(step_cost, nan=0.0, posinf=0.0), 0.0)
+            if rec:
+                tau_rec[:, k] = tau
+            # pushes: force at the point = force at the CoM + moment (r - xipos) x F
+            if has_push.any():
+                xfrc[:] = 0.0
+                on = np.nonzero(force[:, k])[0]
+                if len(on):
+                    b = push_body[on, k]
+                    world = xpos[on, b] + np.einsum("cij,cj->ci", xmat[on, b].reshape(-1, 3, 3), push_point[on, k])
+                    r = world - xipos[on, b]
+                    f = force[on, k]
+                    xfrc[on, b, 0] = f
+                    xfrc[on, b, 4] = r[:, 2] * f
+                    xfrc[on, b, 5] = -r[:, 1] * f
+            if not len(active):
+                continue
+            try:
+                if len(active) == n_cases:
+                    batch.step(nstep=substeps)
+                else:
+                    batch.step(ids=active, nstep=substeps)
+            except mujoco.batch.SimulationError as e:
+                fail(np.asarray(e.ids), [f"mujoco_error:{batch.error(int(i))}" for i in e.ids], t)
+                active = active[~failed[active]]
+
+        result = SimResult(
+            time_s=np.arange(n_steps + 1) * period,
+            cost=cost,
+            failed=failed,
+            fail_time_s=fail_time,
+            fail_reason=reasons,
+            warnings={
+                _WARNING_NAMES[i]: int(n) for i, n in enumerate((batch.warning[:, :, 0] - warnings0).sum(axis=0)) if n
+            },
+        )
+        result.final_qpos, result.final_qvel = qpos.copy(), qvel.copy()
+        if rec:
+            result.q, result.qd, result.tau = q_rec, qd_rec, tau_rec
+            result.push_force_n = force
+            result.foot_pose = foot_rec
+            result.cop, result.ground_force_n, result.contact_found = cop_rec, grf_rec, found_rec
+        return result

@@ -173,11 +173,15 @@ def test_compare_refuses_a_bad_burst_cap_before_simulating(capsys):
 
 
 @pytest.mark.parametrize(
-    "flags, guard, bursts", [([], True, False), (["--no-limit-guard", "--burst-entries"], False, True)]
+    "flags, guard, bursts, horizon",
+    [
+        ([], True, False, OnlineConfig.predict_horizon_s),
+        (["--no-limit-guard", "--burst-entries", "--predict-horizon", "0"], False, True, 0.0),
+    ],
 )
-def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bursts):
-    """``--no-limit-guard`` and ``--burst-entries`` reach the OnlineConfig of every online run (the controller is
-    captured, not simulated)."""
+def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bursts, horizon):
+    """``--no-limit-guard``, ``--burst-entries`` and ``--predict-horizon`` reach the OnlineConfig of every online run
+    (the controller is captured, not simulated)."""
     import mjbalance.compare as compare_mod
     from mjbalance.controllers import LimitGuard
 
@@ -193,6 +197,7 @@ def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bu
     assert main(["compare", "--models", "one_link", "--kinds", "impulse", "--directions", "+1", *flags]) != 0
     assert seen and seen[0].burst_entries is bursts
     assert seen[0].limit_guard == (LimitGuard() if guard else None)
+    assert seen[0].predict_horizon_s == horizon
 
 
 def test_rest_target_is_where_the_closed_loop_rests_inside_the_ranges():

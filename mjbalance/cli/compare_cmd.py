@@ -47,6 +47,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="online: no joint-limit guard (controllers.LimitGuard) on top of the feedback",
     )
+    p.add_argument(
+        "--predict-horizon",
+        type=float,
+        default=CompareConfig.predict_horizon_s,
+        help="online: the table entry for a constant push or a burst is the one whose closed loop, simulated this "
+        "far ahead from the estimated state, is best, s (default %(default)s; 0: the entry at the estimate)",
+    )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
     add_json_flag(p)
@@ -71,6 +78,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         limit_margin_rad=args.limit_margin,
         burst_entries=args.burst_entries,
         limit_guard=not args.no_limit_guard,
+        predict_horizon_s=args.predict_horizon,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)

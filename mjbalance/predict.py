@@ -1,0 +1,132 @@
+"""Choosing among the push table's controllers by predicting their closed loops (our addition to the paper's Fig. 2).
+
+The table's entries are optimized for a push that the controller knows from its first instant, the robot upright
+and at rest. The online controller acts later (it must first tell the push from encoder noise) and from a state
+the push has already moved, and during a burst it does not yet know whether the push will stop (an impulse) or
+stay (a constant push). So it does not take the entry at the estimated size on faith: it simulates each candidate
+controller (gains and desired state) from the *estimated* state under each push the estimate still allows
+(``Hypothesis``), on the filter's own pinned model, and takes the best (``best_candidate``): the one that keeps
+balance under the most hypotheses, then, where every hypothesis is kept, the least cost (the paper's, from the rest
+posture of each hypothesis), and where some are lost, the latest failure.
+
+All candidates x hypotheses are one batched ``sim.simulate`` call. ``online.OnlineController`` builds the candidates
+(the table's entries at and above the estimate) and decides when to choose again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjbalance.errors import MjBalanceError
+from mjbalance.models import BalanceModel
+from mjbalance.pushes import Push
+from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One controller to predict: tau = -K (x - x_d), K (n, 2n), x_d (2n,)."""
+
+    gains: np.ndarray
+    desired_state: np.ndarray
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """A push the estimate still allows (None: no push) and the state (2n,) the robot should come to rest at.
+
+    ``switch_s`` and ``switch_to``: under this hypothesis the controller will change its mind after that long (an
+    impulse's end, once seen, gives the impulse entry): each candidate runs until then, ``switch_to`` after."""
+
+    push: Push | None
+    rest_state: np.ndarray
+    switch_s: float | None = None
+    switch_to: Candidate | None = None
+
+
+class SwitchingFeedback:
+    """tau = -K (x - x_d) per case, with K and x_d replaced per case at a given time (``np.inf``: never)."""
+
+    def __init__(self, gains: np.ndarray, desired: np.ndarray, switch_s: np.ndarray, gains_after: np.ndarray,
+                 desired_after: np.ndarray) -> None:  # fmt: skip
+        self.gains, self.desired_state = gains, desired
+        self.switch_s, self.gains_after, self.desired_after = switch_s, gains_after, desired_after
+
+    def reset(self, n_cases: int) -> None:
+        if len(self.gains) != n_cases:
+            raise MjBalanceError(f"SwitchingFeedback holds {len(self.gains)} cases, simulate asked for {n_cases}")
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        after = (time_s >= self.switch_s - 1e-9)[:, None, None]
+        k = np.where(after, self.gains_after, self.gains)
+        xd = np.where(after[:, :, 0], self.desired_after, self.desired_state)
+        return -np.einsum("cij,cj->ci", k, np.concatenate([q, qd], axis=1) - xd)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Per candidate (rows) and hypothesis (columns): failed, failure time (s; the horizon where none) and cost."""
+
+    failed: np.ndarray
+    fail_time_s: np.ndarray
+    cost: np.ndarray
+
+    @property
+    def survived(self) -> np.ndarray:
+        """Per candidate: the number of hypotheses under which it keeps balance."""
+        return np.sum(~self.failed, axis=1)
+
+
+def predict(
+    bm: BalanceModel,
+    candidates: list[Candidate],
+    hypotheses: list[Hypothesis],
+    q: np.ndarray,
+    qd: np.ndarray,
+    horizon_s: float,
+) -> Prediction:
+    """Simulate every candidate under every hypothesis from joint state (q, qd) for ``horizon_s``, in one batch."""
+    if not candidates or not hypotheses:
+        raise MjBalanceError("predict needs at least one candidate and one hypothesis")
+    n_c, n_h = len(candidates), len(hypotheses)
+    gains = np.repeat(np.stack([c.gains for c in candidates]), n_h, axis=0)
+    xd = np.repeat(np.stack([c.desired_state for c in candidates]), n_h, axis=0)
+    pushes = [h.push for h in hypotheses] * n_c
+    ref = np.tile(np.stack([h.rest_state for h in hypotheses]), (n_c, 1))
+    if any(h.switch_to is not None for h in hypotheses):
+        switch = np.tile([np.inf if h.switch_to is None else float(h.switch_s or 0.0) for h in hypotheses], n_c)
+        k_after = np.tile(np.stack([(h.switch_to or candidates[0]).gains for h in hypotheses]), (n_c, 1, 1))
+        xd_after = np.tile(np.stack([(h.switch_to or candidates[0]).desired_state for h in hypotheses]), (n_c, 1))
+        controller = SwitchingFeedback(gains, xd, switch, k_after, xd_after)
+    else:
+        controller = LinearFeedback(gains=gains, desired_state=xd)
+    cfg = SimConfig(horizon_s=horizon_s, nthread=1, record=False, stop_on_failure=True)
+    res = simulate(bm, controller, pushes, q0=np.tile(q, (len(pushes), 1)), qd0=np.tile(qd, (len(pushes), 1)),
+                   cost_reference=ref, config=cfg)  # fmt: skip
+    fail_time = np.where(res.failed, np.nan_to_num(res.fail_time_s, nan=0.0), horizon_s)
+    return Prediction(
+        failed=res.failed.reshape(n_c, n_h),
+        fail_time_s=fail_time.reshape(n_c, n_h),
+        cost=np.nan_to_num(res.cost, nan=np.inf).reshape(n_c, n_h),
+    )
+
+
+def best_candidate(prediction: Prediction, first: np.ndarray | None = None) -> int:
+    """Index of the best candidate: most hypotheses kept; then most of the ``first`` ones kept (a mask of the
+    hypotheses that must not be lost, e.g. a push that stays); then the latest failures (summed over the
+    hypotheses lost); then the least cost under the hypotheses kept. Ties: the first candidate (callers put the
+    table's own choice first)."""
+    p = prediction
+    n_c, n_h = p.failed.shape
+    first = np.zeros(n_h, bool) if first is None else np.asarray(first, bool)
+    kept_first = np.sum(~p.failed & first, axis=1)
+    kept_cost = np.where(p.failed, 0.0, p.cost).sum(axis=1)
+    lost_time = np.where(p.failed, p.fail_time_s, 0.0).sum(axis=1)
+    keys = [
+        (-int(p.survived[i]), -int(kept_first[i]), 0.0 if p.survived[i] == n_h else -float(lost_time[i]),
+         float(kept_cost[i]), i)
+        for i in range(n_c)
+    ]  # fmt: skip
+    return min(keys)[-1]
