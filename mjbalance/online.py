@@ -85,7 +85,8 @@ slower).
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
-joint-limit guard, and burst entries are off by default; no setting here fixes the others):
+joint-limit guard, and burst entries are off by default; the predicted choice narrows the *late start*; no setting
+here fixes the others):
 
 - *Encoder noise near the knee stop* (three_link, four_link; mostly fixed on 15 Dec). Upright is 0.01 rad from the
   knee's lower limit, and the gains' closed loop has a lightly damped knee mode (10 Hz, |lambda| = 0.90 per period)
@@ -134,12 +135,23 @@ joint-limit guard, and burst entries are off by default; no setting here fixes t
   their push from t = 0 but not after a 0.03 s delay: with the true state and the true push, the zero-push entry
   for 0.03 s and then the 35 N entry falls (hip, 0.95 s), while without the delay it holds. The online controller
   needs about that long to tell the push from noise, and loses 35 N (0 of 8 runs) while it holds 45 N (6 of 8).
-- *Encoder noise at full ankle torque* (two_link, +1 constant, 36-45 N; 0.55 of the oracle). The force estimate is
-  good (36.1 +/- 0.3 N after 0.35 s) and the looked-up entry does not change, yet with the ankle torque held at its
-  limit the noisy state estimate lets the hip drift until it falls after 1-2 s. With the same controller and
-  filter, 3 runs each: noise-free encoders hold 36, 40, 45 N (3 of 3); 0.02 degree holds 36 and 40 N; 0.1 degree
-  holds none of them. A delay of 0.03 or 0.05 s before the 34 N entry (true state) does not fail, so it is not
-  the late start.
+- *A late start near the constant frontier* (two_link, three_link, four_link, +1 constant; 15 Dec). Without the
+  predicted choice the online maxima were 33.1, 31.1 and 39.3 N (0.55, 0.55, 0.66 of the oracle). The cause is not the
+  state estimate during the fall (within 1 mrad and 0.03 rad/s, two_link, 40 N) but the start: the table's entry, begun
+  0.03-0.1 s late and with the force misjudged by a few newtons in the first 0.1 s, runs into a saturated-ankle state it
+  does not leave (35 N: the hip stuck near -0.12 rad, a fall after 3 s; 40 N: the hip flexing on to its limit).
+  Noise-free encoders (measured before, without the predicted choice) held 36, 40 and 45 N; with it, one draw each,
+  noise-free encoders hold 52-58 N and 0.02 degree 52 and 54 N (56 N falls). With the true state and the true push, the
+  zero-push entry for a delay d and then the entry at the push (two_link): 35 and 45 N hold up to d = 0.05 s, 40 and 50
+  N up to 0.03 s, and 54, 56 and 60 N fail already at d = 0.02 s: near the frontier the entries need the push within one
+  control period. With the predicted choice (``mjbalance compare``, seed 0, all rows): two_link 49.7 N (0.825),
+  three_link 47.0 N (0.83), four_link 47.6 N (0.80); and two_link's -1 constant pushes 31.0 N (0.76, before 30.5).
+  Measured on single pushes before the full comparison, the gains of larger entries alone (the entry at 1.3 x the
+  estimate, rest target at the estimate) held two_link 35-50 N, and all entries from 0.9 x the estimate up as candidates
+  with the burst's constant lookup uncapped held 54 N in 2 of 2 draws and 56 N in 1 of 2; the cap (below) stays for the
+  impulses' sake. Judging the candidates also from draws of the filter's covariance did not help (above). The rest of
+  the gap is the entries' own: they would need optimizing for a push seen late (cases that start under the zero-push
+  entry), which the shipped tables were not.
 - *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
   two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up

@@ -9,7 +9,7 @@ import pytest
 import mjbalance.table as table_mod
 from mjbalance.cli import main
 from mjbalance.compare import step_following
-from mjbalance.controllers import controller_names, make_controller
+from mjbalance.controllers import LimitGuard, controller_names, make_controller
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.models import load_model
 from mjbalance.online import OnlineConfig, OnlineController
@@ -57,9 +57,23 @@ def test_never_reads_the_push(one_link):
 
 
 def test_constant_push_follows_the_estimate(one_link):
+    """Without the predicted choice the entry is the table's at the estimate; with it, one of the balanced
+    entries from PREDICT_FLOOR x the estimate up, its desired state the rest target under (about) the estimate."""
+    from mjbalance.online import PREDICT_FLOOR, RESELECT_FRACTION
+
     table = _shipped_table("one_link")
     p = Push("constant", 20.0, 1, "head")
-    ctl = make_controller("online", one_link, p)
+    predicted = make_controller("online", one_link, p)
+    simulate(one_link, predicted, [p], config=SimConfig(horizon_s=1.5, nthread=1))
+    est = predicted.history[0][-1]
+    gains, xd = predicted.choose(0, est)
+    sizes = [e["size"] for e in table.balanced_entries("pinned", "constant", "head", 1)
+             if np.array_equal(np.asarray(e["gains"]), gains)]  # fmt: skip
+    assert predicted.predictions[0] > 0 and sizes and max(sizes) >= PREDICT_FLOOR * est.size
+    # (the choice is kept while the estimate stays within RESELECT_FRACTION of the force it was predicted for)
+    assert xd == pytest.approx(predicted.rest_target(gains, est.size, "head"), rel=RESELECT_FRACTION)
+
+    ctl = make_controller("online", one_link, p, predict_horizon_s=0.0)
     simulate(one_link, ctl, [p], config=SimConfig(horizon_s=1.5, nthread=1))
     est = ctl.history[0][-1]
     assert est.phase == "constant" and est.size == pytest.approx(20.0, rel=0.05)
@@ -84,7 +98,7 @@ def test_impulse_controller_is_held_then_released():
     # 12 N.s: a 120 N burst, above 1.5 x the constant frontier, so taken as an impulse from its onset (at 8 N.s the
     # burst is resisted as a constant push with the 55 N entry, and the robot falls: see online.py)
     p = Push("impulse", 12.0, 1, "head")
-    ctl = OnlineController(bm, table, OnlineConfig(hold_s=0.5))
+    ctl = OnlineController(bm, table, OnlineConfig(hold_s=0.5, predict_horizon_s=0.0))  # the entry at the size
     simulate(bm, ctl, [p], config=SimConfig(horizon_s=1.5, nthread=1))
     det = ctl.estimators[0].detector
     assert det.events and det.events[0]["kind"] == "impulse"
@@ -102,6 +116,15 @@ def test_impulse_controller_is_held_then_released():
     assert np.array_equal(g, want.gains) and not np.any(xd)
     g_after, _ = ctl.choose(0, after[-1])
     assert np.array_equal(g_after, ctl._none.gains)
+    # with the predicted choice the held gains are one impulse entry of the chain, the same through the hold
+    pred = OnlineController(bm, table, OnlineConfig(hold_s=0.5))
+    simulate(bm, pred, [p], config=SimConfig(horizon_s=1.5, nthread=1))
+    held = [e for e in pred.history[0] if e.phase == "impulse"]
+    chain = [np.asarray(e["gains"]) for e in table.balanced_entries("pinned", "impulse", "head", 1)]
+    chosen = [pred.choose(0, e)[0] for e in held[:20]]
+    assert held and pred.predictions[0] > 0
+    assert any(np.array_equal(chosen[0], g) for g in chain)
+    assert all(np.array_equal(c, chosen[0]) for c in chosen)
 
 
 STEPS = ("step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1", "step:-10>-20@head,t=1")
@@ -183,7 +206,6 @@ def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bu
     """``--no-limit-guard``, ``--burst-entries`` and ``--predict-horizon`` reach the OnlineConfig of every online run
     (the controller is captured, not simulated)."""
     import mjbalance.compare as compare_mod
-    from mjbalance.controllers import LimitGuard
 
     seen = []
 
@@ -249,16 +271,21 @@ def test_rest_target_follows_a_push_inside_the_dead_band():
 def test_multi_link_bursts_wait_for_three_sigma():
     """With two links and more the controller acts on a burst only at 3 standard deviations: at 0.5 sigma the
     prior's 60 N uncertainty turns encoder noise into leans that fell three_link at 1-2 N pushes within 0.5 s
-    (seeded, the same draws). Measured with the constant entries during the burst (``burst_entries=False``) and
-    without the joint-limit guard (``limit_guard=None``): with the shipped burst entries, or with the guard, 0.5 sigma
-    holds all 16 as well."""
+    (seeded, the same draws). Measured with the constant entries during the burst (``burst_entries=False``),
+    without the joint-limit guard (``limit_guard=None``), the predicted choice and the rule that the bank's sites
+    agree on the direction: with the shipped burst entries, or with the guard, 0.5 sigma holds all 16 as well."""
     from mjbalance.online import SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS
+
+    class Unguarded(OnlineController):
+        def _sites_agree(self, case, direction):
+            return True
 
     bm = load_model("three_link", "pinned")
     pushes = [Push("constant", 2.0, 1, "head")] * 16
     counts = {}
     for sigma in (SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS):
-        ctl = OnlineController(bm, None, OnlineConfig(seed=0, burst_entries=False, limit_guard=None))
+        config = OnlineConfig(seed=0, burst_entries=False, limit_guard=None, predict_horizon_s=0.0)
+        ctl = Unguarded(bm, None, config)
         assert ctl.significant_sigma == SIGNIFICANT_SIGMA_LINKS
         ctl.significant_sigma = sigma
         counts[sigma] = int(simulate(bm, ctl, pushes, config=SimConfig(horizon_s=1.0, nthread=1)).balanced.sum())
@@ -268,7 +295,6 @@ def test_multi_link_bursts_wait_for_three_sigma():
 
 def test_limit_guard_is_a_one_sided_spring_damper_inside_its_band():
     """tau = k max(0, lo + band - p) - k max(0, p - hi + band), p = q + T qd: zero inside, linear in the intrusion."""
-    from mjbalance.controllers import LimitGuard
 
     guard = LimitGuard(stiffness_nm_per_rad=1000.0, lookahead_s=0.05, band_rad=0.005)
     ranges = np.array([[-0.52, 0.79], [-0.01, 1.87]])
@@ -289,7 +315,6 @@ def test_limit_guard_is_a_one_sided_spring_damper_inside_its_band():
 
 
 def test_the_registry_builder_sets_every_online_config_field(one_link):
-    from mjbalance.controllers import LimitGuard
 
     assert make_controller("online", one_link).online == OnlineConfig()
     assert make_controller("online", one_link).online.limit_guard == LimitGuard()
@@ -301,14 +326,15 @@ def test_the_registry_builder_sets_every_online_config_field(one_link):
 @pytest.mark.slow
 def test_limit_guard_keeps_four_link_small_impulses_off_the_knee_stop():
     """four_link, 2 N.s at the head, 0.1 degree encoders, 8 seeded draws, 6 s: without the guard the recovery
-    overshoots the knee past its stop (-0.01 rad, 0.5-0.7 s) in most draws; with it every draw is recovered."""
+    overshoots the knee past its stop (-0.01 rad, 0.5-0.7 s) in most draws; with it every draw is recovered.
+    Measured without the predicted choice (which alone keeps 7 of the 8 off the stop; with the guard 8)."""
     from mjbalance.maxpush import verify_config
 
     bm = load_model("four_link", "pinned")
     pushes = [Push("impulse", 2.0, 1, "head")] * 8
     held, reasons = {}, {}
     for guarded in (True, False):
-        config = OnlineConfig(seed=0) if guarded else OnlineConfig(seed=0, limit_guard=None)
+        config = OnlineConfig(seed=0, predict_horizon_s=0.0, limit_guard=LimitGuard() if guarded else None)
         r = simulate(bm, OnlineController(bm, None, config), pushes, config=verify_config(6.0))
         held[guarded], reasons[guarded] = int(r.balanced.sum()), set(r.fail_reason) - {""}
     assert held[True] == len(pushes), reasons[True]
