@@ -382,8 +382,7 @@ class OnlineController(EstimatingController):
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        sites = self.table.sites(self.foot, kind)
-        near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
+        near = self._nearest_site(kind, site)
         if near is None:
             return self._none.gains, np.zeros(2 * self.bm.n_joints)
         size_near = size * height / self.bm.site_height_m(near)
@@ -497,12 +496,12 @@ class OnlineController(EstimatingController):
         sizes = [force_n] if burst is None else sorted({burst[0], force_n})
         options = [choice]
         for f in sizes:
-            for entry_gains in self._candidate_gains(f, direction, site):
+            for entry_gains in self._candidate_gains("constant", direction, site, PREDICT_FLOOR * f):
                 target = self.rest_target(entry_gains, direction * f, site)
                 if target is not None:
                     options.append((entry_gains, target))
         hypotheses = [Hypothesis(Push("constant", force_n, direction, site),
-                                 self.rest_target_posture(direction * force_n, site))]  # fmt: skip
+                                 self._rest_state(direction * force_n, site))]  # fmt: skip
         if burst is not None:  # the impulse entry as a candidate, and the push ending 0.1 s after its onset
             imp_gains, _ = self._lookup(case, "impulse", burst[1], direction, site)
             upright = self.rest_target(imp_gains)
@@ -536,13 +535,7 @@ class OnlineController(EstimatingController):
             if last[3] or est.time_s - last[1] < RESELECT_MAX_S:
                 return last[2]
         n = self.bm.n_joints
-        sites = self.table.sites(self.foot, "impulse")
-        height = self.bm.site_height_m(held[2])
-        near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
-        es = self.table.balanced_entries(self.foot, "impulse", near, held[1]) if near else []
-        if len(es) > PREDICT_CANDIDATES:
-            es = [es[i] for i in np.unique(np.round(np.linspace(0, len(es) - 1, PREDICT_CANDIDATES)).astype(int))]
-        options = [choice] + [(np.asarray(e["gains"], float), np.zeros(2 * n)) for e in es]
+        options = [choice] + [(g, np.zeros(2 * n)) for g in self._candidate_gains("impulse", held[1], held[2])]
         safe = True
         if len(options) > 1:
             cands = []
@@ -557,23 +550,25 @@ class OnlineController(EstimatingController):
         self._impulse_choice[case] = (held, est.time_s, choice, safe)
         return choice
 
-    def _candidate_gains(self, force_n: float, direction: int, site: str) -> list[np.ndarray]:
-        """Gains of up to ``PREDICT_CANDIDATES`` balanced constant entries from ``PREDICT_FLOOR`` x the force up
-        (at the nearest site with entries, the force scaled to the same ankle moment), spread evenly."""
-        sites = self.table.sites(self.foot, "constant")
-        if not sites:
-            return []
+    def _nearest_site(self, kind: str, site: str) -> str | None:
+        """The site with ``kind`` entries (for this foot) nearest in height to ``site``; None if there is none."""
+        sites = self.table.sites(self.foot, kind)
         height = self.bm.site_height_m(site)
-        near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height))
-        f_near = force_n * height / self.bm.site_height_m(near)
-        es = [e for e in self.table.balanced_entries(self.foot, "constant", near, direction)
-              if e["size"] >= PREDICT_FLOOR * f_near]  # fmt: skip
+        return min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
+
+    def _candidate_gains(self, kind: str, direction: int, site: str, floor: float = 0.0) -> list[np.ndarray]:
+        """Gains of up to ``PREDICT_CANDIDATES`` balanced ``kind`` entries of size ``floor`` and up (a size at
+        ``site``; at the nearest site with entries, scaled to the same ankle moment), spread evenly over them."""
+        near = self._nearest_site(kind, site)
+        if near is None:
+            return []
+        floor_near = floor * self.bm.site_height_m(site) / self.bm.site_height_m(near)
+        es = [e for e in self.table.balanced_entries(self.foot, kind, near, direction) if e["size"] >= floor_near]
         if len(es) > PREDICT_CANDIDATES:
-            idx = np.unique(np.round(np.linspace(0, len(es) - 1, PREDICT_CANDIDATES)).astype(int))
-            es = [es[i] for i in idx]
+            es = [es[i] for i in np.unique(np.round(np.linspace(0, len(es) - 1, PREDICT_CANDIDATES)).astype(int))]
         return [np.asarray(e["gains"], float) for e in es]
 
-    def rest_target_posture(self, force_n: float, site: str) -> np.ndarray:
+    def _rest_state(self, force_n: float, site: str) -> np.ndarray:
         """The state (2n,) the closed loop should rest at under ``force_n`` at ``site``: the least-effort posture
         ``limit_margin_rad`` inside the ranges (upright's rest posture where there is none)."""
         q = cached_equilibrium_posture(self.bm.name, float(force_n), site, self.online.limit_margin_rad)
@@ -624,9 +619,7 @@ class OnlineController(EstimatingController):
         """The largest balanced constant entry at the site with entries nearest to ``site`` (0 if none)."""
         key = (site, direction)
         if key not in self._frontiers:
-            sites = self.table.sites(self.foot, "constant")
-            height = self.bm.site_height_m(site)
-            near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - height)) if sites else None
+            near = self._nearest_site("constant", site)
             es = self.table.balanced_entries(self.foot, "constant", near, direction) if near else []
             self._frontiers[key] = es[-1]["size"] if es else 0.0
         return self._frontiers[key]
