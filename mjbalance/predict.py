@@ -6,8 +6,9 @@ the push has already moved, and during a burst it does not yet know whether the 
 stay (a constant push). So it does not take the entry at the estimated size on faith: it simulates each candidate
 controller (gains and desired state) from the *estimated* state under each push the estimate still allows
 (``Hypothesis``), on the filter's own pinned model, and takes the best (``best_candidate``): the one that keeps
-balance under the most hypotheses, then, where every hypothesis is kept, the least cost (the paper's, from the rest
-posture of each hypothesis), and where some are lost, the latest failure.
+balance under the most hypotheses; then under the most of those the caller must not lose (the push staying); then,
+where some are lost, the latest failure; then the least cost (the paper's, from the rest posture of each
+hypothesis).
 
 All candidates x hypotheses are one batched ``sim.simulate`` call. ``online.OnlineController`` builds the candidates
 (the table's entries at and above the estimate) and decides when to choose again.
