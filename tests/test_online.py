@@ -189,10 +189,17 @@ def test_burst_constant_cap_limits_the_constant_lookup_during_a_burst():
             OnlineConfig(burst_constant_cap=bad)
 
 
-def test_compare_refuses_a_bad_burst_cap_before_simulating(capsys):
-    assert main(["compare", "--models", "one_link", "--burst-constant-cap", "2"]) == 2
+@pytest.mark.parametrize(
+    "flag, value, message",
+    [
+        ("--burst-constant-cap", "2", "burst_constant_cap must be in (0, 1.5]"),
+        ("--predict-horizon", "-1", "predict_horizon_s must be in [0, 10] s"),
+    ],
+)
+def test_compare_refuses_bad_online_settings_before_simulating(capsys, flag, value, message):
+    assert main(["compare", "--models", "one_link", flag, value]) == 2
     err = capsys.readouterr().err
-    assert "burst_constant_cap must be in (0, 1.5]" in err and "Traceback" not in err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize(
