@@ -75,9 +75,12 @@ moves by ``RESELECT_FRACTION``, when the last choice was predicted to fall under
 ``RESELECT_MAX_S`` while the robot moves, never more often than ``RESELECT_MIN_S``. After a detected impulse the held
 entry is chosen the same way, among the entry at the estimated size and up to ``PREDICT_CANDIDATES`` impulse entries
 spread over the chain, with no push, once per impulse and again while the choice is predicted to fall (the estimated
-size is rough: the integral runs until the end is seen). **Sites that disagree**: in a burst's first periods two filters
-of the bank can both be sure of opposite directions (two_link, -33 N at the head: at 0.04-0.07 s the hip's filter, then
-the likelier, says +33 N, the head's -31 N); a burst is acted on only when no filter with probability
+size is rough: the integral runs until the end is seen). Measured afterwards (``mjbalance.compare`` with this step
+replaced by the entry at the estimate, seed 0): it does not pay: four_link +1 impulses 16.53 N.s without it against
+16.12 with it, two_link -1 impulses 12.14 against 12.05, two_link +1 the same (16.38). The comparison rows below were
+measured with it on, so it stays until every row is measured without it. **Sites that disagree**: in a burst's first
+periods two filters of the bank can both be sure of opposite directions (two_link, -33 N at the head: at 0.04-0.07 s the
+hip's filter, then the likelier, says +33 N, the head's -31 N); a burst is acted on only when no filter with probability
 ``AGREE_MIN_PROBABILITY`` or more is significantly sure of the other direction. What it fixes and what it does not
 (``mjbalance compare``, seed 0) is in the measured limits below. Tried and dropped: judging each candidate also from 4
 draws of the filter's covariance (two_link, 45-56 N: no push held that the plain prediction loses, 52 N lost, 2.5x
