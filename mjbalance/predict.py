@@ -16,14 +16,14 @@ All candidates x hypotheses are one batched ``sim.simulate`` call. ``online.Onli
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from mjbalance.errors import MjBalanceError
 from mjbalance.models import BalanceModel
 from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.sim import LinearFeedback, SimConfig, check_gains, check_state, simulate
 
 
 @dataclass(frozen=True)
@@ -47,22 +47,26 @@ class Hypothesis:
     switch_to: Candidate | None = None
 
 
-class SwitchingFeedback:
-    """tau = -K (x - x_d) per case, with K and x_d replaced per case at a given time (``np.inf``: never)."""
+@dataclass
+class SwitchingFeedback(LinearFeedback):
+    """``LinearFeedback`` whose gains and desired state are replaced per case at ``switch_s`` (``np.inf``: never) by
+    ``gains_after`` and ``desired_after``."""
 
-    def __init__(self, gains: np.ndarray, desired: np.ndarray, switch_s: np.ndarray, gains_after: np.ndarray,
-                 desired_after: np.ndarray) -> None:  # fmt: skip
-        self.gains, self.desired_state = gains, desired
-        self.switch_s, self.gains_after, self.desired_after = switch_s, gains_after, desired_after
+    switch_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    gains_after: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    desired_after: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def reset(self, n_cases: int) -> None:
-        if len(self.gains) != n_cases:
-            raise MjBalanceError(f"SwitchingFeedback holds {len(self.gains)} cases, simulate asked for {n_cases}")
+        super().reset(n_cases)
+        n = self.gains.shape[-2]
+        self.gains_after = check_gains(self.gains_after, n, n_cases)
+        self.desired_after = check_state(self.desired_after, n, n_cases, "desired state after the switch")
+        self.switch_s = np.broadcast_to(np.asarray(self.switch_s, float), (n_cases,))
 
     def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        after = (time_s >= self.switch_s - 1e-9)[:, None, None]
-        k = np.where(after, self.gains_after, self.gains)
-        xd = np.where(after[:, :, 0], self.desired_after, self.desired_state)
+        after = time_s >= self.switch_s - 1e-9
+        k = np.where(after[:, None, None], self.gains_after, self.gains)
+        xd = np.where(after[:, None], self.desired_after, self.desired_state)
         return -np.einsum("cij,cj->ci", k, np.concatenate([q, qd], axis=1) - xd)
 
 

@@ -194,12 +194,13 @@ class SimResult:
         }
 
 
-_BATCHES: dict[tuple[int, int, int], mujoco.batch.Batch] = {}
+_BATCHES: dict[tuple[int, int, int, int], mujoco.batch.Batch] = {}
 
 
-def _batch(model: mujoco.MjModel, n_cases: int, nthread: int) -> mujoco.batch.Batch:
-    """A persistent batch for this model and size, reused across calls (creating one allocates n MjData)."""
-    key = (id(model), n_cases, nthread)
+def _batch(model: mujoco.MjModel, n_cases: int, nthread: int, slot: int = 0) -> mujoco.batch.Batch:
+    """A persistent batch for this model and size, reused across calls (creating one allocates n MjData); ``slot``
+    tells apart batches of the same key that are stepped at once (a simulation inside a controller)."""
+    key = (id(model), n_cases, nthread, slot)
     batch = _BATCHES.get(key)
     if batch is None or batch.model is not model:
         if len(_BATCHES) > 16:
@@ -215,11 +216,11 @@ _IN_USE: set[int] = set()
 
 @contextlib.contextmanager
 def _claimed_batch(model: mujoco.MjModel, n_cases: int, nthread: int) -> Iterator[mujoco.batch.Batch]:
-    """The persistent batch for this model and size, or a fresh one while that one is stepping: a controller may
-    itself simulate (``online``'s predicted choice) with the same model and number of cases."""
-    batch = _batch(model, n_cases, nthread)
-    if id(batch) in _IN_USE:
-        batch = mujoco.batch.Batch(model, n_cases, nthread, persistent=True)
+    """The persistent batch for this model and size that no ``simulate`` is stepping now: a controller may itself
+    simulate (``online``'s predicted choice) with the same model and number of cases, and gets the next slot's."""
+    slot = 0
+    while id(batch := _batch(model, n_cases, nthread, slot)) in _IN_USE:
+        slot += 1
     _IN_USE.add(id(batch))
     try:
         yield batch
