@@ -432,10 +432,7 @@ class OnlineController(EstimatingController):
             if held is None:
                 phase = "none"
             else:
-                choice = self._lookup(case, "impulse", held[0], held[1], held[2])
-                if self.online.predict_horizon_s > 0:
-                    choice = self._predicted_impulse(case, est, held, choice)
-                return choice
+                return self._held_choice(case, est, held)
         confident = est.force_std_n <= CONFIDENT_STD_FRACTION * abs(est.force_n) + CONFIDENT_STD_N
         last = self._last_constant[case]
         if not confident and last is not None:
@@ -457,7 +454,7 @@ class OnlineController(EstimatingController):
         direction = 1 if est.force_n > 0 else -1
         projected = max(est.size, force * C.IMPULSE_DURATION_S)
         if held is not None and projected < held[0]:
-            return self._lookup(case, "impulse", held[0], held[1], held[2])  # a smaller burst during the hold
+            return self._held_choice(case, est, held)  # a smaller burst during the hold
         if force < self.significant_sigma * est.force_std_n or not self._sites_agree(case, direction):
             return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
         if self.online.burst_entries:
@@ -524,6 +521,14 @@ class OnlineController(EstimatingController):
             choice, safe = options[best], bool(p.survived[best] == len(hypotheses))
             self.predictions[case] += 1
         self._predicted[case] = (key, force_n, est.time_s, choice, safe)  # not safe: predicted again soon
+        return choice
+
+    def _held_choice(self, case: int, est: PushEstimate, held: tuple[float, int, str, float]) -> tuple:
+        """The controller of the held impulse: its entry, or with ``predict_horizon_s`` the predicted one. The same
+        during the whole hold, also while a smaller burst (the filter's rebound) is seen."""
+        choice = self._lookup(case, "impulse", held[0], held[1], held[2])
+        if self.online.predict_horizon_s > 0:
+            choice = self._predicted_impulse(case, est, held, choice)
         return choice
 
     def _predicted_impulse(

@@ -125,6 +125,13 @@ def test_impulse_controller_is_held_then_released():
     assert held and pred.predictions[0] > 0
     assert any(np.array_equal(chosen[0], g) for g in chain)
     assert all(np.array_equal(c, chosen[0]) for c in chosen)
+    # a smaller burst during the hold (the filter's rebound) keeps the predicted held gains, not the entry at the size
+    import dataclasses
+
+    at_size = table.lookup(bm, "impulse", pred._held[0][0], 1, site="head").gains
+    rebound = dataclasses.replace(held[0], phase="burst", force_n=-5.0, force_std_n=0.5, size=0.2, direction=-1)
+    assert not np.array_equal(chosen[0], at_size), "the case no longer tells the two apart"
+    assert np.array_equal(pred.choose(0, rebound)[0], chosen[0])
 
 
 STEPS = ("step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1", "step:-10>-20@head,t=1")
