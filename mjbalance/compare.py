@@ -12,6 +12,13 @@ balanced:
   Each case has its own encoder noise (seeded); the online controller never sees the true push.
 
 The ratio online / oracle is the issue's target (at least 0.9 for every model and kind).
+
+For one_link each row also gives ``detection_limited``: the largest push that the hardest brake recovers when it
+starts only once an *ideal* detector (push known but for the noise) sees it, at ``false_alarm`` per decision
+(``mjbalance.detection``, exact for one degree of freedom), its ratio to the oracle, and ``false_alarm_needed``: the
+false-alarm probability per decision at which an ideal detector would see 90% of the oracle's push by its braking
+deadline. Where the oracle reaches the physical bound (the constant rows), they show the 0.9 target to be beyond
+any controller that brakes on detection at 0.1 degree of noise.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from mjbalance.detection import FALSE_ALARM, detection_limited_max
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatorConfig
 from mjbalance.maxpush import RESOLUTION, VERIFY_HORIZON_S, grid_max, max_push, verify_config
@@ -57,6 +65,8 @@ class CompareConfig:
         burst_entries: the online controller's ``OnlineConfig.burst_entries``.
         limit_guard: the online controller with its default ``OnlineConfig.limit_guard`` (True) or none (False).
         predict_horizon_s: the online controller's ``OnlineConfig.predict_horizon_s`` (0: no predicted choice).
+        false_alarm: the ideal detector's false-alarm probability per decision for one_link's detection-limited max
+            (module docstring).
     """
 
     foot: str = "pinned"
@@ -73,6 +83,7 @@ class CompareConfig:
     burst_entries: bool = OnlineConfig.burst_entries
     limit_guard: bool = True
     predict_horizon_s: float = OnlineConfig.predict_horizon_s
+    false_alarm: float = FALSE_ALARM
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -85,6 +96,10 @@ class CompareConfig:
             raise MjBalanceError("compare needs 0 < resolution < 1 and a horizon > 0 s")
         if self.noise_deg < 0:
             raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
+        if not 0 < self.false_alarm < 1:
+            raise MjBalanceError(
+                f"false_alarm must be a probability strictly between 0 and 1, got {self.false_alarm!r}"
+            )
         OnlineConfig(burst_as=self.burst_as, burst_constant_cap=self.burst_constant_cap,
                      limit_margin_rad=self.limit_margin_rad,
                      predict_horizon_s=self.predict_horizon_s)  # its checks, up front  # fmt: skip
@@ -152,6 +167,12 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
                     rows.append(row)
                     continue
                 row["oracle"] = oracle.max
+                if bm.n_joints == 1 and config.noise_deg > 0 and oracle.max > 0:
+                    det = detection_limited_max(bm, kind, config.site, direction, config.noise_deg,
+                                                config.false_alarm, target=TARGET_RATIO * oracle.max)  # fmt: skip
+                    row["detection_limited"] = round(det["max"], 6)
+                    row["detection_limited_ratio"] = round(det["max"] / oracle.max, 4)
+                    row["false_alarm_needed"] = round(det["target"]["false_alarm_needed"], 4)
                 upper = max(oracle.max, lqr.max)
                 online = online_max_push(bm, kind, config.site, direction, table, upper, config)
                 row["online"] = round(online["max"], 6)
@@ -170,6 +191,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "burst_entries": config.burst_entries,
         "limit_guard": asdict(OnlineConfig.limit_guard) if config.limit_guard else None,
         "predict_horizon_s": config.predict_horizon_s,
+        "false_alarm": config.false_alarm,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,
@@ -182,7 +204,8 @@ def format_table(result: dict) -> str:
     lines = [
         f"max push at the {result['site']} ({result['foot']} foot), online with {result['noise_deg']} deg encoder "
         f"noise (seed {result['seed']}); target online >= {result['target_ratio']:.0%} of oracle",
-        f"{'model':<11} {'kind':<9} {'dir':>3} {'unit':<4} {'lqr':>8} {'oracle':>8} {'online':>8} {'ratio':>6}  met",
+        f"{'model':<11} {'kind':<9} {'dir':>3} {'unit':<4} {'lqr':>8} {'oracle':>8} {'online':>8} {'ratio':>6}  met"
+        f"  {'det.lim':>8}",
     ]
     for r in result["rows"]:
         if "error" in r:
@@ -196,8 +219,13 @@ def format_table(result: dict) -> str:
         met = {True: "yes", False: "NO", None: "-"}[r.get("target_met")]
         lines.append(
             f"{r['model']:<11} {r['kind']:<9} {r['direction']:>+3d} {r['unit']:<4} {num(r['lqr'])} "
-            f"{num(r.get('oracle'))} {num(r.get('online'))} {ratio}  {met}"
+            f"{num(r.get('oracle'))} {num(r.get('online'))} {ratio}  {met:<3}  {num(r.get('detection_limited'))}"
             + (f"  ({r['note']})" if r.get("note") else "")
+        )
+    if any("detection_limited" in r for r in result["rows"]):
+        lines.append(
+            f"det.lim (one_link): the largest push braked in time when an ideal detector sees it at false alarm "
+            f"{result.get('false_alarm', FALSE_ALARM):g} per decision (mjbalance detection)"
         )
     return "\n".join(lines)
 

@@ -10,7 +10,9 @@ pressure (CoP) on the sole and the ground force in the friction cone (both affin
 A push is recoverable iff the lean stops at an angle where the body can still be held statically and inside the
 joint range; the impulse is bisected on that test. A constant push that starts on the upright body is recoverable
 iff the upright body can be held at its start: the closed form ``tau_max / h`` (pinned), and with a foot also
-``(M g d_toe - m_f g x_f) / (h + h_ankle)`` (CoP) and ``mu M g`` (friction, the steady state).
+``(M g d_toe - m_f g x_f) / (h + h_ankle)`` (CoP) and ``mu M g`` (friction, the steady state). The same argument
+with no torque until a later start (``late_brake_recovered``) gives what a controller that brakes only once it has
+seen the push can recover (``mjbalance.detection``).
 
 ``trajopt`` (two_link to four_link, and one_link as its check): direct shooting over piecewise-constant joint
 torques (knots every ``knot_s``) within the torque limits, simulated with ``mujoco.batch`` on the pinned model like
@@ -263,7 +265,7 @@ def brake_interval(p: PendulumParams, theta: float, omega: float, force_n: float
     return (lo, hi) if lo <= hi else None
 
 
-def _holdable(p: PendulumParams, theta: float, force_n: float) -> bool:
+def holdable(p: PendulumParams, theta: float, force_n: float) -> bool:
     """Can the body be held at rest at this lean (pushed by force_n) within every limit?"""
     cx = _rotate(p.com_m, theta)[0]
     pz = _rotate(p.point_m, theta)[1]
@@ -276,46 +278,80 @@ def impulse_recovered(
     p: PendulumParams, impulse_ns: float, duration_s: float = C.IMPULSE_DURATION_S, max_time_s: float = 20.0
 ) -> tuple[bool, dict[str, float]]:
     """Does the hardest allowed brake stop the lean under this impulse at an angle where the body can be held?"""
-    force = impulse_ns / duration_s
+    return late_brake_recovered(p, "impulse", impulse_ns, 0.0, duration_s, max_time_s)
 
-    def rhs(t: float, y: np.ndarray, f: float) -> list[float]:
+
+def late_brake_recovered(
+    p: PendulumParams,
+    kind: str,
+    size: float,
+    brake_start_s: float = 0.0,
+    duration_s: float = C.IMPULSE_DURATION_S,
+    max_time_s: float = 20.0,
+) -> tuple[bool, dict[str, float]]:
+    """Zero ankle torque until ``brake_start_s``, the hardest brake the limits allow from then on: does the lean
+    stop at an angle where the body can be held (under the push while it still acts, and without it once an
+    impulse is over)?
+
+    ``size`` is N.s for an impulse (its force acts for ``duration_s``), N for a constant push (it acts throughout).
+    With one degree of freedom this is the best that any controller which does not brake before ``brake_start_s``
+    can do (the comparison argument of the module docstring: the hardest brake gives the lowest speed at every
+    angle). ``brake_start_s = 0`` is the exact bound's test. Returns (recovered, {t_stop_s, theta_stop_rad}).
+    """
+    if kind not in KINDS:
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
+    if not (math.isfinite(brake_start_s) and brake_start_s >= 0):
+        raise MjBalanceError(f"the brake start must be a finite time >= 0 s, got {brake_start_s!r}")
+    force = size / duration_s if kind == "impulse" else size
+    push_end_s = duration_s if kind == "impulse" else math.inf
+
+    def rhs(t: float, y: np.ndarray, f: float, braking: bool) -> list[float]:
         theta, omega = y
-        interval = brake_interval(p, theta, omega, f)
-        tau = interval[1] if interval is not None else 0.0  # infeasible states end the run (event below)
+        tau = 0.0
+        if braking:
+            interval = brake_interval(p, theta, omega, f)
+            tau = interval[1] if interval is not None else 0.0  # infeasible states end the run (event below)
         cx = _rotate(p.com_m, theta)[0]
         pz = _rotate(p.point_m, theta)[1]
         return [omega, (p.mass_kg * p.gravity_m_s2 * cx + f * pz - tau) / p.inertia_ankle_kgm2]
 
-    def stopped(t: float, y: np.ndarray, f: float) -> float:
-        return y[1]
+    def stopped(t: float, y: np.ndarray, f: float, braking: bool) -> float:
+        return y[1] if braking else 1.0
 
     stopped.terminal, stopped.direction = True, -1  # type: ignore[attr-defined]
 
-    def too_far(t: float, y: np.ndarray, f: float) -> float:
+    def too_far(t: float, y: np.ndarray, f: float, braking: bool) -> float:
         return p.lean_limit_rad - y[0]
 
     too_far.terminal = True  # type: ignore[attr-defined]
 
-    def infeasible(t: float, y: np.ndarray, f: float) -> float:
-        return 1.0 if brake_interval(p, y[0], y[1], f) is not None else -1.0
+    def infeasible(t: float, y: np.ndarray, f: float, braking: bool) -> float:
+        interval = brake_interval(p, y[0], y[1], f)
+        return 1.0 if interval is not None and (braking or interval[0] <= 0.0 <= interval[1]) else -1.0
 
     infeasible.terminal = True  # type: ignore[attr-defined]
     opts = {"rtol": 1e-10, "atol": 1e-12, "max_step": 0.01}
     events = [stopped, too_far] + ([] if p.pinned else [infeasible])
-    y0 = np.zeros(2)
-    phase1 = scipy.integrate.solve_ivp(rhs, (0.0, duration_s), y0, args=(force,), events=events, **opts)
-    t_end, y_end = phase1.t[-1], phase1.y[:, -1]
     info = {"t_stop_s": math.nan, "theta_stop_rad": math.nan}
-    if phase1.status == 1:  # an event ended the push phase
-        if phase1.t_events[0].size:  # stopped while still pushed: hold with the push on, then it ends
-            info.update(t_stop_s=float(t_end), theta_stop_rad=float(y_end[0]))
-            return bool(_holdable(p, y_end[0], force) and _holdable(p, y_end[0], 0.0)), info
-        return False, info
-    phase2 = scipy.integrate.solve_ivp(rhs, (t_end, max_time_s), y_end, args=(0.0,), events=events, **opts)
-    if phase2.status == 1 and phase2.t_events[0].size:
-        theta = float(phase2.y[0, -1])
-        info.update(t_stop_s=float(phase2.t[-1]), theta_stop_rad=theta)
-        return _holdable(p, theta, 0.0), info
+
+    def rests(theta: float, f: float) -> bool:  # held here, and still held once an impulse is over
+        return holdable(p, theta, f) and (kind == "constant" or holdable(p, theta, 0.0))
+
+    cuts = sorted({t for t in (brake_start_s, push_end_s) if 0.0 < t < max_time_s} | {max_time_s})
+    t0, y = 0.0, np.zeros(2)
+    for t1 in cuts:
+        braking = t0 >= brake_start_s - 1e-12
+        f = force if t0 < push_end_s - 1e-12 else 0.0
+        if braking and y[1] <= 0.0 and rests(y[0], f):  # at rest where it can be held (upright, a small push)
+            info.update(t_stop_s=t0, theta_stop_rad=float(y[0]))
+            return True, info
+        sol = scipy.integrate.solve_ivp(rhs, (t0, t1), y, args=(f, braking), events=events, **opts)
+        if sol.status == 1:  # an event ended the run
+            if sol.t_events[0].size:  # stopped: held there if the limits allow it
+                info.update(t_stop_s=float(sol.t[-1]), theta_stop_rad=float(sol.y[0, -1]))
+                return rests(float(sol.y[0, -1]), f), info
+            return False, info
+        t0, y = t1, sol.y[:, -1]
     return False, info
 
 

@@ -229,7 +229,8 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
     cmp = _module("mjbalance.compare")
     config = cmp.CompareConfig(directions=cfg.directions)
     result = cmp.compare(cfg.models, config)
-    header = ["model", "push", "dir", "LQR", "optimized, push known", "online (EKF)", "online / known", "target met"]
+    header = ["model", "push", "dir", "LQR", "optimized, push known", "online (EKF)", "online / known", "target met",
+              "braked on ideal detection"]  # fmt: skip
     table, notes = [], []
     for r in result["rows"]:
         if "error" in r:
@@ -237,7 +238,8 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
             continue
         met = {True: "yes", False: "no", None: "-"}[r.get("target_met")]
         table.append([r["model"], f"{r['kind']} ({r['unit']})", f"{r['direction']:+d}", r.get("lqr"),
-                      r.get("oracle"), r.get("online"), r.get("ratio"), met])  # fmt: skip
+                      r.get("oracle"), r.get("online"), r.get("ratio"), met,
+                      r.get("detection_limited", "-")])  # fmt: skip
         if r.get("note"):
             notes.append(f"{r['model']} {r['kind']} {r['direction']:+d}: {r['note']}")
     md = [
@@ -248,6 +250,14 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
         "",
         _md_table(header, table),
     ]
+    det = [r for r in result["rows"] if "detection_limited" in r]
+    if det:
+        md += ["", "*Braked on ideal detection* (one_link, exact; `mjbalance detection`): the largest push that the "
+               "hardest ankle brake recovers when it starts only once an ideal detector, told everything about the "
+               f"push but the noise, sees it at false alarm {result['false_alarm']:g} per decision. To see "
+               f"{result['target_ratio']:.0%} of the known-push max in time, that detector would have to accept "
+               "false alarms of " + ", ".join(f"{r['false_alarm_needed']:.2f} ({r['kind']} {r['direction']:+d})"
+                                              for r in det) + " per decision."]  # fmt: skip
     if notes:
         md += ["", "Not computed:", ""] + [f"- {n}" for n in notes]
     return Section("compare", _TITLES["compare"], data=result, markdown="\n".join(md))

@@ -28,6 +28,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "estimate",
     "compare",
     "limits",
+    "detection",
     "video",
     "figures",
     "report",

@@ -54,6 +54,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="online: the table entry for a constant push or a burst is the one whose closed loop, simulated this "
         "far ahead from the estimated state, is best, s (default %(default)s; 0: the entry at the estimate)",
     )
+    p.add_argument(
+        "--false-alarm",
+        type=float,
+        default=CompareConfig.false_alarm,
+        help="one_link: the ideal detector's false-alarm probability per decision for the detection-limited max "
+        "(default %(default)s)",
+    )
     p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
     add_json_flag(p)
@@ -79,6 +86,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         burst_entries=args.burst_entries,
         limit_guard=not args.no_limit_guard,
         predict_horizon_s=args.predict_horizon,
+        false_alarm=args.false_alarm,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)

@@ -1,0 +1,213 @@
+"""How early the encoders can show a push, and what braking only then leaves of one_link's bound.
+
+The online controller (``mjbalance.online``) cannot react to a push before its encoders show it, and the oracle
+(the table told the true push) reacts at once. This module measures the gap that no estimator can close, with an
+*ideal* detector: one that knows the push's kind, size, site, direction and onset, and only has to tell it from
+encoder noise. Every real estimator, which must also find those, is slower.
+
+- ``encoder_signal``: the joint angles the push adds at each control instant t_k = k T (k = 1, 2, ...) while the
+  robot has not reacted (zero joint torque; upright at rest without a push the angles stay zero, so this is the
+  whole difference between "push" and "no push").
+- ``matched_filter_snr``: d'(t_k) = sqrt(sum_{i <= k} |s(t_i)|^2) / sigma, for encoders with white Gaussian
+  noise of standard deviation sigma (``EstimatorConfig.noise_deg``, the noise the online controller is compared
+  with). For a known signal in white Gaussian noise the matched filter is the most powerful test (Neyman-Pearson):
+  deciding at t_k with false-alarm probability alpha it detects with probability Phi(d' - z_alpha), z_alpha =
+  Phi^-1(1 - alpha), and no detector does better.
+- ``detection_time_s``: the first control instant at which that probability reaches ``detection`` (default 0.5).
+- ``false_alarm_needed``: the false-alarm probability per decision that an ideal detector must accept to detect a
+  push, with probability ``detection``, by a given time: 1 - Phi(d' - Phi^-1(detection)).
+
+For one_link (one degree of freedom) ``limits.late_brake_recovered`` is exact: with no ankle torque before a start
+time and the hardest brake after, the lean is the slowest any such controller can get (the comparison argument of
+``mjbalance.limits``). From it:
+
+- ``braking_deadline_s``: the latest brake start that still recovers a push. Small-angle closed form for a
+  constant push on the pinned foot (tested): the lean obeys I theta'' = m g c theta + F h, so the free lean is
+  theta = (F h / m g c)(cosh w t - 1) with w = sqrt(m g c / I), and the braked one stops iff its state at the start
+  lies inside the stable manifold of the braked saddle, which gives t_deadline = ln(tau_max / (F h)) / w.
+- ``detection_limited_max``: the largest push recovered when the brake starts at the ideal detection time of that
+  push. A controller that brakes only on detection (the paper's Fig. 2: estimate, then look up) cannot recover a
+  larger one at that false-alarm rate; one that brakes on weaker evidence pays with false alarms (full ankle torque
+  on noise) at the rate ``false_alarm_needed`` gives.
+
+Two links and more have no such exact bound (their joints can trade a late start against a lean of the trunk;
+``mjbalance compare`` measures them), so the deadline and the detection-limited max are one_link's only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import norm
+
+from mjbalance import constants as C
+from mjbalance.errors import MjBalanceError
+from mjbalance.limits import KINDS, exact_one_link, late_brake_recovered, pendulum_params
+from mjbalance.models import BalanceModel
+from mjbalance.pushes import Push
+from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+FALSE_ALARM = 0.01
+"""Default false-alarm probability per decision of the ideal detector (one push seen at rest in 100 decisions)."""
+DETECTION = 0.5
+"""Default detection probability the ideal detector must reach (the median detection time)."""
+SIGNAL_HORIZON_S = 1.0
+"""How long the unreacting robot's encoder signal is simulated (every push of the tables is seen well before)."""
+_BISECT_REL_TOL = 1e-4
+"""Relative width at which the bisections of this module stop (far below the 1% of every max push)."""
+
+
+def _check_probability(name: str, value: float) -> None:
+    if not (math.isfinite(value) and 0.0 < value < 1.0):
+        raise MjBalanceError(f"{name} must be a probability strictly between 0 and 1, got {value!r}")
+
+
+def encoder_signal(bm: BalanceModel, push: Push, horizon_s: float = SIGNAL_HORIZON_S) -> np.ndarray:
+    """(k, n) joint angles (rad) at t_1 = T, t_2 = 2 T, ... under ``push`` with zero joint torque, until the horizon
+    or the first failure (a joint leaving its range), whichever comes first."""
+    n = bm.n_joints
+    zero = LinearFeedback(gains=np.zeros((1, n, 2 * n)), desired_state=np.zeros((1, 2 * n)))
+    r = simulate(bm, zero, [push], config=SimConfig(horizon_s=horizon_s, nthread=1, record=True))
+    q = r.q[0][1:]
+    if r.failed[0]:
+        q = q[: max(1, int(math.floor(r.fail_time_s[0] / C.CONTROL_PERIOD_S + 1e-9)))]
+    return q
+
+
+def matched_filter_snr(signal_rad: np.ndarray, noise_rad: float) -> np.ndarray:
+    """d'(t_k) for every k: the matched filter's signal-to-noise ratio with the samples up to t_k (module
+    docstring); ``signal_rad`` is (k, n) as ``encoder_signal`` gives it, ``noise_rad`` the encoder's standard
+    deviation."""
+    if not (math.isfinite(noise_rad) and noise_rad > 0):
+        raise MjBalanceError(f"encoder noise must be a finite number > 0 rad for a detection time, got {noise_rad!r}")
+    s = np.asarray(signal_rad, float)
+    return np.sqrt(np.cumsum(np.sum(s.reshape(len(s), -1) ** 2, axis=1))) / noise_rad
+
+
+def detection_time_s(
+    bm: BalanceModel,
+    push: Push,
+    noise_deg: float,
+    false_alarm: float = FALSE_ALARM,
+    detection: float = DETECTION,
+    horizon_s: float = SIGNAL_HORIZON_S,
+) -> float:
+    """The first control instant (s after the onset) at which an ideal detector sees ``push`` with probability
+    ``detection`` at ``false_alarm`` per decision; inf if not within the horizon."""
+    _check_probability("false_alarm", false_alarm)
+    _check_probability("detection", detection)
+    snr = matched_filter_snr(encoder_signal(bm, push, horizon_s), math.radians(noise_deg))
+    need = norm.isf(false_alarm) + norm.ppf(detection)
+    hit = np.flatnonzero(snr >= need)
+    return float((hit[0] + 1) * C.CONTROL_PERIOD_S) if hit.size else math.inf
+
+
+def false_alarm_needed(
+    bm: BalanceModel, push: Push, noise_deg: float, by_s: float, detection: float = DETECTION
+) -> tuple[float, float]:
+    """(false-alarm probability, d') of an ideal detector that sees ``push`` with probability ``detection`` at the
+    last control instant at or before ``by_s``; (1, 0) when no sample is taken by then."""
+    _check_probability("detection", detection)
+    k = int(math.floor(by_s / C.CONTROL_PERIOD_S + 1e-9))
+    if k < 1:
+        return 1.0, 0.0
+    snr = matched_filter_snr(encoder_signal(bm, push, max(by_s, C.CONTROL_PERIOD_S)), math.radians(noise_deg))
+    d = float(snr[min(k, len(snr)) - 1])
+    return float(norm.sf(d - norm.ppf(detection))), d
+
+
+def _one_link(bm: BalanceModel) -> None:
+    if bm.n_joints != 1:
+        raise MjBalanceError(
+            f"the braking deadline and the detection-limited max are exact for one_link only; {bm.name} has "
+            f"{bm.n_joints} joints (mjbalance compare measures the others)"
+        )
+
+
+def braking_deadline_s(bm: BalanceModel, kind: str, size: float, site: str = "head", direction: int = 1) -> float:
+    """one_link: the latest brake start (s after the onset) that still recovers the push (module docstring); nan if
+    not even braking at the onset does (the push is beyond the exact bound)."""
+    _one_link(bm)
+    p = pendulum_params(bm, site, direction)
+    if not late_brake_recovered(p, kind, size, 0.0)[0]:
+        return math.nan
+    lo, hi = 0.0, 0.05
+    while late_brake_recovered(p, kind, size, hi)[0]:
+        lo, hi = hi, 2 * hi
+        if hi > 60.0:
+            return math.inf  # never needs a brake (held with zero torque)
+    while hi - lo > _BISECT_REL_TOL * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if late_brake_recovered(p, kind, size, mid)[0] else (lo, mid)
+    return lo
+
+
+def detection_limited_max(
+    bm: BalanceModel,
+    kind: str,
+    site: str = "head",
+    direction: int = 1,
+    noise_deg: float = 0.1,
+    false_alarm: float = FALSE_ALARM,
+    detection: float = DETECTION,
+    grid_points: int = 20,
+    target: float | None = None,
+) -> dict:
+    """one_link: the largest push recovered when the hardest brake starts at the push's ideal detection time
+    (``detection_time_s``), with the exact bound beside it. A grid of ``grid_points`` sizes up to the exact bound,
+    then bisection below its first failure, to ``_BISECT_REL_TOL``.
+
+    Returns a JSON-ready dict: ``max``, ``unit``, ``exact_bound``, ``ratio`` (max / bound), ``detection_time_s`` (at
+    the max), the settings, and ``target``: for a push of ``target`` (default 0.9 x the bound), the braking
+    deadline and the false alarm an ideal detector must accept to see that push by then (``false_alarm_needed``)."""
+    _one_link(bm)
+    if kind not in KINDS:
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
+    if not (math.isfinite(noise_deg) and noise_deg > 0):
+        raise MjBalanceError(f"encoder noise must be a finite number > 0 degrees, got {noise_deg!r}")
+    _check_probability("false_alarm", false_alarm)
+    _check_probability("detection", detection)
+    if target is not None and not (math.isfinite(target) and target > 0):
+        raise MjBalanceError(f"the target push must be a finite size > 0, got {target!r}")
+    p = pendulum_params(bm, site, direction)
+    bound = exact_one_link(bm, kind, site, direction).bound
+
+    def seen_in_time(size: float) -> bool:
+        t = detection_time_s(bm, Push(kind, size, direction, site), noise_deg, false_alarm, detection)
+        return math.isfinite(t) and late_brake_recovered(p, kind, size, t)[0]
+
+    grid = np.linspace(0.0, bound, grid_points + 1)[1:]
+    ok = [seen_in_time(float(s)) for s in grid]
+    if all(ok):
+        lo, hi = bound, bound
+    else:
+        first = ok.index(False)
+        lo, hi = (float(grid[first - 1]) if first else 0.0), float(grid[first])
+        while hi - lo > _BISECT_REL_TOL * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if seen_in_time(mid) else (lo, mid)
+    target = 0.9 * bound if target is None else float(target)
+    deadline = braking_deadline_s(bm, kind, target, site, direction)
+    alarm, snr = (
+        (1.0, 0.0)
+        if math.isnan(deadline)
+        else false_alarm_needed(bm, Push(kind, target, direction, site), noise_deg, deadline, detection)
+    )
+    t_max = detection_time_s(bm, Push(kind, lo, direction, site), noise_deg, false_alarm, detection) if lo else 0.0
+    return {
+        "model": bm.name,
+        "foot": bm.foot_variant,
+        "kind": kind,
+        "site": site,
+        "direction": direction,
+        "unit": "N.s" if kind == "impulse" else "N",
+        "noise_deg": noise_deg,
+        "false_alarm": false_alarm,
+        "detection": detection,
+        "max": lo,
+        "exact_bound": bound,
+        "ratio": lo / bound if bound > 0 else None,
+        "detection_time_s": t_max,
+        "target": {"size": target, "brake_by_s": deadline, "snr": snr, "false_alarm_needed": alarm},
+    }
