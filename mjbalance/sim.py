@@ -395,7 +395,12 @@ def simulate(
                     active = active[~failed[active]]
             if k == n_steps:
                 break
-            # control: zero-order hold over the substeps
+            # control: zero-order hold over the substeps. A case that stopped stepping is shown to the controller as
+            # NaN, so a controller that works per case (the online estimator and its predictions) skips it.
+            if len(active) < n_cases:
+                stopped = np.ones(n_cases, dtype=bool)
+                stopped[active] = False
+                q, qd = np.where(stopped[:, None], np.nan, q), np.where(stopped[:, None], np.nan, qd)
             tau = np.clip(np.nan_to_num(controller.torques(t, q, qd)), -tau_max, tau_max)
             ctrl[:, act] = tau
             err = np.concatenate([q, qd], axis=1) - x_ref

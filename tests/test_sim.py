@@ -60,6 +60,30 @@ def test_batch_cases_are_independent(model_cache):
     assert mixed.failed[1] and not mixed.failed[0]
 
 
+def test_a_stopped_case_is_shown_to_the_controller_as_nan(model_cache):
+    """Once a case fails it stops stepping, and the controller sees NaN for it (so a per-case controller such as
+    the online estimator skips it) while the other cases' states stay finite; with ``stop_on_failure=False`` the
+    failed case keeps stepping and stays visible."""
+    bm = model_cache("one_link", "pinned")
+    k = solve_lqr(bm).gains
+
+    class Seen(LinearFeedback):
+        def torques(self, time_s, q, qd):
+            self.seen.append((time_s, np.isfinite(q).all(axis=1) & np.isfinite(qd).all(axis=1)))
+            return super().torques(time_s, q, qd)
+
+    pushes = [parse_push("impulse:2@head"), parse_push("impulse:60@head")]
+    for stop in (True, False):
+        ctl = Seen(np.stack([k, k]), np.zeros(2))
+        ctl.seen = []
+        r = simulate(bm, ctl, pushes, config=SimConfig(horizon_s=2.0, nthread=1, stop_on_failure=stop))
+        assert r.failed.tolist() == [False, True]
+        after = [finite for t, finite in ctl.seen if t > r.fail_time_s[1] + 1e-9]
+        before = [finite for t, finite in ctl.seen if t <= r.fail_time_s[1] - 1e-9]
+        assert after and all(f[0] for f in after) and all(f.all() for f in before)
+        assert all(f[1] for f in after) is (not stop) and any(f[1] for f in after) is (not stop)
+
+
 def test_zero_torque_falls_past_the_ankle_limit_unheld(model_cache):
     """The joint range is a state constraint only: the unactuated pendulum is reported at -0.52 rad and keeps
     falling (no stop holds it), until the body reaches the floor."""
