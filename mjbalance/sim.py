@@ -21,7 +21,7 @@ and why the case failed:
   rest, single samples up to 0.094 rad/s), while a fall or a swing at half the control rate (0.5 rad/s and more)
   keeps its speed over the whole window.
 
-A failed case stops stepping; it never stops the others.
+A failed case stops stepping (and the controller is shown NaN for it from then on); it never stops the others.
 """
 
 from __future__ import annotations
