@@ -35,7 +35,9 @@ error: three_link, 0.79 s.)
 it was an impulse (a short burst): its size is the integral of the estimated force over the burst. If it stays out
 longer, it is a constant push that the estimate follows. During a burst, before the kind is known, the running
 integral is the provisional impulse. The swing the other way right after an impulse (the filter correcting its
-velocities) is not a new push (``refractory_s``).
+velocities) is not a new push (``refractory_s``). Nor is the swing through zero that only a change of the bank's
+likeliest filter makes (another site's filter, of the other sign; two_link, -36 N at the head: the hip's filter read
++40 N at 0.04-0.06 s after the onset): it neither ends the burst nor adds to its integral.
 
 Measured limits (0.1 degree noise, seed 0): the size of an 8 N.s impulse is over-counted (about 12.5 N.s on
 two_link: the integral runs until the end is detected); one_link's impulses are classified as constant pushes (its
@@ -499,10 +501,12 @@ class PushDetector:
     burst_impulse_ns: float = 0.0
     last_impulse_ns: float = 0.0
     last_impulse_time_s: float = -math.inf
+    burst_site: str | None = None
     events: list[dict] = field(default_factory=list)
 
     def reset(self) -> None:
         self.phase = "none"
+        self.burst_site = None
         self.burst_start_s = 0.0
         self.burst_impulse_ns = 0.0
         self.last_impulse_ns = 0.0
@@ -512,7 +516,10 @@ class PushDetector:
     def band_n(self, force_std_n: float) -> float:
         return max(self.onset_force_n, self.onset_sigma * force_std_n)
 
-    def update(self, t_s: float, force_n: float, force_std_n: float, dt_s: float) -> str:
+    def update(self, t_s: float, force_n: float, force_std_n: float, dt_s: float, site: str | None = None) -> str:
+        """The phase after one estimate. ``site``: the site whose filter gave it (the bank's likeliest); during a
+        burst, an estimate of the other sign from another site's filter than the burst's is not taken as the swing
+        that ends the burst (nor added to its impulse): the likeliest filter changed, the push did not."""
         out = abs(force_n) > self.band_n(force_std_n)
         if self.phase in ("none", "impulse"):
             # the swing the other way right after an impulse is the filter's velocity correction, not a push
@@ -525,12 +532,17 @@ class PushDetector:
                 self.phase = "burst"
                 self.burst_start_s = t_s
                 self.burst_impulse_ns = force_n * dt_s
+                self.burst_site = site
         elif self.phase == "burst":
             lasted = t_s - self.burst_start_s >= MIN_BURST_PERIODS * dt_s - 1e-9
             if out and lasted and force_n * self.burst_impulse_ns < 0:
+                if site is not None and self.burst_site is not None and site != self.burst_site:
+                    return self.phase  # another site's filter, the other way: wait for the evidence to settle
                 out = False  # the estimate swung through zero: the burst is over (the swing is the correction)
             else:
                 self.burst_impulse_ns += force_n * dt_s
+                if out and site is not None:
+                    self.burst_site = site
             if not out:
                 if abs(self.burst_impulse_ns) < self.onset_force_n * MIN_BURST_PERIODS * dt_s:
                     self.phase = "none"  # a blip of a period or two: encoder noise, not a push
@@ -616,7 +628,8 @@ class PushEstimator:
         self._best = best
         f = self.filters[best]
         force, std = f.force_n, f.force_std_n
-        phase = self.detector.update(time_s, force, std, C.CONTROL_PERIOD_S)
+        site = f.location if self.site_observable else None
+        phase = self.detector.update(time_s, force, std, C.CONTROL_PERIOD_S, site)
         if phase in ("burst", "impulse"):
             signed = self.detector.burst_impulse_ns if phase == "burst" else self.detector.last_impulse_ns
             kind = "impulse"

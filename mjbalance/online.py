@@ -21,6 +21,9 @@ What is looked up, by the estimator's phase:
   push can be balanced, so it is taken as an impulse: the impulse entry for the larger of the impulse delivered so
   far (the running integral of the estimate) and the estimated force times the paper's 0.1 s impulse duration (what
   the burst will deliver if it is an impulse of the paper's kind), so the impulse gains fit from the onset.
+  A burst still on ``BURST_NOT_IMPULSE_S`` (0.16 s) after its detected start is no impulse of the paper's kind (its
+  end would have been seen by then): it gets the uncapped constant entry at the estimate (predicted as a constant
+  push) until the estimator declares it constant at 0.3 s. Measured in the limits below (*A burst's first 0.2 s*).
 - ``impulse`` (the burst ended within ``impulse_max_s``): the controller chosen for the detected impulse is **held for
   ``hold_s``** (default 2 s, about the time the table's impulse controllers take to bring the robot back upright),
   then the ``none`` controller again. A larger push during the hold takes over; a smaller burst or impulse during
@@ -148,13 +151,28 @@ here fixes the others):
   zero-push entry for a delay d and then the entry at the push (two_link): 35 and 45 N hold up to d = 0.05 s, 40 and 50
   N up to 0.03 s, and 54, 56 and 60 N fail already at d = 0.02 s: near the frontier the entries need the push within one
   control period. With the predicted choice (``mjbalance compare``, seed 0, all rows): two_link 49.7 N (0.825),
-  three_link 47.0 N (0.83), four_link 47.6 N (0.80); and two_link's -1 constant pushes 31.0 N (0.76, before 30.5).
-  Measured on single pushes before the full comparison, the gains of larger entries alone (the entry at 1.3 x the
-  estimate, rest target at the estimate) held two_link 35-50 N, and all entries from 0.9 x the estimate up as candidates
-  with the burst's constant lookup uncapped held 54 N in 2 of 2 draws and 56 N in 1 of 2; the cap (below) stays for the
-  impulses' sake. Judging the candidates also from draws of the filter's covariance did not help (above). The rest of
-  the gap is the entries' own: they would need optimizing for a push seen late (cases that start under the zero-push
-  entry), which the shipped tables were not.
+  three_link 47.0 N (0.83), four_link 47.6 N (0.80); and two_link's -1 constant pushes 31.0 N (0.76, before 30.5; 33.8 N
+  since *A burst's first 0.2 s*). Measured on single pushes before the full comparison, the gains of larger entries
+  alone (the entry at 1.3 x the estimate, rest target at the estimate) held two_link 35-50 N, and all entries from 0.9 x
+  the estimate up as candidates with the burst's constant lookup uncapped held 54 N in 2 of 2 draws and 56 N in 1 of 2;
+  the cap (below) stays for the impulses' sake. Judging the candidates also from draws of the filter's covariance did
+  not help (above). The rest of the gap is the entries' own: they would need optimizing for a push seen late (cases that
+  start under the zero-push entry), which the shipped tables were not.
+- *A burst's first 0.2 s* (two_link, -1; 15 Dec). two_link, -36 N constant at the head, seed 0: 0.04 s after the
+  burst's start the bank's likeliest filter changed from the head's (-40 N) to the hip's (+40 +/- 4 N). The detector
+  took that for the swing through zero that ends a burst, called it a 2 N.s impulse and started a new burst 0.03 s
+  later; meanwhile the controller held the impulse entry (+2 to +15 N.m at the ankle, the wrong way), and the new
+  burst was hedged between the impulse and the constant push (the impulse entry chosen) until it was declared
+  constant 0.3 s after its late start. The oracle's entry puts -50 N.m on the ankle from t = 0 and leans into the
+  push; by 0.19 s the online ankle was 0.024 rad and 0.13 rad/s behind it, and it fell at 1.1 s. Two changes: the
+  detector no longer ends a burst on a swing that only a change of site makes (``estimate.PushDetector.update``),
+  and a burst on for ``BURST_NOT_IMPULSE_S`` gets the uncapped constant entry. ``mjbalance compare --models
+  two_link`` (seed 0), before / both / the detector rule alone: +1 impulses 16.38 / 16.27 / 16.27 N.s (0.94, 0.935),
+  -1 impulses 12.05 / 12.39 / 12.39 N.s (0.868 -> 0.892), +1 constant 49.67 N all three, -1 constant 31.04 / 33.77
+  / 32.78 N (0.764 -> 0.831); one_link, three_link and four_link rows the same to the digit. Tried and dropped:
+  keeping the burst's controller while the estimate wavers (not significant, or the other sign from another
+  site's filter): no two_link row changed; keeping it through any sign flip cost one_link's -1 constant pushes
+  (32.09 -> 20.13 N: one_link acts on 0.5 sigma, and its first estimates may have the wrong sign).
 - *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
   two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up
@@ -173,7 +191,11 @@ here fixes the others):
   34.5 N push has moved the body 0.66 mrad (0.38 of one encoder's noise), and a least-squares fit of the push to
   all angles so far reaches 0.47 standard deviations at 0.03 s, 0.9 at 0.04 s, 2.2 at 0.06 s: acting that early
   means acting on an estimate that noise alone exceeds (either sign) with probability 0.6. Measured online at
-  34.5 N: 0 of 6 (each sign); 30-33 N: 1-5 of 6.
+  34.5 N: 0 of 6 (each sign); 30-33 N: 1-5 of 6. ``mjbalance.detection`` makes this exact (``mjbalance detection
+  --model one_link --kind constant``): 90% of the bound (34.25 N) needs the hardest brake from 0.032 s (closed form
+  ln(tau_max / F h) / sqrt(m g c / I)), when even an ideal detector (the push known but for the noise) has d' = 0.41,
+  so to see it by then half the time it must raise false alarms on 34% of its decisions; braking once it sees the
+  push at 1% false alarms recovers at most 30.23 N (0.79). ``mjbalance compare`` prints that max for one_link.
 """
 
 from __future__ import annotations
@@ -242,6 +264,11 @@ better from the state reached; the estimate itself is uncertain by a few percent
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
 10 N one): the predicted impulse hypothesis switches to the impulse entry then, as the controller will."""
+
+BURST_NOT_IMPULSE_S = C.IMPULSE_DURATION_S + IMPULSE_END_LAG_S
+"""A burst still on this long after its detected start is no impulse of the paper's kind (0.1 s; its end would have
+been seen ``IMPULSE_END_LAG_S`` after it): from then on it is looked up as the constant push it will be declared at
+``EstimatorConfig.impulse_max_s`` (0.3 s), without the burst's cap and the impulse hypothesis."""
 
 RESELECT_FRACTION = 0.03
 """The choice is predicted again when the estimated force moved by more than this fraction since the last one..."""
@@ -457,6 +484,18 @@ class OnlineController(EstimatingController):
             return self._held_choice(case, est, held)  # a smaller burst during the hold
         if force < self.significant_sigma * est.force_std_n or not self._sites_agree(case, direction):
             return self._none.gains, np.zeros(2 * self.bm.n_joints)  # not yet told from noise: stay upright
+        return self._burst_choice_for(case, est, force, direction, projected)
+
+    def _burst_choice_for(
+        self, case: int, est: PushEstimate, force: float, direction: int, projected: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A burst's controller once it is told from noise (module docstring, ``burst``)."""
+        start = self.estimators[case].detector.burst_start_s
+        if est.time_s - start > BURST_NOT_IMPULSE_S:  # no impulse of the paper's kind: resisted as a constant push
+            choice = self._lookup(case, "constant", force, direction, est.site)
+            if self.online.predict_horizon_s > 0:
+                choice = self._predicted_choice(case, est, choice, force, direction, None)
+            return choice
         if self.online.burst_entries:
             chosen = self._burst_lookup(case, force, direction, est.site, projected)
             if chosen is not None:

@@ -353,3 +353,53 @@ def test_limit_guard_keeps_four_link_small_impulses_off_the_knee_stop():
         held[guarded], reasons[guarded] = int(r.balanced.sum()), set(r.fail_reason) - {""}
     assert held[True] == len(pushes), reasons[True]
     assert held[False] <= len(pushes) // 2 and reasons[False] == {"joint_limit:knee"}
+
+
+def test_detector_does_not_end_a_burst_when_another_site_takes_over():
+    """A burst ends when its estimate swings through zero, but not when the bank's likeliest filter changes to
+    another site whose estimate has the other sign (two_link, -36 N at the head: the hip's filter read +40 N for
+    three periods): that period is neither an end nor part of the burst's impulse. Without sites, the old rule."""
+    from mjbalance.estimate import PushDetector
+
+    dt = 0.01
+    stream = [(-40.0, "head")] * 4 + [(40.0, "hip")] * 3 + [(-40.0, "head")] * 3
+    for with_sites in (True, False):
+        det = PushDetector(onset_force_n=4.0, onset_sigma=3.0, impulse_max_s=0.3)
+        phases, impulses = [], []
+        for k, (f, s) in enumerate(stream):
+            phases.append(det.update(k * dt, f, 1.0, dt, s if with_sites else None))
+            impulses.append(det.last_impulse_ns)
+        if with_sites:
+            assert phases == ["burst"] * len(stream)
+            assert det.burst_impulse_ns == pytest.approx(-40.0 * dt * 7)
+        else:  # the other sign ends the burst of four periods
+            assert phases[:5] == ["burst"] * 4 + ["impulse"] and impulses[4] == pytest.approx(-40.0 * dt * 4)
+
+
+def _burst_estimate(bm, time_s: float, force_n: float, std_n: float, site: str = "head"):
+    from mjbalance.estimate import PushEstimate
+
+    n = bm.n_joints
+    return PushEstimate(time_s=time_s, force_n=force_n, force_std_n=std_n, moment_nm=force_n * 1.3, site=site,
+                        site_observable=True, site_probabilities={site: 1.0}, phase="burst", kind="impulse",
+                        size=abs(force_n) * 0.05, direction=1 if force_n > 0 else -1, q=np.zeros(n),
+                        qd=np.zeros(n))  # fmt: skip
+
+
+def test_a_long_burst_is_looked_up_as_the_constant_push_it_is():
+    """During the first 0.16 s of a burst the constant lookup is capped (it may be an impulse); later a 0.1 s impulse
+    would have been seen to end, so the burst gets the uncapped constant entry at the estimate."""
+    from mjbalance.online import BURST_CONSTANT_CAP, BURST_NOT_IMPULSE_S
+
+    bm = load_model("two_link", "pinned")
+    ctl = OnlineController(bm, None, OnlineConfig(seed=0, predict_horizon_s=0.0))
+    frontier = ctl._constant_frontier("head", -1)
+    force = 0.9 * frontier
+    assert force > BURST_CONSTANT_CAP * frontier
+    for t, expected in ((0.1, BURST_CONSTANT_CAP * frontier), (BURST_NOT_IMPULSE_S + 0.03, force)):
+        ctl.reset(1)
+        det = ctl.estimators[0].detector
+        det.phase, det.burst_start_s = "burst", 0.0
+        gains, xd = ctl.choose(0, _burst_estimate(bm, t, -force, 1.0))
+        want = ctl._lookup(0, "constant", expected, -1, "head")
+        assert gains is want[0] and np.array_equal(xd, want[1])
