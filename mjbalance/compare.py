@@ -18,7 +18,8 @@ starts only once an *ideal* detector (push known but for the noise) sees it, at 
 (``mjbalance.detection``, exact for one degree of freedom), its ratio to the oracle, and ``false_alarm_needed``: the
 false-alarm probability per decision at which an ideal detector would see 90% of the oracle's push by its braking
 deadline. Where the oracle reaches the physical bound (the constant rows), they show the 0.9 target to be beyond
-any controller that brakes on detection at 0.1 degree of noise.
+any controller that brakes only once it has seen the push, unless it accepts that rate of false alarms (braking
+fully on noise).
 """
 
 from __future__ import annotations

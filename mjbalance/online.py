@@ -158,21 +158,24 @@ here fixes the others):
   the cap (below) stays for the impulses' sake. Judging the candidates also from draws of the filter's covariance did
   not help (above). The rest of the gap is the entries' own: they would need optimizing for a push seen late (cases that
   start under the zero-push entry), which the shipped tables were not.
-- *A burst's first 0.2 s* (two_link, -1; 15 Dec). two_link, -36 N constant at the head, seed 0: 0.04 s after the
-  burst's start the bank's likeliest filter changed from the head's (-40 N) to the hip's (+40 +/- 4 N). The detector
-  took that for the swing through zero that ends a burst, called it a 2 N.s impulse and started a new burst 0.03 s
-  later; meanwhile the controller held the impulse entry (+2 to +15 N.m at the ankle, the wrong way), and the new
-  burst was hedged between the impulse and the constant push (the impulse entry chosen) until it was declared
-  constant 0.3 s after its late start. The oracle's entry puts -50 N.m on the ankle from t = 0 and leans into the
-  push; by 0.19 s the online ankle was 0.024 rad and 0.13 rad/s behind it, and it fell at 1.1 s. Two changes: the
-  detector no longer ends a burst on a swing that only a change of site makes (``estimate.PushDetector.update``),
-  and a burst on for ``BURST_NOT_IMPULSE_S`` gets the uncapped constant entry. ``mjbalance compare --models
-  two_link`` (seed 0), before / both / the detector rule alone: +1 impulses 16.38 / 16.27 / 16.27 N.s (0.94, 0.935),
-  -1 impulses 12.05 / 12.39 / 12.39 N.s (0.868 -> 0.892), +1 constant 49.67 N all three, -1 constant 31.04 / 33.77
-  / 32.78 N (0.764 -> 0.831); one_link, three_link and four_link rows the same to the digit. Tried and dropped:
-  keeping the burst's controller while the estimate wavers (not significant, or the other sign from another
-  site's filter): no two_link row changed; keeping it through any sign flip cost one_link's -1 constant pushes
-  (32.09 -> 20.13 N: one_link acts on 0.5 sigma, and its first estimates may have the wrong sign).
+- *A burst's first 0.2 s* (two_link, -1; 15 Dec). two_link, -36 N constant at the head, seed 0: 0.04 s after the burst's
+  start the bank's likeliest filter changed from the head's (-40 N) to the hip's (+40 +/- 4 N). The detector took that
+  for the swing through zero that ends a burst, called it a 2 N.s impulse and started a new burst 0.03 s later;
+  meanwhile the controller held the impulse entry (+2 to +15 N.m at the ankle, the wrong way), and the new burst was
+  hedged between the impulse and the constant push (the impulse entry chosen) until it was declared constant 0.3 s after
+  its late start. The oracle's entry puts -50 N.m on the ankle from t = 0 and leans into the push; by 0.19 s the online
+  ankle was 0.024 rad and 0.13 rad/s behind it, and it fell at 1.1 s. Two changes: the detector no longer ends a burst
+  on a swing that only a change of site makes (``estimate.PushDetector.update``), and a burst on for
+  ``BURST_NOT_IMPULSE_S`` gets the uncapped constant entry. ``mjbalance compare --models two_link`` (seed 0), before /
+  both / the detector rule alone: +1 impulses 16.38 / 16.27 / 16.27 N.s (0.94, 0.935), -1 impulses 12.05 / 12.39 / 12.39
+  N.s (0.868 -> 0.892), +1 constant 49.67 N all three, -1 constant 31.04 / 33.77 / 32.78 N (0.764 -> 0.831); one_link,
+  three_link and four_link rows the same to the digit. Tried and dropped: keeping the burst's controller once acted on,
+  while the estimate is no longer significant or has the other sign: no two_link row changed, and one_link's -1 constant
+  pushes fell from 32.09 to 20.13 N (one_link acts on 0.5 sigma, and its first estimates may have the wrong sign);
+  keeping it only while the sites disagree or another site's filter reads the other way: no row of any model changed.
+  What is left of two_link's -1 impulse gap is encoder noise during the burst (the torques alternate from one period to
+  the next where the oracle's are smooth): 12.2-13.8 N.s (5 sizes, one draw each) hold 5 of 5 with 0.001 and 0.02 degree
+  of noise, 3 of 5 with 0.05 degree (a probe, not shipped).
 - *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
   two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up
