@@ -169,13 +169,17 @@ here fixes the others):
   ``BURST_NOT_IMPULSE_S`` gets the uncapped constant entry. ``mjbalance compare --models two_link`` (seed 0), before /
   both / the detector rule alone: +1 impulses 16.38 / 16.27 / 16.27 N.s (0.94, 0.935), -1 impulses 12.05 / 12.39 / 12.39
   N.s (0.868 -> 0.892), +1 constant 49.67 N all three, -1 constant 31.04 / 33.77 / 32.78 N (0.764 -> 0.831); one_link,
-  three_link and four_link rows the same to the digit. Tried and dropped: keeping the burst's controller once acted on,
-  while the estimate is no longer significant or has the other sign: no two_link row changed, and one_link's -1 constant
-  pushes fell from 32.09 to 20.13 N (one_link acts on 0.5 sigma, and its first estimates may have the wrong sign);
-  keeping it only while the sites disagree or another site's filter reads the other way: no row of any model changed.
-  What is left of two_link's -1 impulse gap is encoder noise during the burst (the torques alternate from one period to
-  the next where the oracle's are smooth): 12.2-13.8 N.s (5 sizes, one draw each) hold 5 of 5 with 0.001 and 0.02 degree
-  of noise, 3 of 5 with 0.05 degree (a probe, not shipped).
+  three_link and four_link rows the same to the digit. Seed 1 (-1 only): impulses 12.90 N.s with and without, constant
+  34.02 against 31.04 N. But the comparison runs one draw per size, and with 6 draws per size (a probe, seed 0, run
+  alternately with the code before) the rules change little: -1 constant 32, 34, 36 N held 6, 3, 2 of 6 with and without
+  them; -1 impulses 12, 12.5, 13 N.s 6, 2, 1 of 6 with and 6, 2, 2 without. So the comparison's gains are within the
+  draw-to-draw spread; the rules stay because they fix what the trace showed. Tried and dropped: keeping the burst's
+  controller once acted on, while the estimate is no longer significant or has the other sign: no two_link row changed,
+  and one_link's -1 constant pushes fell from 32.09 to 20.13 N (one_link acts on 0.5 sigma, and its first estimates may
+  have the wrong sign); keeping it only while the sites disagree or another site's filter reads the other way: no row of
+  any model changed. What is left of two_link's -1 impulse gap is encoder noise during the burst (the torques alternate
+  from one period to the next where the oracle's are smooth): 12.2-13.8 N.s (5 sizes, one draw each) hold 5 of 5 with
+  0.001 and 0.02 degree of noise, 3 of 5 with 0.05 degree (a probe, not shipped).
 - *Constant entries near the frontier, used for a burst* (two_link, +1). The tables of 14 Dec 19:30 UTC carry
   two_link's constant frontier from 46 to 60.2 N (generate.sh steps 5-6). A burst of up to 1.5 x the frontier is
   now resisted with those entries, which lean far into a push that stays: a 5 N.s impulse (a 50 N burst) looked up
