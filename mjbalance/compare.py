@@ -9,7 +9,9 @@ balanced:
   grid of ``ONLINE_GRID_POINTS`` sizes up to ``ONLINE_GRID_TOP`` x the larger of the oracle's and LQR's max in
   one batch, then bisection to ``resolution`` between the last recovered grid size and the first failed one.
   Every grid size below the answer is recovered; the grid is 5.5% of the top apart, where ``maxpush``'s is 1%.
-  Each case has its own encoder noise (seeded); the online controller never sees the true push.
+  Each case has its own encoder noise (seeded); the online controller never sees the true push. With ``draws`` > 1
+  every size is run with that many encoder-noise draws and counts as recovered only if every draw recovers (the
+  online max then holds for all of them; one draw, the default, leaves the max to that draw's luck near the edge).
 
 The ratio online / oracle is the issue's target (at least 0.9 for every model and kind).
 
@@ -68,6 +70,7 @@ class CompareConfig:
         predict_horizon_s: the online controller's ``OnlineConfig.predict_horizon_s`` (0: no predicted choice).
         false_alarm: the ideal detector's false-alarm probability per decision for one_link's detection-limited max
             (module docstring).
+        draws: encoder-noise draws per online size; a size is recovered only if every draw is (module docstring).
     """
 
     foot: str = "pinned"
@@ -85,6 +88,7 @@ class CompareConfig:
     limit_guard: bool = True
     predict_horizon_s: float = OnlineConfig.predict_horizon_s
     false_alarm: float = FALSE_ALARM
+    draws: int = 1
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -97,6 +101,8 @@ class CompareConfig:
             raise MjBalanceError("compare needs 0 < resolution < 1 and a horizon > 0 s")
         if self.noise_deg < 0:
             raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
+        if isinstance(self.draws, bool) or not isinstance(self.draws, int) or self.draws < 1:
+            raise MjBalanceError(f"draws must be a whole number >= 1, got {self.draws!r}")
         if not 0 < self.false_alarm < 1:
             raise MjBalanceError(
                 f"false_alarm must be a probability strictly between 0 and 1, got {self.false_alarm!r}"
@@ -107,8 +113,8 @@ class CompareConfig:
 
 
 def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
-    """Whether the online controller recovers each size (``maxpush``'s rule: no failure, at rest at the end; all
-    sizes in one batch)."""
+    """Whether the online controller recovers each size (``maxpush``'s rule: no failure, at rest at the end) in
+    every one of ``config.draws`` encoder-noise draws; all sizes and draws in one batch."""
 
     sizes = np.asarray(sizes, float)
     est = EstimatorConfig(noise_deg=config.noise_deg)
@@ -126,8 +132,9 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
         ),  # fmt: skip
         est,
     )
-    pushes = [Push(kind, float(s), direction, site) for s in sizes]
-    return simulate(bm, ctl, pushes, config=verify_config(config.horizon_s)).balanced
+    pushes = [Push(kind, float(s), direction, site) for s in sizes] * config.draws
+    balanced = simulate(bm, ctl, pushes, config=verify_config(config.horizon_s)).balanced
+    return balanced.reshape(config.draws, len(sizes)).all(axis=0)
 
 
 def online_max_push(bm, kind: str, site: str, direction: int, table, upper: float, config: CompareConfig) -> dict:
@@ -193,6 +200,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "limit_guard": asdict(OnlineConfig.limit_guard) if config.limit_guard else None,
         "predict_horizon_s": config.predict_horizon_s,
         "false_alarm": config.false_alarm,
+        "draws": config.draws,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,
@@ -204,7 +212,8 @@ def format_table(result: dict) -> str:
     """The comparison as a text table."""
     lines = [
         f"max push at the {result['site']} ({result['foot']} foot), online with {result['noise_deg']} deg encoder "
-        f"noise (seed {result['seed']}); target online >= {result['target_ratio']:.0%} of oracle",
+        f"noise (seed {result['seed']}, {result.get('draws', 1)} draw(s) per size); target online >= "
+        f"{result['target_ratio']:.0%} of oracle",
         f"{'model':<11} {'kind':<9} {'dir':>3} {'unit':<4} {'lqr':>8} {'oracle':>8} {'online':>8} {'ratio':>6}  met"
         f"  {'det.lim':>8}",
     ]

@@ -403,3 +403,30 @@ def test_a_long_burst_is_looked_up_as_the_constant_push_it_is():
         gains, xd = ctl.choose(0, _burst_estimate(bm, t, -force, 1.0))
         want = ctl._lookup(0, "constant", expected, -1, "head")
         assert gains is want[0] and np.array_equal(xd, want[1])
+
+
+def test_compare_draws_count_a_size_only_if_every_draw_recovers(monkeypatch, capsys):
+    """``CompareConfig.draws``: every size runs that many encoder-noise draws in one batch, and counts as recovered
+    only if all of them are (the simulator is stubbed: only the bookkeeping is under test)."""
+    import mjbalance.compare as compare_mod
+    from mjbalance.compare import CompareConfig, online_balanced
+
+    seen = {}
+
+    def fake_simulate(bm, ctl, pushes, config=None):
+        seen["sizes"] = [p.size for p in pushes]
+        # draw 0 recovers every size, draw 1 all but the second
+        ok = np.array([True, True, True, True, False, True])
+        return type("R", (), {"balanced": ok})()
+
+    monkeypatch.setattr(compare_mod, "simulate", fake_simulate)
+    bm = load_model("one_link", "pinned")
+    out = online_balanced(bm, "impulse", "head", 1, [1.0, 2.0, 3.0], None, CompareConfig(draws=2))
+    assert seen["sizes"] == [1.0, 2.0, 3.0, 1.0, 2.0, 3.0]
+    assert out.tolist() == [True, False, True]
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(MjBalanceError, match="draws must be a whole number"):
+            CompareConfig(draws=bad)
+    assert main(["compare", "--models", "one_link", "--draws", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "draws must be a whole number >= 1" in err and len(err.strip().splitlines()) == 1

@@ -23,6 +23,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-deg", type=float, default=0.1, help="encoder noise of the online runs, degrees")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--draws",
+        type=int,
+        default=1,
+        help="online: encoder-noise draws per size; a size counts only if every draw recovers (default 1)",
+    )
+    p.add_argument(
         "--burst-constant-cap",
         type=float,
         default=CompareConfig.burst_constant_cap,
@@ -87,6 +93,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         limit_guard=not args.no_limit_guard,
         predict_horizon_s=args.predict_horizon,
         false_alarm=args.false_alarm,
+        draws=args.draws,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)
