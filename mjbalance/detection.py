@@ -37,6 +37,7 @@ Two links and more have no such exact bound (their joints can trade a late start
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from scipy.stats import norm
@@ -117,6 +118,14 @@ def false_alarm_needed(
     return float(norm.sf(d - norm.ppf(detection))), d
 
 
+def _bisect(ok: Callable[[float], bool], lo: float, hi: float) -> float:
+    """The last x found with ok(x), for ok true at ``lo`` and false at ``hi``, to ``_BISECT_REL_TOL`` of ``hi``."""
+    while hi - lo > _BISECT_REL_TOL * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
+
+
 def _one_link(bm: BalanceModel) -> None:
     if bm.n_joints != 1:
         raise MjBalanceError(
@@ -137,10 +146,7 @@ def braking_deadline_s(bm: BalanceModel, kind: str, size: float, site: str = "he
         lo, hi = hi, 2 * hi
         if hi > 60.0:
             return math.inf  # never needs a brake (held with zero torque)
-    while hi - lo > _BISECT_REL_TOL * hi:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if late_brake_recovered(p, kind, size, mid)[0] else (lo, mid)
-    return lo
+    return _bisect(lambda start_s: late_brake_recovered(p, kind, size, start_s)[0], lo, hi)
 
 
 def detection_limited_max(
@@ -180,13 +186,10 @@ def detection_limited_max(
     grid = np.linspace(0.0, bound, grid_points + 1)[1:]
     ok = [seen_in_time(float(s)) for s in grid]
     if all(ok):
-        lo, hi = bound, bound
+        lo = bound
     else:
         first = ok.index(False)
-        lo, hi = (float(grid[first - 1]) if first else 0.0), float(grid[first])
-        while hi - lo > _BISECT_REL_TOL * hi:
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if seen_in_time(mid) else (lo, mid)
+        lo = _bisect(seen_in_time, float(grid[first - 1]) if first else 0.0, float(grid[first]))
     target = 0.9 * bound if target is None else float(target)
     deadline = braking_deadline_s(bm, kind, target, site, direction)
     alarm, snr = (
