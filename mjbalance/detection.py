@@ -44,7 +44,7 @@ from scipy.stats import norm
 
 from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
-from mjbalance.limits import KINDS, exact_one_link, late_brake_recovered, pendulum_params
+from mjbalance.limits import KINDS, UNITS, exact_one_link, late_brake_recovered, pendulum_params
 from mjbalance.models import BalanceModel
 from mjbalance.pushes import Push
 from mjbalance.sim import LinearFeedback, SimConfig, simulate
@@ -192,11 +192,12 @@ def detection_limited_max(
         lo = _bisect(seen_in_time, float(grid[first - 1]) if first else 0.0, float(grid[first]))
     target = 0.9 * bound if target is None else float(target)
     deadline = braking_deadline_s(bm, kind, target, site, direction)
-    alarm, snr = (
-        (1.0, 0.0)
-        if math.isnan(deadline)
-        else false_alarm_needed(bm, Push(kind, target, direction, site), noise_deg, deadline, detection)
-    )
+    if math.isnan(deadline):  # beyond the exact bound: no detector is early enough
+        alarm, snr = 1.0, 0.0
+    elif math.isinf(deadline):  # held without a brake: nothing to detect in time
+        alarm, snr = 0.0, 0.0
+    else:
+        alarm, snr = false_alarm_needed(bm, Push(kind, target, direction, site), noise_deg, deadline, detection)
     t_max = detection_time_s(bm, Push(kind, lo, direction, site), noise_deg, false_alarm, detection) if lo else 0.0
     return {
         "model": bm.name,
@@ -204,7 +205,7 @@ def detection_limited_max(
         "kind": kind,
         "site": site,
         "direction": direction,
-        "unit": "N.s" if kind == "impulse" else "N",
+        "unit": UNITS[kind],
         "noise_deg": noise_deg,
         "false_alarm": false_alarm,
         "detection": detection,

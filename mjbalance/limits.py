@@ -265,7 +265,7 @@ def brake_interval(p: PendulumParams, theta: float, omega: float, force_n: float
     return (lo, hi) if lo <= hi else None
 
 
-def holdable(p: PendulumParams, theta: float, force_n: float) -> bool:
+def _holdable(p: PendulumParams, theta: float, force_n: float) -> bool:
     """Can the body be held at rest at this lean (pushed by force_n) within every limit?"""
     cx = _rotate(p.com_m, theta)[0]
     pz = _rotate(p.point_m, theta)[1]
@@ -335,7 +335,7 @@ def late_brake_recovered(
     info = {"t_stop_s": math.nan, "theta_stop_rad": math.nan}
 
     def rests(theta: float, f: float) -> bool:  # held here, and still held once an impulse is over
-        return holdable(p, theta, f) and (kind == "constant" or holdable(p, theta, 0.0))
+        return _holdable(p, theta, f) and (kind == "constant" or _holdable(p, theta, 0.0))
 
     cuts = sorted({t for t in (brake_start_s, push_end_s) if 0.0 < t < max_time_s} | {max_time_s})
     t0, y = 0.0, np.zeros(2)
