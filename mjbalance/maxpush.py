@@ -160,12 +160,13 @@ def bisect_max(
 
 
 def lqr_gains_for(bm: BalanceModel, kind: str = "impulse", site: str = "head", direction: int = 1,
-                  upright: bool = False) -> GainsFor:  # fmt: skip
-    """LQR gains with the paper's desired state for each size (upright for an impulse, the equilibrium for a
-    constant push; None where no equilibrium lies within the joint limits), or always upright (``upright``)."""
+                  upright: bool = False, gains: np.ndarray | None = None) -> GainsFor:  # fmt: skip
+    """LQR gains (or the fixed ``gains``) with the paper's desired state for each size (upright for an impulse, the
+    equilibrium for a constant push; None where no equilibrium lies within the joint limits), or always upright
+    (``upright``)."""
     from mjbalance.equilibrium import NoEquilibriumError, desired_state
 
-    k = solve_lqr(bm).gains
+    k = solve_lqr(bm).gains if gains is None else np.asarray(gains, float)
     x0 = np.zeros(2 * bm.n_joints)
     if upright or kind == "impulse":
         return lambda size: (k, x0)

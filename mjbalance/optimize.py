@@ -30,6 +30,12 @@ For one push (model, foot, kind, site, direction, size p):
   the other starts. SLSQP with finite differences is local and stalls on the fall-penalty plateau beyond the
   frontier; a start that already keeps more cases balanced moves the frontier (measured: three_link and four_link
   impulses at the head, see ``data/tables/README.md``). Seeded by ``start_seed``, so a table is reproducible.
+- **Stiff-joint start** (``stiff_joints``, our addition): the LQR with the angles of the given joints weighted
+  ``STIFF_ANGLE_WEIGHT`` times the paper's joins the starts (``lqr_stiff``). three_link and four_link stand with the
+  knee 0.01 rad from its stop (the paper's range starts at -0.01 rad); the paper's LQR lets a -x push bend it past
+  the stop at once (LQR max 0.44 N.s on three_link), and SLSQP from it stalls on the fall-penalty plateau. With the
+  knee held stiff the same LQR family keeps far larger pushes (``data/tables/README.md``). A smaller model's gains
+  lifted onto the bigger body (``lift_gains``) do not do this: they are unstable at the control period there.
 - **Local stability** (``max_radius``, our addition): the spectral radius of A - B K where the gains hold the robot
   at rest (the control-period linearization, ``lqr.linearize``: upright for an impulse; for a constant push the
   gains' own ``lqr.closed_loop_equilibrium`` under the push, with the static torques) must not exceed
@@ -92,6 +98,8 @@ class OptimizeConfig:
     nthread: int = 1
     lqr_starts: int = 0
     start_seed: int = 0
+    stiff_joints: tuple[str, ...] = ()
+    """Joints held stiff by the ``lqr_stiff`` start (module docstring); empty: no such start."""
 
     def __post_init__(self) -> None:
         for name in ("horizon_s", "verify_horizon_s", "fd_step", "ftol", "bound"):
@@ -102,6 +110,8 @@ class OptimizeConfig:
             raise MjBalanceError(f"optimize maxiter must be >= 1, got {self.maxiter}")
         if self.lqr_starts < 0:
             raise MjBalanceError(f"optimize lqr_starts must be >= 0, got {self.lqr_starts}")
+        if isinstance(self.stiff_joints, str) or len(set(self.stiff_joints)) != len(self.stiff_joints):
+            raise MjBalanceError(f"optimize stiff_joints must be distinct joint names, got {self.stiff_joints!r}")
         if not (math.isfinite(self.rest_window_s) and 0 <= self.rest_window_s <= self.verify_horizon_s):
             raise MjBalanceError(
                 f"optimize rest_window_s must be within 0..verify_horizon_s, got {self.rest_window_s!r}"
@@ -115,6 +125,10 @@ class OptimizeConfig:
         if not self.lqr_starts:
             d.pop("lqr_starts")
             d.pop("start_seed")
+        if self.stiff_joints:
+            d["stiff_joints"] = list(self.stiff_joints)
+        else:
+            d.pop("stiff_joints")
         return d
 
 
@@ -334,6 +348,31 @@ def weighted_lqr_start(bm: BalanceModel, count: int, seed: int, run: Callable[[n
     return best_k
 
 
+STIFF_ANGLE_WEIGHT = 1e7
+"""State weight (times the paper's 1) on the angle of each joint the ``lqr_stiff`` start holds stiff. On three_link
+the knee's angle gain rises from 448 (the paper's LQR) to 1,540 N.m/rad; a larger weight barely changes it (1e8:
+1,594 N.m/rad; ``stiff_lqr_gains``)."""
+
+
+def stiff_lqr_gains(bm: BalanceModel, joints: tuple[str, ...]) -> np.ndarray:
+    """The LQR gains of the upright pinned model with the paper's weights, except ``STIFF_ANGLE_WEIGHT`` on the
+    angles of ``joints``: those joints held nearly locked, by gains that are stable at the control period by
+    construction (a DARE solution), unlike a smaller model's gains lifted onto this body."""
+    from mjbalance import constants as C
+    from mjbalance.lqr import weighted_lqr_gains
+
+    n = bm.n_joints
+    bad = [j for j in joints if j not in bm.joint_names]
+    if bad:
+        raise MjBalanceError(
+            f"stiff joints {', '.join(bad)}: {bm.name} has no such joint; valid: {', '.join(bm.joint_names)}"
+        )
+    w = np.ones(2 * n)
+    for j in joints:
+        w[bm.joint_names.index(j)] = STIFF_ANGLE_WEIGHT
+    return weighted_lqr_gains(bm, w, C.TORQUE_COST_WEIGHT * np.ones(n))
+
+
 def verify_gains(
     bm: BalanceModel,
     gains: np.ndarray,
@@ -408,6 +447,9 @@ def optimize_gains(
     for name, k in (extra_starts or {}).items():
         starts.append(check_gains(np.asarray(k, float), n))
         names.append(name)
+    if config.stiff_joints:
+        starts.append(stiff_lqr_gains(bm, config.stiff_joints))
+        names.append("lqr_stiff")
     if config.lqr_starts:
         starts.append(weighted_lqr_start(bm, config.lqr_starts, config.start_seed, run))
         names.append("lqr_weights")

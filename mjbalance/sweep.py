@@ -3,7 +3,8 @@
 A chain is one (model, foot, kind, site, direction). With explicit ``sizes`` it optimizes them in increasing order,
 each from the previous optimum (continuation). Without, it finds the table's frontier:
 
-1. the LQR max push L of the chain (``maxpush.bisect_max``, 1%; LQR gains with the paper's desired state);
+1. the LQR max push L of the chain (``maxpush.bisect_max``, 1%; LQR gains with the paper's desired state), or,
+   with ``stiff_joints``, the larger of it and the stiff-joint LQR's max (``optimize.stiff_lqr_gains``);
 2. sizes ``START_FRACTIONS`` x L, then growing by ``GROWTH`` until an optimization can no longer keep all five
    cases balanced (or no equilibrium lies within the joint limits), at most ``MAX_GROWTH_STEPS`` times;
 3. bisection between the last balanced and the first failed size, each step warm-started from the last balanced
@@ -70,6 +71,7 @@ class ChainState:
 
     done: bool = False
     lqr_max: float | None = None
+    stiff_lqr_max: float | None = None
     largest_balanced: float | None = None
     smallest_failed: float | None = None
     stop_reason: str | None = None
@@ -117,7 +119,7 @@ def run_chain(
     ``known`` maps rounded sizes to records already in the file (replayed, not recomputed).
     """
     from mjbalance.maxpush import bisect_max, lqr_gains_for
-    from mjbalance.optimize import OptimizeConfig, optimize_gains
+    from mjbalance.optimize import OptimizeConfig, optimize_gains, stiff_lqr_gains
     from mjbalance.table import SIZE_DECIMALS, foot_key
 
     bm = _load(spec.model, spec.foot)
@@ -166,6 +168,16 @@ def run_chain(
                                    horizon_s=cfg.verify_horizon_s)  # fmt: skip
         sink(("note", spec.key, {"lqr_max": lqr_max}))
     base = max(float(lqr_max), MIN_START[spec.kind])
+    if cfg.stiff_joints:
+        # the chain starts at the better LQR's max: with a stiff knee, LQR may keep 25x more (three_link, -x)
+        stiff_max = state.get("stiff_lqr_max")
+        if stiff_max is None:
+            gains_for = lqr_gains_for(bm, spec.kind, spec.site, spec.direction,
+                                      gains=stiff_lqr_gains(bm, cfg.stiff_joints))  # fmt: skip
+            stiff_max, _, _ = bisect_max(bm, spec.kind, spec.site, spec.direction, gains_for, 0.01,
+                                         horizon_s=cfg.verify_horizon_s)  # fmt: skip
+            sink(("note", spec.key, {"stiff_lqr_max": stiff_max}))
+        base = max(base, float(stiff_max))
     last_ok, first_bad, reason = None, None, None
     for f in START_FRACTIONS:
         rec = attempt(base * f)
@@ -278,8 +290,13 @@ def sweep(
     config_kwargs: dict | None = None,
     progress: Callable[[dict], None] | None = None,
     extra_penalty=None,
+    rerun_done: bool = False,
 ) -> dict:
-    """Run the chains (all of one model), merge every entry into ``out`` as it arrives; returns a summary."""
+    """Run the chains (all of one model), merge every entry into ``out`` as it arrives; returns a summary.
+
+    A frontier chain the file marks done is skipped, unless ``rerun_done``: then it runs again under the current
+    settings (recorded in its ``extensions``; sizes already in the file are read back), its frontier replaced by
+    the new run's. Use it when a new kind of start can move a finished chain's frontier."""
     from mjbalance.optimize import OptimizeConfig
     from mjbalance.table import SIZE_DECIMALS
 
@@ -303,10 +320,18 @@ def sweep(
     for s in specs:
         st = table.chains.setdefault(s.key, {})
         lift = {"lift_from": s.lift_from} if s.lift_from else {}
-        if s.sizes is not None and "settings" in st:
-            ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": list(s.sizes), **lift}
+        rerun = rerun_done and s.sizes is None and "settings" in st
+        if (s.sizes is not None or rerun) and "settings" in st:
+            sizes = None if s.sizes is None else list(s.sizes)
+            ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": sizes, **lift}
+            if rerun:
+                ext["rerun"] = True
             if ext not in st.setdefault("extensions", []):
                 st["extensions"].append(ext)
+        if rerun and st.get("done"):
+            st["done"] = False  # an interrupted rerun is resumed by a plain rerun
+            for k in ("largest_balanced", "smallest_failed", "stop_reason"):
+                st.pop(k, None)
         st.setdefault("settings", {"optimize": OptimizeConfig(**config_kwargs).describe(), "resolution": s.resolution,
                                    "sizes": None if s.sizes is None else list(s.sizes), **lift})  # fmt: skip
         if st.get("done") and s.sizes is None:

@@ -182,3 +182,54 @@ def test_lift_gains_embeds_a_smaller_model(model_cache):
     assert res.balanced[0] and np.abs(res.q[0, -1]).max() < 0.02
     with pytest.raises(MjBalanceError, match="no joint shoulder"):
         lift_gains(k4, b4.joint_names, b3)
+
+
+def test_stiff_knee_lqr_keeps_a_backward_push_the_papers_lqr_loses(model_cache):
+    """three_link stands with its knee 0.01 rad above the stop. A -x impulse of 4 N.s at the head bends the knee past
+    it under the paper's LQR; the LQR with the knee's angle weighted ``STIFF_ANGLE_WEIGHT`` times keeps it (both
+    stable at the control period, the stiff one with a larger knee angle gain)."""
+    from mjbalance.lqr import linearize
+    from mjbalance.optimize import stiff_lqr_gains
+
+    bm = model_cache("three_link", "pinned")
+    k_paper, k_stiff = solve_lqr(bm).gains, stiff_lqr_gains(bm, ("knee",))
+    kn = bm.joint_names.index("knee")
+    assert k_stiff[kn, kn] > 2 * k_paper[kn, kn]
+    a, b = linearize(bm)
+    assert np.max(np.abs(np.linalg.eigvals(a - b @ k_stiff))) < 1.0
+    ctrl = LinearFeedback(gains=np.stack([k_paper, k_stiff]), desired_state=np.zeros((2, 6)))
+    push = Push("impulse", 4.0, -1, "head")
+    res = simulate(bm, ctrl, [push, push], config=SimConfig(horizon_s=3.0))
+    assert not res.balanced[0] and res.fail_reason[0] == "joint_limit:knee"
+    assert res.balanced[1]
+
+
+def test_stiff_joints_join_the_starts_and_are_recorded(model_cache):
+    """``stiff_joints``: the stiff-joint LQR is one more start (chosen here, where the others fail every case), the
+    table records it only when set, and an unknown joint is refused naming the valid ones."""
+    from mjbalance.errors import MjBalanceError
+
+    bm = model_cache("three_link", "pinned")
+    cfg = OptimizeConfig(horizon_s=H, verify_horizon_s=3.0, maxiter=1, stiff_joints=("knee",))
+    r = optimize_gains(bm, Push("impulse", 4.0, -1, "head"), config=cfg)
+    assert r.started_from == "lqr_stiff"
+    assert r.start_cost < r.lqr_cost
+    assert cfg.describe()["stiff_joints"] == ["knee"] and "stiff_joints" not in OptimizeConfig().describe()
+    with pytest.raises(MjBalanceError, match="valid: ankle, knee, hip"):
+        optimize_gains(bm, Push("impulse", 4.0, -1, "head"), config=OptimizeConfig(stiff_joints=("elbow",)))
+    with pytest.raises(MjBalanceError, match="distinct"):
+        OptimizeConfig(stiff_joints="knee")
+
+
+def test_cli_stiff_joints_unknown_joint_is_one_line_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "mjbalance", "optimize", "--model", "two_link", "--stiff-joints", "knee",
+         "--out", str(tmp_path / "t.json")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "--stiff-joints" in r.stderr and "valid: ankle, hip" in r.stderr
+    assert not (tmp_path / "t.json").exists()

@@ -132,3 +132,33 @@ def test_lift_from_a_smaller_table_joins_the_starts(tmp_path, monkeypatch):
                         "three_link", "--out", str(tmp_path / "x.json")], capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 2 and "smaller model than two_link; valid: one_link" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_rerun_done_runs_a_finished_chain_again(tmp_path, monkeypatch):
+    """A finished frontier chain is skipped; ``rerun_done`` runs it again under the new settings (recorded as an
+    extension), with the file's entries passed to be read back, and its frontier replaced by the new run's."""
+    import mjbalance.sweep as sw
+
+    calls = []
+
+    def fake_chain(spec, known, state, sink, config_kwargs, extra_penalty=None):
+        calls.append((dict(config_kwargs), sorted(known)))
+        size = 2.0 + len(calls)
+        rec = {"foot": "pinned", "kind": spec.kind, "site": spec.site, "direction": spec.direction, "size": size,
+               "unit": "N.s", "gains": [[1.0, 1.0]], "desired_state": [0.0, 0.0], "cost": 1.0, "all_balanced": True}  # fmt: skip
+        sink(("entry", spec.key, rec))
+        sink(("done", spec.key, {"largest_balanced": size, "smallest_failed": size + 1, "stop_reason": "stub"}))
+
+    monkeypatch.setattr(sw, "run_chain", fake_chain)
+    out = tmp_path / "t.json"
+    spec = ChainSpec("one_link", "pinned", "impulse", "head", 1)
+    sweep([spec], out, config_kwargs=CFG)
+    assert sweep([spec], out, config_kwargs=CFG)["skipped_done"] == 1 and len(calls) == 1
+    new = {**CFG, "lqr_starts": 4}
+    sweep([spec], out, config_kwargs=new, rerun_done=True)
+    assert len(calls) == 2 and calls[1] == (new, [3.0])
+    st = load_table("one_link", out).chains[spec.key]
+    assert st["done"] and st["largest_balanced"] == 4.0
+    assert st["settings"]["optimize"]["maxiter"] == 2 and "lqr_starts" not in st["settings"]["optimize"]
+    (ext,) = st["extensions"]
+    assert ext["rerun"] and ext["sizes"] is None and ext["optimize"]["lqr_starts"] == 4

@@ -38,6 +38,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="a smaller model whose shipped table entries, lifted (missing joints held by LQR), join the starts",
     )
     p.add_argument(
+        "--stiff-joints",
+        default=None,
+        help="joints (comma-separated, e.g. knee) that one more LQR start holds stiff (and the chain starts at the "
+        "larger LQR max)",
+    )
+    p.add_argument(
         "--max-radius",
         type=float,
         default=None,
@@ -48,6 +54,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="verify the chains' existing entries again under the current check (to rest over 6 s, radius within "
         "--max-radius) instead of optimizing; updates their all_balanced flags",
+    )
+    p.add_argument(
+        "--rerun-done",
+        action="store_true",
+        help="run frontier chains the file marks done again under these settings (e.g. with --stiff-joints); "
+        "sizes already in the file are read back",
     )
     p.add_argument("--workers", type=int, default=1, help="parallel chains (processes or Ray tasks)")
     p.add_argument("--backend", default="local", help="local (process pool) or ray")
@@ -91,6 +103,15 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["lqr_starts"] = args.lqr_starts  # OptimizeConfig refuses a negative count
     if args.start_seed is not None:
         cfg["start_seed"] = args.start_seed
+    if args.stiff_joints is not None:
+        stiff = tuple(csv_list(args.stiff_joints))
+        bad = [j for j in stiff if j not in bm.joint_names]
+        if not stiff or bad:
+            raise MjBalanceError(
+                f"--stiff-joints: {', '.join(bad) or 'none given'} not a joint of {args.model}; "
+                f"valid: {', '.join(bm.joint_names)}"
+            )
+        cfg["stiff_joints"] = stiff
     if args.max_radius is not None:
         cfg["max_radius"] = args.max_radius  # OptimizeConfig refuses a negative one
     if args.lift_from is not None:
@@ -130,7 +151,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
 
     try:
         summary = sweep(specs, args.out, workers=args.workers, backend=args.backend, address=args.address,
-                        config_kwargs=cfg, progress=progress)  # fmt: skip
+                        config_kwargs=cfg, progress=progress, rerun_done=args.rerun_done)  # fmt: skip
     finally:
         if bar is not None:
             bar.close()
