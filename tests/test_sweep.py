@@ -144,8 +144,8 @@ def test_rerun_done_runs_a_finished_chain_again(tmp_path, monkeypatch):
     def fake_chain(spec, known, state, sink, config_kwargs, extra_penalty=None):
         calls.append((dict(config_kwargs), sorted(known)))
         size = 2.0 + len(calls)
-        rec = {"foot": "pinned", "kind": spec.kind, "site": spec.site, "direction": spec.direction, "size": size,
-               "unit": "N.s", "gains": [[1.0, 1.0]], "desired_state": [0.0, 0.0], "cost": 1.0, "all_balanced": True}  # fmt: skip
+        rec = dict(foot="pinned", kind=spec.kind, site=spec.site, direction=spec.direction, size=size, unit="N.s",
+                   gains=[[1.0, 1.0]], desired_state=[0.0, 0.0], cost=1.0, all_balanced=True)  # fmt: skip
         sink(("entry", spec.key, rec))
         sink(("done", spec.key, {"largest_balanced": size, "smallest_failed": size + 1, "stop_reason": "stub"}))
 
