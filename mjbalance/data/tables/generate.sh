@@ -136,4 +136,16 @@ done
 #     without), see mjbalance/data/tables/README.md
 #     Since the online controller's joint-limit guard it uses burst entries only when asked
 #     (OnlineConfig.burst_entries, compare --burst-entries): with the guard they measured worse (tables README).
+# 13. pushes to the left (-x) at the head with the knee held stiff (three_link, four_link): one more start, the LQR
+#     with the knee's angle weighted 1e7 times the paper's (optimize.stiff_lqr_gains), and the chain starting at that
+#     LQR's max. The paper's LQR lets a -x push bend the knee past its stop at once (0.01 rad away at upright), so
+#     these chains had stopped near 1 N.s (impulse) and 20 N (constant); --rerun-done runs them again.
+for m in three_link four_link; do
+  .venv/bin/mjbalance optimize --model "$m" --foot pinned --kind impulse,constant --sites head --directions -1 \
+    --resolution 0.01 --maxiter 30 --ftol 1e-8 --lqr-starts 48 --stiff-joints knee --rerun-done --workers 1 \
+    --no-progress --out "mjbalance/data/tables/$m.json"
+  .venv/bin/mjbalance optimize --model "$m" --foot contact --kind impulse,constant --sites head --directions -1 \
+    --resolution 0.05 --maxiter 5 --stiff-joints knee --rerun-done --workers 1 --no-progress \
+    --out "mjbalance/data/tables/$m.json"
+done
 echo "all tables done"
