@@ -52,6 +52,11 @@ knot-LQR optimum raised three bounds, all pinned impulses to the left (two_link 
 -> 13.80, four_link 11.94 -> 13.97); on the pinned foot to the right it stayed below the controller start (three_link
 14.73 vs 16.55 N.s, four_link 13.62 vs 16.7); it found nothing for three_link's and four_link's constant pushes to
 the left; and on the contact foot its optimum never replayed balanced, so there the controller start alone counts.
+On 15 Dec 2026 the tables' pushes to the left on three_link and four_link moved (the stiff-knee start, see
+``optimize``), and those controller-start bounds were computed again (``--refresh``): three_link pinned constant
+40.55 -> 52.51 N, contact impulse 1.28 -> 11.66 N.s, contact constant 34.18 -> 35.70 N; four_link pinned impulse
+13.97 -> 16.08 N.s, pinned constant 38.21 -> 55.57 N, contact impulse 8.6 -> 13.92 N.s, contact constant 36.58 ->
+40.64 N.
 
 Multi-link results are cached in ``data/limits_cache.json``, keyed by model fingerprint, MuJoCo version and the
 method's configuration and version, and recomputed (on request) when any of them differ.
