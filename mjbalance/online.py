@@ -141,6 +141,13 @@ here fixes the others):
   their push from t = 0 but not after a 0.03 s delay: with the true state and the true push, the zero-push entry
   for 0.03 s and then the 35 N entry falls (hip, 0.95 s), while without the delay it holds. The online controller
   needs about that long to tell the push from noise, and loses 35 N (0 of 8 runs) while it holds 45 N (6 of 8).
+- *Jitter at rest under the stiff-knee entries* (four_link, -1 constant; 15 Dec). The pushes to the left on
+  three_link and four_link got entries started from a stiff-knee LQR (``optimize.stiff_lqr_gains``; knee angle gains
+  near 1,400 N.m/rad), and the oracle's maxima rose (``mjbalance compare``, seed 0: three_link 13.23 N.s and 44.7 N,
+  four_link 16.08 N.s and 45.8 N); the online maxima rose less (10.11 and 14.05 N.s, 38.79 and 25.15 N). four_link's
+  25.15 N is set by a rare miss: at 25.18 N, 3 of 30 encoder-noise draws end *not at rest* (the robot holds its lean,
+  but knee and hip swing at up to 0.4 rad/s in bursts), and none of 30 with 0.05 or 0.02 degree of noise; 30 and 35 N
+  held 6 of 6 draws, 40 N 3 of 6.
 - *A late start near the constant frontier* (two_link, three_link, four_link, +1 constant; 15 Dec). Without the
   predicted choice the online maxima were 33.1, 31.1 and 39.3 N (0.55, 0.55, 0.66 of the oracle). The cause is not the
   state estimate during the fall (within 1 mrad and 0.03 rad/s, two_link, 40 N) but the start: the table's entry, begun
