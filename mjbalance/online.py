@@ -147,7 +147,12 @@ here fixes the others):
   four_link 16.08 N.s and 45.8 N); the online maxima rose less (10.11 and 14.05 N.s, 38.79 and 25.15 N). four_link's
   25.15 N is set by a rare miss: at 25.18 N, 3 of 30 encoder-noise draws end *not at rest* (the robot holds its lean,
   but knee and hip swing at up to 0.4 rad/s in bursts), and none of 30 with 0.05 or 0.02 degree of noise; 30 and 35 N
-  held 6 of 6 draws, 40 N 3 of 6.
+  held 6 of 6 draws, 40 N 3 of 6. three_link's -1 impulses: 9, 10.5, 11.5 and 12.5 N.s held 6, 3, 5 and 4 of 6
+  draws; in a traced miss (10.5 N.s) the knee torque alternates between about +210 and -245 N.m from one period to
+  the next from the burst's start (knee speed +-5 to 9 rad/s), a false second burst follows at 0.27 s, and the knee
+  reaches its stop at 0.75 s: the stiff entries' large knee gains acting on the estimated state (the velocities are
+  not measured). Entries optimized on noisy copies of the state, as the burst entries were, are the likely remedy;
+  not tried.
 - *A late start near the constant frontier* (two_link, three_link, four_link, +1 constant; 15 Dec). Without the
   predicted choice the online maxima were 33.1, 31.1 and 39.3 N (0.55, 0.55, 0.66 of the oracle). The cause is not the
   state estimate during the fall (within 1 mrad and 0.03 rad/s, two_link, 40 N) but the start: the table's entry, begun
