@@ -61,6 +61,20 @@ def test_shipped_table_not_worse_than_lqr(model_cache):
         assert max_push(bm, "impulse", "head", d, "table").max >= max_push(bm, "impulse", "head", d, "lqr").max
 
 
+@pytest.mark.parametrize("model", ["three_link", "four_link"])
+def test_shipped_tables_keep_pushes_to_the_left_that_the_papers_lqr_loses(model_cache, model):
+    """The stiff-knee entries (tables README, step 13): 12 N.s and 40 N to the left at the head, pinned foot, hold
+    for 6 s and come to rest with the table; the paper's LQR loses both (its -x maxima are 0.44-5.1)."""
+    from mjbalance.maxpush import table_gains_for
+
+    bm = model_cache(model, "pinned")
+    table = load_table(model)
+    for kind, size in (("impulse", 12.0), ("constant", 40.0)):
+        sizes = np.array([size])
+        assert balanced_sizes(bm, kind, "head", -1, sizes, table_gains_for(bm, table, kind, "head", -1)).all()
+        assert not balanced_sizes(bm, kind, "head", -1, sizes, lqr_gains_for(bm, kind, "head", -1)).any()
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "mjbalance", "maxpush", *args], capture_output=True, text=True,
                           timeout=120)  # fmt: skip
