@@ -22,3 +22,16 @@ def test_bench_document_small():
     # the bound is nthread x (physics-only rate) / (naive rate), the fraction is the speedup over the bound
     assert math.isclose(doc["speedup_bound"], 1 * doc["physics_only_steps_per_s"] / doc["naive_steps_per_s"])
     assert math.isclose(doc["fraction_of_speedup_bound"], doc["speedup_over_naive"] / doc["speedup_bound"])
+
+
+def test_bench_online_document_small():
+    """``bench --online``: both controllers timed on the same batch; the per-case-second figures and the ratio agree
+    with the wall times (no timing asserted)."""
+    from mjbalance.bench_online import bench_online
+
+    doc = bench_online(n_cases=2, horizon_s=0.2, repeats=1)
+    for key in ("online_wall_s", "oracle_wall_s", "online_to_oracle"):
+        assert math.isfinite(doc[key]) and doc[key] > 0, key
+    assert math.isclose(doc["online_s_per_case_second"], doc["online_wall_s"] / (2 * 0.2))
+    assert math.isclose(doc["online_to_oracle"], doc["online_wall_s"] / doc["oracle_wall_s"])
+    assert doc["balanced"] == {"online": 2, "oracle": 2}

@@ -1,5 +1,5 @@
 """``mjbalance bench``: closed-loop batch vs open-loop rollout vs a plain Python loop (and, with --optimize, the
-optimizer's cost per table entry)."""
+optimizer's cost per table entry; with --online, the online controller's against the oracle's)."""
 
 from __future__ import annotations
 
@@ -17,6 +17,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=BenchConfig.nthread, help="MuJoCo threads (default 2)")
     p.add_argument("--horizon", type=positive_float, default=BenchConfig.horizon_s, help="seconds per case")
     p.add_argument("--optimize", action="store_true", help="also time one optimized table entry per model")
+    p.add_argument(
+        "--online", action="store_true", help="also time the online controller against the oracle (two_link, 8 cases)"
+    )
     add_json_flag(p)
     p.set_defaults(run=run)
 
@@ -37,4 +40,13 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
             raise MjBalanceError("the optimizer benchmark is not available in this build") from e
         result["optimize"] = bench_optimize()
         text += "\noptimize: " + ", ".join(f"{k}: {v}" for k, v in result["optimize"].items())
+    if args.online:
+        from mjbalance.bench_online import bench_online
+
+        result["online"] = o = bench_online()
+        text += (
+            f"\nonline: {o['online_s_per_case_second']:.3g} s per case-second, oracle "
+            f"{o['oracle_s_per_case_second']:.3g} ({o['online_to_oracle']:.1f}x), "
+            f"{o['predictions_per_case']:.1f} predictions per case"
+        )
     return result, text
