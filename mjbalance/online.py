@@ -152,7 +152,9 @@ here fixes the others):
   the next from the burst's start (knee speed +-5 to 9 rad/s), a false second burst follows at 0.27 s, and the knee
   reaches its stop at 0.75 s: the stiff entries' large knee gains acting on the estimated state (the velocities are
   not measured). Entries optimized on noisy copies of the state, as the burst entries were, are the likely remedy;
-  not tried.
+  not tried. With ``--draws 3`` (all must recover) the -1 rows read three_link 12.45 N.s (0.94) and 37.15 N (0.83),
+  four_link 6.18 N.s (0.38, a miss at 6.19) and 27.17 N (0.59): a batch's draws depend on its composition, so where
+  misses are rare the rows measure where the first one falls on the 1% grid.
 - *A late start near the constant frontier* (two_link, three_link, four_link, +1 constant; 15 Dec). Without the
   predicted choice the online maxima were 33.1, 31.1 and 39.3 N (0.55, 0.55, 0.66 of the oracle). The cause is not the
   state estimate during the fall (within 1 mrad and 0.03 rad/s, two_link, 40 N) but the start: the table's entry, begun
