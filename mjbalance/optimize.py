@@ -364,9 +364,8 @@ def stiff_lqr_gains(bm: BalanceModel, joints: tuple[str, ...]) -> np.ndarray:
     n = bm.n_joints
     bad = [j for j in joints if j not in bm.joint_names]
     if bad:
-        raise MjBalanceError(
-            f"stiff joints {', '.join(bad)}: {bm.name} has no such joint; valid: {', '.join(bm.joint_names)}"
-        )
+        valid = ", ".join(bm.joint_names)
+        raise MjBalanceError(f"{bm.name} has no joint {', '.join(bad)} to hold stiff; valid: {valid}")
     w = np.ones(2 * n)
     for j in joints:
         w[bm.joint_names.index(j)] = STIFF_ANGLE_WEIGHT

@@ -22,7 +22,7 @@ from __future__ import annotations
 import queue as queue_mod
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -63,19 +63,6 @@ class ChainSpec:
         from mjbalance.table import chain_key
 
         return chain_key(self.foot, self.kind, self.site, self.direction)
-
-
-@dataclass
-class ChainState:
-    """What the driver keeps about a chain (saved in the table's ``chains``)."""
-
-    done: bool = False
-    lqr_max: float | None = None
-    stiff_lqr_max: float | None = None
-    largest_balanced: float | None = None
-    smallest_failed: float | None = None
-    stop_reason: str | None = None
-    attempts: list[float] = field(default_factory=list)
 
 
 def _load(model: str, foot: str):
@@ -321,7 +308,7 @@ def sweep(
         st = table.chains.setdefault(s.key, {})
         lift = {"lift_from": s.lift_from} if s.lift_from else {}
         rerun = rerun_done and s.sizes is None and "settings" in st
-        if (s.sizes is not None or rerun) and "settings" in st:
+        if rerun or (s.sizes is not None and "settings" in st):
             sizes = None if s.sizes is None else list(s.sizes)
             ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": sizes, **lift}
             if rerun:

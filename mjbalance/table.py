@@ -7,7 +7,9 @@ File layout (``SCHEMA_VERSION`` 1)::
      "weights": {...}, "horizon_s": 2.0, "optimize": {...},    # the cost and optimizer settings used
      "choices": {...},                                         # the paper's open choices, in words
      "entries": [{"foot", "kind", "site", "direction", "size", "unit", "gains", "desired_state", "cost", ...}],
-     "chains": {"pinned/impulse/head/+1": {"done", "lqr_max", "largest_balanced", "smallest_failed", ...}},
+     "chains": {"pinned/impulse/head/+1": {"done", "lqr_max", "stiff_lqr_max", "largest_balanced",
+                                           "smallest_failed", "stop_reason", "attempts", "settings",
+                                           "extensions"}},
      "checksum": "<sha256 of everything else>"}
 
 A foot key is ``pinned``, ``contact`` (the default 0.24 m sole), ``human`` or ``contact:toe=..:heel=..``.

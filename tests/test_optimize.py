@@ -197,7 +197,7 @@ def test_stiff_knee_lqr_keeps_a_backward_push_the_papers_lqr_loses(model_cache):
     assert k_stiff[kn, kn] > 2 * k_paper[kn, kn]
     a, b = linearize(bm)
     assert np.max(np.abs(np.linalg.eigvals(a - b @ k_stiff))) < 1.0
-    ctrl = LinearFeedback(gains=np.stack([k_paper, k_stiff]), desired_state=np.zeros((2, 6)))
+    ctrl = LinearFeedback(gains=np.stack([k_paper, k_stiff]), desired_state=np.zeros((2, 2 * bm.n_joints)))
     push = Push("impulse", 4.0, -1, "head")
     res = simulate(bm, ctrl, [push, push], config=SimConfig(horizon_s=3.0))
     assert not res.balanced[0] and res.fail_reason[0] == "joint_limit:knee"

@@ -104,13 +104,15 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.start_seed is not None:
         cfg["start_seed"] = args.start_seed
     if args.stiff_joints is not None:
+        from mjbalance.optimize import stiff_lqr_gains
+
         stiff = tuple(csv_list(args.stiff_joints))
-        bad = [j for j in stiff if j not in bm.joint_names]
-        if not stiff or bad:
-            raise MjBalanceError(
-                f"--stiff-joints: {', '.join(bad) or 'none given'} not a joint of {args.model}; "
-                f"valid: {', '.join(bm.joint_names)}"
-            )
+        try:
+            if not stiff:
+                raise MjBalanceError(f"no joint given; valid: {', '.join(bm.joint_names)}")
+            stiff_lqr_gains(bm, stiff)  # refused here, before a table file is written
+        except MjBalanceError as e:
+            raise MjBalanceError(f"--stiff-joints: {e}") from None
         cfg["stiff_joints"] = stiff
     if args.max_radius is not None:
         cfg["max_radius"] = args.max_radius  # OptimizeConfig refuses a negative one
