@@ -36,6 +36,14 @@ For one push (model, foot, kind, site, direction, size p):
   the stop at once (LQR max 0.44 N.s on three_link), and SLSQP from it stalls on the fall-penalty plateau. With the
   knee held stiff the same LQR family keeps far larger pushes (``data/tables/README.md``). A smaller model's gains
   lifted onto the bigger body (``lift_gains``) do not do this: they are unstable at the control period there.
+- **Differential-evolution start** (``de_generations`` > 0, our addition): SciPy's ``differential_evolution``
+  (``vectorized``: each generation's whole population x all cases is one batched ``simulate``), its population of
+  ``de_population`` drawn around the best of the starts above (``de_spread`` in z, that start itself included,
+  seeded by ``start_seed``), within the same bounds, for at most ``de_generations`` generations, stopped early once
+  its best set keeps every case balanced over the horizon; SLSQP then starts from its best (``started_from``
+  ``de:<start>``). Beyond a frontier where SLSQP and every start above stall (three_link's +x head impulses at
+  16.05 N.s after 96 weighted-LQR starts), a population crosses the fall-penalty plateau that a local method
+  cannot (``data/tables/README.md``).
 - **Local stability** (``max_radius``, our addition): the spectral radius of A - B K where the gains hold the robot
   at rest (the control-period linearization, ``lqr.linearize``: upright for an impulse; for a constant push the
   gains' own ``lqr.closed_loop_equilibrium`` under the push, with the static torques) must not exceed
@@ -100,6 +108,12 @@ class OptimizeConfig:
     start_seed: int = 0
     stiff_joints: tuple[str, ...] = ()
     """Joints held stiff by the ``lqr_stiff`` start (module docstring); empty: no such start."""
+    de_generations: int = 0
+    """Most generations of the differential-evolution start (module docstring); 0: no such start."""
+    de_population: int = 100
+    """Gain sets per differential-evolution generation (one batch)."""
+    de_spread: float = 0.3
+    """Standard deviation, in scaled gains z, of the first population around the best start."""
 
     def __post_init__(self) -> None:
         for name in ("horizon_s", "verify_horizon_s", "fd_step", "ftol", "bound"):
@@ -110,6 +124,12 @@ class OptimizeConfig:
             raise MjBalanceError(f"optimize maxiter must be >= 1, got {self.maxiter}")
         if self.lqr_starts < 0:
             raise MjBalanceError(f"optimize lqr_starts must be >= 0, got {self.lqr_starts}")
+        if self.de_generations < 0:
+            raise MjBalanceError(f"optimize de_generations must be >= 0 (0: no such start), got {self.de_generations}")
+        if self.de_population < 5:
+            raise MjBalanceError(f"optimize de_population must be >= 5, got {self.de_population}")
+        if not (math.isfinite(self.de_spread) and self.de_spread > 0):
+            raise MjBalanceError(f"optimize de_spread must be a finite number > 0, got {self.de_spread!r}")
         if isinstance(self.stiff_joints, str) or len(set(self.stiff_joints)) != len(self.stiff_joints):
             raise MjBalanceError(f"optimize stiff_joints must be distinct joint names, got {self.stiff_joints!r}")
         if not (math.isfinite(self.rest_window_s) and 0 <= self.rest_window_s <= self.verify_horizon_s):
@@ -129,6 +149,11 @@ class OptimizeConfig:
             d["stiff_joints"] = list(self.stiff_joints)
         else:
             d.pop("stiff_joints")
+        if not self.de_generations:
+            for k in ("de_generations", "de_population", "de_spread"):
+                d.pop(k)
+        elif not self.lqr_starts:
+            d["start_seed"] = self.start_seed  # it seeds the population too
         return d
 
 
@@ -348,6 +373,35 @@ def weighted_lqr_start(bm: BalanceModel, count: int, seed: int, run: Callable[[n
     return best_k
 
 
+def differential_evolution_start(
+    k0: np.ndarray, scale: np.ndarray, config: OptimizeConfig, run: Callable[[np.ndarray], Evaluation]
+) -> tuple[np.ndarray, float]:
+    """(gains, cost) of the best set that SciPy's ``differential_evolution`` finds from a population around ``k0``
+    (module docstring); ``run`` evaluates a stack of gain sets in one batch. ``k0`` itself is in the first population,
+    so the result never costs more than it."""
+    z0 = np.clip((k0 / scale).ravel(), -config.bound, config.bound)
+    rng = np.random.default_rng(config.start_seed)
+    init = np.clip(z0 + config.de_spread * rng.standard_normal((config.de_population, z0.size)),
+                   -config.bound, config.bound)  # fmt: skip
+    init[0] = z0
+    best: dict = {"f": math.inf, "z": z0, "balanced": False}
+
+    def cost(zs: np.ndarray) -> np.ndarray:  # zs (n_par, S): scipy's vectorized layout
+        z = np.atleast_2d(zs.T)
+        ev = run(z.reshape(len(z), *k0.shape) * scale)
+        i = int(np.argmin(ev.cost))
+        if ev.cost[i] < best["f"]:
+            best.update(f=float(ev.cost[i]), z=z[i].copy(), balanced=bool(ev.balanced[i]))
+        return ev.cost
+
+    scipy.optimize.differential_evolution(
+        cost, [(-config.bound, config.bound)] * z0.size, init=init, vectorized=True, updating="deferred",
+        maxiter=config.de_generations, polish=False, seed=config.start_seed, tol=0.0,
+        callback=lambda *_a, **_k: best["balanced"],
+    )  # fmt: skip
+    return best["z"].reshape(k0.shape) * scale, best["f"]
+
+
 STIFF_ANGLE_WEIGHT = 1e7
 """State weight (times the paper's 1) on the angle of each joint the ``lqr_stiff`` start holds stiff. On three_link
 the knee's angle gain rises from 448 (the paper's LQR) to 1,540 N.m/rad; a larger weight barely changes it (1e8:
@@ -457,6 +511,11 @@ def optimize_gains(
     i0 = int(np.argmin(ev0.cost))
     k0 = starts[i0]
     start_cost = float(ev0.cost[i0])
+    started_from = names[i0]
+    if config.de_generations:
+        k0, de_cost = differential_evolution_start(k0, scale, config, run)
+        if de_cost < start_cost:
+            started_from, start_cost = f"de:{started_from}", de_cost
     ref = max(start_cost, 1e-9)
     z0 = np.clip((k0 / scale).ravel(), -config.bound, config.bound)
     best = {"f": start_cost, "k": k0.copy()}
@@ -507,7 +566,7 @@ def optimize_gains(
         cost=float(best["f"]),
         lqr_cost=lqr_cost,
         start_cost=start_cost,
-        started_from=names[i0],
+        started_from=started_from,
         iterations=int(getattr(res, "nit", 0)),
         evaluations=counters["evals"],
         gain_sets_simulated=counters["sets"],

@@ -233,3 +233,56 @@ def test_cli_stiff_joints_unknown_joint_is_one_line_exit_2(tmp_path):
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "--stiff-joints" in r.stderr and "valid: ankle, hip" in r.stderr
     assert not (tmp_path / "t.json").exists()
+
+
+def test_differential_evolution_start_crosses_the_fall_plateau(model_cache):
+    """two_link, 13.5 N.s at the head (above the paper's LQR max, 12.2 N.s): LQR loses a case; the evolution start
+    from it (one batch per generation) finds a set that keeps every case, costs less, and stops early once it has."""
+    from mjbalance.optimize import differential_evolution_start, gain_scale
+
+    bm = model_cache("two_link", "pinned")
+    cases = push_cases(bm, Push("impulse", 13.5))
+    batch_sizes = []
+
+    def run(ks):
+        batch_sizes.append(len(ks))
+        return evaluate_gains(bm, ks, cases, 1.5)
+
+    k_lqr = solve_lqr(bm).gains
+    ev_lqr = run(k_lqr[None])
+    assert not ev_lqr.balanced[0]
+    batch_sizes.clear()
+    cfg = OptimizeConfig(de_generations=30, de_population=20)
+    k, cost = differential_evolution_start(k_lqr, gain_scale(bm), cfg, run)
+    assert set(batch_sizes) == {20} and len(batch_sizes) < 31  # whole generations, stopped early
+    ev = run(k[None])
+    assert ev.balanced[0] and ev.cost[0] == pytest.approx(cost, rel=1e-12) and cost < ev_lqr.cost[0]
+    k2, _ = differential_evolution_start(k_lqr, gain_scale(bm), cfg, run)
+    assert np.array_equal(k, k2)  # seeded by start_seed
+
+
+def test_differential_evolution_joins_optimize_and_is_recorded(model_cache):
+    bm = model_cache("two_link", "pinned")
+    cfg = OptimizeConfig(horizon_s=1.5, verify_horizon_s=1.5, rest_window_s=0.0, maxiter=1, de_generations=10,
+                         de_population=20)  # fmt: skip
+    r = optimize_gains(bm, Push("impulse", 13.5), config=cfg)
+    assert r.started_from == "de:lqr" and r.start_cost < r.lqr_cost and r.cost <= r.start_cost
+    assert cfg.describe()["de_generations"] == 10 and cfg.describe()["start_seed"] == 0
+    assert "de_generations" not in OptimizeConfig().describe()
+    for bad in ({"de_generations": -1}, {"de_population": 2}, {"de_spread": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            OptimizeConfig(**bad)
+
+
+def test_cli_negative_de_generations_is_one_line_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "mjbalance", "optimize", "--model", "two_link", "--de-generations", "-1",
+         "--out", str(tmp_path / "t.json")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "de_generations must be >= 0" in r.stderr
+    assert not (tmp_path / "t.json").exists()

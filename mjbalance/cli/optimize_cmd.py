@@ -31,7 +31,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="weighted-LQR starts per stage before SLSQP (default 0: LQR and the previous entry only)",
     )
-    p.add_argument("--start-seed", type=int, default=None, help="seed of the weighted-LQR starts (default 0)")
+    p.add_argument(
+        "--start-seed", type=int, default=None, help="seed of the weighted-LQR and evolution starts (default 0)"
+    )
+    p.add_argument(
+        "--de-generations",
+        type=int,
+        default=None,
+        help="most generations of a differential-evolution start around the best start, before SLSQP (default 0: none)",
+    )
+    p.add_argument("--de-population", type=int, default=None, help="gain sets per evolution generation (default 100)")
     p.add_argument(
         "--lift-from",
         default=None,
@@ -103,6 +112,10 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["lqr_starts"] = args.lqr_starts  # OptimizeConfig refuses a negative count
     if args.start_seed is not None:
         cfg["start_seed"] = args.start_seed
+    if args.de_generations is not None:
+        cfg["de_generations"] = args.de_generations  # OptimizeConfig refuses a negative count
+    if args.de_population is not None:
+        cfg["de_population"] = args.de_population
     if args.stiff_joints is not None:
         from mjbalance.optimize import stiff_lqr_gains
 
@@ -116,6 +129,9 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["stiff_joints"] = stiff
     if args.max_radius is not None:
         cfg["max_radius"] = args.max_radius  # OptimizeConfig refuses a negative one
+    from mjbalance.optimize import OptimizeConfig
+
+    OptimizeConfig(**cfg)  # bad settings refused here, before a progress bar or a table file
     if args.lift_from is not None:
         if args.lift_from not in C.MODEL_NAMES or C.MODEL_NAMES.index(args.lift_from) >= C.MODEL_NAMES.index(
             args.model
