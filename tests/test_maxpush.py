@@ -113,3 +113,18 @@ def test_max_push_reports_the_state_at_the_horizon():
     assert r.final_speed_rad_s == pytest.approx(np.abs(res.qd[0, -1]).max(), rel=1e-9)
     # x_d leans, so measuring from upright instead would give another number (the check above can tell them apart)
     assert abs(np.abs(res.q[0, -1]).max() - r.final_deviation_rad) > 1e-3
+
+
+def test_shipped_three_link_keeps_the_evolution_entries_pushes_to_the_right(model_cache):
+    """Above 16.05 N.s (where SLSQP and every LQR-family start had stalled) three_link's pinned head chain continues
+    with entries from the differential-evolution start (tables README, step 14); 16.6 and 17.2 N.s hold for 6 s and
+    come to rest with the table, and LQR loses both."""
+    from mjbalance.maxpush import table_gains_for
+
+    bm = model_cache("three_link", "pinned")
+    table = load_table("three_link")
+    starts = {e["started_from"] for e in table.balanced_entries("pinned", "impulse", "head", 1) if e["size"] > 16.05}
+    assert any(s.startswith("de:") for s in starts)
+    sizes = np.array([16.6, 17.2])
+    assert balanced_sizes(bm, "impulse", "head", 1, sizes, table_gains_for(bm, table, "impulse", "head", 1)).all()
+    assert not balanced_sizes(bm, "impulse", "head", 1, sizes, lqr_gains_for(bm, "impulse", "head", 1)).any()
