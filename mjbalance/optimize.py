@@ -404,7 +404,7 @@ def differential_evolution_start(
 
 STIFF_ANGLE_WEIGHT = 1e7
 """State weight (times the paper's 1) on the angle of each joint the ``lqr_stiff`` start holds stiff. On three_link
-the knee's angle gain rises from 448 (the paper's LQR) to 1,540 N.m/rad; a larger weight barely changes it (1e8:
+the knee's angle gain rises from 448 (the paper's LQR) to 1,533 N.m/rad; a larger weight barely changes it (1e8:
 1,594 N.m/rad; ``stiff_lqr_gains``)."""
 
 

@@ -6,9 +6,10 @@ period. Both halves are computed here, independently of the optimizer."""
 import mujoco
 import numpy as np
 
-from mjbalance.lqr import linearize
+from mjbalance import constants as C
+from mjbalance.lqr import linearize, weighted_lqr_gains
 from mjbalance.maxpush import table_gains_for
-from mjbalance.optimize import stiff_lqr_gains
+from mjbalance.optimize import STIFF_ANGLE_WEIGHT, stiff_lqr_gains
 from mjbalance.pushes import Push
 from mjbalance.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.table import load_table
@@ -24,6 +25,10 @@ def test_no_knee_gain_above_3000_nm_per_rad_is_stable_at_the_control_period(mode
     k = stiff_lqr_gains(bm, ("knee",))
     kn, n = bm.joint_names.index("knee"), bm.n_joints
     assert np.abs(np.linalg.eigvals(a - b @ k)).max() < 1.0
+    w = np.ones(2 * n)
+    w[kn] = 1e3 * STIFF_ANGLE_WEIGHT
+    k_stiffer = weighted_lqr_gains(bm, w, C.TORQUE_COST_WEIGHT * np.ones(n))
+    assert k[kn, kn] < k_stiffer[kn, kn] < 2000.0  # a 1000x larger weight: the gain barely moves
     radii = []
     for damping_scale in np.geomspace(0.05, 50.0, 60):
         kk = k.copy()
