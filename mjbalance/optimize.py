@@ -513,9 +513,9 @@ def optimize_gains(
     start_cost = float(ev0.cost[i0])
     started_from = names[i0]
     if config.de_generations:
-        k0, de_cost = differential_evolution_start(k0, scale, config, run)
+        k_de, de_cost = differential_evolution_start(k0, scale, config, run)
         if de_cost < start_cost:
-            started_from, start_cost = f"de:{started_from}", de_cost
+            k0, started_from, start_cost = k_de, f"de:{started_from}", de_cost
     ref = max(start_cost, 1e-9)
     z0 = np.clip((k0 / scale).ravel(), -config.bound, config.bound)
     best = {"f": start_cost, "k": k0.copy()}

@@ -14,10 +14,11 @@ from mjbalance.pushes import Push
 from mjbalance.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.table import load_table
 
-CONTROL_PERIOD_S = 0.01
+UNSTABLE_KNEE_GAIN_NM_PER_RAD = 3000.0
+"""A knee angle gain this large, the stiff-knee LQR's other gains kept, is unstable at the control period."""
 
 
-def test_no_knee_gain_above_3000_nm_per_rad_is_stable_at_the_control_period(model_cache):
+def test_a_knee_angle_gain_of_3000_nm_per_rad_is_unstable_at_the_control_period(model_cache):
     """The stiff-knee LQR (a DARE solution) stops near 1.5e3 N.m/rad however large the knee's weight; raising its
     knee angle gain to 3e3 N.m/rad gives a closed-loop spectral radius above 1 for every knee damping scanned."""
     bm = model_cache("three_link", "pinned")
@@ -32,7 +33,7 @@ def test_no_knee_gain_above_3000_nm_per_rad_is_stable_at_the_control_period(mode
     radii = []
     for damping_scale in np.geomspace(0.05, 50.0, 60):
         kk = k.copy()
-        kk[kn, kn] = 3000.0
+        kk[kn, kn] = UNSTABLE_KNEE_GAIN_NM_PER_RAD
         kk[kn, n + kn] = k[kn, n + kn] * damping_scale
         radii.append(np.abs(np.linalg.eigvals(a - b @ kk)).max())
     assert min(radii) > 1.0
@@ -59,7 +60,7 @@ def test_holding_the_knee_locked_through_two_links_recovery_needs_more_than_the_
         d.qpos[:], d.qvel[:], d.qacc[:] = 0.0, 0.0, 0.0
         d.qpos[b3.qpos_adr] = [q2[i, 0], 0.0, q2[i, 1]]
         d.qvel[b3.dof_adr] = [qd2[i, 0], 0.0, qd2[i, 1]]
-        acc = (qd2[i + 1] - qd2[i]) / CONTROL_PERIOD_S
+        acc = (qd2[i + 1] - qd2[i]) / C.CONTROL_PERIOD_S
         d.qacc[b3.dof_adr] = [acc[0], 0.0, acc[1]]
         mujoco.mj_inverse(m, d)
         push_generalized = np.zeros(m.nv)
@@ -69,5 +70,5 @@ def test_holding_the_knee_locked_through_two_links_recovery_needs_more_than_the_
     knee_torque = np.array(knee_torque)
     margin_rad = 0.0 - b3.joint_range_rad[kn, 0]
     assert np.isclose(margin_rad, 0.01)
-    assert knee_torque.max() > 2 * margin_rad * 3000.0
+    assert knee_torque.max() > 2 * margin_rad * UNSTABLE_KNEE_GAIN_NM_PER_RAD
     assert np.abs(knee_torque).max() < b3.torque_limit_nm[kn]
