@@ -221,17 +221,22 @@ def test_stiff_joints_join_the_starts_and_are_recorded(model_cache):
         OptimizeConfig(stiff_joints="knee")
 
 
-def test_cli_stiff_joints_unknown_joint_is_one_line_exit_2(tmp_path):
+@pytest.mark.parametrize(
+    ("flag", "value", "says"),
+    [("--stiff-joints", "knee", ["--stiff-joints", "valid: ankle, hip"]),
+     ("--de-generations", "-1", ["de_generations must be >= 0"])],
+)  # fmt: skip
+def test_cli_bad_optimize_setting_is_one_line_exit_2_before_any_file(tmp_path, flag, value, says):
     import subprocess
     import sys
 
     r = subprocess.run(
-        [sys.executable, "-m", "mjbalance", "optimize", "--model", "two_link", "--stiff-joints", "knee",
+        [sys.executable, "-m", "mjbalance", "optimize", "--model", "two_link", flag, value,
          "--out", str(tmp_path / "t.json")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert r.returncode == 2
-    assert r.stderr.count("\n") == 1 and "--stiff-joints" in r.stderr and "valid: ankle, hip" in r.stderr
+    assert r.stderr.count("\n") == 1 and all(s in r.stderr for s in says)
     assert not (tmp_path / "t.json").exists()
 
 
@@ -272,17 +277,3 @@ def test_differential_evolution_joins_optimize_and_is_recorded(model_cache):
     for bad in ({"de_generations": -1}, {"de_population": 2}, {"de_spread": 0.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             OptimizeConfig(**bad)
-
-
-def test_cli_negative_de_generations_is_one_line_exit_2(tmp_path):
-    import subprocess
-    import sys
-
-    r = subprocess.run(
-        [sys.executable, "-m", "mjbalance", "optimize", "--model", "two_link", "--de-generations", "-1",
-         "--out", str(tmp_path / "t.json")],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert r.returncode == 2
-    assert r.stderr.count("\n") == 1 and "de_generations must be >= 0" in r.stderr
-    assert not (tmp_path / "t.json").exists()
