@@ -276,7 +276,8 @@ in which the table's entries, started late, fall (two_link, 35-60 N: at 0.7-1.7 
 
 PREDICT_CANDIDATES = 8
 """At most this many table entries are predicted per choice: the entry at the estimate, the largest eligible
-one and entries evenly spread between them (by their order in the table)."""
+one and entries evenly spread between them in size (the entry nearest each of evenly spaced sizes; by their order
+in the table, four_link's chain, dense near its frontier, gave 5 of 8 candidates at 16.7 N.s and above)."""
 
 PREDICT_FLOOR = 0.9
 """Candidate entries start at this fraction of the estimated size (an entry just below the estimate may hold it
@@ -626,14 +627,16 @@ class OnlineController(EstimatingController):
 
     def _candidate_gains(self, kind: str, direction: int, site: str, floor: float = 0.0) -> list[np.ndarray]:
         """Gains of up to ``PREDICT_CANDIDATES`` balanced ``kind`` entries of size ``floor`` and up (a size at
-        ``site``; at the nearest site with entries, scaled to the same ankle moment), spread evenly over them."""
+        ``site``; at the nearest site with entries, scaled to the same ankle moment), spread evenly in size."""
         near = self._nearest_site(kind, site)
         if near is None:
             return []
         floor_near = floor * self.bm.site_height_m(site) / self.bm.site_height_m(near)
         es = [e for e in self.table.balanced_entries(self.foot, kind, near, direction) if e["size"] >= floor_near]
-        if len(es) > PREDICT_CANDIDATES:
-            es = [es[i] for i in np.unique(np.round(np.linspace(0, len(es) - 1, PREDICT_CANDIDATES)).astype(int))]
+        if len(es) > PREDICT_CANDIDATES:  # evenly spread in size, not by order: a chain is denser near its frontier
+            sizes = np.array([e["size"] for e in es])
+            targets = np.linspace(sizes[0], sizes[-1], PREDICT_CANDIDATES)
+            es = [es[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
         return [np.asarray(e["gains"], float) for e in es]
 
     def _rest_state(self, force_n: float, site: str) -> np.ndarray:

@@ -430,3 +430,25 @@ def test_compare_draws_count_a_size_only_if_every_draw_recovers(monkeypatch, cap
     assert main(["compare", "--models", "one_link", "--draws", "0"]) == 2
     err = capsys.readouterr().err
     assert "draws must be a whole number >= 1" in err and len(err.strip().splitlines()) == 1
+
+
+def test_predicted_candidates_spread_evenly_in_size_not_by_order():
+    """four_link's +x head impulse chain is dense near its frontier (the evolution's entries, 16.7-18.4 N.s); the
+    predicted choice's candidates are the entries nearest evenly spaced sizes over the chain, from its smallest to
+    its largest entry, so no stretch of the chain goes without one (by order, 5 of the 8 candidates among its 23
+    entries were at 16.7 N.s and above, none between 5.53 and 13.6 N.s)."""
+    from mjbalance.online import PREDICT_CANDIDATES
+    from mjbalance.table import load_table
+
+    bm = load_model("four_link", foot="pinned")
+    table = load_table("four_link")
+    ctl = OnlineController(bm, table, OnlineConfig())
+    entries = table.balanced_entries("pinned", "impulse", "head", 1)
+    sizes = np.array([e["size"] for e in entries])
+    chosen = [
+        next(e["size"] for e in entries if np.array_equal(np.asarray(e["gains"], float), g))
+        for g in ctl._candidate_gains("impulse", 1, "head")
+    ]
+    assert len(chosen) <= PREDICT_CANDIDATES and chosen[0] == sizes[0] and chosen[-1] == sizes[-1]
+    step = (sizes[-1] - sizes[0]) / (PREDICT_CANDIDATES - 1)
+    assert np.diff(chosen).max() <= step + np.diff(sizes).max()
