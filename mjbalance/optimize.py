@@ -144,7 +144,8 @@ class OptimizeConfig:
         d = asdict(self)
         if not self.lqr_starts:
             d.pop("lqr_starts")
-            d.pop("start_seed")
+        if not (self.lqr_starts or self.de_generations):
+            d.pop("start_seed")  # it seeds both searches
         if self.stiff_joints:
             d["stiff_joints"] = list(self.stiff_joints)
         else:
@@ -152,8 +153,6 @@ class OptimizeConfig:
         if not self.de_generations:
             for k in ("de_generations", "de_population", "de_spread"):
                 d.pop(k)
-        elif not self.lqr_starts:
-            d["start_seed"] = self.start_seed  # it seeds the population too
         return d
 
 

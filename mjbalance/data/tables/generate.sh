@@ -155,41 +155,26 @@ done
 #     steps 5-10) are kept as they are and not run again. Every model's chain gets it (two_link's and one_link's too),
 #     so that Table 1's optimized column has had the same search on every row. Run as listed (15 Dec): the four_link
 #     line with 16.8-17.15 read three_link.json before three_link's lines here; it was stopped during 17.3 (no entry).
-.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 16.5,16.75,16.9,17.05,17.2,17.4 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
-.venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 16.8,16.9,17.05,17.15 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --lift-from three_link --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
-.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 17.28,17.36,17.45,17.55 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
-.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 17.42,17.48 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 --start-seed 1 \
-  --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
-.venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 17.1,17.25,17.36,17.45 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --lift-from three_link --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
-.venv/bin/mjbalance optimize --model two_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 17.5,17.7,17.9,18.2 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --workers 1 --no-progress --out mjbalance/data/tables/two_link.json
-.venv/bin/mjbalance optimize --model two_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 18.3,18.5,18.6,18.7,18.84 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --workers 1 --no-progress --out mjbalance/data/tables/two_link.json
+de_step() {  # MODEL SIZES [more flags: a later flag overrides the defaults here]
+  local m=$1 sizes=$2
+  shift 2
+  .venv/bin/mjbalance optimize --model "$m" --foot pinned --kind impulse --sites head --directions +1 \
+    --sizes "$sizes" --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 "$@" \
+    --workers 1 --no-progress --out "mjbalance/data/tables/$m.json"
+}
+de_step three_link 16.5,16.75,16.9,17.05,17.2,17.4
+de_step four_link 16.8,16.9,17.05,17.15 --lift-from three_link
+de_step three_link 17.28,17.36,17.45,17.55
+de_step three_link 17.42,17.48 --start-seed 1
+de_step four_link 17.1,17.25,17.36,17.45 --lift-from three_link
+de_step two_link 17.5,17.7,17.9,18.2
+de_step two_link 18.3,18.5,18.6,18.7,18.84
 #     one_link: run with 13.2-13.5 N.s and stopped once 13.2 had failed (617 s; with two gains the evolution had
 #     searched the plane); listed with the one size it ran
-.venv/bin/mjbalance optimize --model one_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 13.2 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --workers 1 --no-progress --out mjbalance/data/tables/one_link.json
-.venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 17.55,17.65,17.8,17.95 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --lift-from three_link --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
-.venv/bin/mjbalance optimize --model three_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 17.39 --maxiter 30 --ftol 1e-8 --de-generations 300 --de-population 400 --start-seed 2 \
-  --workers 1 --no-progress --out mjbalance/data/tables/three_link.json
+de_step one_link 13.2
+de_step four_link 17.55,17.65,17.8,17.95 --lift-from three_link
+de_step three_link 17.39 --de-generations 300 --de-population 400 --start-seed 2
 #     entries between four_link's 16.7 and 16.8 N.s, where the max push's grid found sizes (16.725-16.775) that the
 #     16.8 entry loses (as step 11)
-.venv/bin/mjbalance optimize --model four_link --foot pinned --kind impulse --sites head --directions +1 \
-  --sizes 16.73,16.76,16.78 --maxiter 30 --ftol 1e-8 --de-generations 200 --de-population 200 \
-  --lift-from three_link --workers 1 --no-progress --out mjbalance/data/tables/four_link.json
+de_step four_link 16.73,16.76,16.78 --lift-from three_link
 echo "all tables done"
