@@ -68,6 +68,7 @@ class CompareConfig:
         burst_entries: the online controller's ``OnlineConfig.burst_entries``.
         limit_guard: the online controller with its default ``OnlineConfig.limit_guard`` (True) or none (False).
         predict_horizon_s: the online controller's ``OnlineConfig.predict_horizon_s`` (0: no predicted choice).
+        late_entries: the online controller's ``OnlineConfig.late_entries``.
         false_alarm: the ideal detector's false-alarm probability per decision for one_link's detection-limited max
             (module docstring).
         draws: encoder-noise draws per online size; a size is recovered only if every draw is (module docstring).
@@ -87,6 +88,7 @@ class CompareConfig:
     burst_entries: bool = OnlineConfig.burst_entries
     limit_guard: bool = True
     predict_horizon_s: float = OnlineConfig.predict_horizon_s
+    late_entries: bool = OnlineConfig.late_entries
     false_alarm: float = FALSE_ALARM
     draws: int = 1
 
@@ -129,6 +131,7 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
             burst_entries=config.burst_entries,
             limit_guard=OnlineConfig.limit_guard if config.limit_guard else None,
             predict_horizon_s=config.predict_horizon_s,
+            late_entries=config.late_entries,
         ),  # fmt: skip
         est,
     )

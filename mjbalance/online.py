@@ -355,6 +355,9 @@ class OnlineConfig:
         predict_horizon_s: a constant push or a burst looked up as one is given the table entry that its predicted
             closed loop, from the estimated state, shows best (``mjbalance.predict``; module docstring,
             "Predicted choice"), simulated this far ahead; 0: the entry at the estimate, unpredicted.
+        late_entries: the predicted choice also weighs the table's late entries (``mjbalance.late``: constant-push
+            gains optimized for a push seen up to 0.1 s late) at or above ``PREDICT_FLOOR`` x the estimate, where the
+            table has them; False: the table's constant entries only.
     """
 
     hold_s: float = 2.0
@@ -365,6 +368,7 @@ class OnlineConfig:
     burst_entries: bool = False
     limit_guard: LimitGuard | None = LimitGuard()
     predict_horizon_s: float = PREDICT_HORIZON_S
+    late_entries: bool = True
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
@@ -557,7 +561,8 @@ class OnlineController(EstimatingController):
         sizes = [force_n] if burst is None else sorted({burst[0], force_n})
         options = [choice]
         for f in sizes:
-            for entry_gains in self._candidate_gains("constant", direction, site, PREDICT_FLOOR * f):
+            for entry_gains in (self._candidate_gains("constant", direction, site, PREDICT_FLOOR * f)
+                                + self._late_gains(direction, site, PREDICT_FLOOR * f)):  # fmt: skip
                 target = self.rest_target(entry_gains, direction * f, site)
                 if target is not None:
                     options.append((entry_gains, target))
@@ -631,8 +636,25 @@ class OnlineController(EstimatingController):
         near = self._nearest_site(kind, site)
         if near is None:
             return []
+        return self._spread_gains(self.table.balanced_entries(self.foot, kind, near, direction), site, near, floor)
+
+    def _late_gains(self, direction: int, site: str, floor: float) -> list[np.ndarray]:
+        """Gains of up to ``PREDICT_CANDIDATES`` balanced late entries (``mjbalance.late``) of force ``floor`` and up,
+        from the nearest site that has them (the force scaled to the same ankle moment), spread evenly in force;
+        none without ``OnlineConfig.late_entries`` or where the table has none that way."""
+        if not self.online.late_entries:
+            return []
+        height = self.bm.site_height_m(site)
+        found = [(abs(self.bm.site_height_m(s) - height), s, es) for s in self.bm.site_names
+                 if (es := self.table.late_entries(self.foot, s, direction))]  # fmt: skip
+        if not found:
+            return []
+        _, near, es = min(found, key=lambda f: f[0])
+        return self._spread_gains(es, site, near, floor)
+
+    def _spread_gains(self, entries: list[dict], site: str, near: str, floor: float) -> list[np.ndarray]:
         floor_near = floor * self.bm.site_height_m(site) / self.bm.site_height_m(near)
-        es = [e for e in self.table.balanced_entries(self.foot, kind, near, direction) if e["size"] >= floor_near]
+        es = [e for e in entries if e["size"] >= floor_near]
         if len(es) > PREDICT_CANDIDATES:  # evenly spread in size, not by order: a chain is denser near its frontier
             sizes = np.array([e["size"] for e in es])
             targets = np.linspace(sizes[0], sizes[-1], PREDICT_CANDIDATES)

@@ -10,6 +10,8 @@ File layout (``SCHEMA_VERSION`` 1)::
      "chains": {"pinned/impulse/head/+1": {"done", "lqr_max", "stiff_lqr_max", "largest_balanced",
                                            "smallest_failed", "stop_reason", "attempts", "settings",
                                            "extensions"}},
+     "bursts": {"pinned/head/+1": {"entries": [...], "settings"}},  # optional: mjbalance.burst
+     "late": {"pinned/head/+1": {"entries": [...], "settings"}},    # optional: mjbalance.late
      "checksum": "<sha256 of everything else>"}
 
 A foot key is ``pinned``, ``contact`` (the default 0.24 m sole), ``human`` or ``contact:toe=..:heel=..``.
@@ -79,7 +81,7 @@ def chain_key(foot: str, kind: str, site: str, direction: int) -> str:
 
 
 def burst_key(foot: str, site: str, direction: int) -> str:
-    """Key of a burst chain in the table's ``bursts`` section, e.g. ``pinned/head/+1``."""
+    """Key of a burst or late chain in the table's ``bursts`` or ``late`` section, e.g. ``pinned/head/+1``."""
     return f"{foot}/{site}/{int(direction):+d}"
 
 
@@ -168,13 +170,20 @@ class PushTable:
         return path
 
     # --- burst entries (``mjbalance.burst``) ---------------------------------------------------------------------
-    def put_burst(self, foot: str, site: str, direction: int, record: dict, settings: dict) -> None:
-        """Add or replace the burst entry of the same size in the chain (foot, site, direction)."""
-        chain = self.doc.setdefault("bursts", {}).setdefault(burst_key(foot, site, direction), {"entries": []})
+    def _put_chain_entry(self, section: str, foot: str, site: str, direction: int, record: dict, settings: dict):
+        chain = self.doc.setdefault(section, {}).setdefault(burst_key(foot, site, direction), {"entries": []})
         chain["settings"] = settings
         size = round(float(record["size"]), SIZE_DECIMALS)
         chain["entries"] = sorted([e for e in chain["entries"] if e["size"] != size] + [dict(record, size=size)],
                                   key=lambda e: e["size"])  # fmt: skip
+
+    def _chain_entries(self, section: str, foot: str, site: str, direction: int, balanced_only: bool) -> list[dict]:
+        chain = self.doc.get(section, {}).get(burst_key(foot, site, direction), {})
+        return [e for e in chain.get("entries", []) if e.get("all_balanced") or not balanced_only]
+
+    def put_burst(self, foot: str, site: str, direction: int, record: dict, settings: dict) -> None:
+        """Add or replace the burst entry of the same size in the chain (foot, site, direction)."""
+        self._put_chain_entry("bursts", foot, site, direction, record, settings)
 
     def finish_bursts(self, foot: str, site: str, direction: int, stop_reason: str | None) -> None:
         chain = self.doc.setdefault("bursts", {}).setdefault(burst_key(foot, site, direction), {"entries": []})
@@ -182,8 +191,7 @@ class PushTable:
 
     def burst_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:
         """The burst entries of one chain by increasing force (only those whose cases all kept balance)."""
-        chain = self.doc.get("bursts", {}).get(burst_key(foot, site, direction), {})
-        return [e for e in chain.get("entries", []) if e.get("all_balanced") or not balanced_only]
+        return self._chain_entries("bursts", foot, site, direction, balanced_only)
 
     def burst_sites(self, foot: str) -> list[str]:
         sites = set()
@@ -192,6 +200,15 @@ class PushTable:
             if f == foot and any(e.get("all_balanced") for e in chain.get("entries", [])):
                 sites.add(s)
         return sorted(sites)
+
+    # --- late entries (``mjbalance.late``) ----------------------------------------------------------------------
+    def put_late(self, foot: str, site: str, direction: int, record: dict, settings: dict) -> None:
+        """Add or replace the late entry of the same force in the chain (foot, site, direction)."""
+        self._put_chain_entry("late", foot, site, direction, record, settings)
+
+    def late_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:
+        """The late entries of one chain by increasing force (only those whose cases all kept balance)."""
+        return self._chain_entries("late", foot, site, direction, balanced_only)
 
     # --- queries -----------------------------------------------------------------------------------------------
     def check_model(self, bm: BalanceModel) -> str:

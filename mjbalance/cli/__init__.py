@@ -22,6 +22,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "bench",
     "optimize",
     "burst",
+    "late",
     "maxpush",
     "table1",
     "validate",

@@ -44,6 +44,17 @@ def csv_list(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+def positive_sizes(text: str, flag: str = "--sizes") -> list[float]:
+    """The push sizes of a comma-separated option: finite numbers > 0, at least one."""
+    try:
+        sizes = [float(s) for s in csv_list(text)]
+    except ValueError:
+        raise MjBalanceError(f"{flag} must be numbers (comma-separated), got {text!r}") from None
+    if not sizes or any(not (math.isfinite(s) and s > 0) for s in sizes):
+        raise MjBalanceError(f"{flag} must be finite numbers > 0 (comma-separated), got {text!r}")
+    return sizes
+
+
 def csv_choices(text: str, valid: tuple[str, ...] | list[str], what: str) -> list[str]:
     """A comma-separated option whose items must all be ``valid``; raises naming the first that is not."""
     items = csv_list(text)

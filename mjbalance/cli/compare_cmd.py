@@ -61,6 +61,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "far ahead from the estimated state, is best, s (default %(default)s; 0: the entry at the estimate)",
     )
     p.add_argument(
+        "--no-late-entries",
+        action="store_true",
+        help="online: the predicted choice weighs the table's constant entries only, not its late entries "
+        "(mjbalance.late)",
+    )
+    p.add_argument(
         "--false-alarm",
         type=float,
         default=CompareConfig.false_alarm,
@@ -92,6 +98,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         burst_entries=args.burst_entries,
         limit_guard=not args.no_limit_guard,
         predict_horizon_s=args.predict_horizon,
+        late_entries=not args.no_late_entries,
         false_alarm=args.false_alarm,
         draws=args.draws,
     )

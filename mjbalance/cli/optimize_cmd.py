@@ -7,7 +7,7 @@ import sys
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import csv_choices, csv_list, positive_float
+from mjbalance.cli.common import csv_choices, csv_list, positive_float, positive_sizes
 from mjbalance.cli.common import directions as parse_directions
 from mjbalance.errors import MjBalanceError
 from mjbalance.pushes import PUSH_KINDS
@@ -93,14 +93,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     sites = csv_list(args.sites)
     for s in sites:
         bm.site_id(s)
-    sizes = None
-    if args.sizes:
-        try:
-            sizes = [float(s) for s in csv_list(args.sizes)]
-        except ValueError:
-            raise MjBalanceError(f"--sizes must be numbers, got {args.sizes!r}") from None
-        if any(not s > 0 for s in sizes):
-            raise MjBalanceError("--sizes must be > 0")
+    sizes = positive_sizes(args.sizes) if args.sizes else None
     cfg = {}
     if args.horizon:
         cfg["horizon_s"] = args.horizon

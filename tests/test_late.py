@@ -1,0 +1,135 @@
+"""Late entries (``mjbalance.late``): the cases, the search's simulation against an independent one, the table
+section, the chain's resume, the online controller's use of them, bad input and the shipped entries' claim."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from mjbalance import late
+from mjbalance import table as table_mod
+from mjbalance.errors import MjBalanceError
+from mjbalance.late import LateConfig, late_cases
+from mjbalance.maxpush import verify_config
+from mjbalance.models import load_model
+from mjbalance.online import OnlineConfig, OnlineController
+from mjbalance.pushes import Push
+from mjbalance.sim import LinearFeedback, SimConfig, simulate
+
+
+@pytest.fixture(scope="module")
+def two_link():
+    return load_model("two_link", foot="pinned")
+
+
+def _table_copy(tmp_path, model: str):
+    path = tmp_path / f"{model}.json"
+    shutil.copy(table_mod.default_path(model), path)
+    return path
+
+
+def test_cases_hold_the_zero_push_entry_until_each_delay(two_link):
+    t = table_mod.cached_table("two_link")
+    cfg = LateConfig(start_delays_s=(0.0, 0.05))
+    c = late_cases(two_link, t, 30.0, 1, "head", cfg)
+    assert c.push == Push("constant", 30.0, 1, "head")
+    assert np.array_equal(c.delays_s, [0.0, 0.05])
+    assert np.array_equal(c.zero_gains, t.lookup(two_link, "impulse", 0.0, 1, site="head").gains)
+    with pytest.raises(MjBalanceError, match="start_delays_s"):
+        LateConfig(start_delays_s=(-0.1,))
+    with pytest.raises(MjBalanceError, match="force > 0"):
+        late_cases(two_link, t, 0.0, 1, "head", cfg)
+
+
+def test_the_search_simulates_what_a_plain_switch_does(two_link):
+    """The search's cost for one gain set equals an independent run of its two cases: on time, LinearFeedback with
+    the gains and their rest target; 0.1 s late, LinearFeedback with the zero-push entry for 0.1 s and then, from the
+    state it reached (the constant push acting on), the gains for the rest of the horizon."""
+    t = table_mod.cached_table("two_link")
+    cfg = LateConfig(start_delays_s=(0.0, 0.1), horizon_s=2.0)
+    cases = late_cases(two_link, t, 30.0, 1, "head", cfg)
+    search = late._Search(two_link, cases, cfg)
+    gains = t.lookup(two_link, "constant", 30.0, 1, site="head").gains
+    cost, ok, _ = search.run(gains[None])
+    xd = search.desired(gains)
+    push = [Push("constant", 30.0, 1, "head")]
+    on_time = simulate(two_link, LinearFeedback(gains, xd), push, cost_reference=xd, config=verify_config(2.0, 1))
+    first = simulate(two_link, LinearFeedback(cases.zero_gains, np.zeros(4)), push, cost_reference=xd,
+                     config=SimConfig(horizon_s=0.1, nthread=1))  # fmt: skip
+    second = simulate(two_link, LinearFeedback(gains, xd), push, q0=first.q[0, -1], qd0=first.qd[0, -1],
+                      cost_reference=xd, config=verify_config(1.9, 1))  # fmt: skip
+    assert not (on_time.failed[0] or first.failed[0] or second.failed[0]) and ok[0]
+    assert cost[0] == pytest.approx(on_time.cost[0] + first.cost[0] + second.cost[0], rel=1e-6)
+
+
+def test_a_chain_writes_entries_and_a_rerun_reads_them_back(tmp_path, monkeypatch, two_link):
+    path = _table_copy(tmp_path, "two_link")
+    cfg = LateConfig(start_delays_s=(0.0,), horizon_s=1.0, generations=1, population=5)
+    calls = []
+    real = late.optimize_late
+
+    def counted(*a, **k):
+        calls.append(a[2])
+        if len(calls) > 2:  # stop the chain after two forces, as a killed run would
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(late, "optimize_late", counted)
+    with pytest.raises(KeyboardInterrupt):
+        late.late_chain(two_link, path, 1, "head", [10.0, 20.0, 30.0], cfg)
+    saved = table_mod.load_table("two_link", path).late_entries("pinned", "head", 1, balanced_only=False)
+    assert [e["size"] for e in saved] == [10.0, 20.0]  # both finished entries survived, the file still loads
+    asked = []
+
+    def stop_at_once(*a, **k):
+        asked.append(a[2])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(late, "optimize_late", stop_at_once)
+    with pytest.raises(KeyboardInterrupt):
+        late.late_chain(two_link, path, 1, "head", [10.0, 20.0, 30.0], cfg)
+    assert asked == [30.0]  # 10 and 20 N read back from the file, not optimized again
+
+
+def test_default_forces_run_from_six_tenths_of_the_frontier_to_it():
+    t = table_mod.cached_table("two_link")
+    frontier = t.frontier("pinned", "constant", "head", 1)["largest_balanced"]
+    forces = late.default_forces(t, "pinned", "head", 1)
+    assert forces[0] >= 0.6 * frontier and forces[0] - 2.0 < 0.6 * frontier
+    assert forces[-1] == frontier and np.allclose(np.diff(forces[:-1]), 2.0)
+
+
+def test_online_weighs_late_entries_only_when_asked(tmp_path, two_link):
+    path = _table_copy(tmp_path, "two_link")
+    t = table_mod.load_table("two_link", path)
+    n = two_link.n_joints
+    for size in (30.0, 50.0):
+        gains = np.full((n, 2 * n), size)  # recognisable gains; the candidate list does not simulate them
+        t.put_late("pinned", "head", 1, {"size": size, "gains": gains.tolist(), "all_balanced": True}, {})
+    t.put_late("pinned", "head", 1, {"size": 60.0, "gains": np.zeros((n, 2 * n)).tolist(), "all_balanced": False}, {})
+    t.save(path)
+    ctl = OnlineController(two_link, path)
+    assert [g[0, 0] for g in ctl._late_gains(1, "head", 40.0)] == [50.0]  # at or above the floor, balanced only
+    assert ctl._late_gains(-1, "head", 0.0) == []  # none that way
+    off = OnlineController(two_link, path, OnlineConfig(late_entries=False))
+    assert off._late_gains(1, "head", 0.0) == []
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--model", "five_link"], "unknown model 'five_link'; valid: one_link"),
+        (["--model", "two_link", "--site", "elbow"], "valid: head, chest, hip"),
+        (["--model", "two_link", "--sizes", "40,x"], "--sizes must be numbers"),
+        (["--model", "two_link", "--sizes", "-5"], "--sizes must be finite numbers > 0"),
+        (["--model", "two_link", "--generations", "0"], "late generations must be >= 1"),
+    ],
+)
+def test_cli_bad_input(argv, message, capsys, tmp_path):
+    from mjbalance.cli import main
+
+    assert main(["late", *argv, "--out", str(tmp_path / "t.json")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
