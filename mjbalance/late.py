@@ -82,6 +82,11 @@ class LateConfig:
         """The settings a table records."""
         return {**asdict(self), "start_delays_s": list(self.start_delays_s)}
 
+    @classmethod
+    def from_record(cls, settings: dict) -> LateConfig:
+        """The settings a table recorded (``describe``) as a config."""
+        return cls(**{**settings, "start_delays_s": tuple(settings["start_delays_s"])})
+
 
 @dataclass(frozen=True)
 class LateCases:

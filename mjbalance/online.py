@@ -89,6 +89,13 @@ hip's filter, then the likelier, says +33 N, the head's -31 N); a burst is acted
 draws of the filter's covariance (two_link, 45-56 N: no push held that the plain prediction loses, 52 N lost, 2.5x
 slower).
 
+**Late entries** (``OnlineConfig.late_entries``, ``mjbalance.late``; our addition, 16 Dec). Where the table has them,
+the predicted choice of a constant push (or a burst looked up as one) also weighs the late entries at or above
+``PREDICT_FLOOR`` x the estimate: gains optimized for the push acting from t = 0 while the zero-push entry stays on for
+0, 0.03, 0.06 or 0.1 s, the delay this controller needs to tell a push from noise. They do not replace the table's
+entries: the oracle, ``maxpush`` and ``table1`` never read them. Measured below (*A late start near the constant
+frontier*).
+
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
 joint-limit guard, and burst entries are off by default; the predicted choice narrows the *late start*; no setting
@@ -170,8 +177,10 @@ here fixes the others):
   alone (the entry at 1.3 x the estimate, rest target at the estimate) held two_link 35-50 N, and all entries from 0.9 x
   the estimate up as candidates with the burst's constant lookup uncapped held 54 N in 2 of 2 draws and 56 N in 1 of 2;
   the cap (below) stays for the impulses' sake. Judging the candidates also from draws of the filter's covariance did
-  not help (above). The rest of the gap is the entries' own: they would need optimizing for a push seen late (cases that
-  start under the zero-push entry), which the shipped tables were not.
+  not help (above). The rest of the gap was the entries' own: they were not optimized for a push seen late (cases that
+  start under the zero-push entry). The late entries are (above): with two_link's (+1, 38-60 N, every 2 N; 12 of 13
+  balanced, 60.2 N not), ``mjbalance compare --models two_link --kinds constant --directions +1`` (seed 0) gives
+  59.97 N (0.996 of the oracle's 60.2 N; 49.67 N without them).
 - *A burst's first 0.2 s* (two_link, -1; 15 Dec). two_link, -36 N constant at the head, seed 0: 0.04 s after the burst's
   start the bank's likeliest filter changed from the head's (-40 N) to the hip's (+40 +/- 4 N). The detector took that
   for the swing through zero that ends a burst, called it a 2 N.s impulse and started a new burst 0.03 s later;

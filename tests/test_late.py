@@ -37,6 +37,7 @@ def test_cases_hold_the_zero_push_entry_until_each_delay(two_link):
     assert c.push == Push("constant", 30.0, 1, "head")
     assert np.array_equal(c.delays_s, [0.0, 0.05])
     assert np.array_equal(c.zero_gains, t.lookup(two_link, "impulse", 0.0, 1, site="head").gains)
+    assert LateConfig.from_record(cfg.describe()) == cfg  # what a table records reads back as the same settings
     with pytest.raises(MjBalanceError, match="start_delays_s"):
         LateConfig(start_delays_s=(-0.1,))
     with pytest.raises(MjBalanceError, match="force > 0"):
@@ -80,7 +81,8 @@ def test_a_chain_writes_entries_and_a_rerun_reads_them_back(tmp_path, monkeypatc
     with pytest.raises(KeyboardInterrupt):
         late.late_chain(two_link, path, 1, "head", [10.0, 20.0, 30.0], cfg)
     saved = table_mod.load_table("two_link", path).late_entries("pinned", "head", 1, balanced_only=False)
-    assert [e["size"] for e in saved] == [10.0, 20.0]  # both finished entries survived, the file still loads
+    # both finished entries survived (beside the shipped ones, 26 N and up), the file still loads
+    assert [e["size"] for e in saved if e["size"] <= 30.0] == [10.0, 20.0]
     asked = []
 
     def stop_at_once(*a, **k):
@@ -104,6 +106,7 @@ def test_default_forces_run_from_six_tenths_of_the_frontier_to_it():
 def test_online_weighs_late_entries_only_when_asked(tmp_path, two_link):
     path = _table_copy(tmp_path, "two_link")
     t = table_mod.load_table("two_link", path)
+    t.doc.pop("late", None)  # only the entries below
     n = two_link.n_joints
     for size in (30.0, 50.0):
         gains = np.full((n, 2 * n), size)  # recognisable gains; the candidate list does not simulate them
@@ -133,3 +136,17 @@ def test_cli_bad_input(argv, message, capsys, tmp_path):
     assert main(["late", *argv, "--out", str(tmp_path / "t.json")]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_shipped_late_entry_holds_the_late_starts_where_the_constant_entry_does_not(two_link):
+    """two_link's shipped 54 N late entry, simulated again on its cases (6 s, the max-push rule), keeps every start;
+    the table's own constant entry for 54 N in its place falls when it starts 0.1 s late (measured: hip)."""
+    t = table_mod.cached_table("two_link")
+    e = next(e for e in t.late_entries("pinned", "head", 1) if e["size"] == 54.0)
+    cfg = LateConfig.from_record(t.doc["late"]["pinned/head/+1"]["settings"])
+    search = late._Search(two_link, late_cases(two_link, t, 54.0, 1, "head", cfg), cfg)
+    late_gains = np.asarray(e["gains"], float)
+    constant = t.lookup(two_link, "constant", 54.0, 1, site="head").gains
+    _, ok, _ = search.run(np.stack([late_gains, constant]))
+    assert ok[0] and not ok[1]
+    assert np.allclose(e["desired_state"], search.desired(late_gains), atol=1e-8)
