@@ -89,7 +89,7 @@ hip's filter, then the likelier, says +33 N, the head's -31 N); a burst is acted
 draws of the filter's covariance (two_link, 45-56 N: no push held that the plain prediction loses, 52 N lost, 2.5x
 slower).
 
-**Late entries** (``OnlineConfig.late_entries``, ``mjbalance.late``; our addition, 16 Dec). Where the table has them,
+**Late entries** (``OnlineConfig.late_entries``, ``mjbalance.late``; our addition, 15 Dec). Where the table has them,
 the predicted choice of a constant push (or a burst looked up as one) also weighs the late entries at or above
 ``PREDICT_FLOOR`` x the estimate: gains optimized for the push acting from t = 0 while the zero-push entry stays on for
 0, 0.03, 0.06 or 0.1 s, the delay this controller needs to tell a push from noise. They do not replace the table's

@@ -178,10 +178,12 @@ de_step three_link 17.39 --de-generations 300 --de-population 400 --start-seed 2
 #     16.8 entry loses (as step 11)
 de_step four_link 16.73,16.76,16.78 --lift-from three_link
 # 15. three_link's +x head impulse chain above 17.39 N.s with two more starts (two_link's entries lifted, the knee held
-#     by LQR; and the stiff-knee LQR) and start seed 3 (16 Dec). The first line asked 17.52, 17.7 and 17.9: 17.9 was
+#     by LQR; and the stiff-knee LQR) and start seed 3 (15 Dec). The first line asked 17.52, 17.7 and 17.9: 17.9 was
 #     already in the file (failed, step 5) and was read back. Then fill-ins where the table controller lost sizes
-#     on a 0.005 N.s grid from 14 to 18.05 N.s (the entry above each such size had lost it), round after round until
-#     none was left (/tmp probe: each round's failed sizes, rounded up to 0.005, not already in the file).
+#     (the entry above each such size had lost it): first on a 0.025 N.s grid from 15 N.s, then on a 0.005 N.s grid
+#     from 14 to 18.05 N.s, round after round until none was left: the sizes `maxpush.balanced_sizes` lost on that
+#     grid with the table controller, rounded up to 0.005 N.s, less those already in the file (found by a probe
+#     script that is not shipped; the sizes are listed). 18.04 failed; the 18.045 entry keeps it.
 de15() { de_step three_link "$1" --de-generations 300 --lift-from two_link --stiff-joints knee --start-seed 3; }
 de15 17.52,17.7,17.9
 de15 17.75,17.8,17.85,17.92,17.95,18.05
@@ -189,10 +191,13 @@ de15 17.08,17.11,17.14,17.38
 de15 17.155,17.16,17.165,17.18,17.385,18.04,18.045
 # 16. late entries (mjbalance.late): constant-push gains for a push that the online controller sees 0-0.1 s late,
 #     pinned foot, head, both directions, from 0.6 x the constant frontier up to it every 2 N (the default); the
-#     oracle and Table 1 never use them.
-for m in two_link three_link four_link; do
-  for d in +1 -1; do
-    .venv/bin/mjbalance late --model "$m" --directions "$d" --no-progress --out "mjbalance/data/tables/$m.json"
-  done
-done
+#     oracle and Table 1 never use them. Run in this order (15 Dec); three_link's -x run was stopped after 38 N (28-38 N:
+#     none balanced in 100 generations each), so it is listed with the forces it ran; four_link's -x was not run.
+late_step() { .venv/bin/mjbalance late --model "$1" --directions "$2" "${@:3}" --no-progress \
+                --out "mjbalance/data/tables/$1.json"; }
+late_step two_link +1
+late_step two_link -1
+late_step three_link +1
+late_step four_link +1
+late_step three_link -1 --sizes 28,30,32,34,36,38
 echo "all tables done"
