@@ -128,3 +128,13 @@ def test_shipped_three_link_keeps_the_evolution_entries_pushes_to_the_right(mode
     sizes = np.array([16.6, 17.2])
     assert balanced_sizes(bm, "impulse", "head", 1, sizes, table_gains_for(bm, table, "impulse", "head", 1)).all()
     assert not balanced_sizes(bm, "impulse", "head", 1, sizes, lqr_gains_for(bm, "impulse", "head", 1)).any()
+
+
+@pytest.mark.slow
+def test_shipped_tables_impulse_max_does_not_fall_with_more_links(model_cache):
+    """Issue 3's target, as Table 1 measures it: the table controller's max impulse at the head to the right (pinned
+    foot, 1% grid) grows or stays equal from one_link to four_link. It failed at three_link (17.39 against two_link's
+    17.90 N.s) until the tables' step 15."""
+    maxima = [max_push(model_cache(m, "pinned"), "impulse", "head", 1, controller="table").max
+              for m in ("one_link", "two_link", "three_link", "four_link")]  # fmt: skip
+    assert all(a <= b for a, b in zip(maxima, maxima[1:])), maxima

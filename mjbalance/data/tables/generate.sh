@@ -181,9 +181,10 @@ de_step four_link 16.73,16.76,16.78 --lift-from three_link
 #     by LQR; and the stiff-knee LQR) and start seed 3 (15 Dec). The first line asked 17.52, 17.7 and 17.9: 17.9 was
 #     already in the file (failed, step 5) and was read back. Then fill-ins where the table controller lost sizes
 #     (the entry above each such size had lost it): first on a 0.025 N.s grid from 15 N.s, then on a 0.005 N.s grid
-#     from 14 to 18.05 N.s, round after round until none was left: the sizes `maxpush.balanced_sizes` lost on that
-#     grid with the table controller, rounded up to 0.005 N.s, less those already in the file (found by a probe
-#     script that is not shipped; the sizes are listed). 18.04 failed; the 18.045 entry keeps it.
+#     from 14 to 18.05 N.s: the sizes `maxpush.balanced_sizes` lost on that grid with the table controller, rounded
+#     up to 0.005 N.s, less those already in the file (found by a probe script that is not shipped; the sizes are
+#     listed). 18.04 and 18.045 failed, and the second round, which left out sizes already in the file, asked none;
+#     the table controller still loses 17.385, 18.04 and 18.045 N.s on that grid (README.md).
 de15() { de_step three_link "$1" --de-generations 300 --lift-from two_link --stiff-joints knee --start-seed 3; }
 de15 17.52,17.7,17.9
 de15 17.75,17.8,17.85,17.92,17.95,18.05
