@@ -137,4 +137,4 @@ def test_shipped_tables_impulse_max_does_not_fall_with_more_links(model_cache):
     17.90 N.s) until the tables' step 15."""
     maxima = [max_push(model_cache(m, "pinned"), "impulse", "head", 1, controller="table").max
               for m in ("one_link", "two_link", "three_link", "four_link")]  # fmt: skip
-    assert all(a <= b for a, b in zip(maxima, maxima[1:])), maxima
+    assert maxima == sorted(maxima), maxima
