@@ -226,10 +226,13 @@ def late_chain(
     forces: Sequence[float] | None = None,
     config: LateConfig = LateConfig(),
     progress: Callable[[dict], None] | None = None,
+    retry_failed: bool = False,
 ) -> dict:
     """Optimize late entries for ``forces`` (default ``default_forces``) in increasing order into the table file,
     saving it after every entry; each starts also from the previous balanced one. A rerun reads back the forces
-    already there and goes on. Returns the chain's summary."""
+    already there and goes on; with ``retry_failed`` a force whose entry is not balanced is searched again (under
+    ``config``, e.g. another seed or more generations), and the new record replaces it only if it is balanced or
+    cheaper. Returns the chain's summary."""
     from mjbalance.table import load_table
 
     table = load_table(bm.name, table_path)
@@ -240,10 +243,12 @@ def late_chain(
     previous = None
     for force in forces:
         rec = done.get(round(float(force), 4))
-        if rec is None:
-            rec = optimize_late(bm, table, float(force), direction, site, config, previous)
-            table.put_late(foot, site, direction, rec, config.describe())
-            table.save(table_path)
+        if rec is None or (retry_failed and not rec["all_balanced"]):
+            new = optimize_late(bm, table, float(force), direction, site, config, previous)
+            if rec is None or new["all_balanced"] or new["cost"] < rec["cost"]:
+                rec = new
+                table.put_late(foot, site, direction, rec, config.describe())
+                table.save(table_path)
         if progress is not None:
             progress(rec)
         if rec["all_balanced"]:

@@ -95,6 +95,29 @@ def test_a_chain_writes_entries_and_a_rerun_reads_them_back(tmp_path, monkeypatc
     assert asked == [30.0]  # 10 and 20 N read back from the file, not optimized again
 
 
+def test_a_retry_searches_failed_forces_again_and_keeps_the_better(tmp_path, monkeypatch, two_link):
+    path = _table_copy(tmp_path, "two_link")
+    t = table_mod.load_table("two_link", path)
+    t.put_late("pinned", "head", 1, {"size": 10.0, "cost": 100.0, "all_balanced": False, "gains": []}, {})
+    t.save(path)
+    offers = iter([{"size": 10.0, "cost": 200.0, "all_balanced": False, "gains": []},  # dearer: not kept
+                   {"size": 10.0, "cost": 150.0, "all_balanced": True, "gains": []}])  # balanced: kept  # fmt: skip
+    asked = []
+
+    def offer(*a, **k):
+        asked.append(a[2])
+        return next(offers)
+
+    monkeypatch.setattr(late, "optimize_late", offer)
+    late.late_chain(two_link, path, 1, "head", [10.0])
+    assert asked == []  # without the flag a failed entry is read back
+    for cost, balanced in ((100.0, False), (150.0, True)):
+        late.late_chain(two_link, path, 1, "head", [10.0], retry_failed=True)
+        e = table_mod.load_table("two_link", path).late_entries("pinned", "head", 1, balanced_only=False)[0]
+        assert (e["cost"], e["all_balanced"]) == (cost, balanced)
+    assert asked == [10.0, 10.0]
+
+
 def test_default_forces_run_from_six_tenths_of_the_frontier_to_it():
     t = table_mod.cached_table("two_link")
     frontier = t.frontier("pinned", "constant", "head", 1)["largest_balanced"]

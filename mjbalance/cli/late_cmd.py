@@ -23,6 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--generations", type=int, default=None, help="most evolution generations per entry (100)")
     p.add_argument("--population", type=int, default=None, help="gain sets per generation (100)")
     p.add_argument("--seed", type=int, default=None, help="seed of the evolution (0)")
+    p.add_argument("--retry-failed", action="store_true",
+                   help="search again the forces whose entry in the file is not balanced (e.g. with another --seed "
+                   "or more --generations); the new one is kept if balanced or cheaper")  # fmt: skip
     p.add_argument("--out", required=True, help="the push table to extend (the model's table; written atomically)")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     add_json_flag(p)
@@ -49,7 +52,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
             sys.stderr.write(f"{model} late {rec['size']:g} N: {ok}, cost {rec['cost']:.4g}, "
                              f"{rec['generations']} generations\n")  # fmt: skip
 
-    chains = [late_chain(bm, args.out, d, args.site, forces, config, progress)
+    chains = [late_chain(bm, args.out, d, args.site, forces, config, progress, args.retry_failed)
               for d in parse_directions(args.directions)]  # fmt: skip
     text = "\n".join(
         f"{c['model']} {c['foot']} {c['site']} {c['direction']:+d}: {len(c['balanced'])} of {len(c['forces'])} forces "
