@@ -178,9 +178,15 @@ here fixes the others):
   the estimate up as candidates with the burst's constant lookup uncapped held 54 N in 2 of 2 draws and 56 N in 1 of 2;
   the cap (below) stays for the impulses' sake. Judging the candidates also from draws of the filter's covariance did
   not help (above). The rest of the gap was the entries' own: they were not optimized for a push seen late (cases that
-  start under the zero-push entry). The late entries are (above): with two_link's (+1, 38-60 N, every 2 N; 12 of 13
-  balanced, 60.2 N not), ``mjbalance compare --models two_link --kinds constant --directions +1`` (seed 0) gives
-  59.97 N (0.996 of the oracle's 60.2 N; 49.67 N without them).
+  start under the zero-push entry). The late entries are (above). With two_link's alone (+1, 38-60 N every 2 N, 60.2 N
+  not balanced), ``mjbalance compare --models two_link --kinds constant --directions +1`` (seed 0) gave 59.97 N
+  (0.996 of the oracle's 60.2 N; 49.67 N without them). With the shipped late entries (``mjbalance compare``, all
+  rows, seed 0, inside ``mjbalance report``): two_link 59.97 N (0.996), three_link 59.39 N (1.05: the online controller
+  holds pushes above the oracle's 56.5 N, with late entries up to 54 N and the rest target at the estimate), four_link
+  56.0 N (0.94; its late entries stop at 52 N, 54-59.5 N not balanced); two_link's -1 constant pushes 33.77 -> 35.26 N
+  (0.87; late entries 26-36 N, 38-40.63 N not balanced). Measured for one impulse row only: three_link +1 reads
+  15.00 N.s without them (``--no-late-entries``) and 15.11 with them, both below the 16.26 N.s measured with the table
+  before step 15 of ``generate.sh`` and within the draw-to-draw spread (README).
 - *A burst's first 0.2 s* (two_link, -1; 15 Dec). two_link, -36 N constant at the head, seed 0: 0.04 s after the burst's
   start the bank's likeliest filter changed from the head's (-40 N) to the hip's (+40 +/- 4 N). The detector took that
   for the swing through zero that ends a burst, called it a 2 N.s impulse and started a new burst 0.03 s later;
