@@ -13,6 +13,11 @@ optimized for that start (our addition; the paper's Fig. 2 does not say what a p
   controller applies before it sees a push), after it the late entry's gains with the desired state whose closed loop
   rests at the least-effort posture ``margin_rad`` inside every joint range under F (``equilibrium.rest_desired_state``,
   the online controller's rest target). Every case on the true state (the estimator's noise is not modelled here).
+- **Joint-limit guard.** ``limit_guard`` (default ``controllers.LimitGuard()``, the online controller's) is added to
+  the torques throughout, before and after the switch, as the online controller adds it. Without it a push to the
+  left bends three_link's and four_link's knee past its stop under the zero-push entry within 0.04-0.06 s (28-38 N at
+  the head), before any late entry acts; with it the zero-push entry holds them 0.3-0.9 s. Chains recorded without the
+  setting were made without the guard.
 - **Cost** as ``mjbalance.optimize``: the paper's cost measured from that desired state plus the fall penalty per
   failed case (``optimize.penalized_case_costs``). The simulation is the max-push rule's own
   (``maxpush.verify_config``: ``horizon_s``, at rest over its last 0.5 s), so "balanced" during the search is the
@@ -42,6 +47,7 @@ import scipy.optimize
 
 from mjbalance import constants as C
 from mjbalance.burst import BurstSwitch
+from mjbalance.controllers import LimitGuard
 from mjbalance.equilibrium import rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.models import BalanceModel
@@ -64,8 +70,11 @@ class LateConfig:
     fall_penalty: float = 1.0
     seed: int = 0
     nthread: int = 1
+    limit_guard: LimitGuard | None = LimitGuard()
 
     def __post_init__(self) -> None:
+        if self.limit_guard is not None and not isinstance(self.limit_guard, LimitGuard):
+            raise MjBalanceError(f"late limit_guard must be a controllers.LimitGuard or None, got {self.limit_guard!r}")
         d = self.start_delays_s
         if isinstance(d, str) or not d or any(not (math.isfinite(x) and 0 <= x < 1) for x in d):
             raise MjBalanceError(f"late start_delays_s must be delays in [0, 1) s, got {d!r}")
@@ -84,8 +93,11 @@ class LateConfig:
 
     @classmethod
     def from_record(cls, settings: dict) -> LateConfig:
-        """The settings a table recorded (``describe``) as a config."""
-        return cls(**{**settings, "start_delays_s": tuple(settings["start_delays_s"])})
+        """The settings a table recorded (``describe``) as a config; a record without ``limit_guard`` was made before
+        that setting, without a guard."""
+        guard = settings.get("limit_guard")
+        return cls(**{**settings, "start_delays_s": tuple(settings["start_delays_s"]),
+                      "limit_guard": None if guard is None else LimitGuard(**guard)})  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -107,6 +119,19 @@ def late_cases(bm: BalanceModel, table, force_n: float, direction: int, site: st
                      zero.gains, np.zeros(2 * bm.n_joints))  # fmt: skip
 
 
+class _Guarded:
+    """A batched controller with a ``LimitGuard``'s torques added to it."""
+
+    def __init__(self, inner, guard: LimitGuard, joint_range_rad: np.ndarray) -> None:
+        self.inner, self.guard, self.joint_range_rad = inner, guard, joint_range_rad
+
+    def reset(self, n_cases: int) -> None:
+        self.inner.reset(n_cases)
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        return self.inner.torques(time_s, q, qd) + self.guard.torques(q, qd, self.joint_range_rad)
+
+
 class _Search:
     """Batched evaluation of gain sets on the late cases."""
 
@@ -120,18 +145,26 @@ class _Search:
         x = rest_desired_state(self.bm, gains, c.push.direction * c.push.size, c.push.location, self.config.margin_rad)
         return np.zeros(2 * self.bm.n_joints) if x is None else x
 
+    def controller(self, gains: np.ndarray) -> tuple[BurstSwitch | _Guarded, np.ndarray]:
+        """(the batched controller of every gain set (m, n, 2n) x every delay, the desired state of each case)."""
+        c, d = self.cases, len(self.cases.delays_s)
+        post = np.repeat(gains, d, axis=0)
+        post_x = np.repeat(np.stack([self.desired(k) for k in gains]), d, axis=0)
+        ctl = BurstSwitch(np.broadcast_to(c.zero_gains, post.shape), np.broadcast_to(c.zero_desired, post_x.shape),
+                          np.tile(c.delays_s, len(gains)), post, post_x)  # fmt: skip
+        if self.config.limit_guard is None:
+            return ctl, post_x
+        return _Guarded(ctl, self.config.limit_guard, self.bm.joint_range_rad), post_x
+
     def run(self, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """(cost per set, balanced per set, failure reasons of every case) for gain sets (m, n, 2n)."""
         from mjbalance.maxpush import verify_config
 
-        c, m, d = self.cases, len(gains), len(self.cases.delays_s)
+        m, d = len(gains), len(self.cases.delays_s)
         self.sets += m
         self.batches += 1
-        post = np.repeat(gains, d, axis=0)
-        post_x = np.repeat(np.stack([self.desired(k) for k in gains]), d, axis=0)
-        ctl = BurstSwitch(np.broadcast_to(c.zero_gains, post.shape), np.broadcast_to(c.zero_desired, post_x.shape),
-                          np.tile(c.delays_s, m), post, post_x)  # fmt: skip
-        res = simulate(self.bm, ctl, [c.push] * (m * d), cost_reference=post_x,
+        ctl, post_x = self.controller(gains)
+        res = simulate(self.bm, ctl, [self.cases.push] * (m * d), cost_reference=post_x,
                        config=verify_config(self.config.horizon_s, self.config.nthread))  # fmt: skip
         per_case = penalized_case_costs(self.bm, res, self.config.horizon_s, self.config.fall_penalty)
         return per_case.reshape(m, d).sum(axis=1), ~res.failed.reshape(m, d).any(axis=1), list(res.fail_reason)

@@ -10,6 +10,7 @@ import pytest
 
 from mjbalance import late
 from mjbalance import table as table_mod
+from mjbalance.controllers import LimitGuard
 from mjbalance.errors import MjBalanceError
 from mjbalance.late import LateConfig, late_cases
 from mjbalance.maxpush import verify_config
@@ -63,6 +64,26 @@ def test_the_search_simulates_what_a_plain_switch_does(two_link):
                       cost_reference=xd, config=verify_config(1.9, 1))  # fmt: skip
     assert not (on_time.failed[0] or first.failed[0] or second.failed[0]) and ok[0]
     assert cost[0] == pytest.approx(on_time.cost[0] + first.cost[0] + second.cost[0], rel=1e-6)
+
+
+def test_the_cases_carry_the_online_controllers_limit_guard():
+    """three_link, 30 N to the left at the head, the zero-push entry for the first 0.1 s: without the guard the knee
+    passes its stop within that 0.1 s (measured: 0.05 s), before any late entry acts; with the online controller's
+    guard, as the cases have it by default, the delay is survived."""
+    bm = load_model("three_link", foot="pinned")
+    t = table_mod.cached_table("three_link")
+    zero = t.lookup(bm, "impulse", 0.0, 1, site="head").gains
+    ends = {}
+    for guard in (None, LimitGuard()):
+        cfg = LateConfig(start_delays_s=(0.1,), horizon_s=0.2, limit_guard=guard)
+        cases = late_cases(bm, t, 30.0, -1, "head", cfg)
+        ctl, _ = late._Search(bm, cases, cfg).controller(zero[None])  # the zero-push entry's gains after it too
+        res = simulate(bm, ctl, [cases.push], config=SimConfig(horizon_s=0.1, nthread=1))
+        ends[guard is None] = (bool(res.failed[0]), res.fail_reason[0])
+    assert ends[True] == (True, "joint_limit:knee")
+    assert ends[False] == (False, "")
+    assert LateConfig().limit_guard == LimitGuard()
+    assert LateConfig.from_record({"start_delays_s": [0.0]}).limit_guard is None  # recorded before the setting
 
 
 def test_a_chain_writes_entries_and_a_rerun_reads_them_back(tmp_path, monkeypatch, two_link):
