@@ -90,11 +90,11 @@ draws of the filter's covariance (two_link, 45-56 N: no push held that the plain
 slower).
 
 **Late entries** (``OnlineConfig.late_entries``, ``mjbalance.late``; our addition, 15 Dec). Where the table has them,
-the predicted choice of a constant push (or a burst looked up as one) also weighs the late entries at or above
-``PREDICT_FLOOR`` x the estimate: gains optimized for the push acting from t = 0 while the zero-push entry stays on for
-0, 0.03, 0.06 or 0.1 s, the delay this controller needs to tell a push from noise. They do not replace the table's
-entries: the oracle, ``maxpush`` and ``table1`` never read them. Measured below (*A late start near the constant
-frontier*).
+the predicted choice of a constant push (or a burst looked up as one) also weighs the late entries from
+``PREDICT_FLOOR`` to ``LATE_CEILING`` x the estimate: gains optimized for the push acting from t = 0 while the
+zero-push entry stays on for 0, 0.03, 0.06 or 0.1 s, the delay this controller needs to tell a push from noise. They
+do not replace the table's entries: the oracle, ``maxpush`` and ``table1`` never read them. Measured below (*A late
+start near the constant frontier*).
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
@@ -297,6 +297,11 @@ in the table, four_link's chain, dense near its frontier, gave 5 of 8 candidates
 PREDICT_FLOOR = 0.9
 """Candidate entries start at this fraction of the estimated size (an entry just below the estimate may hold it
 better from the state reached; the estimate itself is uncertain by a few percent)."""
+
+LATE_CEILING = 1.5
+"""Late entries (``mjbalance.late``) are candidates only up to this multiple of the estimated force. Without the cap,
+small pushes to the left were lost more often (a probe, 17 forces of 4-12 N x 4 encoder-noise seeds, seed 0 and
+2-4: four_link 5 of 68 lost with its late entries of 28-42 N as candidates, 1 of 68 without; three_link 3 and 1)."""
 
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
@@ -577,7 +582,7 @@ class OnlineController(EstimatingController):
         options = [choice]
         for f in sizes:
             for entry_gains in (self._candidate_gains("constant", direction, site, PREDICT_FLOOR * f)
-                                + self._late_gains(direction, site, PREDICT_FLOOR * f)):  # fmt: skip
+                                + self._late_gains(direction, site, PREDICT_FLOOR * f, LATE_CEILING * f)):  # fmt: skip
                 target = self.rest_target(entry_gains, direction * f, site)
                 if target is not None:
                     options.append((entry_gains, target))
@@ -653,10 +658,10 @@ class OnlineController(EstimatingController):
             return []
         return self._spread_gains(self.table.balanced_entries(self.foot, kind, near, direction), site, near, floor)
 
-    def _late_gains(self, direction: int, site: str, floor: float) -> list[np.ndarray]:
-        """Gains of up to ``PREDICT_CANDIDATES`` balanced late entries (``mjbalance.late``) of force ``floor`` and up,
-        from the nearest site that has them (the force scaled to the same ankle moment), spread evenly in force;
-        none without ``OnlineConfig.late_entries`` or where the table has none that way."""
+    def _late_gains(self, direction: int, site: str, floor: float, ceiling: float = math.inf) -> list[np.ndarray]:
+        """Gains of up to ``PREDICT_CANDIDATES`` balanced late entries (``mjbalance.late``) of force ``floor`` to
+        ``ceiling``, from the nearest site that has them (the forces scaled to the same ankle moment), spread evenly in
+        force; none without ``OnlineConfig.late_entries`` or where the table has none that way."""
         if not self.online.late_entries:
             return []
         height = self.bm.site_height_m(site)
@@ -665,7 +670,8 @@ class OnlineController(EstimatingController):
         if not found:
             return []
         _, near, es = min(found, key=lambda f: f[0])
-        return self._spread_gains(es, site, near, floor)
+        ceiling_near = ceiling * height / self.bm.site_height_m(near)
+        return self._spread_gains([e for e in es if e["size"] <= ceiling_near], site, near, floor)
 
     def _spread_gains(self, entries: list[dict], site: str, near: str, floor: float) -> list[np.ndarray]:
         floor_near = floor * self.bm.site_height_m(site) / self.bm.site_height_m(near)

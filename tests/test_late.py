@@ -159,6 +159,7 @@ def test_online_weighs_late_entries_only_when_asked(tmp_path, two_link):
     t.save(path)
     ctl = OnlineController(two_link, path)
     assert [g[0, 0] for g in ctl._late_gains(1, "head", 40.0)] == [50.0]  # at or above the floor, balanced only
+    assert [g[0, 0] for g in ctl._late_gains(1, "head", 20.0, 40.0)] == [30.0]  # and up to the ceiling
     assert ctl._late_gains(-1, "head", 0.0) == []  # none that way
     off = OnlineController(two_link, path, OnlineConfig(late_entries=False))
     assert off._late_gains(1, "head", 0.0) == []
