@@ -165,6 +165,16 @@ def test_online_weighs_late_entries_only_when_asked(tmp_path, two_link):
     assert off._late_gains(1, "head", 0.0) == []
 
 
+def test_cli_records_the_cases_guard_setting(tmp_path):
+    from mjbalance.cli import main
+
+    path = _table_copy(tmp_path, "two_link")
+    assert main(["late", "--model", "two_link", "--sizes", "10", "--generations", "1", "--no-limit-guard",
+                 "--no-progress", "--out", str(path)]) == 0  # fmt: skip
+    settings = table_mod.load_table("two_link", path).doc["late"]["pinned/head/+1"]["settings"]
+    assert settings["limit_guard"] is None and LateConfig.from_record(settings).limit_guard is None
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

@@ -23,6 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--generations", type=int, default=None, help="most evolution generations per entry (100)")
     p.add_argument("--population", type=int, default=None, help="gain sets per generation (100)")
     p.add_argument("--seed", type=int, default=None, help="seed of the evolution (0)")
+    p.add_argument("--no-limit-guard", action="store_true",
+                   help="cases without the online controller's joint-limit guard (controllers.LimitGuard)")  # fmt: skip
     p.add_argument("--retry-failed", action="store_true",
                    help="search again the forces whose entry in the file is not balanced (e.g. with another --seed "
                    "or more --generations); the new one is kept if balanced or cheaper")  # fmt: skip
@@ -42,6 +44,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     forces = None if args.sizes is None else positive_sizes(args.sizes)
     kw = {k: v for k, v in (("generations", args.generations), ("population", args.population),
                             ("seed", args.seed)) if v is not None}  # fmt: skip
+    if args.no_limit_guard:
+        kw["limit_guard"] = None
     config = LateConfig(**kw)
     bm = load_model(model, foot=args.foot)
     bm.push_point(args.site)  # an unknown site: the model's message

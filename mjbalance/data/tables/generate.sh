@@ -191,14 +191,18 @@ de15 17.75,17.8,17.85,17.92,17.95,18.05
 de15 17.08,17.11,17.14,17.38
 de15 17.155,17.16,17.165,17.18,17.385,18.04,18.045
 # 16. late entries (mjbalance.late): constant-push gains for a push that the online controller sees 0-0.1 s late,
-#     pinned foot, head, both directions, from 0.6 x the constant frontier up to it every 2 N (the default); the
-#     oracle and Table 1 never use them. Run in this order (15 Dec); three_link's -x run was stopped after 38 N (28-38 N:
-#     none balanced in 100 generations each), so it is listed with the forces it ran; four_link's -x was not run.
+#     pinned foot, head, from 0.6 x the constant frontier up to it every 2 N (the default); the oracle and Table 1
+#     never use them. Run in this order (15 Dec). The +x chains and two_link's -x chain were made before the cases
+#     carried the online controller's joint-limit guard (hence --no-limit-guard here). three_link's -x chain was
+#     first run that way too, stopped after 38 N with none of 28-38 N balanced (under the zero-push entry alone the
+#     knee passes its stop within 0.05 s), and its records removed; the -x chains of three_link and four_link below
+#     were then made with the guard.
 late_step() { .venv/bin/mjbalance late --model "$1" --directions "$2" "${@:3}" --no-progress \
                 --out "mjbalance/data/tables/$1.json"; }
-late_step two_link +1
-late_step two_link -1
-late_step three_link +1
-late_step four_link +1
-late_step three_link -1 --sizes 28,30,32,34,36,38
+late_step two_link +1 --no-limit-guard
+late_step two_link -1 --no-limit-guard
+late_step three_link +1 --no-limit-guard
+late_step four_link +1 --no-limit-guard
+late_step three_link -1
+late_step four_link -1
 echo "all tables done"
