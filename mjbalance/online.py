@@ -184,7 +184,10 @@ here fixes the others):
   rows, seed 0, inside ``mjbalance report``): two_link 59.97 N (0.996), three_link 59.39 N (1.05: the online controller
   holds pushes above the oracle's 56.5 N, with late entries up to 54 N and the rest target at the estimate), four_link
   56.0 N (0.94; its late entries stop at 52 N, 54-59.5 N not balanced); two_link's -1 constant pushes 33.77 -> 35.26 N
-  (0.87; late entries 26-36 N, 38-40.63 N not balanced). Measured for one impulse row only: three_link +1 reads
+  (0.87; late entries 26-36 N, 38-40.63 N not balanced); with three_link's -1 late entries (28-40 N, made with the
+  joint-limit guard in the cases) its -1 constant pushes 38.79 -> 41.25 N (0.92). four_link's -1 late entries were
+  made and dropped: 22.6 against 25.15 N, and 6 against 3 of 76 pushes of 16-34 N lost (seeds 1-4). Measured for one
+  impulse row only: three_link +1 reads
   15.00 N.s without them (``--no-late-entries``) and 15.11 with them, both below the 16.26 N.s measured with the table
   before step 15 of ``generate.sh`` and within the draw-to-draw spread (README).
 - *A burst's first 0.2 s* (two_link, -1; 15 Dec). two_link, -36 N constant at the head, seed 0: 0.04 s after the burst's

@@ -196,7 +196,9 @@ de15 17.155,17.16,17.165,17.18,17.385,18.04,18.045
 #     carried the online controller's joint-limit guard (hence --no-limit-guard here). three_link's -x chain was
 #     first run that way too, stopped after 38 N with none of 28-38 N balanced (under the zero-push entry alone the
 #     knee passes its stop within 0.05 s), and its records removed; the -x chains of three_link and four_link below
-#     were then made with the guard.
+#     were then made with the guard. four_link's -x chain (28-42 N balanced) was not kept: with it the online
+#     controller lost more pushes to the left (16-34 N, seeds 1-4: 6 of 76 against 3; compare, seed 0: 22.6 against
+#     25.15 N), so its line is not here.
 late_step() { .venv/bin/mjbalance late --model "$1" --directions "$2" "${@:3}" --no-progress \
                 --out "mjbalance/data/tables/$1.json"; }
 late_step two_link +1 --no-limit-guard
@@ -204,5 +206,4 @@ late_step two_link -1 --no-limit-guard
 late_step three_link +1 --no-limit-guard
 late_step four_link +1 --no-limit-guard
 late_step three_link -1
-late_step four_link -1
 echo "all tables done"
