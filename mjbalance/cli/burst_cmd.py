@@ -5,38 +5,28 @@ from __future__ import annotations
 import argparse
 import sys
 
-from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import csv_choices, positive_float
+from mjbalance.cli.common import add_chain_table_args, chain_table_model, positive_float
 from mjbalance.cli.common import directions as parse_directions
 from mjbalance.errors import MjBalanceError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("burst", help="optimize burst entries (a push whose kind is not known yet), resumable")
-    p.add_argument("--model", required=True, help=f"one of {', '.join(C.MODEL_NAMES)}")
-    p.add_argument("--foot", default="pinned", help="pinned (default) or contact")
-    p.add_argument("--site", default="head")
-    p.add_argument("--directions", default="+1", help="+1 (default), -1 or both")
     p.add_argument("--step", type=positive_float, default=None, help="force step between entries, N (default 5)")
     p.add_argument("--maxiter", type=int, default=None, help="SLSQP iterations per entry (default 30)")
-    p.add_argument("--out", required=True, help="the push table to extend (the model's table; written atomically)")
-    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+    add_chain_table_args(p)
     add_json_flag(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     from mjbalance.burst import BurstConfig, burst_chain
-    from mjbalance.models import load_model
 
-    (model,) = csv_choices(args.model, C.MODEL_NAMES, "model")
-    if args.foot not in ("pinned", "contact"):
-        raise MjBalanceError(f"unknown foot {args.foot!r}; valid: pinned, contact")
+    bm = chain_table_model(args)
+    model = bm.name
     if args.maxiter is not None and args.maxiter < 1:
         raise MjBalanceError(f"--maxiter must be >= 1, got {args.maxiter}")
-    bm = load_model(model, foot=args.foot)
-    bm.push_point(args.site)  # an unknown site: the model's message
     kw = {k: v for k, v in (("step_n", args.step), ("maxiter", args.maxiter)) if v is not None}
     config = BurstConfig(**kw)
 

@@ -44,6 +44,26 @@ def csv_list(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+def add_chain_table_args(parser: argparse.ArgumentParser) -> None:
+    """The arguments of a command that optimizes a chain of entries into a push table (``burst``, ``late``)."""
+    parser.add_argument("--model", required=True, help=f"one of {', '.join(C.MODEL_NAMES)}")
+    parser.add_argument("--foot", default="pinned", help="pinned (default) or contact")
+    parser.add_argument("--site", default="head")
+    parser.add_argument("--directions", default="+1", help="+1 (default), -1 or both")
+    parser.add_argument("--out", required=True, help="the push table to extend (the model's table; written atomically)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+
+
+def chain_table_model(args: argparse.Namespace) -> BalanceModel:
+    """The model of ``add_chain_table_args``'s arguments; raises for an unknown model, foot or site."""
+    (model,) = csv_choices(args.model, C.MODEL_NAMES, "model")
+    if args.foot not in ("pinned", "contact"):
+        raise MjBalanceError(f"unknown foot {args.foot!r}; valid: pinned, contact")
+    bm = load_model(model, foot=args.foot)
+    bm.push_point(args.site)  # an unknown site: the model's message
+    return bm
+
+
 def positive_sizes(text: str, flag: str = "--sizes") -> list[float]:
     """The push sizes of a comma-separated option: finite numbers > 0, at least one."""
     try:
