@@ -69,6 +69,7 @@ class CompareConfig:
         limit_guard: the online controller with its default ``OnlineConfig.limit_guard`` (True) or none (False).
         predict_horizon_s: the online controller's ``OnlineConfig.predict_horizon_s`` (0: no predicted choice).
         late_entries: the online controller's ``OnlineConfig.late_entries``.
+        guard_in_prediction: the online controller's ``OnlineConfig.guard_in_prediction``.
         false_alarm: the ideal detector's false-alarm probability per decision for one_link's detection-limited max
             (module docstring).
         draws: encoder-noise draws per online size; a size is recovered only if every draw is (module docstring).
@@ -89,6 +90,7 @@ class CompareConfig:
     limit_guard: bool = True
     predict_horizon_s: float = OnlineConfig.predict_horizon_s
     late_entries: bool = OnlineConfig.late_entries
+    guard_in_prediction: bool = OnlineConfig.guard_in_prediction
     false_alarm: float = FALSE_ALARM
     draws: int = 1
 
@@ -132,6 +134,7 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
             limit_guard=OnlineConfig.limit_guard if config.limit_guard else None,
             predict_horizon_s=config.predict_horizon_s,
             late_entries=config.late_entries,
+            guard_in_prediction=config.guard_in_prediction,
         ),  # fmt: skip
         est,
     )
@@ -202,6 +205,8 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "burst_entries": config.burst_entries,
         "limit_guard": asdict(OnlineConfig.limit_guard) if config.limit_guard else None,
         "predict_horizon_s": config.predict_horizon_s,
+        "late_entries": config.late_entries,
+        "guard_in_prediction": config.guard_in_prediction,
         "false_alarm": config.false_alarm,
         "draws": config.draws,
         "resolution": config.resolution,

@@ -85,6 +85,20 @@ class LimitGuard:
         return self.stiffness_nm_per_rad * (np.maximum(0.0, lo - p) - np.maximum(0.0, p - hi))
 
 
+class Guarded:
+    """A batched controller with a ``LimitGuard``'s torques added to its own (the online controller's guard, for
+    the simulations that must see what it will do: late entries' cases, the predicted choice)."""
+
+    def __init__(self, inner: Controller, guard: LimitGuard, joint_range_rad: np.ndarray) -> None:
+        self.inner, self.guard, self.joint_range_rad = inner, guard, joint_range_rad
+
+    def reset(self, n_cases: int) -> None:
+        self.inner.reset(n_cases)
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        return self.inner.torques(time_s, q, qd) + self.guard.torques(q, qd, self.joint_range_rad)
+
+
 ControllerBuilder = Callable[..., Controller]
 _BUILDERS: dict[str, ControllerBuilder] = {}
 

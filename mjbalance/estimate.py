@@ -30,6 +30,17 @@ measurements since), raises the force variance there and filters the stored torq
 test is available as ``jump_test="nis"``; measured, it false-alarmed on the real foot's model
 error: three_link, 0.79 s.)
 
+**The end of a burst** (``SiteFilter.end_test``; 15 Dec): the jump test sees a change of unknown size, about 3-4
+periods after an impulse ends, and until then the filter, whose force variance is small by then, explains the missing
+push by its velocities. During a burst each filter therefore also asks, every period, whether the push *stopped* 1, 2
+or 3 periods ago (``END_TEST_LAGS``): the filter as it was then with its force set to zero, filtered again over the
+stored measurements, taken when its measurements are likelier than the filter's own by a ratio of 1 /
+``end_test_probability`` (1e4). A push that ends has a known size afterwards, so that ratio grows much faster.
+Measured (two_link, 8 N.s at the head, upright LQR on the estimate, seeds 0 and 1): the force estimate is under 10%
+of its peak 0.04 s after the end and the impulse is booked as 7.75 and 8.16 N.s; with the jump test alone 0.10-0.12 s
+after it and 9.81 and 10.08 N.s (``test_estimate``). It is what keeps three_link's knee off its stop after a 14 N.s
+impulse at the head with 0.001 degree encoders (module docstring of ``mjbalance.online``).
+
 **Impulse or constant** (``PushDetector``): a push starts when the estimated force leaves a dead band
 (``onset_force_n``, 4 N). If it falls back into the band, or swings through zero, within ``impulse_max_s`` (0.3 s)
 it was an impulse (a short burst): its size is the integral of the estimated force over the burst. If it stays out
@@ -39,8 +50,9 @@ velocities) is not a new push (``refractory_s``). Nor is the swing through zero 
 likeliest filter makes (another site's filter, of the other sign; two_link, -36 N at the head: the hip's filter read
 +40 N at 0.04-0.06 s after the onset): it neither ends the burst nor adds to its integral.
 
-Measured limits (0.1 degree noise, seed 0): the size of an 8 N.s impulse is over-counted (about 12.5 N.s on
-two_link: the integral runs until the end is detected); one_link's impulses are classified as constant pushes (its
+Measured limits (0.1 degree noise, seed 0): before the end test, the size of an 8 N.s impulse was over-counted
+(9.81 and 10.08 N.s on two_link, seeds 0 and 1: the integral ran until the jump test saw the end; 7.75 and 8.16
+N.s with it); one_link's impulses are classified as constant pushes (its
 single encoder sees the end of the burst too late).
 """
 
@@ -72,6 +84,15 @@ smaller "impulse" is usually early noise, and ignoring the opposite onset after 
 LOST_LOG_LIKELIHOOD = -1000.0
 """Log-likelihood booked for a period in which a filter went singular and was restarted (a well-tracking filter
 books about +6 per joint and period at 0.1 degree), so the bank does not pick it while it re-learns."""
+
+END_TEST_LAGS = (1, 2, 3)
+"""Default ``EstimatorConfig.end_test_lags``: a burst's push may have stopped 1, 2 or 3 control periods ago. The jump
+test (below) sees any change, of unknown size, and needs about 3-4 periods after an impulse's end; until then the
+filter, whose force variance is small by then, explains the missing push by its velocities: three_link, 14 N.s at the
+head, 0.001 degree encoders, the hip's estimate 1.6 mrad and 0.5 rad/s off 0.02 s after the end, the knee torque
+driven to its limit the wrong way and the knee at its stop 0.04 s after the end (under the oracle's entry the same
+impulse recovers). A push that *ends* has a known size afterwards (zero), so the likelihood ratio of that hypothesis
+grows much faster."""
 
 JUMP_REPLAY_LAGS = (6, 9, 12, 15, 18, 21, 24, 30, 36)
 """Default ``EstimatorConfig.jump_replay_lags``: when the jump test fires, the push changed some periods ago (a
@@ -123,6 +144,14 @@ class EstimatorConfig:
             (``JUMP_REPLAY_LAGS``); empty: raise the variances at the jump instead.
         replay_velocity_std_rad_s: with replay, the velocity variances at the chosen lag are raised to at least
             this (the change may have come a few periods before the lag).
+        end_test_lags: during a burst, the **end test** (``SiteFilter.end_test``) asks whether the push stopped this
+            many periods ago: the filter as it was then, its force set to zero (standard deviation
+            ``end_force_std_n``), filtered again over the stored measurements; empty: no end test.
+        end_test_probability: the end test takes the push as ended when that replay's measurements are more likely
+            than the filter's own by a likelihood ratio of at least 1 / this.
+        end_test_after_s: the end test runs only once the burst has lasted this long (its first periods are the
+            onset, which a push ending cannot explain).
+        end_force_std_n: the force's standard deviation the end test restarts from (the push ended: near zero).
     """
 
     noise_deg: float = 0.1
@@ -144,6 +173,10 @@ class EstimatorConfig:
     refractory_s: float = 0.2
     jump_replay_lags: tuple[int, ...] = JUMP_REPLAY_LAGS
     replay_velocity_std_rad_s: float = 0.01
+    end_test_lags: tuple[int, ...] = END_TEST_LAGS
+    end_test_probability: float = 1e-4
+    end_test_after_s: float = 0.03
+    end_force_std_n: float = 4.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -175,6 +208,16 @@ class EstimatorConfig:
                 "estimator jump_replay_lags must be whole numbers of periods >= 1 (or empty), "
                 f"got {self.jump_replay_lags!r}"
             )
+        if not all(isinstance(lag, int) and lag >= 1 for lag in self.end_test_lags):
+            raise MjBalanceError(
+                f"estimator end_test_lags must be whole numbers of periods >= 1 (or empty), got {self.end_test_lags!r}"
+            )
+        if not 0 < self.end_test_probability < 1:
+            raise MjBalanceError(f"estimator end_test_probability must be in (0, 1), got {self.end_test_probability!r}")
+        for name in ("end_test_after_s", "end_force_std_n"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise MjBalanceError(f"estimator {name} must be a finite number >= 0, got {value!r}")
         if self.sites is not None and not self.sites:
             raise MjBalanceError("estimator sites must name at least one site (or be None for all)")
 
@@ -312,10 +355,12 @@ class SiteFilter:
         self.ekf.P = np.diag(p0)
         self._nis: list[tuple[float, float]] = []
         self.jumped = False
-        keep = max(self.config.jump_replay_lags, default=0)
+        keep = max((*self.config.jump_replay_lags, *self.config.end_test_lags), default=0)
         self._hist: collections.deque = collections.deque(maxlen=keep)
         self.replays: list[tuple[int, int]] = []
         """(period of the jump, lag chosen) for every replay, periods counted from the first ``step``."""
+        self.ends: list[tuple[int, int]] = []
+        """(period, lag) for every end the end test took (``end_test``)."""
         self._periods = 0
 
     # --- the model -------------------------------------------------------------------------------------------
@@ -381,7 +426,7 @@ class SiteFilter:
         ekf = self.ekf
         self._periods += 1
         lags = self.config.jump_replay_lags
-        if lags:
+        if self._hist.maxlen:
             self._hist.append([ekf.x.copy(), ekf.P.copy(), np.array(tau_applied, float), np.array(z, float), 0.0])
         ekf.predict(np.asarray(tau_applied, float))
         zc = np.asarray(z, float).reshape(-1, 1)
@@ -412,9 +457,49 @@ class SiteFilter:
                 return ll
             self._inflate(self.config.jump_velocity_std_rad_s)  # no replay (or none survived): raise them now
         ll = self._update(zc)
-        if lags:
+        if self._hist.maxlen:
             self._hist[-1][4] = ll
         return ll
+
+    def end_test(self) -> float:
+        """After ``step`` during a burst: whether the push stopped ``end_test_lags`` periods ago (``END_TEST_LAGS``).
+        For each lag, the filter as it was then with its force set to zero (standard deviation ``end_force_std_n``)
+        filters the stored torques and angles again; the lag whose measurements are most likely is taken when it beats
+        the filter's own by the likelihood ratio of ``end_test_probability``. Returns the gain in log-likelihood over
+        those periods (0 when the push is not taken as ended, the filter unchanged)."""
+        ekf, i = self.ekf, 2 * self.n
+        hist = list(self._hist)
+        kept = (ekf.x.copy(), ekf.P.copy())
+        best = None
+        for lag in self.config.end_test_lags:
+            if lag > len(hist):
+                break
+            x, p = hist[-lag][0].copy(), hist[-lag][1].copy()
+            x[i] = 0.0
+            p[i, :] = 0.0
+            p[:, i] = 0.0
+            p[i, i] = (self.scale * self.config.end_force_std_n) ** 2
+            ekf.x, ekf.P = x, p
+            replayed = []
+            try:
+                for _, _, tau, z, _ in hist[-lag:]:
+                    before = (ekf.x.copy(), ekf.P.copy())
+                    ekf.predict(tau)
+                    replayed.append((*before, self._update(z.reshape(-1, 1))))
+            except (np.linalg.LinAlgError, ValueError):
+                continue
+            gain = sum(r[2] for r in replayed) - sum(r[4] for r in hist[-lag:])
+            if math.isfinite(gain) and np.all(np.isfinite(ekf.x)) and (best is None or gain > best[0]):
+                best = (gain, ekf.x.copy(), ekf.P.copy(), replayed, lag)
+        if best is None or best[0] < -math.log(self.config.end_test_probability):
+            ekf.x, ekf.P = kept
+            return 0.0
+        gain, ekf.x, ekf.P, replayed, lag = best
+        for r, (x, p, ll) in zip(hist[-lag:], replayed, strict=True):
+            r[0], r[1], r[4] = x, p, ll
+        self._nis.clear()
+        self.ends.append((self._periods, lag))
+        return gain
 
     def _inflate(self, velocity_std_rad_s: float) -> None:
         """Raise the force variance (and the velocities', to at least ``velocity_std_rad_s``) after a jump."""
@@ -610,6 +695,8 @@ class PushEstimator:
         z = np.asarray(q_measured, float).ravel()
         if self._started:
             tau = np.zeros(self.pm.n_joints) if tau_applied is None else np.asarray(tau_applied, float).ravel()
+            det = self.detector
+            testing_end = det.phase == "burst" and time_s - det.burst_start_s >= self.config.end_test_after_s - 1e-9
             for i, f in enumerate(self.filters):
                 try:
                     ll = f.step(tau, z)
@@ -621,6 +708,8 @@ class PushEstimator:
                     f.reset(z)
                     f.restarts += 1
                     ll = LOST_LOG_LIKELIHOOD
+                if testing_end and ll != LOST_LOG_LIKELIHOOD:
+                    ll += f.end_test()
                 self._score[i] = self._decay * self._score[i] + ll
         self._started = True
         prob = self.site_probabilities()

@@ -47,7 +47,7 @@ import scipy.optimize
 
 from mjbalance import constants as C
 from mjbalance.burst import BurstSwitch
-from mjbalance.controllers import LimitGuard
+from mjbalance.controllers import Guarded, LimitGuard
 from mjbalance.equilibrium import rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.models import BalanceModel
@@ -119,19 +119,6 @@ def late_cases(bm: BalanceModel, table, force_n: float, direction: int, site: st
                      zero.gains, np.zeros(2 * bm.n_joints))  # fmt: skip
 
 
-class _Guarded:
-    """A batched controller with a ``LimitGuard``'s torques added to it."""
-
-    def __init__(self, inner, guard: LimitGuard, joint_range_rad: np.ndarray) -> None:
-        self.inner, self.guard, self.joint_range_rad = inner, guard, joint_range_rad
-
-    def reset(self, n_cases: int) -> None:
-        self.inner.reset(n_cases)
-
-    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        return self.inner.torques(time_s, q, qd) + self.guard.torques(q, qd, self.joint_range_rad)
-
-
 class _Search:
     """Batched evaluation of gain sets on the late cases."""
 
@@ -145,7 +132,7 @@ class _Search:
         x = rest_desired_state(self.bm, gains, c.push.direction * c.push.size, c.push.location, self.config.margin_rad)
         return np.zeros(2 * self.bm.n_joints) if x is None else x
 
-    def controller(self, gains: np.ndarray) -> tuple[BurstSwitch | _Guarded, np.ndarray]:
+    def controller(self, gains: np.ndarray) -> tuple[BurstSwitch | Guarded, np.ndarray]:
         """(the batched controller of every gain set (m, n, 2n) x every delay, the desired state of each case)."""
         c, d = self.cases, len(self.cases.delays_s)
         post = np.repeat(gains, d, axis=0)
@@ -154,7 +141,7 @@ class _Search:
                           np.tile(c.delays_s, len(gains)), post, post_x)  # fmt: skip
         if self.config.limit_guard is None:
             return ctl, post_x
-        return _Guarded(ctl, self.config.limit_guard, self.bm.joint_range_rad), post_x
+        return Guarded(ctl, self.config.limit_guard, self.bm.joint_range_rad), post_x
 
     def run(self, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """(cost per set, balanced per set, failure reasons of every case) for gain sets (m, n, 2n)."""

@@ -87,7 +87,21 @@ hip's filter, then the likelier, says +33 N, the head's -31 N); a burst is acted
 ``AGREE_MIN_PROBABILITY`` or more is significantly sure of the other direction. What it fixes and what it does not
 (``mjbalance compare``, seed 0) is in the measured limits below. Tried and dropped: judging each candidate also from 4
 draws of the filter's covariance (two_link, 45-56 N: no push held that the plain prediction loses, 52 N lost, 2.5x
-slower).
+slower). The predicted closed loops add the joint-limit guard as the controller will
+(``OnlineConfig.guard_in_prediction``, on by default; session 13): the guard changes what the table's impulse entries
+do near the knee's stop (three_link, +x at the head, with the true state and the push known from its start: with the
+guard the entries of 16.05 N.s and up lose their own impulse, without it they hold it), and a prediction without it
+can choose an entry that the guarded controller then loses.
+
+**The end of an impulse** (``estimate.SiteFilter.end_test``; session 13). After an impulse ends the filter still
+believes in the push until the estimator sees the end, and meanwhile puts the difference into its velocities.
+three_link, 14 N.s at the head, 0.001 degree encoders: the push ends at 0.10 s, the hip's estimate is 1.6 mrad and 0.5
+rad/s off at 0.12 s, the knee torque is driven to its limit the wrong way and the knee is at its stop at 0.14 s, while
+the oracle's entry recovers the same impulse. The end test sees the end 0.02 s after it there, and the online
+controller then holds 13-17 N.s on a 0.5 N.s grid under 4 seeds of 0.001 degree noise (35 of 36; 14 N.s was lost under
+all four without it). With 0.1 degree noise the gain is smaller: on 8 sizes from 0.72 to 0.99 of the oracle's max x 4
+seeds for each impulse row of two_link, three_link and four_link, 141 of 192 held with the end test, 133 without, 144
+with the end test and the guard in the prediction (a probe, not shipped).
 
 **Late entries** (``OnlineConfig.late_entries``, ``mjbalance.late``; our addition, 15 Dec). Where the table has them,
 the predicted choice of a constant push (or a burst looked up as one) also weighs the late entries from
@@ -381,6 +395,8 @@ class OnlineConfig:
         late_entries: the predicted choice also weighs the table's late entries (``mjbalance.late``: constant-push
             gains optimized for a push seen up to 0.1 s late) at or above ``PREDICT_FLOOR`` x the estimate, where the
             table has them; False: the table's constant entries only.
+        guard_in_prediction: the predicted choice's simulations add ``limit_guard`` as the controller will (module
+            docstring, "Predicted choice"); False: the candidates' feedback alone.
     """
 
     hold_s: float = 2.0
@@ -392,6 +408,7 @@ class OnlineConfig:
     limit_guard: LimitGuard | None = LimitGuard()
     predict_horizon_s: float = PREDICT_HORIZON_S
     late_entries: bool = True
+    guard_in_prediction: bool = True
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
@@ -443,6 +460,7 @@ class OnlineController(EstimatingController):
         self._rest_targets: dict[tuple, np.ndarray | None] = {}
         self.significant_sigma = SIGNIFICANT_SIGMA if bm.n_joints == 1 else SIGNIFICANT_SIGMA_LINKS
         self._predict_model = pinned_model(bm)
+        self._prediction_guard = self.online.limit_guard if self.online.guard_in_prediction else None
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
@@ -605,7 +623,7 @@ class OnlineController(EstimatingController):
         safe = True
         if len(options) > 1:
             p = predict(pb, [Candidate(g, x) for g, x in options], hypotheses, est.q, est.qd,
-                        self.online.predict_horizon_s)  # fmt: skip
+                        self.online.predict_horizon_s, self._prediction_guard)  # fmt: skip
             best = best_candidate(p, np.arange(len(hypotheses)) == 0)  # the push staying must not be lost
             choice, safe = options[best], bool(p.survived[best] == len(hypotheses))
             self.predictions[case] += 1
@@ -640,7 +658,8 @@ class OnlineController(EstimatingController):
                 target = self.rest_target(g)
                 cands.append(Candidate(g, np.zeros(2 * n) if target is None else target))
             rest = Hypothesis(None, np.concatenate([self.rest_posture, np.zeros(n)]))
-            p = predict(self._predict_model, cands, [rest], est.q, est.qd, self.online.predict_horizon_s)
+            p = predict(self._predict_model, cands, [rest], est.q, est.qd, self.online.predict_horizon_s,
+                        self._prediction_guard)  # fmt: skip
             best = best_candidate(p)
             choice, safe = options[best], bool(p.survived[best] == 1)
             self.predictions[case] += 1

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mjbalance.controllers import Guarded, LimitGuard
 from mjbalance.errors import MjBalanceError
 from mjbalance.models import BalanceModel
 from mjbalance.pushes import Push
@@ -91,8 +92,10 @@ def predict(
     q: np.ndarray,
     qd: np.ndarray,
     horizon_s: float,
+    limit_guard: LimitGuard | None = None,
 ) -> Prediction:
-    """Simulate every candidate under every hypothesis from joint state (q, qd) for ``horizon_s``, in one batch."""
+    """Simulate every candidate under every hypothesis from joint state (q, qd) for ``horizon_s``, in one batch;
+    ``limit_guard``: added to every candidate's torques, as the online controller adds it."""
     if not candidates or not hypotheses:
         raise MjBalanceError("predict needs at least one candidate and one hypothesis")
     n_c, n_h = len(candidates), len(hypotheses)
@@ -107,6 +110,8 @@ def predict(
         controller = SwitchingFeedback(gains, xd, switch, k_after, xd_after)
     else:
         controller = LinearFeedback(gains=gains, desired_state=xd)
+    if limit_guard is not None:
+        controller = Guarded(controller, limit_guard, bm.joint_range_rad)
     cfg = SimConfig(horizon_s=horizon_s, nthread=1, record=False, stop_on_failure=True)
     res = simulate(bm, controller, pushes, q0=np.tile(q, (len(pushes), 1)), qd0=np.tile(qd, (len(pushes), 1)),
                    cost_reference=ref, config=cfg)  # fmt: skip

@@ -62,9 +62,9 @@ def test_impulse_is_told_from_a_constant_push():
     imp = run_estimate(bm, parse_push("impulse:8@head"), seed=0, horizon_s=1.0, controller="lqr")
     kinds = [e["kind"] for e in imp["events"]]
     assert kinds[0] == "impulse" and "constant" not in kinds  # (a small rebound may follow as a second impulse)
-    # the burst's integral runs until the jump test sees the end, so it over-counts: measured 12.5 N.s for 8 N.s
-    # with the default 6-period window (8.6 with a 3-period window, which follows one_link steps worse)
-    assert 0.85 * 8.0 <= imp["events"][0]["size"] <= 1.6 * 8.0
+    # the burst's integral runs until the end is seen: measured 7.75 N.s for 8 N.s with the end test (0.04 s after
+    # the end), 9.81 N.s with the jump test alone (0.18 s after it; test_the_end_test_sees_an_impulse_end_sooner)
+    assert 0.85 * 8.0 <= imp["events"][0]["size"] <= 1.15 * 8.0
     const = run_estimate(bm, parse_push("constant:20@head"), seed=0, horizon_s=1.0)
     assert [e["kind"] for e in const["events"]] == ["constant"]
     assert const["phase"][-1] == "constant"
@@ -190,6 +190,49 @@ def test_settle_time():
     assert settle_time_s(t, np.array([0, 20, 20, 20, 10.0]), np.full(5, 20.0)) is None
 
 
+def _impulse_end(config: EstimatorConfig, seed: int) -> tuple[float, float, EstimatingController]:
+    """two_link, 8 N.s at the head (0.1 s), upright LQR on the estimate: when the head filter's force falls below 10%
+    of its peak after the push, and the impulse the detector booked."""
+    bm = load_model("two_link", foot="pinned")
+    ctl = EstimatingController(bm, config, seed=seed, compensate=False)
+    simulate(bm, ctl, [parse_push("impulse:8@head")], config=SimConfig(horizon_s=0.6, nthread=1))
+    hist = ctl.history[0]
+    t = np.array([e.time_s for e in hist])
+    head = ctl.estimators[0].sites.index("head")
+    f = np.array([e.force_n for e in hist])
+    peak = np.max(np.abs(f[t <= C.IMPULSE_DURATION_S]))
+    ended = t[(t > C.IMPULSE_DURATION_S) & (np.abs(f) < 0.1 * peak)][0]
+    size = ctl.estimators[0].detector.events[0]["size"]
+    assert ctl.estimators[0].filters[head].location == "head"
+    return float(ended), float(size), ctl
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_end_test_sees_an_impulse_end_sooner_than_the_jump_test(seed):
+    """The end test (a push that stopped L periods ago, its force zero since) places the end where it was and sees
+    it within a few periods; the jump test alone sees it later and the burst's integral over-counts the impulse."""
+    ended, size, ctl = _impulse_end(EstimatorConfig(), seed)
+    ended_jump, size_jump, _ = _impulse_end(EstimatorConfig(end_test_lags=()), seed)
+    # measured (seeds 0, 1): 0.14 and 0.14 s, 7.75 and 8.16 N.s; without the end test 0.20 and 0.22 s, 9.81, 10.08
+    assert ended - C.IMPULSE_DURATION_S <= 0.05 < ended_jump - C.IMPULSE_DURATION_S
+    assert abs(size - 8.0) <= 0.1 * 8.0 < size_jump - 8.0
+    head = ctl.estimators[0].filters[ctl.estimators[0].sites.index("head")]
+    assert head.ends, "the head filter's end test never fired"
+    period, lag = head.ends[0]
+    assert lag in EstimatorConfig().end_test_lags
+    assert abs((period - lag) * C.CONTROL_PERIOD_S - C.IMPULSE_DURATION_S) <= 2 * C.CONTROL_PERIOD_S + 1e-9
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_end_test_leaves_a_constant_push_on(seed):
+    bm = load_model("two_link", foot="pinned")
+    ctl = EstimatingController(bm, seed=seed)
+    simulate(bm, ctl, [parse_push("constant:20@head")], config=SimConfig(horizon_s=1.0, nthread=1))
+    est = ctl.estimators[0]
+    assert not est.filters[est.sites.index("head")].ends
+    assert [e["kind"] for e in est.detector.events] == ["constant"]
+
+
 def test_bad_input():
     bm = load_model("two_link")
     with pytest.raises(MjBalanceError, match="noise_deg must be a finite number >= 0"):
@@ -200,6 +243,13 @@ def test_bad_input():
         run_estimate(bm, parse_push("constant:10@elbow"))
     with pytest.raises(MjBalanceError, match="jump_replay_lags must be whole numbers"):
         EstimatorConfig(jump_replay_lags=(6, 0))
+    with pytest.raises(MjBalanceError, match="end_test_lags must be whole numbers"):
+        EstimatorConfig(end_test_lags=(0, 1))
+    for p in (0.0, 1.0):
+        with pytest.raises(MjBalanceError, match="end_test_probability must be in"):
+            EstimatorConfig(end_test_probability=p)
+    with pytest.raises(MjBalanceError, match="end_force_std_n must be a finite number >= 0"):
+        EstimatorConfig(end_force_std_n=-1.0)
     with pytest.raises(MjBalanceError, match="encoder noise"):
         EstimatingController(bm, encoder_noise_deg=-1.0)
     with pytest.raises(MjBalanceError, match="unknown estimate controller"):

@@ -67,6 +67,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(mjbalance.late)",
     )
     p.add_argument(
+        "--no-guard-in-prediction",
+        action="store_true",
+        help="online: the predicted choice simulates the candidates without the joint-limit guard that the "
+        "controller adds",
+    )
+    p.add_argument(
         "--false-alarm",
         type=float,
         default=CompareConfig.false_alarm,
@@ -99,6 +105,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         limit_guard=not args.no_limit_guard,
         predict_horizon_s=args.predict_horizon,
         late_entries=not args.no_late_entries,
+        guard_in_prediction=not args.no_guard_in_prediction,
         false_alarm=args.false_alarm,
         draws=args.draws,
     )
