@@ -20,7 +20,9 @@ What is looked up, by the estimator's phase:
   of a 30 N push on one_link let the lean run away). Well above the frontier (``IMPULSE_FORCE_FACTOR``) no constant
   push can be balanced, so it is taken as an impulse: the impulse entry for the larger of the impulse delivered so
   far (the running integral of the estimate) and the estimated force times the paper's 0.1 s impulse duration (what
-  the burst will deliver if it is an impulse of the paper's kind), so the impulse gains fit from the onset.
+  the burst will deliver if it is an impulse of the paper's kind), so the impulse gains fit from the onset; with the
+  predicted choice, the impulse entry at or above that size whose predicted closed loop is best when the push stops
+  0.1 s after the burst's start (``PREDICT_BURST_IMPULSE``; session 13).
   A burst still on ``BURST_NOT_IMPULSE_S`` (0.16 s) after its detected start is no impulse of the paper's kind (its
   end would have been seen by then): it gets the uncapped constant entry at the estimate (predicted as a constant
   push) until the estimator declares it constant at 0.3 s. Measured in the limits below (*A burst's first 0.2 s*).
@@ -320,6 +322,16 @@ LATE_CEILING = 1.5
 small pushes to the left were lost more often (a probe, 17 forces of 4-12 N x 4 encoder-noise seeds, seed 0 and
 2-4: four_link 5 of 68 lost with its late entries of 28-42 N as candidates, 1 of 68 without; three_link 3 and 1)."""
 
+PREDICT_BURST_IMPULSE = True
+"""A burst taken as an impulse gets the impulse entry whose predicted closed loop is best
+(``OnlineController._predicted_burst_impulse``), not the entry at the projected size unpredicted."""
+
+BURST_IMPULSE_FLOOR = 1.0
+"""The candidates of a burst taken as an impulse are the impulse entries of at least this multiple of the projected
+impulse. Measured (probe, 8 sizes from 0.72 to 0.99 of the oracle's max x 4 encoder-noise seeds, each impulse row of
+two_link, three_link and four_link): 152 of 192 held with 1.0, 149 with ``PREDICT_FLOOR`` (0.9; two_link -x 22
+against 25 of 32), 144 without the prediction."""
+
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
 10 N one): the predicted impulse hypothesis switches to the impulse entry then, as the controller will."""
@@ -574,8 +586,51 @@ class OnlineController(EstimatingController):
             if self.online.predict_horizon_s > 0:
                 choice = self._predicted_choice(case, est, choice, force, direction, (capped, projected))
             return choice
+        choice = self._lookup(case, "impulse", projected, direction, est.site)
+        if self.online.predict_horizon_s > 0 and PREDICT_BURST_IMPULSE:
+            return self._predicted_burst_impulse(case, est, choice, force, direction, projected)
         self._predicted[case] = None
-        return self._lookup(case, "impulse", projected, direction, est.site)
+        return choice
+
+    def _predicted_burst_impulse(
+        self,
+        case: int,
+        est: PushEstimate,
+        choice: tuple[np.ndarray, np.ndarray],
+        force_n: float,
+        direction: int,
+        projected_ns: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A burst taken as an impulse: the impulse entry (``choice``, the entry at the projected size, first; then up
+        to ``PREDICT_CANDIDATES`` from ``BURST_IMPULSE_FLOOR`` x it up) whose predicted closed loop is best when the
+        push goes on at the estimate until 0.1 s after the burst's detected start and then stops (module docstring,
+        "Predicted choice"). Chosen again when the projected impulse moves by ``RESELECT_FRACTION`` or the last choice
+        was predicted to fall, never sooner than ``RESELECT_MIN_S``."""
+        key = ("burst-impulse", direction, est.site)
+        last = self._predicted[case]
+        if last is not None and last[0] == key:
+            age = est.time_s - last[2]
+            again = abs(projected_ns - last[1]) > RESELECT_FRACTION * last[1] or not last[4]
+            if age < RESELECT_MIN_S or not again:
+                return last[3]
+        n, site = self.bm.n_joints, est.site
+        options = [choice]
+        for g in self._candidate_gains("impulse", direction, site, BURST_IMPULSE_FLOOR * projected_ns):
+            target = self.rest_target(g)
+            options.append((g, np.zeros(2 * n) if target is None else target))
+        safe = True
+        if len(options) > 1:
+            start = self.estimators[case].detector.burst_start_s
+            remaining = max(start + C.IMPULSE_DURATION_S - est.time_s, C.CONTROL_PERIOD_S)
+            ending = Push("impulse", force_n * remaining, direction, site, duration_s=remaining)
+            rest = Hypothesis(ending, np.concatenate([self.rest_posture, np.zeros(n)]))
+            p = predict(self._predict_model, [Candidate(g, x) for g, x in options], [rest], est.q, est.qd,
+                        self.online.predict_horizon_s, self._prediction_guard)  # fmt: skip
+            best = best_candidate(p)
+            choice, safe = options[best], bool(p.survived[best] == 1)
+            self.predictions[case] += 1
+        self._predicted[case] = (key, projected_ns, est.time_s, choice, safe)
+        return choice
 
     def _predicted_choice(
         self,

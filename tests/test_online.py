@@ -116,9 +116,10 @@ def test_impulse_controller_is_held_then_released():
     assert np.array_equal(g, want.gains) and not np.any(xd)
     g_after, _ = ctl.choose(0, after[-1])
     assert np.array_equal(g_after, ctl._none.gains)
-    # with the predicted choice the held gains are one impulse entry of the chain, the same through the hold
+    # with the predicted choice the held gains are one impulse entry of the chain, the same through the hold (13 N.s:
+    # at 12 N.s the predicted entry is the entry at the detected size, and the rebound check below needs them apart)
     pred = OnlineController(bm, table, OnlineConfig(hold_s=0.5))
-    simulate(bm, pred, [p], config=SimConfig(horizon_s=1.5, nthread=1))
+    simulate(bm, pred, [Push("impulse", 13.0, 1, "head")], config=SimConfig(horizon_s=1.5, nthread=1))
     held = [e for e in pred.history[0] if e.phase == "impulse"]
     chain = [np.asarray(e["gains"]) for e in table.balanced_entries("pinned", "impulse", "head", 1)]
     chosen = [pred.choose(0, e)[0] for e in held[:20]]
@@ -132,6 +133,42 @@ def test_impulse_controller_is_held_then_released():
     rebound = dataclasses.replace(held[0], phase="burst", force_n=-5.0, force_std_n=0.5, size=0.2, direction=-1)
     assert not np.array_equal(chosen[0], at_size), "the case no longer tells the two apart"
     assert np.array_equal(pred.choose(0, rebound)[0], chosen[0])
+
+
+def test_a_burst_taken_as_an_impulse_gets_a_predicted_impulse_entry(monkeypatch):
+    """three_link, 10 N.s to the left: during the burst (about 100 N, above 1.5 x the constant frontier) the gains
+    are an impulse entry of at least the projected impulse, chosen by prediction; with ``PREDICT_BURST_IMPULSE``
+    off, the entry at the projected size, unpredicted."""
+    import mjbalance.online as online_mod
+
+    bm = load_model("three_link", foot="pinned")
+    table = _shipped_table("three_link", ("impulse",))
+    push = Push("impulse", 10.0, -1, "head")
+
+    def burst_choices(enabled: bool):
+        monkeypatch.setattr(online_mod, "PREDICT_BURST_IMPULSE", enabled)
+        ctl = OnlineController(bm, table, OnlineConfig(hold_s=0.5))
+        chosen = []
+        original = ctl._burst_choice_for
+
+        def spy(case, est, force, direction, projected):
+            out = original(case, est, force, direction, projected)
+            chosen.append((projected, out[0], ctl.predictions[case]))
+            return out
+
+        ctl._burst_choice_for = spy
+        simulate(bm, ctl, [push], config=SimConfig(horizon_s=0.3, nthread=1))
+        return chosen
+
+    chain = table.balanced_entries("pinned", "impulse", "head", -1)
+    on, off = burst_choices(True), burst_choices(False)
+    assert on and off
+    for projected, gains, _ in on:
+        sizes = [e["size"] for e in chain if np.array_equal(np.asarray(e["gains"]), gains)]
+        assert sizes and sizes[0] >= min(projected, chain[-1]["size"]) - 1e-9
+    assert on[-1][2] > 0 and off[-1][2] == 0  # predicted with it, not without
+    for projected, gains, _ in off:
+        assert np.array_equal(gains, table.lookup(bm, "impulse", projected, -1, site="head").gains)
 
 
 STEPS = ("step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1", "step:-10>-20@head,t=1")
