@@ -109,8 +109,9 @@ with the end test and the guard in the prediction (a probe, not shipped).
 the predicted choice of a constant push (or a burst looked up as one) also weighs the late entries from
 ``PREDICT_FLOOR`` to ``LATE_CEILING`` x the estimate: gains optimized for the push acting from t = 0 while the
 zero-push entry stays on for 0, 0.03, 0.06 or 0.1 s, the delay this controller needs to tell a push from noise. They
-do not replace the table's entries: the oracle, ``maxpush`` and ``table1`` never read them. Measured below (*A late
-start near the constant frontier*).
+do not replace the table's entries: the oracle, ``maxpush`` and ``table1`` never read them. During a burst they
+are candidates only while the estimated force is within the constant frontier (``LATE_BURST_FRONTIER``). Measured
+below (*A late start near the constant frontier*).
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
@@ -322,6 +323,13 @@ LATE_CEILING = 1.5
 small pushes to the left were lost more often (a probe, 17 forces of 4-12 N x 4 encoder-noise seeds, seed 0 and
 2-4: four_link 5 of 68 lost with its late entries of 28-42 N as candidates, 1 of 68 without; three_link 3 and 1)."""
 
+LATE_BURST_FRONTIER = True
+"""During a burst the late entries are candidates only while the estimated force is within the table's constant
+frontier (a push the robot could bear for good). Above it the burst is more likely an impulse, and the late entries,
+which lean into a push that stays, lost small impulses: three_link, +x at the head, 5-7.5 N.s (a 50-75 N burst) x 8
+encoder-noise seeds, 40 of 48 held with them as candidates, 43 of 48 with this rule, 48 of 48 with no late entries
+at all; the +x constant pushes of 48-56 N (3 seeds) held 12 and 13 of 15 (three_link) and 15 and 15 (four_link) with
+and without the rule (a probe, session 13)."""
 PREDICT_BURST_IMPULSE = True
 """A burst taken as an impulse gets the impulse entry whose predicted closed loop is best
 (``OnlineController._predicted_burst_impulse``), not the entry at the projected size unpredicted."""
@@ -656,9 +664,10 @@ class OnlineController(EstimatingController):
         n = pb.n_joints
         sizes = [force_n] if burst is None else sorted({burst[0], force_n})
         options = [choice]
+        late = burst is None or not LATE_BURST_FRONTIER or force_n <= self._constant_frontier(site, direction)
         for f in sizes:
-            for entry_gains in (self._candidate_gains("constant", direction, site, PREDICT_FLOOR * f)
-                                + self._late_gains(direction, site, PREDICT_FLOOR * f, LATE_CEILING * f)):  # fmt: skip
+            late_gains = self._late_gains(direction, site, PREDICT_FLOOR * f, LATE_CEILING * f) if late else []
+            for entry_gains in self._candidate_gains("constant", direction, site, PREDICT_FLOOR * f) + late_gains:
                 target = self.rest_target(entry_gains, direction * f, site)
                 if target is not None:
                     options.append((entry_gains, target))

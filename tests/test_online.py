@@ -171,6 +171,36 @@ def test_a_burst_taken_as_an_impulse_gets_a_predicted_impulse_entry(monkeypatch)
         assert np.array_equal(gains, table.lookup(bm, "impulse", projected, -1, site="head").gains)
 
 
+def test_late_entries_are_no_candidates_for_a_burst_above_the_constant_frontier():
+    """three_link, +x at the head: a 6 N.s impulse (a burst of about 60 N, above the 56.5 N constant frontier) is
+    predicted without late entries (``LATE_BURST_FRONTIER``); a 40 N constant push is predicted with them."""
+    bm = load_model("three_link", foot="pinned")
+    table = _shipped_table("three_link", ("constant",))
+    assert table.late_entries("pinned", "head", 1)
+
+    def late_asked(push: Push) -> list[float]:
+        ctl = OnlineController(bm, table, OnlineConfig())
+        asked = []
+        original = ctl._late_gains
+
+        def spy(direction, site, floor, ceiling=float("inf")):
+            out = original(direction, site, floor, ceiling)
+            asked.append((floor, len(out)))
+            return out
+
+        ctl._late_gains = spy
+        simulate(bm, ctl, [push], config=SimConfig(horizon_s=0.25, nthread=1))
+        bursts = [e for e in ctl.history[0] if e.phase == "burst"]
+        return asked, bursts, ctl
+
+    asked, bursts, ctl = late_asked(Push("impulse", 6.0, 1, "head"))
+    frontier = ctl._constant_frontier("head", 1)
+    assert bursts and max(abs(e.force_n) for e in bursts) > frontier
+    assert all(floor <= 0.9 * frontier + 1e-9 for floor, _ in asked)  # only while the estimate was within it
+    asked, bursts, _ = late_asked(Push("constant", 40.0, 1, "head"))
+    assert any(n > 0 for _, n in asked)
+
+
 STEPS = ("step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1", "step:-10>-20@head,t=1")
 """The issue's step changes: size up, size down, direction, size up to the left (``compare.step_following``)."""
 

@@ -206,4 +206,8 @@ late_step two_link -1 --no-limit-guard
 late_step three_link +1 --no-limit-guard
 late_step four_link +1 --no-limit-guard
 late_step three_link -1
+# 17. (session 13) four_link's -x late entries again, at the top of its constant chain only, with the guard: 40, 42
+#     and 44 N balanced, 36 and 38 N not. With them the online controller held 38 of 39 constant pushes to the left of
+#     16-44 N (13 forces x seeds 0-2), 29 of 39 without (it lost 36-44 N).
+late_step four_link -1 --sizes 36,38,40,42,44
 echo "all tables done"
