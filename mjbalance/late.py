@@ -273,6 +273,7 @@ def late_chain(
             progress(rec)
         if rec["all_balanced"]:
             previous = rec
-    ok = table.late_entries(foot, site, direction)
+    chain = [e["size"] for e in table.late_entries(foot, site, direction)]
+    asked = {round(float(f), 4) for f in forces}
     return {"model": bm.name, "foot": foot, "site": site, "direction": direction, "forces": list(forces),
-            "balanced": [e["size"] for e in ok]}  # fmt: skip
+            "balanced": [f for f in chain if round(f, 4) in asked], "chain_balanced": chain}  # fmt: skip

@@ -165,12 +165,19 @@ def test_online_weighs_late_entries_only_when_asked(tmp_path, two_link):
     assert off._late_gains(1, "head", 0.0) == []
 
 
-def test_cli_records_the_cases_guard_setting(tmp_path):
+def test_cli_records_the_cases_guard_setting(tmp_path, capsys):
+    import re
+
     from mjbalance.cli import main
 
     path = _table_copy(tmp_path, "two_link")
     assert main(["late", "--model", "two_link", "--sizes", "10", "--generations", "1", "--no-limit-guard",
                  "--no-progress", "--out", str(path)]) == 0  # fmt: skip
+    # the count is of the forces asked (one), the chain's other balanced entries are listed apart
+    m = re.search(
+        r"(\d+) of 1 forces balanced: (.*) N \(the chain's balanced entries: (.*) N\)", capsys.readouterr().out
+    )
+    assert m and int(m.group(1)) <= 1 and "38" in m.group(3)
     settings = table_mod.load_table("two_link", path).doc["late"]["pinned/head/+1"]["settings"]
     assert settings["limit_guard"] is None and LateConfig.from_record(settings).limit_guard is None
 

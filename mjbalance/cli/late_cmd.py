@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
               for d in parse_directions(args.directions)]  # fmt: skip
     text = "\n".join(
         f"{c['model']} {c['foot']} {c['site']} {c['direction']:+d}: {len(c['balanced'])} of {len(c['forces'])} forces "
-        f"balanced: {', '.join(f'{f:g}' for f in c['balanced']) or 'none'} N"
+        f"balanced: {', '.join(f'{f:g}' for f in c['balanced']) or 'none'} N (the chain's balanced entries: "
+        f"{', '.join(f'{f:g}' for f in c['chain_balanced']) or 'none'} N)"
         for c in chains
     )
     return {"chains": chains, "config": config.describe()}, text
