@@ -461,6 +461,20 @@ class SiteFilter:
             self._hist[-1][4] = ll
         return ll
 
+    def _refilter(self, periods: list) -> list[tuple[np.ndarray, np.ndarray, float]] | None:
+        """Filter the stored periods ([x, P, torques, angles, log-likelihood] each) again from the filter's current x
+        and P: per period the (x, P) before it and its new log-likelihood; None when the filter does not survive."""
+        ekf = self.ekf
+        replayed = []
+        try:
+            for _, _, tau, z, _ in periods:
+                before = (ekf.x.copy(), ekf.P.copy())
+                ekf.predict(tau)
+                replayed.append((*before, self._update(z.reshape(-1, 1))))
+        except (np.linalg.LinAlgError, ValueError):
+            return None
+        return replayed
+
     def end_test(self) -> float:
         """After ``step`` during a burst: whether the push stopped ``end_test_lags`` periods ago (``END_TEST_LAGS``).
         For each lag, the filter as it was then with its force set to zero (standard deviation ``end_force_std_n``)
@@ -480,13 +494,8 @@ class SiteFilter:
             p[:, i] = 0.0
             p[i, i] = (self.scale * self.config.end_force_std_n) ** 2
             ekf.x, ekf.P = x, p
-            replayed = []
-            try:
-                for _, _, tau, z, _ in hist[-lag:]:
-                    before = (ekf.x.copy(), ekf.P.copy())
-                    ekf.predict(tau)
-                    replayed.append((*before, self._update(z.reshape(-1, 1))))
-            except (np.linalg.LinAlgError, ValueError):
+            replayed = self._refilter(hist[-lag:])
+            if replayed is None:
                 continue
             gain = sum(r[2] for r in replayed) - sum(r[4] for r in hist[-lag:])
             if math.isfinite(gain) and np.all(np.isfinite(ekf.x)) and (best is None or gain > best[0]):
@@ -532,13 +541,8 @@ class SiteFilter:
         for lag in sorted({min(lag, oldest) for lag in self.config.jump_replay_lags}):
             ekf.x, ekf.P = hist[-lag][0].copy(), hist[-lag][1].copy()
             self._inflate(self.config.replay_velocity_std_rad_s)
-            replayed = []
-            try:
-                for _, _, tau, z, _ in hist[-lag:]:
-                    before = (ekf.x.copy(), ekf.P.copy())
-                    ekf.predict(tau)
-                    replayed.append((*before, self._update(z.reshape(-1, 1))))
-            except (np.linalg.LinAlgError, ValueError):
+            replayed = self._refilter(hist[-lag:])
+            if replayed is None:
                 continue  # a filter far off (a wrong site's, after a fall) may not survive a replay
             score = sum(r[4] for r in hist[len(hist) - oldest : len(hist) - lag]) + sum(r[2] for r in replayed)
             if not (math.isfinite(score) and np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P))):
