@@ -337,10 +337,10 @@ PREDICT_BURST_IMPULSE = True
 BURST_IMPULSE_FLOOR = 1.0
 """The candidates of a burst taken as an impulse are the impulse entries of at least this multiple of the projected
 impulse. Measured (probe, 8 sizes from 0.72 to 0.99 of the oracle's max x 4 encoder-noise seeds, each impulse row of
-two_link, three_link and four_link): 153 of 192 held with 1.0, 148 with ``PREDICT_FLOOR`` (0.9; two_link -x 22
-against 25 of 32), 144 without the prediction (``PREDICT_BURST_IMPULSE`` off, and before ``LATE_BURST_FRONTIER`` and
-four_link's -x late entries, which the other two counts had); on 8 sizes from 0.1 to 0.65 of the
-oracle's max, 191 of 192 with 1.0."""
+two_link, three_link and four_link): 153 of 192 held with 1.0 (the same count before and after ``LATE_BURST_FRONTIER``
+and four_link's -x late entries), 148 with ``PREDICT_FLOOR`` (0.9; two_link -x 22 against 25 of 32) and 144 without
+the prediction (``PREDICT_BURST_IMPULSE`` off; both before them); on 8 sizes from 0.1 to 0.65 of the oracle's max,
+191 of 192 with 1.0 (after them)."""
 
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
