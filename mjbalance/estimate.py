@@ -487,7 +487,7 @@ class SiteFilter:
         best = None
         for lag in self.config.end_test_lags:
             if lag > len(hist):
-                break
+                continue  # not yet that many periods stored
             x, p = hist[-lag][0].copy(), hist[-lag][1].copy()
             x[i] = 0.0
             p[i, :] = 0.0
@@ -498,7 +498,8 @@ class SiteFilter:
             if replayed is None:
                 continue
             gain = sum(r[2] for r in replayed) - sum(r[4] for r in hist[-lag:])
-            if math.isfinite(gain) and np.all(np.isfinite(ekf.x)) and (best is None or gain > best[0]):
+            finite = math.isfinite(gain) and np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P))
+            if finite and (best is None or gain > best[0]):
                 best = (gain, ekf.x.copy(), ekf.P.copy(), replayed, lag)
         if best is None or best[0] < -math.log(self.config.end_test_probability):
             ekf.x, ekf.P = kept

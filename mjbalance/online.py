@@ -617,22 +617,16 @@ class OnlineController(EstimatingController):
         "Predicted choice"). Chosen again when the projected impulse moves by ``RESELECT_FRACTION`` or the last choice
         was predicted to fall, never sooner than ``RESELECT_MIN_S``."""
         key = ("burst-impulse", direction, est.site)
-        last = self._predicted[case]
-        if last is not None and last[0] == key:
-            age = est.time_s - last[2]
-            again = abs(projected_ns - last[1]) > RESELECT_FRACTION * last[1] or not last[4]
-            if age < RESELECT_MIN_S or not again:
-                return last[3]
+        last = self._last_prediction(case, key, projected_ns, est, every_max_s=False)
+        if last is not None:
+            return last
         n, site = self.bm.n_joints, est.site
         options = [choice]
         for g in self._candidate_gains("impulse", direction, site, BURST_IMPULSE_FLOOR * projected_ns):
-            target = self.rest_target(g)
-            options.append((g, np.zeros(2 * n) if target is None else target))
+            options.append((g, self._upright_target(g)))
         safe = True
         if len(options) > 1:
-            start = self.estimators[case].detector.burst_start_s
-            remaining = max(start + C.IMPULSE_DURATION_S - est.time_s, C.CONTROL_PERIOD_S)
-            ending = Push("impulse", force_n * remaining, direction, site, duration_s=remaining)
+            ending, _ = self._impulse_ending(case, est, force_n, direction)
             rest = Hypothesis(ending, np.concatenate([self.rest_posture, np.zeros(n)]))
             p = predict(self._predict_model, [Candidate(g, x) for g, x in options], [rest], est.q, est.qd,
                         self.online.predict_horizon_s, self._prediction_guard)  # fmt: skip
@@ -641,6 +635,34 @@ class OnlineController(EstimatingController):
             self.predictions[case] += 1
         self._predicted[case] = (key, projected_ns, est.time_s, choice, safe)
         return choice
+
+    def _last_prediction(
+        self, case: int, key: tuple, size: float, est: PushEstimate, every_max_s: bool
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The last predicted choice under ``key`` if it still stands, else None (choose again): again when ``size``
+        moved by ``RESELECT_FRACTION`` or the last choice was predicted to fall, with ``every_max_s`` also every
+        ``RESELECT_MAX_S`` while the robot moves; never sooner than ``RESELECT_MIN_S``."""
+        last = self._predicted[case]
+        if last is None or last[0] != key:
+            return None
+        age = est.time_s - last[2]
+        again = abs(size - last[1]) > RESELECT_FRACTION * last[1] or not last[4]
+        if every_max_s:
+            moving = float(np.max(np.abs(est.qd))) > RESELECT_MOVING_RAD_S
+            again = again or (moving and age >= RESELECT_MAX_S)
+        return last[3] if age < RESELECT_MIN_S or not again else None
+
+    def _impulse_ending(self, case: int, est: PushEstimate, force_n: float, direction: int) -> tuple[Push, float]:
+        """The rest of a burst as an impulse of the paper's kind: ``force_n`` until 0.1 s after the burst's detected
+        start (at least one control period), and that remaining time (s)."""
+        start = self.estimators[case].detector.burst_start_s
+        remaining = max(start + C.IMPULSE_DURATION_S - est.time_s, C.CONTROL_PERIOD_S)
+        return Push("impulse", force_n * remaining, direction, est.site, duration_s=remaining), remaining
+
+    def _upright_target(self, gains: np.ndarray) -> np.ndarray:
+        """The desired state ``policy`` gives upright gains: their rest target under no push (upright if none)."""
+        target = self.rest_target(gains)
+        return np.zeros(2 * self.bm.n_joints) if target is None else target
 
     def _predicted_choice(
         self,
@@ -655,13 +677,9 @@ class OnlineController(EstimatingController):
         entry at the estimate) is the first candidate. ``burst``: (capped force, projected impulse) while the kind
         is not known, which adds the impulse hypothesis and candidates; None for a known constant push."""
         key = ("burst" if burst else "constant", direction, est.site)
-        last = self._predicted[case]
-        if last is not None and last[0] == key:
-            age = est.time_s - last[2]
-            moving = float(np.max(np.abs(est.qd))) > RESELECT_MOVING_RAD_S
-            again = abs(force_n - last[1]) > RESELECT_FRACTION * last[1] or not last[4]
-            if age < RESELECT_MIN_S or not (again or (moving and age >= RESELECT_MAX_S)):
-                return last[3]
+        last = self._last_prediction(case, key, force_n, est, every_max_s=True)
+        if last is not None:
+            return last
         pb, site = self._predict_model, est.site
         n = pb.n_joints
         sizes = [force_n] if burst is None else sorted({burst[0], force_n})
@@ -677,12 +695,9 @@ class OnlineController(EstimatingController):
                                  self._rest_state(direction * force_n, site))]  # fmt: skip
         if burst is not None:  # the impulse entry as a candidate, and the push ending 0.1 s after its onset
             imp_gains, _ = self._lookup(case, "impulse", burst[1], direction, site)
-            upright = self.rest_target(imp_gains)
-            impulse_choice = (imp_gains, np.zeros(2 * n) if upright is None else upright)
+            impulse_choice = (imp_gains, self._upright_target(imp_gains))
             options.append(impulse_choice)
-            start = self.estimators[case].detector.burst_start_s
-            remaining = max(start + C.IMPULSE_DURATION_S - est.time_s, C.CONTROL_PERIOD_S)
-            ending = Push("impulse", force_n * remaining, direction, site, duration_s=remaining)
+            ending, remaining = self._impulse_ending(case, est, force_n, direction)
             upright_rest = np.concatenate([self.rest_posture, np.zeros(n)])
             hypotheses.append(Hypothesis(ending, upright_rest, remaining + IMPULSE_END_LAG_S,
                                          Candidate(*impulse_choice)))  # fmt: skip
@@ -721,8 +736,7 @@ class OnlineController(EstimatingController):
         if len(options) > 1:
             cands = []
             for g, _ in options:  # the desired state ``policy`` will use: the rest target of the gains, no push
-                target = self.rest_target(g)
-                cands.append(Candidate(g, np.zeros(2 * n) if target is None else target))
+                cands.append(Candidate(g, self._upright_target(g)))
             rest = Hypothesis(None, np.concatenate([self.rest_posture, np.zeros(n)]))
             p = predict(self._predict_model, cands, [rest], est.q, est.qd, self.online.predict_horizon_s,
                         self._prediction_guard)  # fmt: skip

@@ -191,19 +191,17 @@ def test_settle_time():
 
 
 def _impulse_end(config: EstimatorConfig, seed: int) -> tuple[float, float, EstimatingController]:
-    """two_link, 8 N.s at the head (0.1 s), upright LQR on the estimate: when the head filter's force falls below 10%
-    of its peak after the push, and the impulse the detector booked."""
+    """two_link, 8 N.s at the head (0.1 s), upright LQR on the estimate: when the bank's force estimate falls below
+    10% of its peak after the push, and the impulse the detector booked."""
     bm = load_model("two_link", foot="pinned")
     ctl = EstimatingController(bm, config, seed=seed, compensate=False)
     simulate(bm, ctl, [parse_push("impulse:8@head")], config=SimConfig(horizon_s=0.6, nthread=1))
     hist = ctl.history[0]
     t = np.array([e.time_s for e in hist])
-    head = ctl.estimators[0].sites.index("head")
     f = np.array([e.force_n for e in hist])
     peak = np.max(np.abs(f[t <= C.IMPULSE_DURATION_S]))
     ended = t[(t > C.IMPULSE_DURATION_S) & (np.abs(f) < 0.1 * peak)][0]
     size = ctl.estimators[0].detector.events[0]["size"]
-    assert ctl.estimators[0].filters[head].location == "head"
     return float(ended), float(size), ctl
 
 
