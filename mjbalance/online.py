@@ -269,6 +269,8 @@ from mjbalance.controllers import LimitGuard, register
 from mjbalance.equilibrium import cached_equilibrium_posture, equilibrium_posture, rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate, pinned_model
+from mjbalance.jitter import RestLoop, cost_rate
+from mjbalance.lqr import linearize
 from mjbalance.models import BalanceModel
 from mjbalance.predict import Candidate, Hypothesis, best_candidate, predict
 from mjbalance.pushes import Push
@@ -341,6 +343,17 @@ two_link, three_link and four_link): 153 of 192 held with 1.0 (the same count be
 and four_link's -x late entries), 148 with ``PREDICT_FLOOR`` (0.9; two_link -x 22 against 25 of 32) and 144 without
 the prediction (``PREDICT_BURST_IMPULSE`` off; both before them); on 8 sizes from 0.1 to 0.65 of the oracle's max,
 191 of 192 with 1.0 (after them)."""
+
+NOISE_COST = True
+"""A known constant push's candidates are also ranked by the encoder noise's expected share of their cost at rest
+(``mjbalance.jitter``; session 14): the prediction starts from one estimated state and does not see how much each
+gain set shakes the robot at rest under the noise, and the table's entries differ there by a factor of several."""
+
+NEAR_REST_RAD = 0.05
+NEAR_REST_RAD_S = 0.5
+"""...once the estimated state is within 0.05 rad of the rest posture and every joint slower than 0.5 rad/s (the
+noise's own jitter reaches 0.4 rad/s). Earlier, in the recovery itself, the linearization at rest says little, and
+a switch of gains on it lost a push that the choice without it holds (four_link, -42 N at the head, seed 1: hip)."""
 
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
@@ -483,6 +496,8 @@ class OnlineController(EstimatingController):
         self.significant_sigma = SIGNIFICANT_SIGMA if bm.n_joints == 1 else SIGNIFICANT_SIGMA_LINKS
         self._predict_model = pinned_model(bm)
         self._prediction_guard = self.online.limit_guard if self.online.guard_in_prediction else None
+        self._noise_costs: dict[tuple, float] = {}
+        self._rest_loops: dict[tuple, tuple[RestLoop, np.ndarray]] = {}
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
@@ -705,7 +720,11 @@ class OnlineController(EstimatingController):
         if len(options) > 1:
             p = predict(pb, [Candidate(g, x) for g, x in options], hypotheses, est.q, est.qd,
                         self.online.predict_horizon_s, self._prediction_guard)  # fmt: skip
-            best = best_candidate(p, np.arange(len(hypotheses)) == 0)  # the push staying must not be lost
+            extra = None
+            if burst is None and NOISE_COST and self._near_rest(est, hypotheses[0].rest_state):
+                # a known push, the robot near its rest: the encoder noise's share of each one's cost there
+                extra = np.array([self._noise_cost(g, direction * force_n, site) for g, _ in options])
+            best = best_candidate(p, np.arange(len(hypotheses)) == 0, extra)  # the push staying must not be lost
             choice, safe = options[best], bool(p.survived[best] == len(hypotheses))
             self.predictions[case] += 1
         self._predicted[case] = (key, force_n, est.time_s, choice, safe)  # not safe: predicted again soon
@@ -783,6 +802,42 @@ class OnlineController(EstimatingController):
             targets = np.linspace(sizes[0], sizes[-1], PREDICT_CANDIDATES)
             es = [es[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
         return [np.asarray(e["gains"], float) for e in es]
+
+    def _near_rest(self, est: PushEstimate, rest_state: np.ndarray) -> bool:
+        """Whether the estimated state is within ``NEAR_REST_RAD`` of ``rest_state``'s angles and every estimated
+        joint speed below ``NEAR_REST_RAD_S`` (where the noise's share of the cost is what tells gains apart)."""
+        n = self.bm.n_joints
+        return bool(
+            np.max(np.abs(est.q - rest_state[:n])) <= NEAR_REST_RAD and np.max(np.abs(est.qd)) <= NEAR_REST_RAD_S
+        )
+
+    def _noise_cost(self, gains: np.ndarray, force_n: float, site: str) -> float:
+        """The encoder noise's expected share of the predicted cost (``predict_horizon_s`` x ``jitter.cost_rate``)
+        for ``gains`` at rest under ``force_n`` at ``site`` (the force rounded to ``REST_FORCE_STEP_N``)."""
+        force = round(force_n / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
+        key = (gains.tobytes(), force, site)
+        if key not in self._noise_costs:
+            loop_key = (force, site)
+            if loop_key not in self._rest_loops:
+                self._rest_loops[loop_key] = self._rest_loop(force, site)
+            loop, kalman = self._rest_loops[loop_key]
+            self._noise_costs[key] = self.online.predict_horizon_s * cost_rate(loop, gains, kalman)
+        return self._noise_costs[key]
+
+    def _rest_loop(self, force_n: float, site: str) -> tuple[RestLoop, np.ndarray]:
+        """The plant linearized at the rest posture under ``force_n`` at ``site`` and the bank's filter for that
+        site (``jitter.RestLoop``), with the filter's steady-state gain."""
+        n = self.bm.n_joints
+        rest = self._rest_state(force_n, site)
+        push = Push("constant", abs(force_n), 1 if force_n >= 0 else -1, site) if force_n != 0 else None
+        a, b = linearize(self.bm, state=rest, push=push)
+        bank = self.estimators[0]
+        sf = next((f for f in bank.filters if f.location == site), bank.filters[0])
+        af = np.eye(2 * n + 1)
+        af[: 2 * n, : 2 * n] = a
+        af[: 2 * n, 2 * n] = b @ sf.push_dofs(rest[:n]) / sf.scale
+        loop = RestLoop(a, b, af, sf.ekf.Q, sf.ekf.R)
+        return loop, loop.kalman_gain()
 
     def _rest_state(self, force_n: float, site: str) -> np.ndarray:
         """The state (2n,) the closed loop should rest at under ``force_n`` at ``site``: the least-effort posture

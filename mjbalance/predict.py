@@ -123,20 +123,28 @@ def predict(
     )
 
 
-def best_candidate(prediction: Prediction, first: np.ndarray | None = None) -> int:
+def best_candidate(
+    prediction: Prediction, first: np.ndarray | None = None, extra_cost: np.ndarray | None = None
+) -> int:
     """Index of the best candidate: most hypotheses kept; then most of the ``first`` ones kept (a mask of the
     hypotheses that must not be lost, e.g. a push that stays); then the latest failures (summed over the
     hypotheses lost); then the least cost under the hypotheses kept. Ties: the first candidate (callers put the
-    table's own choice first)."""
+    table's own choice first). ``extra_cost``: per candidate, added to its cost (the noise's share at rest,
+    ``mjbalance.jitter``); where it is infinite (a loop not stable at rest) the candidate ranks after every finite
+    one among those that keep balance as well."""
     p = prediction
     n_c, n_h = p.failed.shape
     first = np.zeros(n_h, bool) if first is None else np.asarray(first, bool)
     kept_first = np.sum(~p.failed & first, axis=1)
     kept_cost = np.where(p.failed, 0.0, p.cost).sum(axis=1)
     lost_time = np.where(p.failed, p.fail_time_s, 0.0).sum(axis=1)
+    extra = np.zeros(n_c) if extra_cost is None else np.asarray(extra_cost, float)
+    if extra.shape != (n_c,):
+        raise MjBalanceError(f"extra_cost must have one value per candidate ({n_c}), got shape {extra.shape}")
+    unstable = ~np.isfinite(extra)
     keys = [
         (-int(p.survived[i]), -int(kept_first[i]), 0.0 if p.survived[i] == n_h else -float(lost_time[i]),
-         float(kept_cost[i]), i)
+         bool(unstable[i]), float(kept_cost[i]) + (0.0 if unstable[i] else float(extra[i])), i)
         for i in range(n_c)
     ]  # fmt: skip
     return min(keys)[-1]

@@ -88,6 +88,26 @@ def test_best_candidate_ranking():
     assert best_candidate(pred([[False], [False], [False]], [[2], [2], [2]], [[3], [2], [2]])) == 1
 
 
+def test_an_extra_cost_ranks_after_balance_and_an_infinite_one_after_every_finite_one():
+    """``extra_cost`` (the noise's share at rest) is added to the cost; infinite (a loop not stable at rest) ranks
+    after every finite one, but never before keeping balance."""
+
+    def pred(failed, cost):
+        failed = np.array(failed)
+        return Prediction(failed, np.where(failed, 0.5, 2.0), np.array(cost, float))
+
+    kept = pred([[False], [False], [False]], [[3], [2], [2]])
+    assert best_candidate(kept, extra_cost=np.array([0.0, 1.5, 0.5])) == 2
+    assert best_candidate(kept, extra_cost=np.array([0.5, 0.0, 0.0])) == 1
+    assert best_candidate(kept, extra_cost=np.array([np.inf, np.inf, 100.0])) == 2
+    assert best_candidate(kept, extra_cost=np.array([0.0, np.inf, np.inf])) == 0
+    assert best_candidate(kept, extra_cost=np.full(3, np.inf)) == 1  # all unstable: the least cost again
+    one_lost = pred([[True], [False], [False]], [[1], [2], [2]])
+    assert best_candidate(one_lost, extra_cost=np.array([0.0, np.inf, np.inf])) == 1
+    with pytest.raises(MjBalanceError, match="one value per candidate"):
+        best_candidate(kept, extra_cost=np.zeros(2))
+
+
 def test_online_config_refuses_a_bad_prediction_horizon():
     with pytest.raises(MjBalanceError, match="predict_horizon_s must be in"):
         OnlineConfig(predict_horizon_s=-1.0)

@@ -1,0 +1,111 @@
+"""The noise-driven shaking at rest (``mjbalance.jitter``): its closed form against a Monte Carlo of the same linear
+loop, and against MuJoCo with the extended Kalman filter in the loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mjbalance.errors import MjBalanceError
+from mjbalance.estimate import EstimatingController, EstimatorConfig, SiteFilter, pinned_model
+from mjbalance.jitter import RestLoop, cost_rate, joint_speed_rms, stationary_covariance
+from mjbalance.lqr import linearize, solve_lqr
+from mjbalance.models import load_model
+from mjbalance.sim import SimConfig, simulate
+from mjbalance.table import cached_table
+
+CONFIG = EstimatorConfig(noise_deg=0.1, sites=("head",))
+
+
+@pytest.fixture(scope="module")
+def upright():
+    """two_link upright, its head filter, LQR and a stiff table entry (impulse, 18.3 N.s to +x)."""
+    bm = load_model("two_link", foot="pinned")
+    n = bm.n_joints
+    a, b = linearize(bm)
+    sf = SiteFilter(pinned_model(bm), "head", CONFIG)
+    af = np.eye(2 * n + 1)
+    af[: 2 * n, : 2 * n] = a
+    af[: 2 * n, 2 * n] = b @ sf.push_dofs(np.zeros(n)) / sf.scale
+    loop = RestLoop(a, b, af, sf.ekf.Q, sf.ekf.R)
+    stiff = cached_table("two_link").lookup(bm, "impulse", 18.3, 1, site="head").gains
+    return bm, loop, solve_lqr(bm).gains, stiff
+
+
+def test_the_closed_form_is_a_monte_carlo_of_the_same_linear_loop(upright):
+    """Plant, steady-state Kalman filter (predict with A_f and the applied torque, update with noisy angles) and
+    tau = -K x_hat, iterated for 60,000 periods: the joints' speed variances within 5% of the Lyapunov solution."""
+    _, loop, _, stiff = upright
+    n = loop.n_joints
+    gain = loop.kalman_gain()
+    h = np.hstack([np.eye(n), np.zeros((n, n + 1))])
+    rng = np.random.default_rng(0)
+    sigma = math.sqrt(loop.measurement_cov[0, 0])
+    steps, burn = 60_000, 1_000
+    x, xhat = np.zeros(2 * n), np.zeros(2 * n + 1)
+    speeds = np.empty((steps, n))
+    bu = np.zeros((2 * n + 1, n))
+    bu[: 2 * n] = loop.b
+    for k in range(steps):
+        u = -stiff @ xhat[: 2 * n]
+        x = loop.a @ x + loop.b @ u
+        pred = loop.filter_transition @ xhat + bu @ u
+        z = x[:n] + sigma * rng.standard_normal(n)
+        xhat = pred + gain @ (z - h @ pred)
+        speeds[k] = x[n:]
+    measured = speeds[burn:].std(axis=0)
+    np.testing.assert_allclose(measured, joint_speed_rms(loop, stiff, gain), rtol=0.05)
+
+
+def test_mujoco_with_the_ekf_shakes_as_the_closed_form_says(upright):
+    """The real loop (MuJoCo, the estimator's nonlinear EKF, encoder noise 0.1 degree), upright at no push: each
+    gain set's RMS joint speeds over 1-4 s within 30% of the closed form, the stiff entry several times LQR's."""
+    bm, loop, lqr, stiff = upright
+
+    class Fixed(EstimatingController):
+        def __init__(self, gains):
+            super().__init__(bm, CONFIG, seed=3, compensate=False)
+            self.gains = gains
+
+        def policy(self, case, est):
+            return -self.gains @ np.concatenate([est.q, est.qd])
+
+    cfg = SimConfig(horizon_s=4.0, record=True)
+    rms = {}
+    for name, gains in (("lqr", lqr), ("stiff", stiff)):
+        res = simulate(bm, Fixed(gains), [None] * 4, config=cfg)
+        assert not res.failed.any()
+        rms[name] = np.sqrt((res.qd[:, 100:] ** 2).mean(axis=(0, 1)))
+        np.testing.assert_allclose(rms[name], joint_speed_rms(loop, gains), rtol=0.3)
+    assert rms["stiff"][1] > 3 * rms["lqr"][1]
+
+
+def test_the_cost_rate_is_the_trace_of_the_state_and_torque_covariances(upright):
+    """cost_rate = tr(S_xx) + 0.02 tr(K (S_xx - S_xe - S_ex + S_ee) K'), from the covariance it is built on."""
+    _, loop, lqr, _ = upright
+    n = loop.n_joints
+    s = stationary_covariance(loop, lqr)
+    xx, xe, ee = s[: 2 * n, : 2 * n], s[: 2 * n, 2 * n : 4 * n], s[2 * n : 4 * n, 2 * n : 4 * n]
+    tau = lqr @ (xx - xe - xe.T + ee) @ lqr.T
+    assert cost_rate(loop, lqr) == pytest.approx(np.trace(xx) + 0.02 * np.trace(tau), rel=1e-9)
+
+
+def test_a_loop_that_is_not_stable_has_no_stationary_jitter(upright):
+    """No feedback on an inverted pendulum: no stationary covariance, infinite speeds and cost."""
+    _, loop, lqr, _ = upright
+    zero = np.zeros_like(lqr)
+    assert stationary_covariance(loop, zero) is None
+    assert math.isinf(cost_rate(loop, zero))
+    assert np.all(np.isinf(joint_speed_rms(loop, zero)))
+
+
+def test_bad_input_is_refused(upright):
+    _, loop, lqr, _ = upright
+    with pytest.raises(MjBalanceError, match="gains must be"):
+        cost_rate(loop, lqr[:, :2])
+    with pytest.raises(MjBalanceError, match="measurement covariance"):
+        RestLoop(loop.a, loop.b, loop.filter_transition, loop.filter_process_cov, np.eye(3))
+    with pytest.raises(MjBalanceError, match="inconsistent rest loop"):
+        RestLoop(loop.a[:2, :2], loop.b, loop.filter_transition, loop.filter_process_cov, loop.measurement_cov)
