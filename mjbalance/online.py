@@ -113,6 +113,20 @@ do not replace the table's entries: the oracle, ``maxpush`` and ``table1`` never
 are candidates only while the estimated force is within the constant frontier (``LATE_BURST_FRONTIER``). Measured
 below (*A late start near the constant frontier*).
 
+**The noise at rest** (``mjbalance.jitter``, ``NOISE_COST``, ``HOLD_SETTLED_RAD``; session 14). The predicted choice
+starts from one estimated state and cannot see how much a gain set shakes the robot under the encoder noise once it is
+back at rest, and the table's entries differ there by a factor of several: the stationary closed loop of plant,
+steady-state Kalman filter and gains gives four_link, 30 N to the left at the head, a knee RMS speed of 0.13 rad/s
+with the 34.6 N entry and 0.03 with the 39.8 N one (the rest test allows 0.1; the simulated runs shook at 0.12-0.13
+and 0.03), and two of its late entries are not stable at rest with the filter in the loop. Near rest under a known
+constant push (within ``NEAR_REST_RAD`` and ``NEAR_REST_RAD_S``), and once during an impulse's hold when the robot is
+back within ``HOLD_SETTLED_RAD`` of upright (the zero-push entry then among the candidates), each candidate's
+predicted cost gets the noise's expected share over the horizon, and loops not stable at rest rank after the others
+that keep balance as well. Before it, the constant choice, predicted again every ``RESELECT_MAX_S``, flipped among the
+entries on the noise in its starting state (four_link, -25.18 N, seed 1: 13 switches in 6 s, not at rest at the end),
+and four_link's largest +x impulse entries (17.1 N.s and up; 0.25-0.37 rad/s at rest) held to the end of the hold
+shook until the torques alternated and grew (17.5 N.s, seed 2: a fall 2 s after the push).
+
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
 joint-limit guard, and burst entries are off by default; the predicted choice narrows the *late start*; no setting
@@ -354,6 +368,27 @@ NEAR_REST_RAD_S = 0.5
 """...once the estimated state is within 0.05 rad of the rest posture and every joint slower than 0.5 rad/s (the
 noise's own jitter reaches 0.4 rad/s). Earlier, in the recovery itself, the linearization at rest says little, and
 a switch of gains on it lost a push that the choice without it holds (four_link, -42 N at the head, seed 1: hip)."""
+
+HOLD_SETTLED_RAD = 0.15
+"""During an impulse's hold, once the estimated state is this close to upright's rest (and every joint slower than
+``NEAR_REST_RAD_S``), the held controller is chosen once more, the zero-push entry among the candidates and the
+noise's share of the cost counted: the table's largest impulse entries bring the robot back but shake it under the
+noise (four_link, +x: the entries of 17.1 N.s and up, 0.25-0.37 rad/s RMS at the knee or hip at rest, against 0.04
+for the zero-push entry), and one traced run (17.5 N.s, seed 2) fell 2 s after the push, the torques alternating and
+growing from period to period while the robot was back within 0.13 rad of upright."""
+
+IMPULSE_NOISE_COST_ALWAYS = False
+"""Probe switch: the noise's share of the cost in every impulse choice, not only once settled."""
+
+DOOMED_RETRY = True
+DOOMED_SIGMAS = 2.0
+DOOMED_FLOOR = 0.8
+"""When no candidate is predicted to hold the push staying at the estimated force, the choice is predicted once more
+for the smallest force the estimate allows (``DOOMED_SIGMAS`` standard deviations below it, not below
+``DOOMED_FLOOR`` x it) and that choice is taken if some candidate holds the push there: in a burst's first periods
+the estimate overshoots (two_link, -36 N at the head, seed 0: -40.8 +/- 3.8 N at 0.06 s, above every entry's reach,
+-35.5 +/- 0.9 N at 0.12 s), and a choice made for a push that nothing holds drifts the robot where the true one is
+lost too."""
 
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
@@ -695,6 +730,28 @@ class OnlineController(EstimatingController):
         last = self._last_prediction(case, key, force_n, est, every_max_s=True)
         if last is not None:
             return last
+        first = choice
+        choice, safe, kept = self._predict_options(case, est, first, force_n, direction, burst)
+        lower = max(force_n - DOOMED_SIGMAS * est.force_std_n, DOOMED_FLOOR * force_n)
+        if not kept and DOOMED_RETRY and lower < (1 - RESELECT_FRACTION) * force_n:
+            # nothing holds the push at the estimate: choose for the smallest force the estimate allows
+            retry, retry_safe, retry_kept = self._predict_options(case, est, first, lower, direction, burst)
+            if retry_kept:
+                choice, safe = retry, retry_safe
+        self._predicted[case] = (key, force_n, est.time_s, choice, safe)  # not safe: predicted again soon
+        return choice
+
+    def _predict_options(
+        self,
+        case: int,
+        est: PushEstimate,
+        choice: tuple[np.ndarray, np.ndarray],
+        force_n: float,
+        direction: int,
+        burst: tuple[float, float] | None,
+    ) -> tuple[tuple[np.ndarray, np.ndarray], bool, bool]:
+        """One prediction of ``_predicted_choice`` for a push of ``force_n``: the best candidate, whether it keeps
+        balance under every hypothesis, and whether any candidate keeps it under the push staying."""
         pb, site = self._predict_model, est.site
         n = pb.n_joints
         sizes = [force_n] if burst is None else sorted({burst[0], force_n})
@@ -716,7 +773,7 @@ class OnlineController(EstimatingController):
             upright_rest = np.concatenate([self.rest_posture, np.zeros(n)])
             hypotheses.append(Hypothesis(ending, upright_rest, remaining + IMPULSE_END_LAG_S,
                                          Candidate(*impulse_choice)))  # fmt: skip
-        safe = True
+        safe, kept = True, True
         if len(options) > 1:
             p = predict(pb, [Candidate(g, x) for g, x in options], hypotheses, est.q, est.qd,
                         self.online.predict_horizon_s, self._prediction_guard)  # fmt: skip
@@ -726,9 +783,9 @@ class OnlineController(EstimatingController):
                 extra = np.array([self._noise_cost(g, direction * force_n, site) for g, _ in options])
             best = best_candidate(p, np.arange(len(hypotheses)) == 0, extra)  # the push staying must not be lost
             choice, safe = options[best], bool(p.survived[best] == len(hypotheses))
+            kept = bool(np.any(~p.failed[:, 0]))
             self.predictions[case] += 1
-        self._predicted[case] = (key, force_n, est.time_s, choice, safe)  # not safe: predicted again soon
-        return choice
+        return choice, safe, kept
 
     def _held_choice(self, case: int, est: PushEstimate, held: tuple[float, int, str, float]) -> tuple:
         """The controller of the held impulse: its entry, or with ``predict_horizon_s`` the predicted one. The same
@@ -745,24 +802,31 @@ class OnlineController(EstimatingController):
         and ``choice``, the entry at the estimated size, first) whose predicted recovery from the estimated state,
         with no push, is best. The estimated size is rough (the integral runs until the end is seen), the state
         reached is what counts. Predicted once per impulse, and again while the choice is predicted to fall."""
+        n = self.bm.n_joints
+        upright_rest = np.concatenate([self.rest_posture, np.zeros(n)])
+        settled = NOISE_COST and self._near_rest(est, upright_rest, HOLD_SETTLED_RAD)
         last = self._impulse_choice[case]
-        if last is not None and last[0] == held:
+        if last is not None and last[0] == held and (last[4] or not settled):
             if last[3] or est.time_s - last[1] < RESELECT_MAX_S:
                 return last[2]
-        n = self.bm.n_joints
         options = [choice] + [(g, np.zeros(2 * n)) for g in self._candidate_gains("impulse", held[1], held[2])]
+        if settled:  # back near upright: the zero-push entry too, and the noise's share of each one's cost
+            options.append((self._none.gains, np.zeros(2 * n)))
         safe = True
         if len(options) > 1:
             cands = []
             for g, _ in options:  # the desired state ``policy`` will use: the rest target of the gains, no push
                 cands.append(Candidate(g, self._upright_target(g)))
-            rest = Hypothesis(None, np.concatenate([self.rest_posture, np.zeros(n)]))
+            rest = Hypothesis(None, upright_rest)
             p = predict(self._predict_model, cands, [rest], est.q, est.qd, self.online.predict_horizon_s,
                         self._prediction_guard)  # fmt: skip
-            best = best_candidate(p)
+            extra = None
+            if settled or IMPULSE_NOISE_COST_ALWAYS:
+                extra = np.array([self._noise_cost(g, 0.0, self._rest_site) for g, _ in options])
+            best = best_candidate(p, extra_cost=extra)
             choice, safe = options[best], bool(p.survived[best] == 1)
             self.predictions[case] += 1
-        self._impulse_choice[case] = (held, est.time_s, choice, safe)
+        self._impulse_choice[case] = (held, est.time_s, choice, safe, settled)
         return choice
 
     def _nearest_site(self, kind: str, site: str) -> str | None:
@@ -803,13 +867,13 @@ class OnlineController(EstimatingController):
             es = [es[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
         return [np.asarray(e["gains"], float) for e in es]
 
-    def _near_rest(self, est: PushEstimate, rest_state: np.ndarray) -> bool:
-        """Whether the estimated state is within ``NEAR_REST_RAD`` of ``rest_state``'s angles and every estimated
-        joint speed below ``NEAR_REST_RAD_S`` (where the noise's share of the cost is what tells gains apart)."""
+    def _near_rest(self, est: PushEstimate, rest_state: np.ndarray, within_rad: float = 0.0) -> bool:
+        """Whether the estimated state is within ``within_rad`` (default ``NEAR_REST_RAD``) of ``rest_state``'s
+        angles and every estimated joint speed below ``NEAR_REST_RAD_S`` (where the noise's share of the cost is
+        what tells gains apart)."""
         n = self.bm.n_joints
-        return bool(
-            np.max(np.abs(est.q - rest_state[:n])) <= NEAR_REST_RAD and np.max(np.abs(est.qd)) <= NEAR_REST_RAD_S
-        )
+        within = within_rad or NEAR_REST_RAD
+        return bool(np.max(np.abs(est.q - rest_state[:n])) <= within and np.max(np.abs(est.qd)) <= NEAR_REST_RAD_S)
 
     def _noise_cost(self, gains: np.ndarray, force_n: float, site: str) -> float:
         """The encoder noise's expected share of the predicted cost (``predict_horizon_s`` x ``jitter.cost_rate``)
