@@ -30,6 +30,7 @@ import scipy.linalg
 
 from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
+from mjbalance.models import BalanceModel
 
 
 @dataclass(frozen=True)
@@ -126,3 +127,25 @@ def cost_rate(
     d = np.hstack([np.eye(2 * n), -np.eye(2 * n), np.zeros((2 * n, s.shape[0] - 4 * n))])
     tau_cov = k @ d @ s @ d.T @ k.T
     return float(np.trace(state) + torque_weight * np.trace(tau_cov))
+
+
+def rest_loop(bm: BalanceModel, rest_state: np.ndarray, force_n: float, site: str, config) -> RestLoop:
+    """The pinned model linearized at ``rest_state`` (2n,) under a constant ``force_n`` (signed, N) at ``site``, and
+    the estimator's filter for that site (``estimate.EstimatorConfig`` ``config``; one_link's single filter, whose
+    push state is the moment F h) watching it."""
+    from mjbalance.estimate import PushEstimator
+    from mjbalance.lqr import linearize
+    from mjbalance.pushes import Push
+
+    n = bm.n_joints
+    rest = np.asarray(rest_state, float)
+    if rest.shape != (2 * n,):
+        raise MjBalanceError(f"rest state must have {2 * n} values (angles, speeds), got shape {rest.shape}")
+    push = Push("constant", abs(force_n), 1 if force_n >= 0 else -1, site) if force_n != 0 else None
+    a, b = linearize(bm, state=rest, push=push)
+    bank = PushEstimator(bm, config)
+    sf = next((f for f in bank.filters if f.location == site), bank.filters[0])
+    af = np.eye(2 * n + 1)
+    af[: 2 * n, : 2 * n] = a
+    af[: 2 * n, 2 * n] = b @ sf.push_dofs(rest[:n]) / sf.scale
+    return RestLoop(a, b, af, sf.ekf.Q, sf.ekf.R)

@@ -283,8 +283,7 @@ from mjbalance.controllers import LimitGuard, register
 from mjbalance.equilibrium import cached_equilibrium_posture, equilibrium_posture, rest_desired_state
 from mjbalance.errors import MjBalanceError, TableError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimate, pinned_model
-from mjbalance.jitter import RestLoop, cost_rate
-from mjbalance.lqr import linearize
+from mjbalance.jitter import RestLoop, cost_rate, rest_loop
 from mjbalance.models import BalanceModel
 from mjbalance.predict import Candidate, Hypothesis, best_candidate, predict
 from mjbalance.pushes import Push
@@ -889,18 +888,9 @@ class OnlineController(EstimatingController):
         return self._noise_costs[key]
 
     def _rest_loop(self, force_n: float, site: str) -> tuple[RestLoop, np.ndarray]:
-        """The plant linearized at the rest posture under ``force_n`` at ``site`` and the bank's filter for that
-        site (``jitter.RestLoop``), with the filter's steady-state gain."""
-        n = self.bm.n_joints
-        rest = self._rest_state(force_n, site)
-        push = Push("constant", abs(force_n), 1 if force_n >= 0 else -1, site) if force_n != 0 else None
-        a, b = linearize(self.bm, state=rest, push=push)
-        bank = self.estimators[0]
-        sf = next((f for f in bank.filters if f.location == site), bank.filters[0])
-        af = np.eye(2 * n + 1)
-        af[: 2 * n, : 2 * n] = a
-        af[: 2 * n, 2 * n] = b @ sf.push_dofs(rest[:n]) / sf.scale
-        loop = RestLoop(a, b, af, sf.ekf.Q, sf.ekf.R)
+        """``jitter.rest_loop`` at the rest posture under ``force_n`` at ``site``, with the filter's steady-state
+        gain."""
+        loop = rest_loop(self.bm, self._rest_state(force_n, site), force_n, site, self.config)
         return loop, loop.kalman_gain()
 
     def _rest_state(self, force_n: float, site: str) -> np.ndarray:

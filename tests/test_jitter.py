@@ -3,6 +3,7 @@ loop, and against MuJoCo with the extended Kalman filter in the loop."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from mjbalance.errors import MjBalanceError
 from mjbalance.estimate import EstimatingController, EstimatorConfig, SiteFilter, pinned_model
-from mjbalance.jitter import RestLoop, cost_rate, joint_speed_rms, stationary_covariance
+from mjbalance.jitter import RestLoop, cost_rate, joint_speed_rms, rest_loop, stationary_covariance
 from mjbalance.lqr import linearize, solve_lqr
 from mjbalance.models import load_model
 from mjbalance.sim import SimConfig, simulate
@@ -109,3 +110,36 @@ def test_bad_input_is_refused(upright):
         RestLoop(loop.a, loop.b, loop.filter_transition, loop.filter_process_cov, np.eye(3))
     with pytest.raises(MjBalanceError, match="inconsistent rest loop"):
         RestLoop(loop.a[:2, :2], loop.b, loop.filter_transition, loop.filter_process_cov, loop.measurement_cov)
+
+
+def test_the_online_controllers_rest_loop_is_the_same_loop(upright):
+    """``rest_loop`` (what the online controller ranks with) builds the fixture's loop from the same parts."""
+    bm, loop, _, _ = upright
+    built = rest_loop(bm, np.zeros(2 * bm.n_joints), 0.0, "head", CONFIG)
+    for name in ("a", "b", "filter_transition", "filter_process_cov", "measurement_cov"):
+        np.testing.assert_allclose(getattr(built, name), getattr(loop, name), atol=1e-12)
+    with pytest.raises(MjBalanceError, match="rest state must have 4 values"):
+        rest_loop(bm, np.zeros(3), 0.0, "head", CONFIG)
+
+
+def test_cli(capsys: pytest.CaptureFixture[str]) -> None:
+    """``mjbalance jitter``: four_link at rest under 30 N to the left; the 34.6 N entry fails the rest test on the
+    noise alone, the 39.8 N entry does not (the pair the online controller flipped between, module docstring of
+    ``mjbalance.online``); bad input is one line and exit code 2."""
+    from mjbalance.cli import main
+
+    args = ["jitter", "--model", "four_link", "--kind", "constant", "--direction", "-", "--force", "-30", "--json"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {r["entry"]: r for r in out["rows"]}
+    assert not rows["constant 34.6324"]["passes_rest_test"]
+    assert rows["constant 39.8272"]["passes_rest_test"]
+    assert max(rows["constant 34.6324"]["joint_speed_rms_rad_s"]) > 3 * max(
+        rows["constant 39.8272"]["joint_speed_rms_rad_s"]
+    )
+    assert any(r["entry"].startswith("late") for r in out["rows"])
+    assert main(["jitter", "--model", "four_link", "--kind", "burst"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "valid: impulse, constant" in err
+    assert main(["jitter", "--model", "two_link", "--force", "900"]) == 2
+    assert "no rest posture" in capsys.readouterr().err

@@ -30,6 +30,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "compare",
     "limits",
     "detection",
+    "jitter",
     "video",
     "figures",
     "report",
