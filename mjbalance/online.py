@@ -389,6 +389,31 @@ the estimate overshoots (two_link, -36 N at the head, seed 0: -40.8 +/- 3.8 N at
 -35.5 +/- 0.9 N at 0.12 s), and a choice made for a push that nothing holds drifts the robot where the true one is
 lost too."""
 
+UNGUARDED_IMPULSE = True
+"""An impulse's recovery (the burst taken as an impulse, and the held impulse) where no candidate is predicted to
+keep balance with the joint-limit guard, but one is without it, gets that one and runs without the guard until the
+hold ends: the guard keeps noise-driven transients off the knee's stop, but it also bends the table's largest
+impulse recoveries (three_link, +x, the true state and the push known from its start: with the guard the entries of
+16.05 N.s and up lose their own impulse, without it they hold it)."""
+
+BURST_ONSET_LEAD_S = C.CONTROL_PERIOD_S
+"""The impulse hypotheses date a burst's start this long before the period that first saw it (the push began after
+the last period that saw none). Dated at the detection itself, a 16.5 N.s impulse at three_link's head (165 N,
+first seen at 0.01 s) was predicted to deliver 1.65 N.s more than it does, past every entry's reach, and every
+candidate was predicted to fall (seed 0)."""
+
+HOLD_KEEPS_BURST_GAINS = True
+"""The held impulse's candidates include the gains the burst was resisted with (``_predicted_burst_impulse``): from
+the state at the detected end, the chain's entries spread over its sizes can all be predicted to fall where the
+burst's own choice recovers (three_link, 16.5 N.s at the head, seed 0: the burst's entry kept, the others falling
+within 0.03-0.8 s), and the choice then fell back on the latest failure."""
+
+BLIP_MERGE_S = 0.05
+"""A burst that began within this long after the estimator left ``none`` (a blip before it: the wrong site's
+filter in the first periods, booked as a tiny impulse) is dated from that first departure in the impulse hypotheses:
+three_link, 16 N.s at the head, seed 0: seen at 0.01 s, a 0.28 N.s blip ended at 0.04 s and the burst was detected
+again at 0.05 s; dated from 0.05 s, the push was predicted to go on to 0.15 s and every candidate to fall."""
+
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
 10 N one): the predicted impulse hypothesis switches to the impulse entry then, as the controller will."""
@@ -540,7 +565,13 @@ class OnlineController(EstimatingController):
         self.choices: list[list[tuple[float, str, float, int, str]]] = [[] for _ in range(n_cases)]
         self._predicted: list[tuple[tuple, float, float, tuple[np.ndarray, np.ndarray], bool] | None] = [None] * n_cases
         self.predictions = [0] * n_cases
-        self._impulse_choice: list[tuple[tuple, float, tuple[np.ndarray, np.ndarray], bool] | None] = [None] * n_cases
+        self._impulse_choice: list[tuple | None] = [None] * n_cases
+        self._unguarded: list[float | None] = [None] * n_cases
+        self._burst_gains: list[tuple[float, np.ndarray] | None] = [None] * n_cases
+        self._onset: list[float | None] = [None] * n_cases
+        """Per case: when the estimator last left ``none`` (s), None while it is there."""
+        """Per case: (detected start, gains) of the last burst taken as an impulse; a candidate of its hold."""
+        """Per case: the detected start (s) of the burst whose recovery runs without the guard (None: guarded)."""
 
     def _lookup(self, case: int, kind: str, size: float, direction: int, site: str) -> tuple[np.ndarray, np.ndarray]:
         """Entry for a push at ``site``; a site without entries uses the nearest site (by height) that has them,
@@ -677,12 +708,11 @@ class OnlineController(EstimatingController):
         if len(options) > 1:
             ending, _ = self._impulse_ending(case, est, force_n, direction)
             rest = Hypothesis(ending, np.concatenate([self.rest_posture, np.zeros(n)]))
-            p = predict(self._predict_model, [Candidate(g, x) for g, x in options], [rest], est.q, est.qd,
-                        self.online.predict_horizon_s, self._prediction_guard)  # fmt: skip
-            best = best_candidate(p)
-            choice, safe = options[best], bool(p.survived[best] == 1)
+            best, safe = self._best_guarded_or_not(case, [Candidate(g, x) for g, x in options], [rest], est)
+            choice = options[best]
             self.predictions[case] += 1
         self._predicted[case] = (key, projected_ns, est.time_s, choice, safe)
+        self._burst_gains[case] = (self.estimators[case].detector.burst_start_s, choice[0])
         return choice
 
     def _last_prediction(
@@ -702,9 +732,14 @@ class OnlineController(EstimatingController):
         return last[3] if age < RESELECT_MIN_S or not again else None
 
     def _impulse_ending(self, case: int, est: PushEstimate, force_n: float, direction: int) -> tuple[Push, float]:
-        """The rest of a burst as an impulse of the paper's kind: ``force_n`` until 0.1 s after the burst's detected
-        start (at least one control period), and that remaining time (s)."""
+        """The rest of a burst as an impulse of the paper's kind: ``force_n`` until 0.1 s after the burst's start
+        (``BURST_ONSET_LEAD_S`` before its detected start; at least one control period), and that remaining time
+        (s)."""
         start = self.estimators[case].detector.burst_start_s
+        onset = self._onset[case]
+        if onset is not None and start - onset <= BLIP_MERGE_S:  # a blip just before: the push began with it
+            start = onset
+        start -= BURST_ONSET_LEAD_S
         remaining = max(start + C.IMPULSE_DURATION_S - est.time_s, C.CONTROL_PERIOD_S)
         return Push("impulse", force_n * remaining, direction, est.site, duration_s=remaining), remaining
 
@@ -809,6 +844,13 @@ class OnlineController(EstimatingController):
             if last[3] or est.time_s - last[1] < RESELECT_MAX_S:
                 return last[2]
         options = [choice] + [(g, np.zeros(2 * n)) for g in self._candidate_gains("impulse", held[1], held[2])]
+        resisted = self._burst_gains[case]
+        if (
+            HOLD_KEEPS_BURST_GAINS
+            and resisted is not None
+            and resisted[0] == self.estimators[case].detector.burst_start_s
+        ):
+            options.insert(1, (resisted[1], np.zeros(2 * n)))  # the gains this burst was resisted with
         if settled:  # back near upright: the zero-push entry too, and the noise's share of each one's cost
             options.append((self._none.gains, np.zeros(2 * n)))
         safe = True
@@ -816,17 +858,33 @@ class OnlineController(EstimatingController):
             cands = []
             for g, _ in options:  # the desired state ``policy`` will use: the rest target of the gains, no push
                 cands.append(Candidate(g, self._upright_target(g)))
-            rest = Hypothesis(None, upright_rest)
-            p = predict(self._predict_model, cands, [rest], est.q, est.qd, self.online.predict_horizon_s,
-                        self._prediction_guard)  # fmt: skip
             extra = None
             if settled or IMPULSE_NOISE_COST_ALWAYS:
                 extra = np.array([self._noise_cost(g, 0.0, self._rest_site) for g, _ in options])
-            best = best_candidate(p, extra_cost=extra)
-            choice, safe = options[best], bool(p.survived[best] == 1)
+            best, safe = self._best_guarded_or_not(case, cands, [Hypothesis(None, upright_rest)], est, extra)
+            choice = options[best]
             self.predictions[case] += 1
         self._impulse_choice[case] = (held, est.time_s, choice, safe, settled)
         return choice
+
+    def _best_guarded_or_not(
+        self, case: int, cands: list[Candidate], hypotheses: list[Hypothesis], est: PushEstimate, extra=None
+    ) -> tuple[int, bool]:
+        """The best candidate for an impulse's recovery (``best_candidate``) and whether it keeps balance under
+        every hypothesis, with the joint-limit guard as the controller adds it; where no candidate keeps balance with
+        the guard, also without it (``UNGUARDED_IMPULSE``), and if one does there, that one, the guard then off for
+        this impulse (``_unguarded``)."""
+        p = predict(self._predict_model, cands, hypotheses, est.q, est.qd, self.online.predict_horizon_s,
+                    self._prediction_guard)  # fmt: skip
+        best = best_candidate(p, extra_cost=extra)
+        self._unguarded[case] = None
+        if UNGUARDED_IMPULSE and self._prediction_guard is not None and not np.any(p.survived == len(hypotheses)):
+            bare = predict(self._predict_model, cands, hypotheses, est.q, est.qd, self.online.predict_horizon_s)
+            if np.any(bare.survived == len(hypotheses)):
+                self._unguarded[case] = self.estimators[case].detector.burst_start_s
+                best = best_candidate(bare, extra_cost=extra)
+                return best, True
+        return best, bool(p.survived[best] == len(hypotheses))
 
     def _nearest_site(self, kind: str, site: str) -> str | None:
         """The site with ``kind`` entries (for this foot) nearest in height to ``site``; None if there is none."""
@@ -949,6 +1007,21 @@ class OnlineController(EstimatingController):
             self._frontiers[key] = es[-1]["size"] if es else 0.0
         return self._frontiers[key]
 
+    def _guard_off(self, case: int, est: PushEstimate) -> bool:
+        """Whether this step runs without the guard: the burst the unguarded choice was made for is the latest one,
+        and it is still on or its impulse still held (``UNGUARDED_IMPULSE``)."""
+        start = self._unguarded[case]
+        if start is None:
+            return False
+        det = self.estimators[case].detector
+        if det.burst_start_s != start:
+            self._unguarded[case] = None  # a new burst began
+            return False
+        if est.phase == "burst" or self._active_hold(case, est.time_s) is not None:
+            return True
+        self._unguarded[case] = None
+        return False
+
     def rest_target(self, gains: np.ndarray, force_n: float = 0.0, site: str | None = None) -> np.ndarray | None:
         """``equilibrium.rest_desired_state`` at ``limit_margin_rad`` under ``force_n`` at ``site`` (default: no
         push), the force rounded to ``REST_FORCE_STEP_N`` and the result cached per gain set; None when no such
@@ -962,6 +1035,10 @@ class OnlineController(EstimatingController):
 
     def policy(self, case: int, est: PushEstimate) -> np.ndarray:
         self._update_held(case, est)
+        if est.phase == "none":
+            self._onset[case] = None
+        elif self._onset[case] is None:
+            self._onset[case] = est.time_s
         gains, xd = self.choose(case, est)
         if not np.any(xd):  # upright: rest inside the ranges (LIMIT_MARGIN_RAD), under a small push if one is seen
             band = self.estimators[case].detector.band_n(est.force_std_n)
@@ -969,7 +1046,7 @@ class OnlineController(EstimatingController):
             target = self.rest_target(gains, est.force_n if small else 0.0, est.site)
             xd = xd if target is None else target
         tau = -gains @ (np.concatenate([est.q, est.qd]) - xd)
-        if self.online.limit_guard is not None:
+        if self.online.limit_guard is not None and not self._guard_off(case, est):
             tau = tau + self.online.limit_guard.torques(est.q, est.qd, self.bm.joint_range_rad)
         return tau
 

@@ -519,3 +519,50 @@ def test_predicted_candidates_spread_evenly_in_size_not_by_order():
     assert len(chosen) <= PREDICT_CANDIDATES and chosen[0] == sizes[0] and chosen[-1] == sizes[-1]
     step = (sizes[-1] - sizes[0]) / (PREDICT_CANDIDATES - 1)
     assert np.diff(chosen).max() <= step + np.diff(sizes).max()
+
+
+def test_an_impulse_hypothesis_dates_the_burst_from_before_it_was_first_seen():
+    """``_impulse_ending``: the push began after the last period that saw none (``BURST_ONSET_LEAD_S`` before the
+    detected start), or with a blip that began at most ``BLIP_MERGE_S`` before the burst; ``policy`` records when the
+    estimator last left ``none`` (checked against the estimates it saw)."""
+    import types
+
+    import mjbalance.online as online_mod
+
+    bm = load_model("two_link", foot="pinned")
+    ctl = OnlineController(bm, _shipped_table("two_link", ("impulse",)), OnlineConfig(hold_s=0.5))
+    ctl.reset(1)
+    ctl.estimators[0].detector.burst_start_s = 0.05
+    est = types.SimpleNamespace(time_s=0.08, site="head")
+    period = online_mod.BURST_ONSET_LEAD_S
+    for onset, start in ((0.05, 0.05), (0.02, 0.02), (0.05 - online_mod.BLIP_MERGE_S - 0.01, 0.05), (None, 0.05)):
+        ctl._onset[0] = onset
+        push, remaining = ctl._impulse_ending(0, est, 150.0, 1)
+        assert remaining == pytest.approx(start - period + 0.1 - 0.08)
+        assert push.size == pytest.approx(150.0 * remaining) and push.duration_s == pytest.approx(remaining)
+
+    simulate(bm, ctl, [Push("impulse", 8.0, 1, "head")], config=SimConfig(horizon_s=0.3, nthread=1))
+    first_seen = next(e.time_s for e in ctl.history[0] if e.phase != "none")
+    assert ctl._onset[0] == pytest.approx(first_seen)
+
+
+def test_an_unguarded_recovery_lasts_for_its_burst_and_hold_only():
+    """``_guard_off``: on while the burst it was chosen for is on or its impulse held; off for good once a new burst
+    begins or the hold ends."""
+    import types
+
+    bm = load_model("two_link", foot="pinned")
+    ctl = OnlineController(bm, _shipped_table("two_link", ("impulse",)), OnlineConfig(hold_s=0.5))
+    ctl.reset(1)
+    det = ctl.estimators[0].detector
+    det.burst_start_s = 0.05
+    assert not ctl._guard_off(0, types.SimpleNamespace(phase="burst", time_s=0.06))  # never chosen unguarded
+    ctl._unguarded[0] = 0.05
+    assert ctl._guard_off(0, types.SimpleNamespace(phase="burst", time_s=0.06))
+    ctl._held[0] = (10.0, 1, "head", 0.15)  # the impulse it became, held from 0.15 s
+    assert ctl._guard_off(0, types.SimpleNamespace(phase="impulse", time_s=0.5))
+    assert not ctl._guard_off(0, types.SimpleNamespace(phase="impulse", time_s=0.7))  # the hold is over
+    assert ctl._unguarded[0] is None
+    ctl._unguarded[0] = 0.05
+    det.burst_start_s = 0.4  # another burst
+    assert not ctl._guard_off(0, types.SimpleNamespace(phase="burst", time_s=0.41)) and ctl._unguarded[0] is None
