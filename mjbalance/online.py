@@ -127,6 +127,15 @@ entries on the noise in its starting state (four_link, -25.18 N, seed 1: 13 swit
 and four_link's largest +x impulse entries (17.1 N.s and up; 0.25-0.37 rad/s at rest) held to the end of the hold
 shook until the torques alternated and grew (17.5 N.s, seed 2: a fall 2 s after the push).
 
+**Impulse recoveries** (session 14). Four changes to how a burst taken as an impulse and its hold are predicted:
+the push is dated from the period before it was first seen (``BURST_ONSET_LEAD_S``) or from a blip just before it
+(``BLIP_MERGE_S``), so the hypothesis that it stops 0.1 s after its start does not over-deliver it; the hold's
+candidates include the gains the burst was resisted with (``HOLD_KEEPS_BURST_GAINS``); and where no candidate keeps
+balance with the joint-limit guard but one does without it, that one runs unguarded until its hold ends
+(``UNGUARDED_IMPULSE``). Probe (8 sizes from 0.72 to 0.99 of the oracle's max x 4 encoder-noise seeds, each impulse
+row of two_link, three_link and four_link, +x then -x): 26, 22, 27 and 25, 30, 29 of 32 held (159 of 192); with the
+four off 24, 19, 25 and 25, 31, 29 (153, the count of session 13).
+
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
 joint-limit guard, and burst entries are off by default; the predicted choice narrows the *late start*; no setting
@@ -568,6 +577,8 @@ class OnlineController(EstimatingController):
         self._impulse_choice: list[tuple | None] = [None] * n_cases
         self._unguarded: list[float | None] = [None] * n_cases
         self._burst_gains: list[tuple[float, np.ndarray] | None] = [None] * n_cases
+        self.unguarded_choices = [0] * n_cases
+        """Per case: how often an impulse's recovery was chosen without the guard (``UNGUARDED_IMPULSE``)."""
         self._onset: list[float | None] = [None] * n_cases
         """Per case: when the estimator last left ``none`` (s), None while it is there."""
         """Per case: (detected start, gains) of the last burst taken as an impulse; a candidate of its hold."""
@@ -882,6 +893,7 @@ class OnlineController(EstimatingController):
             bare = predict(self._predict_model, cands, hypotheses, est.q, est.qd, self.online.predict_horizon_s)
             if np.any(bare.survived == len(hypotheses)):
                 self._unguarded[case] = self.estimators[case].detector.burst_start_s
+                self.unguarded_choices[case] += 1
                 best = best_candidate(bare, extra_cost=extra)
                 return best, True
         return best, bool(p.survived[best] == len(hypotheses))

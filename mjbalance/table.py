@@ -172,7 +172,10 @@ class PushTable:
     # --- burst entries (``mjbalance.burst``) ---------------------------------------------------------------------
     def _put_chain_entry(self, section: str, foot: str, site: str, direction: int, record: dict, settings: dict):
         chain = self.doc.setdefault(section, {}).setdefault(burst_key(foot, site, direction), {"entries": []})
-        chain["settings"] = settings
+        if chain.get("settings") not in (None, settings):
+            record = dict(record, settings=settings)  # made otherwise than the chain: its own settings
+        else:
+            chain["settings"] = settings
         size = round(float(record["size"]), SIZE_DECIMALS)
         chain["entries"] = sorted([e for e in chain["entries"] if e["size"] != size] + [dict(record, size=size)],
                                   key=lambda e: e["size"])  # fmt: skip
@@ -203,7 +206,8 @@ class PushTable:
 
     # --- late entries (``mjbalance.late``) ----------------------------------------------------------------------
     def put_late(self, foot: str, site: str, direction: int, record: dict, settings: dict) -> None:
-        """Add or replace the late entry of the same force in the chain (foot, site, direction)."""
+        """Add or replace the late entry of the same force in the chain (foot, site, direction). The chain records the
+        settings of its first entries; an entry made with other settings carries its own (``settings``)."""
         self._put_chain_entry("late", foot, site, direction, record, settings)
 
     def late_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:

@@ -212,3 +212,25 @@ def test_a_shipped_late_entry_holds_the_late_starts_where_the_constant_entry_doe
     _, ok, _ = search.run(np.stack([late_gains, constant]))
     assert ok[0] and not ok[1]
     assert np.allclose(e["desired_state"], search.desired(late_gains), atol=1e-8)
+
+
+def test_an_entry_made_with_other_settings_than_its_chain_carries_its_own():
+    """The chain records the settings of its first entries; a later entry made otherwise (e.g. ``--start-delays``)
+    keeps its own in its record, and the chain's stay."""
+    t = table_mod.load_table("two_link")
+    first, other = LateConfig().describe(), LateConfig(start_delays_s=(0.0, 0.03)).describe()
+    t.put_late("pinned", "chest", 1, {"size": 30.0, "all_balanced": True}, first)
+    t.put_late("pinned", "chest", 1, {"size": 32.0, "all_balanced": True}, other)
+    t.put_late("pinned", "chest", 1, {"size": 34.0, "all_balanced": True}, first)
+    chain = t.doc["late"]["pinned/chest/+1"]
+    assert chain["settings"] == first
+    by_size = {e["size"]: e for e in chain["entries"]}
+    assert "settings" not in by_size[30.0] and "settings" not in by_size[34.0]
+    assert by_size[32.0]["settings"]["start_delays_s"] == [0.0, 0.03]
+
+
+def test_cli_refuses_bad_start_delays(capsys):
+    from mjbalance.cli import main
+
+    assert main(["late", "--model", "two_link", "--start-delays", "0,x", "--out", "unused.json"]) == 2
+    assert "--start-delays must be numbers" in capsys.readouterr().err

@@ -8,6 +8,7 @@ import sys
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_chain_table_args, chain_table_model, positive_sizes
 from mjbalance.cli.common import directions as parse_directions
+from mjbalance.errors import MjBalanceError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--retry-failed", action="store_true",
                    help="search again the forces whose entry in the file is not balanced (e.g. with another --seed "
                    "or more --generations); the new one is kept if balanced or cheaper")  # fmt: skip
+    p.add_argument("--start-delays", default=None,
+                   help="the delays (s, comma-separated) the zero-push entry acts before the late entry, one case each "
+                   "(default 0,0.03,0.06,0.1)")  # fmt: skip
     add_chain_table_args(p)
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -37,6 +41,12 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
                             ("seed", args.seed)) if v is not None}  # fmt: skip
     if args.no_limit_guard:
         kw["limit_guard"] = None
+    if args.start_delays is not None:
+        try:
+            kw["start_delays_s"] = tuple(float(x) for x in args.start_delays.split(","))
+        except ValueError:
+            msg = f"--start-delays must be numbers (s) separated by commas, got {args.start_delays!r}"
+            raise MjBalanceError(msg) from None
     config = LateConfig(**kw)
 
     def progress(rec: dict) -> None:
