@@ -210,4 +210,8 @@ late_step three_link -1
 #     and 44 N balanced, 36 and 38 N not. With them the online controller held 38 of 39 constant pushes to the left of
 #     16-44 N (13 forces x seeds 0-2), 29 of 39 without (it lost 36-44 N).
 late_step four_link -1 --sizes 36,38,40,42,44
+# 18. (session 14) two_link's -x late chain 37-39 N with the zero-push entry on for at most 0.06 s (the online
+#     controller's delay there); 38 N was in the file unbalanced from step 16, hence --retry-failed: 37 and 38 N
+#     balanced, 39 N not.
+late_step two_link -1 --sizes 37,38,39 --start-delays 0,0.03,0.06 --no-limit-guard --retry-failed
 echo "all tables done"
