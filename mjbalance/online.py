@@ -635,11 +635,12 @@ class OnlineController(EstimatingController):
         if phase not in ("burst", "constant"):
             self._predicted[case] = None  # a later push is predicted afresh
         held = self._active_hold(case, est.time_s)
+        if phase in ("impulse", "none") and held is not None:
+            # also when the detector went back to none during the hold (a blip after the impulse: measured, four_link
+            # 15.18 N.s, seed 0, a 4.4 N blip 0.05 s after the end put the zero-push entry on mid-recovery: a fall)
+            return self._held_choice(case, est, held)
         if phase == "impulse":
-            if held is None:
-                phase = "none"
-            else:
-                return self._held_choice(case, est, held)
+            phase = "none"
         confident = est.force_std_n <= CONFIDENT_STD_FRACTION * abs(est.force_n) + CONFIDENT_STD_N
         last = self._last_constant[case]
         if not confident and last is not None:
