@@ -210,6 +210,15 @@ class PushTable:
         settings of its first entries; an entry made with other settings carries its own (``settings``)."""
         self._put_chain_entry("late", foot, site, direction, record, settings)
 
+    def late_settings(self, foot: str, site: str, direction: int, size: float) -> dict:
+        """The settings the late entry of ``size`` was made with: its own where it carries them, else its chain's."""
+        chain = self.doc.get("late", {}).get(burst_key(foot, site, direction), {})
+        rounded = round(float(size), SIZE_DECIMALS)
+        entry = next((e for e in chain.get("entries", []) if e["size"] == rounded), None)
+        if entry is None:
+            raise TableError(f"no late entry of {size:g} N in {burst_key(foot, site, direction)}")
+        return entry.get("settings") or chain["settings"]
+
     def late_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:
         """The late entries of one chain by increasing force (only those whose cases all kept balance)."""
         return self._chain_entries("late", foot, site, direction, balanced_only)

@@ -178,8 +178,9 @@ def test_cli_records_the_cases_guard_setting(tmp_path, capsys):
         r"(\d+) of 1 forces balanced: (.*) N \(the chain's balanced entries: (.*) N\)", capsys.readouterr().out
     )
     assert m and int(m.group(1)) <= 1 and "38" in m.group(3)
-    settings = table_mod.load_table("two_link", path).doc["late"]["pinned/head/+1"]["settings"]
+    settings = table_mod.load_table("two_link", path).late_settings("pinned", "head", 1, 10)
     assert settings["limit_guard"] is None and LateConfig.from_record(settings).limit_guard is None
+    assert settings["generations"] == 1  # the new entry's own settings (its chain's were made otherwise)
 
 
 @pytest.mark.parametrize(
@@ -227,6 +228,9 @@ def test_an_entry_made_with_other_settings_than_its_chain_carries_its_own():
     by_size = {e["size"]: e for e in chain["entries"]}
     assert "settings" not in by_size[30.0] and "settings" not in by_size[34.0]
     assert by_size[32.0]["settings"]["start_delays_s"] == [0.0, 0.03]
+    assert t.late_settings("pinned", "chest", 1, 32) == other and t.late_settings("pinned", "chest", 1, 34) == first
+    with pytest.raises(table_mod.TableError, match="no late entry of 33 N"):
+        t.late_settings("pinned", "chest", 1, 33)
 
 
 def test_cli_refuses_bad_start_delays(capsys):
