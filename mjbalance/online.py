@@ -133,8 +133,9 @@ the push is dated from the period before it was first seen (``BURST_ONSET_LEAD_S
 candidates include the gains the burst was resisted with (``HOLD_KEEPS_BURST_GAINS``); and where no candidate keeps
 balance with the joint-limit guard but one does without it, that one runs unguarded until its hold ends
 (``UNGUARDED_IMPULSE``). Probe (8 sizes from 0.72 to 0.99 of the oracle's max x 4 encoder-noise seeds, each impulse
-row of two_link, three_link and four_link, +x then -x): 26, 22, 27 and 25, 30, 29 of 32 held (159 of 192); with the
-four off 24, 19, 25 and 25, 31, 29 (153, the count of session 13).
+row of two_link, three_link and four_link, +x then -x; before the hold was kept through a blip, ``choose``): 26, 22,
+27 and 25, 30, 29 of 32 held (159 of 192); with the four off 24, 19, 25 and 25, 31, 29 (153, the count of session 13).
+On 8 sizes from 0.1 to 0.65 of the max no choice was made unguarded (``unguarded_choices``).
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
