@@ -135,7 +135,8 @@ balance with the joint-limit guard but one does without it, that one runs unguar
 (``UNGUARDED_IMPULSE``). Probe (8 sizes from 0.72 to 0.99 of the oracle's max x 4 encoder-noise seeds, each impulse
 row of two_link, three_link and four_link, +x then -x; before the hold was kept through a blip, ``choose``): 26, 22,
 27 and 25, 30, 29 of 32 held (159 of 192); with the four off 24, 19, 25 and 25, 31, 29 (153, the count of session 13).
-On 8 sizes from 0.1 to 0.65 of the max no choice was made unguarded (``unguarded_choices``).
+The unguarded rule never fired where it was counted (``unguarded_choices``: 8 sizes from 0.1 to 0.65 of the max, each
+row, and from 0.72 to 0.99 for three_link +x, 4 seeds each); it stays because the comparison was measured with it.
 
 **Measured limits** (pinned foot, head pushes, 0.1 degree encoder noise, seed 0; these explain the ratios below 0.9
 that ``mjbalance compare`` reports; the first and *small impulses* are mostly fixed by the rest target and the
@@ -404,7 +405,8 @@ UNGUARDED_IMPULSE = True
 keep balance with the joint-limit guard, but one is without it, gets that one and runs without the guard until the
 hold ends: the guard keeps noise-driven transients off the knee's stop, but it also bends the table's largest
 impulse recoveries (three_link, +x, the true state and the push known from its start: with the guard the entries of
-16.05 N.s and up lose their own impulse, without it they hold it)."""
+16.05 N.s and up lose their own impulse, without it they hold it). Where counted it never fired (module docstring,
+*Impulse recoveries*): the online controller's impulse choices there had a guarded candidate predicted to hold."""
 
 BURST_ONSET_LEAD_S = C.CONTROL_PERIOD_S
 """The impulse hypotheses date a burst's start this long before the period that first saw it (the push began after
