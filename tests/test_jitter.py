@@ -62,7 +62,8 @@ def test_the_closed_form_is_a_monte_carlo_of_the_same_linear_loop(upright):
 
 def test_mujoco_with_the_ekf_shakes_as_the_closed_form_says(upright):
     """The real loop (MuJoCo, the estimator's nonlinear EKF, encoder noise 0.1 degree), upright at no push: each
-    gain set's RMS joint speeds over 1-4 s within 30% of the closed form, the stiff entry several times LQR's."""
+    gain set's RMS joint speeds over 1-4 s within 15% of the closed form (measured: 3-6% off), the stiff entry
+    several times LQR's."""
     bm, loop, lqr, stiff = upright
 
     class Fixed(EstimatingController):
@@ -79,7 +80,7 @@ def test_mujoco_with_the_ekf_shakes_as_the_closed_form_says(upright):
         res = simulate(bm, Fixed(gains), [None] * 4, config=cfg)
         assert not res.failed.any()
         rms[name] = np.sqrt((res.qd[:, 100:] ** 2).mean(axis=(0, 1)))
-        np.testing.assert_allclose(rms[name], joint_speed_rms(loop, gains), rtol=0.3)
+        np.testing.assert_allclose(rms[name], joint_speed_rms(loop, gains), rtol=0.15)
     assert rms["stiff"][1] > 3 * rms["lqr"][1]
 
 
