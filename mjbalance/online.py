@@ -387,9 +387,6 @@ noise (four_link, +x: the entries of 17.1 N.s and up, 0.25-0.37 rad/s RMS at the
 for the zero-push entry), and one traced run (17.5 N.s, seed 2) fell 2 s after the push, the torques alternating and
 growing from period to period while the robot was back within 0.13 rad of upright."""
 
-IMPULSE_NOISE_COST_ALWAYS = False
-"""Probe switch: the noise's share of the cost in every impulse choice, not only once settled."""
-
 DOOMED_RETRY = True
 DOOMED_SIGMAS = 2.0
 DOOMED_FLOOR = 0.8
@@ -874,7 +871,7 @@ class OnlineController(EstimatingController):
             for g, _ in options:  # the desired state ``policy`` will use: the rest target of the gains, no push
                 cands.append(Candidate(g, self._upright_target(g)))
             extra = None
-            if settled or IMPULSE_NOISE_COST_ALWAYS:
+            if settled:
                 extra = np.array([self._noise_cost(g, 0.0, self._rest_site) for g, _ in options])
             best, safe = self._best_guarded_or_not(case, cands, [Hypothesis(None, upright_rest)], est, extra)
             choice = options[best]
