@@ -937,13 +937,12 @@ class OnlineController(EstimatingController):
             es = [es[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
         return [np.asarray(e["gains"], float) for e in es]
 
-    def _near_rest(self, est: PushEstimate, rest_state: np.ndarray, within_rad: float = 0.0) -> bool:
-        """Whether the estimated state is within ``within_rad`` (default ``NEAR_REST_RAD``) of ``rest_state``'s
-        angles and every estimated joint speed below ``NEAR_REST_RAD_S`` (where the noise's share of the cost is
-        what tells gains apart)."""
+    def _near_rest(self, est: PushEstimate, rest_state: np.ndarray, within_rad: float = NEAR_REST_RAD) -> bool:
+        """Whether the estimated state is within ``within_rad`` of ``rest_state``'s angles and every estimated joint
+        speed below ``NEAR_REST_RAD_S`` (where the noise's share of the cost is what tells gains apart)."""
         n = self.bm.n_joints
-        within = within_rad or NEAR_REST_RAD
-        return bool(np.max(np.abs(est.q - rest_state[:n])) <= within and np.max(np.abs(est.qd)) <= NEAR_REST_RAD_S)
+        close = np.max(np.abs(est.q - rest_state[:n])) <= within_rad
+        return bool(close and np.max(np.abs(est.qd)) <= NEAR_REST_RAD_S)
 
     def _noise_cost(self, gains: np.ndarray, force_n: float, site: str) -> float:
         """The encoder noise's expected share of the predicted cost (``predict_horizon_s`` x ``jitter.cost_rate``)
