@@ -423,6 +423,12 @@ filter in the first periods, booked as a tiny impulse) is dated from that first 
 three_link, 16 N.s at the head, seed 0: seen at 0.01 s, a 0.28 N.s blip ended at 0.04 s and the burst was detected
 again at 0.05 s; dated from 0.05 s, the push was predicted to go on to 0.15 s and every candidate to fall."""
 
+KEEP_SAFE_IN_RECOVERY = True
+"""During a known constant push's recovery (not yet near rest), the choice predicted again keeps the gains in use
+while they are predicted to keep balance as well as any other candidate: a lower predicted cost alone does not
+replace them (``predict.best_candidate``'s ``keep``). Traced: four_link, -40.29 N, seed 0, at 0.62 s the choice
+switched on cost alone (143.6 against 157.9, both predicted to hold) and the robot fell 0.1 s later."""
+
 IMPULSE_END_LAG_S = 0.06
 """How long after an impulse's end the estimator sees it (the jump test, measured after a 30 N burst; 0.12 s after a
 10 N one): the predicted impulse hypothesis switches to the impulse entry then, as the controller will."""
@@ -777,7 +783,13 @@ class OnlineController(EstimatingController):
         if last is not None:
             return last
         first = choice
-        choice, safe, kept = self._predict_options(case, est, first, force_n, direction, burst)
+        prev = self._predicted[case]
+        keep = (
+            prev[3]
+            if KEEP_SAFE_IN_RECOVERY and burst is None and prev is not None and prev[0] == key and prev[4]
+            else None
+        )
+        choice, safe, kept = self._predict_options(case, est, first, force_n, direction, burst, keep)
         lower = max(force_n - DOOMED_SIGMAS * est.force_std_n, DOOMED_FLOOR * force_n)
         if not kept and DOOMED_RETRY and lower < (1 - RESELECT_FRACTION) * force_n:
             # nothing holds the push at the estimate: choose for the smallest force the estimate allows
@@ -795,6 +807,7 @@ class OnlineController(EstimatingController):
         force_n: float,
         direction: int,
         burst: tuple[float, float] | None,
+        keep: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[tuple[np.ndarray, np.ndarray], bool, bool]:
         """One prediction of ``_predicted_choice`` for a push of ``force_n``: the best candidate, whether it keeps
         balance under every hypothesis, and whether any candidate keeps it under the push staying."""
@@ -824,10 +837,14 @@ class OnlineController(EstimatingController):
             p = predict(pb, [Candidate(g, x) for g, x in options], hypotheses, est.q, est.qd,
                         self.online.predict_horizon_s, self._prediction_guard)  # fmt: skip
             extra = None
-            if burst is None and NOISE_COST and self._near_rest(est, hypotheses[0].rest_state):
+            near_rest = burst is None and self._near_rest(est, hypotheses[0].rest_state)
+            if NOISE_COST and near_rest:
                 # a known push, the robot near its rest: the encoder noise's share of each one's cost there
                 extra = np.array([self._noise_cost(g, direction * force_n, site) for g, _ in options])
-            best = best_candidate(p, np.arange(len(hypotheses)) == 0, extra)  # the push staying must not be lost
+            incumbent = None
+            if keep is not None and not near_rest:  # mid-recovery: a lower predicted cost alone does not switch
+                incumbent = next((i for i, (g, _) in enumerate(options) if np.array_equal(g, keep[0])), None)
+            best = best_candidate(p, np.arange(len(hypotheses)) == 0, extra, incumbent)
             choice, safe = options[best], bool(p.survived[best] == len(hypotheses))
             kept = bool(np.any(~p.failed[:, 0]))
             self.predictions[case] += 1

@@ -124,14 +124,18 @@ def predict(
 
 
 def best_candidate(
-    prediction: Prediction, first: np.ndarray | None = None, extra_cost: np.ndarray | None = None
+    prediction: Prediction,
+    first: np.ndarray | None = None,
+    extra_cost: np.ndarray | None = None,
+    keep: int | None = None,
 ) -> int:
     """Index of the best candidate: most hypotheses kept; then most of the ``first`` ones kept (a mask of the
     hypotheses that must not be lost, e.g. a push that stays); then the latest failures (summed over the
     hypotheses lost); then the least cost under the hypotheses kept. Ties: the first candidate (callers put the
     table's own choice first). ``extra_cost``: per candidate, added to its cost (the noise's share at rest,
     ``mjbalance.jitter``); where it is infinite (a loop not stable at rest) the candidate ranks after every finite
-    one among those that keep balance as well."""
+    one among those that keep balance as well. ``keep``: the candidate in use; it stays unless another keeps balance
+    better (the first three criteria): a lower cost alone does not replace it."""
     p = prediction
     n_c, n_h = p.failed.shape
     first = np.zeros(n_h, bool) if first is None else np.asarray(first, bool)
@@ -147,4 +151,7 @@ def best_candidate(
          bool(unstable[i]), float(kept_cost[i]) + (0.0 if unstable[i] else float(extra[i])), i)
         for i in range(n_c)
     ]  # fmt: skip
-    return min(keys)[-1]
+    best = min(keys)
+    if keep is not None and best[:3] >= keys[keep][:3]:
+        return keep
+    return best[-1]
