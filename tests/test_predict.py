@@ -108,6 +108,20 @@ def test_an_extra_cost_ranks_after_balance_and_an_infinite_one_after_every_finit
         best_candidate(kept, extra_cost=np.zeros(2))
 
 
+def test_the_candidate_in_use_stays_unless_another_keeps_balance_better():
+    """``keep``: a lower cost alone does not replace the candidate in use; keeping more hypotheses does."""
+
+    def pred(failed, cost):
+        failed = np.array(failed)
+        return Prediction(failed, np.where(failed, 0.5, 2.0), np.array(cost, float))
+
+    all_kept = pred([[False, False], [False, False], [False, False]], [[9, 9], [1, 1], [5, 5]])
+    assert best_candidate(all_kept) == 1
+    assert best_candidate(all_kept, keep=2) == 2  # cheaper ones do not replace it
+    one_lost = pred([[False, False], [False, False], [False, True]], [[9, 9], [1, 1], [5, 5]])
+    assert best_candidate(one_lost, keep=2) == 1  # the one in use loses a hypothesis: the best replaces it
+
+
 def test_online_config_refuses_a_bad_prediction_horizon():
     with pytest.raises(MjBalanceError, match="predict_horizon_s must be in"):
         OnlineConfig(predict_horizon_s=-1.0)
