@@ -16,6 +16,9 @@ encoder noise. Every real estimator, which must also find those, is slower.
 - ``detection_time_s``: the first control instant at which that probability reaches ``detection`` (default 0.5).
 - ``false_alarm_needed``: the false-alarm probability per decision that an ideal detector must accept to detect a
   push, with probability ``detection``, by a given time: 1 - Phi(d' - Phi^-1(detection)).
+- ``noise_deg_needed``: the largest encoder noise at which an ideal detector sees a push by a given time with
+  probability ``detection`` at false-alarm probability alpha. The signal does not depend on the noise and d' is
+  proportional to 1 / sigma, so sigma_needed = sigma d'(sigma) / (z_alpha + Phi^-1(detection)), for any sigma.
 
 For one_link (one degree of freedom) ``limits.late_brake_recovered`` is exact: with no ankle torque before a start
 time and the hardest brake after, the lean is the slowest any such controller can get (the comparison argument of
@@ -118,6 +121,26 @@ def false_alarm_needed(
     return float(norm.sf(d - norm.ppf(detection))), d
 
 
+def noise_deg_needed(
+    bm: BalanceModel,
+    push: Push,
+    by_s: float,
+    false_alarm: float = FALSE_ALARM,
+    detection: float = DETECTION,
+) -> float:
+    """The largest encoder noise (degrees) at which an ideal detector sees ``push`` with probability ``detection``
+    at the last control instant at or before ``by_s``, with false-alarm probability ``false_alarm`` per decision
+    (module docstring); 0 when no sample is taken by then, inf when those probabilities need no signal."""
+    _check_probability("false_alarm", false_alarm)
+    _check_probability("detection", detection)
+    need = norm.isf(false_alarm) + norm.ppf(detection)
+    if need <= 0:
+        return math.inf
+    reference_deg = 1.0  # any noise: d' scales as 1 / sigma
+    _, snr = false_alarm_needed(bm, push, reference_deg, by_s, detection)
+    return reference_deg * snr / need
+
+
 def _bisect(ok: Callable[[float], bool], lo: float, hi: float) -> float:
     """The last x found with ok(x), for ok true at ``lo`` and false at ``hi``, to ``_BISECT_REL_TOL`` of ``hi``."""
     while hi - lo > _BISECT_REL_TOL * hi:
@@ -166,7 +189,8 @@ def detection_limited_max(
 
     Returns a JSON-ready dict: ``max``, ``unit``, ``exact_bound``, ``ratio`` (max / bound), ``detection_time_s`` (at
     the max), the settings, and ``target``: for a push of ``target`` (default 0.9 x the bound), the braking
-    deadline and the false alarm an ideal detector must accept to see that push by then (``false_alarm_needed``)."""
+    deadline, the false alarm an ideal detector must accept to see that push by then (``false_alarm_needed``) and
+    the largest encoder noise at which it sees it by then at ``false_alarm`` (``noise_deg_needed``)."""
     _one_link(bm)
     if kind not in KINDS:
         raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
@@ -193,11 +217,13 @@ def detection_limited_max(
     target = 0.9 * bound if target is None else float(target)
     deadline = braking_deadline_s(bm, kind, target, site, direction)
     if math.isnan(deadline):  # beyond the exact bound: no detector is early enough
-        alarm, snr = 1.0, 0.0
+        alarm, snr, noise_needed = 1.0, 0.0, 0.0
     elif math.isinf(deadline):  # held without a brake: nothing to detect in time
-        alarm, snr = 0.0, 0.0
+        alarm, snr, noise_needed = 0.0, 0.0, math.inf
     else:
-        alarm, snr = false_alarm_needed(bm, Push(kind, target, direction, site), noise_deg, deadline, detection)
+        target_push = Push(kind, target, direction, site)
+        alarm, snr = false_alarm_needed(bm, target_push, noise_deg, deadline, detection)
+        noise_needed = noise_deg_needed(bm, target_push, deadline, false_alarm, detection)
     t_max = detection_time_s(bm, Push(kind, lo, direction, site), noise_deg, false_alarm, detection) if lo else 0.0
     return {
         "model": bm.name,
@@ -213,5 +239,11 @@ def detection_limited_max(
         "exact_bound": bound,
         "ratio": lo / bound if bound > 0 else None,
         "detection_time_s": t_max,
-        "target": {"size": target, "brake_by_s": deadline, "snr": snr, "false_alarm_needed": alarm},
+        "target": {
+            "size": target,
+            "brake_by_s": deadline,
+            "snr": snr,
+            "false_alarm_needed": alarm,
+            "noise_deg_needed": noise_needed,
+        },
     }

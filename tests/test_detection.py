@@ -125,6 +125,24 @@ def test_detection_limited_max_at_the_papers_noise(one_pinned: BalanceModel) -> 
     assert not limits.late_brake_recovered(p, "constant", more, t_more)[0]
 
 
+def test_noise_needed_is_where_the_false_alarm_meets_its_target(one_pinned: BalanceModel) -> None:
+    """At the noise ``noise_deg_needed`` gives, an ideal detector must accept exactly the false alarm asked for
+    (checked by ``false_alarm_needed``, which does not use the closed form), and braking at the detection time
+    recovers the target push just below that noise and not just above it."""
+    r = D.detection_limited_max(one_pinned, "constant", noise_deg=0.1, false_alarm=0.01)
+    d = r["target"]
+    push = Push("constant", d["size"], 1, "head")
+    noise = d["noise_deg_needed"]
+    assert noise == pytest.approx(D.noise_deg_needed(one_pinned, push, d["brake_by_s"], 0.01), rel=1e-12)
+    assert 0 < noise < 0.1
+    alarm, _ = D.false_alarm_needed(one_pinned, push, noise, d["brake_by_s"])
+    assert alarm == pytest.approx(0.01, rel=1e-6)
+    p = limits.pendulum_params(one_pinned, "head")
+    for factor, recovered in ((0.98, True), (1.02, False)):
+        t = D.detection_time_s(one_pinned, push, factor * noise, 0.01)
+        assert limits.late_brake_recovered(p, "constant", d["size"], t)[0] is recovered
+
+
 def test_mirror_direction_and_impulse(one_pinned: BalanceModel) -> None:
     plus = D.detection_limited_max(one_pinned, "impulse", direction=1)
     minus = D.detection_limited_max(one_pinned, "impulse", direction=-1)

@@ -49,7 +49,9 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         + (
             f"A push of {d['size']:.4g} {r['unit']} ({d['size'] / r['exact_bound']:.2f} x the bound) needs braking by "
             f"{d['brake_by_s']:.4f} s, when an ideal detector has d' = {d['snr']:.3f}: to see it then with "
-            f"probability {r['detection']:g} it must accept false alarms {d['false_alarm_needed']:.3f} per decision"
+            f"probability {r['detection']:g} it must accept false alarms {d['false_alarm_needed']:.3f} per decision, "
+            f"or the encoders need noise of at most {d['noise_deg_needed']:.4g} deg at false alarm "
+            f"{r['false_alarm']:g}"
             if math.isfinite(d["brake_by_s"])
             else f"A push of {d['size']:.4g} {r['unit']} is beyond the exact bound: no brake recovers it"
         )
