@@ -19,13 +19,15 @@ For one_link each row also gives ``detection_limited``: the largest push that th
 starts only once an *ideal* detector (push known but for the noise) sees it, at ``false_alarm`` per decision
 (``mjbalance.detection``, exact for one degree of freedom), its ratio to the oracle, and ``false_alarm_needed``: the
 false-alarm probability per decision at which an ideal detector would see 90% of the oracle's push by its braking
-deadline. Where the oracle reaches the physical bound (the constant rows), they show the 0.9 target to be beyond
-any controller that brakes only once it has seen the push, unless it accepts that rate of false alarms (braking
-fully on noise).
+deadline, and ``noise_deg_needed``: the largest encoder noise at which it sees that push by then at
+``false_alarm`` (None: no brake is needed). Where the oracle reaches the physical bound (the constant rows), they
+show the 0.9 target to be beyond any controller that brakes only once it has seen the push, unless it accepts that
+rate of false alarms (braking fully on noise) or has encoders that quiet.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -187,6 +189,8 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
                     row["detection_limited"] = round(det["max"], 6)
                     row["detection_limited_ratio"] = round(det["max"] / oracle.max, 4)
                     row["false_alarm_needed"] = round(det["target"]["false_alarm_needed"], 4)
+                    needed = det["target"]["noise_deg_needed"]
+                    row["noise_deg_needed"] = round(needed, 6) if math.isfinite(needed) else None
                 upper = max(oracle.max, lqr.max)
                 online = online_max_push(bm, kind, config.site, direction, table, upper, config)
                 row["online"] = round(online["max"], 6)

@@ -257,7 +257,9 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
                f"push but the noise, sees it at false alarm {result['false_alarm']:g} per decision. To see "
                f"{result['target_ratio']:.0%} of the known-push max in time, that detector would have to accept "
                "false alarms of " + ", ".join(f"{r['false_alarm_needed']:.2f} ({r['kind']} {r['direction']:+d})"
-                                              for r in det) + " per decision."]  # fmt: skip
+                                              for r in det) + " per decision, or encoders with noise of at most "
+               + ", ".join("-" if r.get("noise_deg_needed") is None else f"{r['noise_deg_needed']:.3g} deg"
+                           for r in det) + " at that false alarm."]  # fmt: skip
     if notes:
         md += ["", "Not computed:", ""] + [f"- {n}" for n in notes]
     return Section("compare", _TITLES["compare"], data=result, markdown="\n".join(md))

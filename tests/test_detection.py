@@ -197,6 +197,7 @@ def test_compare_gives_one_links_detection_limit(monkeypatch: pytest.MonkeyPatch
     assert one["detection_limited"] == pytest.approx(expect["max"], abs=1e-6)
     assert one["detection_limited_ratio"] == pytest.approx(expect["max"] / bound, abs=1e-4)
     assert one["false_alarm_needed"] == pytest.approx(expect["target"]["false_alarm_needed"], abs=1e-4)
+    assert one["noise_deg_needed"] == pytest.approx(expect["target"]["noise_deg_needed"], rel=1e-4)
     assert "detection_limited" not in two
     assert "det.lim" in compare_mod.format_table(result)
     with pytest.raises(MjBalanceError, match="false_alarm"):
