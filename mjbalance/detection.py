@@ -33,6 +33,15 @@ time and the hardest brake after, the lean is the slowest any such controller ca
   larger one at that false-alarm rate; one that brakes on weaker evidence pays with false alarms (full ankle torque
   on noise) at the rate ``false_alarm_needed`` gives.
 
+Where the push's site must be found too (two links and more; ``mjbalance.estimate``'s bank of one filter per site),
+the encoders must also tell it from a push at another site. ``site_confusion_snr``: the ideal test between the push
+and the best-matching push of any size and sign at ``other_site`` (a generalized likelihood ratio test: the other
+site's push is fitted by least squares to the samples so far), whose signal-to-noise ratio is the distance of the
+push's signal from the other site's, d'(t_k) = ||P_k s|| / sigma with P_k the projection off the span of the other
+site's (unit) signal over the samples up to t_k. The signals are those of the unreacting robot, linear in the size
+over the short times that matter (small angles). ``site_confusion_time_s``: the first control instant at which it
+reaches z_alpha + Phi^-1(detection), as ``detection_time_s``.
+
 Two links and more have no such exact bound (their joints can trade a late start against a lean of the trunk;
 ``mjbalance compare`` measures them), so the deadline and the detection-limited max are one_link's only.
 """
@@ -58,6 +67,9 @@ DETECTION = 0.5
 """Default detection probability the ideal detector must reach (the median detection time)."""
 SIGNAL_HORIZON_S = 1.0
 """How long the unreacting robot's encoder signal is simulated (every push of the tables is seen well before)."""
+CONFUSION_HORIZON_S = 0.3
+"""How long the two signals of the site-confusion test are simulated (its pushes are told apart well before, or
+the robot is far past small angles and the test means little)."""
 _BISECT_REL_TOL = 1e-4
 """Relative width at which the bisections of this module stop (far below the 1% of every max push)."""
 
@@ -67,14 +79,18 @@ def _check_probability(name: str, value: float) -> None:
         raise MjBalanceError(f"{name} must be a probability strictly between 0 and 1, got {value!r}")
 
 
-def encoder_signal(bm: BalanceModel, push: Push, horizon_s: float = SIGNAL_HORIZON_S) -> np.ndarray:
+def encoder_signal(
+    bm: BalanceModel, push: Push, horizon_s: float = SIGNAL_HORIZON_S, to_failure: bool = True
+) -> np.ndarray:
     """(k, n) joint angles (rad) at t_1 = T, t_2 = 2 T, ... under ``push`` with zero joint torque, until the horizon
-    or the first failure (a joint leaving its range), whichever comes first."""
+    or, with ``to_failure``, the first failure (a joint leaving its range), whichever comes first (MuJoCo does not
+    stop a joint at its range: without ``to_failure`` the signal runs on past it)."""
     n = bm.n_joints
     zero = LinearFeedback(gains=np.zeros((1, n, 2 * n)), desired_state=np.zeros((1, 2 * n)))
-    r = simulate(bm, zero, [push], config=SimConfig(horizon_s=horizon_s, nthread=1, record=True))
+    cfg = SimConfig(horizon_s=horizon_s, nthread=1, record=True, stop_on_failure=to_failure)
+    r = simulate(bm, zero, [push], config=cfg)
     q = r.q[0][1:]
-    if r.failed[0]:
+    if to_failure and r.failed[0]:
         q = q[: max(1, int(math.floor(r.fail_time_s[0] / C.CONTROL_PERIOD_S + 1e-9)))]
     return q
 
@@ -139,6 +155,50 @@ def noise_deg_needed(
     reference_deg = 1.0  # any noise: d' scales as 1 / sigma
     _, snr = false_alarm_needed(bm, push, reference_deg, by_s, detection)
     return reference_deg * snr / need
+
+
+def site_confusion_snr(
+    bm: BalanceModel, push: Push, other_site: str, noise_rad: float, horizon_s: float = CONFUSION_HORIZON_S
+) -> np.ndarray:
+    """d'(t_k) for every k of the ideal test telling ``push`` from the best-matching push at ``other_site`` (module
+    docstring), for encoders with white Gaussian noise of ``noise_rad``; zero where the two signals are parallel.
+    Both signals run to the horizon (``encoder_signal`` without ``to_failure``): a joint at its range in the stand
+    pose (three_link's knee) would otherwise end one of them at the first sample."""
+    bm.site_height_m(other_site)  # refuses a site the model lacks
+    if not (math.isfinite(noise_rad) and noise_rad > 0):
+        raise MjBalanceError(f"encoder noise must be a finite number > 0 rad for a detection time, got {noise_rad!r}")
+    if other_site == push.location:
+        raise MjBalanceError(f"the other site must differ from the push's ({push.location!r})")
+    s = encoder_signal(bm, push, horizon_s, to_failure=False)
+    other = Push(push.kind, push.size, push.direction, other_site, push.start_s, push.duration_s)
+    u = encoder_signal(bm, other, horizon_s, to_failure=False)
+    k = min(len(s), len(u))
+    s, u = s[:k].reshape(k, -1), u[:k].reshape(k, -1)
+    ss = np.cumsum(np.sum(s * s, axis=1))
+    su = np.cumsum(np.sum(s * u, axis=1))
+    uu = np.cumsum(np.sum(u * u, axis=1))
+    residual = ss - np.divide(su**2, uu, out=np.zeros_like(su), where=uu > 0)
+    return np.sqrt(np.maximum(residual, 0.0)) / noise_rad
+
+
+def site_confusion_time_s(
+    bm: BalanceModel,
+    push: Push,
+    other_site: str,
+    noise_deg: float,
+    false_alarm: float = FALSE_ALARM,
+    detection: float = DETECTION,
+    horizon_s: float = CONFUSION_HORIZON_S,
+) -> float:
+    """The first control instant (s after the onset) at which the ideal test tells ``push`` from any push at
+    ``other_site`` with probability ``detection``, mistaking the other site's for it with probability
+    ``false_alarm``; inf if not within the horizon."""
+    _check_probability("false_alarm", false_alarm)
+    _check_probability("detection", detection)
+    snr = site_confusion_snr(bm, push, other_site, math.radians(noise_deg), horizon_s)
+    need = norm.isf(false_alarm) + norm.ppf(detection)
+    hit = np.flatnonzero(snr >= need)
+    return float((hit[0] + 1) * C.CONTROL_PERIOD_S) if hit.size else math.inf
 
 
 def _bisect(ok: Callable[[float], bool], lo: float, hi: float) -> float:

@@ -202,3 +202,48 @@ def test_compare_gives_one_links_detection_limit(monkeypatch: pytest.MonkeyPatch
     assert "det.lim" in compare_mod.format_table(result)
     with pytest.raises(MjBalanceError, match="false_alarm"):
         compare_mod.CompareConfig(false_alarm=1.0)
+
+
+def test_site_confusion_is_the_least_squares_residual() -> None:
+    """two_link: the site-confusion d' is the residual of the push's stacked samples after the best least-squares
+    fit of the other site's (numpy's lstsq, not the cumulative sums of the module), over the noise; never more than
+    the matched filter's d' (a projection only shortens), so the site is told no earlier than the push is seen."""
+    bm = load_model("two_link", "pinned")
+    push = Push("constant", 36.0, -1, "head")
+    noise = math.radians(0.1)
+    snr = D.site_confusion_snr(bm, push, "hip", noise)
+    s = D.encoder_signal(bm, push, D.CONFUSION_HORIZON_S, to_failure=False)
+    u = D.encoder_signal(bm, Push("constant", 36.0, -1, "hip"), D.CONFUSION_HORIZON_S, to_failure=False)
+    for k in (2, 6, 12):
+        a, b = u[:k].reshape(-1, 1), s[:k].reshape(-1)
+        fit, *_ = np.linalg.lstsq(a, b, rcond=None)
+        assert snr[k - 1] == pytest.approx(np.linalg.norm(b - a @ fit) / noise, rel=1e-6)
+    seen = D.matched_filter_snr(s, noise)
+    assert np.all(snr <= seen + 1e-9) and snr[-1] > 0
+    t_seen = D.detection_time_s(bm, push, 0.1)
+    t_told = D.site_confusion_time_s(bm, push, "hip", 0.1)
+    assert t_seen <= t_told < 0.2
+
+
+def test_one_links_sites_cannot_be_told_apart(one_pinned: BalanceModel) -> None:
+    """One rigid link on a pin: a horizontal push's only effect is its moment about the ankle, so a push at the hip
+    matches one at the head exactly (the issue: only F h is observable) and no test tells them apart."""
+    push = Push("constant", 30.0, 1, "head")
+    noise = math.radians(0.1)
+    told = D.site_confusion_snr(one_pinned, push, "hip", noise)
+    seen = D.matched_filter_snr(D.encoder_signal(one_pinned, push, D.CONFUSION_HORIZON_S, to_failure=False), noise)
+    assert told.max() < 1e-4 * seen.max()
+    assert D.site_confusion_time_s(one_pinned, push, "hip", 0.1) == math.inf
+
+
+def test_cli_versus(capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["detection", "--model", "two_link", "--kind", "constant", "--direction", "-", "--size", "36"]
+    assert cli_main(args + ["--versus", "all", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["told_from_s"]) == {"chest", "hip"} and out["seen_s"] <= min(out["told_from_s"].values())
+    for bad, match in ((["--versus", "head"], "must differ"), (["--versus", "knee"], "unknown site")):
+        assert cli_main(args + bad) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and match in err
+    assert cli_main(args[:-2] + ["--versus", "hip"]) == 2
+    assert "--versus needs --size" in capsys.readouterr().err

@@ -7,12 +7,22 @@ import math
 
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, direction, model_from_args
-from mjbalance.detection import DETECTION, FALSE_ALARM, detection_limited_max
+from mjbalance.detection import (
+    DETECTION,
+    FALSE_ALARM,
+    detection_limited_max,
+    detection_time_s,
+    site_confusion_time_s,
+)
+from mjbalance.errors import MjBalanceError
+from mjbalance.pushes import Push
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "detection", help="one_link: the largest push recovered when braking starts at its ideal detection time"
+        "detection",
+        help="one_link: the largest push recovered when braking starts at its ideal detection time; any model, with "
+        "--versus: how early an ideal test tells a push's site from others",
     )
     add_model_args(p, default_foot="pinned")
     p.add_argument("--kind", required=True, help="impulse (0.1 s, N.s) or constant (N)")
@@ -31,11 +41,51 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--detection", type=float, default=DETECTION, help="the detection probability it must reach (default "
         "%(default)s)",
     )  # fmt: skip
+    p.add_argument(
+        "--versus", default=None, help="comma-separated other sites (or 'all'): instead of the braking bound, when an "
+        "ideal test tells a push of --size at --site from the best-matching push at each of them",
+    )  # fmt: skip
+    p.add_argument("--size", type=float, default=None, help="with --versus: the push size (N.s or N)")
     add_json_flag(p)
     p.set_defaults(run=run)
 
 
+def _run_versus(args: argparse.Namespace) -> tuple[dict, str]:
+    bm = model_from_args(args)
+    if args.size is None or not (math.isfinite(args.size) and args.size > 0):
+        raise MjBalanceError(f"--versus needs --size, a finite push size > 0 (got {args.size!r})")
+    bm.site_height_m(args.site)
+    others = [s for s in bm.site_names if s != args.site] if args.versus == "all" else args.versus.split(",")
+    push = Push(args.kind, args.size, args.direction, args.site)
+    seen = detection_time_s(bm, push, args.noise_deg, args.false_alarm, args.detection)
+    told = {o: site_confusion_time_s(bm, push, o, args.noise_deg, args.false_alarm, args.detection) for o in others}
+    r = {
+        "model": bm.name,
+        "foot": bm.foot_variant,
+        "kind": args.kind,
+        "size": args.size,
+        "site": args.site,
+        "direction": args.direction,
+        "noise_deg": args.noise_deg,
+        "false_alarm": args.false_alarm,
+        "detection": args.detection,
+        "seen_s": seen if math.isfinite(seen) else None,
+        "told_from_s": {o: (t if math.isfinite(t) else None) for o, t in told.items()},
+    }
+    sign = "+" if args.direction > 0 else "-"
+    lines = [
+        f"{bm.name} ({bm.foot_variant}) {args.kind} {args.size:g} at {args.site} toward {sign}x, {args.noise_deg} deg "
+        f"encoder noise, ideal tests at false alarm {args.false_alarm:g}, detection {args.detection:g}: seen after "
+        + (f"{seen:.2f} s" if math.isfinite(seen) else "never (within the horizon)")
+    ]
+    for o, t in told.items():
+        lines.append(f"  told from any push at {o}: " + (f"after {t:.2f} s" if math.isfinite(t) else "never"))
+    return r, "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> tuple[dict, str]:
+    if args.versus is not None:
+        return _run_versus(args)
     bm = model_from_args(args)
     r = detection_limited_max(bm, args.kind, args.site, args.direction, args.noise_deg, args.false_alarm,
                               args.detection, target=args.target)  # fmt: skip
