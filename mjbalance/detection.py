@@ -99,8 +99,7 @@ def matched_filter_snr(signal_rad: np.ndarray, noise_rad: float) -> np.ndarray:
     """d'(t_k) for every k: the matched filter's signal-to-noise ratio with the samples up to t_k (module
     docstring); ``signal_rad`` is (k, n) as ``encoder_signal`` gives it, ``noise_rad`` the encoder's standard
     deviation."""
-    if not (math.isfinite(noise_rad) and noise_rad > 0):
-        raise MjBalanceError(f"encoder noise must be a finite number > 0 rad for a detection time, got {noise_rad!r}")
+    _check_noise_rad(noise_rad)
     s = np.asarray(signal_rad, float)
     return np.sqrt(np.cumsum(np.sum(s.reshape(len(s), -1) ** 2, axis=1))) / noise_rad
 
@@ -117,10 +116,19 @@ def detection_time_s(
     ``detection`` at ``false_alarm`` per decision; inf if not within the horizon."""
     _check_probability("false_alarm", false_alarm)
     _check_probability("detection", detection)
-    snr = matched_filter_snr(encoder_signal(bm, push, horizon_s), math.radians(noise_deg))
-    need = norm.isf(false_alarm) + norm.ppf(detection)
-    hit = np.flatnonzero(snr >= need)
+    return _first_instant_s(matched_filter_snr(encoder_signal(bm, push, horizon_s), math.radians(noise_deg)),
+                            false_alarm, detection)  # fmt: skip
+
+
+def _first_instant_s(snr: np.ndarray, false_alarm: float, detection: float) -> float:
+    """The first control instant t_k = k T at which d'(t_k) reaches z_alpha + Phi^-1(detection); inf if none."""
+    hit = np.flatnonzero(snr >= norm.isf(false_alarm) + norm.ppf(detection))
     return float((hit[0] + 1) * C.CONTROL_PERIOD_S) if hit.size else math.inf
+
+
+def _check_noise_rad(noise_rad: float) -> None:
+    if not (math.isfinite(noise_rad) and noise_rad > 0):
+        raise MjBalanceError(f"encoder noise must be a finite number > 0 rad for a detection time, got {noise_rad!r}")
 
 
 def false_alarm_needed(
@@ -165,8 +173,7 @@ def site_confusion_snr(
     Both signals run to the horizon (``encoder_signal`` without ``to_failure``): a joint at its range in the stand
     pose (three_link's knee) would otherwise end one of them at the first sample."""
     bm.site_height_m(other_site)  # refuses a site the model lacks
-    if not (math.isfinite(noise_rad) and noise_rad > 0):
-        raise MjBalanceError(f"encoder noise must be a finite number > 0 rad for a detection time, got {noise_rad!r}")
+    _check_noise_rad(noise_rad)
     if other_site == push.location:
         raise MjBalanceError(f"the other site must differ from the push's ({push.location!r})")
     s = encoder_signal(bm, push, horizon_s, to_failure=False)
@@ -196,9 +203,7 @@ def site_confusion_time_s(
     _check_probability("false_alarm", false_alarm)
     _check_probability("detection", detection)
     snr = site_confusion_snr(bm, push, other_site, math.radians(noise_deg), horizon_s)
-    need = norm.isf(false_alarm) + norm.ppf(detection)
-    hit = np.flatnonzero(snr >= need)
-    return float((hit[0] + 1) * C.CONTROL_PERIOD_S) if hit.size else math.inf
+    return _first_instant_s(snr, false_alarm, detection)
 
 
 def _bisect(ok: Callable[[float], bool], lo: float, hi: float) -> float:
