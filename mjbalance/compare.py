@@ -13,7 +13,9 @@ balanced:
   every size is run with that many encoder-noise draws and counts as recovered only if every draw recovers (the
   online max then holds for all of them; one draw, the default, leaves the max to that draw's luck near the edge).
 
-The ratio online / oracle is the issue's target (at least 0.9 for every model and kind).
+The ratio online / oracle is the issue's target (at least 0.9 for every model and kind). With ``target_draws`` > 0
+each row also runs that many encoder-noise draws of the push at 90% of the oracle's max and counts those recovered
+(``target_held``): the target's own test as a success rate, where the max above rests on one draw per size.
 
 For one_link each row also gives ``detection_limited``: the largest push that the hardest brake recovers when it
 starts only once an *ideal* detector (push known but for the noise) sees it, at ``false_alarm`` per decision
@@ -75,6 +77,8 @@ class CompareConfig:
         false_alarm: the ideal detector's false-alarm probability per decision for one_link's detection-limited max
             (module docstring).
         draws: encoder-noise draws per online size; a size is recovered only if every draw is (module docstring).
+        target_draws: encoder-noise draws of the push at 90% of the oracle's max; each row's ``target_held`` counts
+            those the online controller recovers (0: not run).
     """
 
     foot: str = "pinned"
@@ -95,6 +99,7 @@ class CompareConfig:
     guard_in_prediction: bool = OnlineConfig.guard_in_prediction
     false_alarm: float = FALSE_ALARM
     draws: int = 1
+    target_draws: int = 0
 
     def __post_init__(self) -> None:
         for k in self.kinds:
@@ -109,6 +114,8 @@ class CompareConfig:
             raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
         if isinstance(self.draws, bool) or not isinstance(self.draws, int) or self.draws < 1:
             raise MjBalanceError(f"draws must be a whole number >= 1, got {self.draws!r}")
+        if isinstance(self.target_draws, bool) or not isinstance(self.target_draws, int) or self.target_draws < 0:
+            raise MjBalanceError(f"target_draws must be a whole number >= 0, got {self.target_draws!r}")
         if not 0 < self.false_alarm < 1:
             raise MjBalanceError(
                 f"false_alarm must be a probability strictly between 0 and 1, got {self.false_alarm!r}"
@@ -121,8 +128,14 @@ class CompareConfig:
 def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
     """Whether the online controller recovers each size (``maxpush``'s rule: no failure, at rest at the end) in
     every one of ``config.draws`` encoder-noise draws; all sizes and draws in one batch."""
-
     sizes = np.asarray(sizes, float)
+    pushes = [Push(kind, float(s), direction, site) for s in sizes] * config.draws
+    return online_recovered(bm, pushes, table, config).reshape(config.draws, len(sizes)).all(axis=0)
+
+
+def online_recovered(bm, pushes: list[Push], table, config: CompareConfig) -> np.ndarray:
+    """Per push, whether the online controller recovers it (``maxpush``'s rule), each case with its own encoder
+    noise (seeded by ``config.seed``); one batch."""
     est = EstimatorConfig(noise_deg=config.noise_deg)
     ctl = OnlineController(
         bm,
@@ -140,9 +153,7 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
         ),  # fmt: skip
         est,
     )
-    pushes = [Push(kind, float(s), direction, site) for s in sizes] * config.draws
-    balanced = simulate(bm, ctl, pushes, config=verify_config(config.horizon_s)).balanced
-    return balanced.reshape(config.draws, len(sizes)).all(axis=0)
+    return np.asarray(simulate(bm, ctl, pushes, config=verify_config(config.horizon_s)).balanced, bool)
 
 
 def online_max_push(bm, kind: str, site: str, direction: int, table, upper: float, config: CompareConfig) -> dict:
@@ -197,6 +208,12 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
                 row["online_smallest_failed"] = online["smallest_failed"]
                 row["ratio"] = round(online["max"] / oracle.max, 4) if oracle.max > 0 else None
                 row["target_met"] = None if row["ratio"] is None else bool(row["ratio"] >= TARGET_RATIO)
+                if config.target_draws and oracle.max > 0:
+                    size = TARGET_RATIO * oracle.max
+                    pushes = [Push(kind, size, direction, config.site)] * config.target_draws
+                    row["target_size"] = round(size, 6)
+                    row["target_held"] = int(np.sum(online_recovered(bm, pushes, table, config)))
+                    row["target_draws"] = config.target_draws
                 rows.append(row)
     return {
         "foot": config.foot,
@@ -213,6 +230,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "guard_in_prediction": config.guard_in_prediction,
         "false_alarm": config.false_alarm,
         "draws": config.draws,
+        "target_draws": config.target_draws,
         "resolution": config.resolution,
         "horizon_s": config.horizon_s,
         "target_ratio": TARGET_RATIO,
@@ -242,8 +260,11 @@ def format_table(result: dict) -> str:
         lines.append(
             f"{r['model']:<11} {r['kind']:<9} {r['direction']:>+3d} {r['unit']:<4} {num(r['lqr'])} "
             f"{num(r.get('oracle'))} {num(r.get('online'))} {ratio}  {met:<3}  {num(r.get('detection_limited'))}"
+            + (f"  at 90%: {r['target_held']}/{r['target_draws']}" if "target_held" in r else "")
             + (f"  ({r['note']})" if r.get("note") else "")
         )
+    if any("target_held" in r for r in result["rows"]):
+        lines.append("at 90%: draws of the push at 90% of the oracle's max the online controller recovers")
     if any("detection_limited" in r for r in result["rows"]):
         lines.append(
             f"det.lim (one_link): the largest push braked in time when an ideal detector sees it at false alarm "

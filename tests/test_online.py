@@ -499,6 +499,37 @@ def test_compare_draws_count_a_size_only_if_every_draw_recovers(monkeypatch, cap
     assert "draws must be a whole number >= 1" in err and len(err.strip().splitlines()) == 1
 
 
+def test_compare_target_draws_count_the_recovered_draws_at_90_percent(monkeypatch, capsys):
+    """``CompareConfig.target_draws``: each row runs that many draws of the push at 90% of the oracle's max in one
+    batch and counts the recovered ones (the simulator and the max pushes are stubbed: only the bookkeeping is under
+    test)."""
+    import mjbalance.compare as compare_mod
+    from mjbalance.compare import CompareConfig
+
+    batches = []
+
+    def fake_simulate(bm, ctl, pushes, config=None):
+        batches.append([(p.kind, p.size, p.direction) for p in pushes])
+        return type("R", (), {"balanced": np.arange(len(pushes)) % 3 != 1})()
+
+    monkeypatch.setattr(compare_mod, "simulate", fake_simulate)
+    monkeypatch.setattr(compare_mod, "max_push", lambda *a, **k: type("R", (), {"max": 10.0})())
+    monkeypatch.setattr(compare_mod, "online_max_push", lambda *a, **k: {"max": 9.5, "smallest_failed": 9.6})
+    cfg = CompareConfig(kinds=("impulse",), directions=(-1,), target_draws=5)
+    result = compare_mod.compare(["one_link"], cfg)
+    row = result["rows"][0]
+    assert batches == [[("impulse", pytest.approx(9.0), -1)] * 5]
+    assert (row["target_size"], row["target_held"], row["target_draws"]) == (pytest.approx(9.0), 3, 5)
+    assert "at 90%: 3/5" in compare_mod.format_table(result)
+    assert "target_held" not in compare_mod.compare(["one_link"], CompareConfig(kinds=("impulse",)))["rows"][0]
+    for bad in (-1, 1.5, True):
+        with pytest.raises(MjBalanceError, match="target_draws must be a whole number"):
+            CompareConfig(target_draws=bad)
+    assert main(["compare", "--models", "one_link", "--target-draws", "-2"]) == 2
+    err = capsys.readouterr().err
+    assert "target_draws must be a whole number >= 0" in err and len(err.strip().splitlines()) == 1
+
+
 def test_predicted_candidates_spread_evenly_in_size_not_by_order():
     """four_link's +x head impulse chain is dense near its frontier (the evolution's entries, 16.7-18.4 N.s); the
     predicted choice's candidates are the entries nearest evenly spaced sizes over the chain, from its smallest to

@@ -29,6 +29,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="online: encoder-noise draws per size; a size counts only if every draw recovers (default 1)",
     )
     p.add_argument(
+        "--target-draws",
+        type=int,
+        default=0,
+        help="online: also run this many encoder-noise draws of the push at 90%% of the oracle's max and count those "
+        "recovered (default 0: not run)",
+    )
+    p.add_argument(
         "--burst-constant-cap",
         type=float,
         default=CompareConfig.burst_constant_cap,
@@ -108,6 +115,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         guard_in_prediction=not args.no_guard_in_prediction,
         false_alarm=args.false_alarm,
         draws=args.draws,
+        target_draws=args.target_draws,
     )
     result = compare(models, config, {models[0]: args.table} if args.table else None)
     return result, format_table(result)
