@@ -87,7 +87,15 @@ measured with it on, so it stays until every row is measured without it. **Sites
 periods two filters of the bank can both be sure of opposite directions (two_link, -33 N at the head: at 0.04-0.07 s the
 hip's filter, then the likelier, says +33 N, the head's -31 N); a burst is acted on only when no filter with probability
 ``AGREE_MIN_PROBABILITY`` or more is significantly sure of the other direction. What it fixes and what it does not
-(``mjbalance compare``, seed 0) is in the measured limits below. Tried and dropped: judging each candidate also from 4
+(``mjbalance compare``, seed 0) is in the measured limits below. The wait is close to what the encoders allow: an
+ideal test tells a -36 N push at two_link's head from the best-matching push at its hip only after 0.06 s at 0.1
+degree (1% false alarms, half the time; ``mjbalance detection --model two_link --kind constant --direction -
+--size 36 --versus all``: 0.05 s from the chest's). Tried and dropped (session 15): hedging over the disagreeing
+filters meanwhile (each filter's push, staying or ending as an impulse, a hypothesis weighted by its probability,
+the controller taking its entry 0.03 s later; the candidate most likely to keep balance): two_link, -x constant,
+34.5-37 N x 8 encoder-noise seeds, 39 of 48 held against 38 without it, and 14 of 16 -x impulses (10-13.75 N.s x 2
+seeds) as without it; over the staying pushes only, 39 of 48 (and 8 of 16 impulses in a first version that took
+each filter's estimate at face value). Tried and dropped: judging each candidate also from 4
 draws of the filter's covariance (two_link, 45-56 N: no push held that the plain prediction loses, 52 N lost, 2.5x
 slower). The predicted closed loops add the joint-limit guard as the controller will
 (``OnlineConfig.guard_in_prediction``, on by default; session 13): the guard changes what the table's impulse entries
