@@ -100,6 +100,34 @@ def _check_name(kind: str, name: str, valid: tuple[str, ...] | list[str]) -> Non
         raise MjBalanceError(f"unknown {kind} {name!r}; valid: {', '.join(valid)}")
 
 
+_FINGERPRINT_OPTIONS = (
+    "timestep", "gravity", "integrator", "cone", "jacobian", "solver", "iterations", "tolerance", "ls_iterations",
+    "ls_tolerance", "noslip_iterations", "noslip_tolerance", "impratio", "density", "viscosity", "wind", "o_margin",
+    "o_solref", "o_solimp", "o_friction", "disableflags", "enableflags", "disableactuator",
+)  # fmt: skip
+"""The ``mjOption`` fields in the fingerprint: the step, the integrator and the constraint solver."""
+
+
+def model_fingerprint(m: mujoco.MjModel, foot_variant: str) -> str:
+    """A short hash of everything in ``m`` that shapes its dynamics: masses, inertias and geometry, joints and their
+    ranges, damping, armature and friction loss, contact parameters, actuators (gear, gain, bias, ranges), the
+    keyframes, and the physics options (``_FINGERPRINT_OPTIONS``); rounded to 12 digits."""
+    h = hashlib.sha256()
+    for arr in (
+        m.body_mass, m.body_ipos, m.body_inertia, m.body_pos, m.jnt_type, m.jnt_range, m.jnt_axis,
+        m.geom_size, m.geom_pos, m.geom_friction, m.actuator_ctrlrange, m.site_pos,
+        np.array([m.opt.timestep, m.opt.gravity[2], m.nq, m.nv, m.nu]),
+        m.body_quat, m.body_parentid, m.jnt_pos, m.jnt_stiffness, m.qpos0, m.dof_damping, m.dof_armature,
+        m.dof_frictionloss, m.geom_type, m.geom_quat, m.geom_condim, m.geom_solref, m.geom_solimp, m.geom_margin,
+        m.actuator_trntype, m.actuator_trnid, m.actuator_gear, m.actuator_dyntype, m.actuator_gaintype,
+        m.actuator_biastype, m.actuator_gainprm, m.actuator_biasprm, m.actuator_forcerange, m.key_qpos, m.key_qvel,
+        *(np.atleast_1d(getattr(m.opt, name)) for name in _FINGERPRINT_OPTIONS),
+    ):  # fmt: skip
+        h.update(np.ascontiguousarray(arr, dtype=np.float64).round(12).tobytes())
+    h.update(foot_variant.encode())
+    return h.hexdigest()[:16]
+
+
 @dataclass(frozen=True, eq=False)
 class BalanceModel:
     """A compiled humanoid with the names and indices the rest of mjbalance needs.
@@ -247,20 +275,11 @@ class BalanceModel:
 
     @cached_property
     def fingerprint(self) -> str:
-        """A short hash of everything in the compiled model that shapes its dynamics.
+        """A short hash of everything in the compiled model that shapes its dynamics (``model_fingerprint``).
 
         Tables store it, so gains optimized for another body, foot or physics option are refused.
         """
-        m = self.model
-        h = hashlib.sha256()
-        for arr in (
-            m.body_mass, m.body_ipos, m.body_inertia, m.body_pos, m.jnt_type, m.jnt_range, m.jnt_axis,
-            m.geom_size, m.geom_pos, m.geom_friction, m.actuator_ctrlrange, m.site_pos,
-            np.array([m.opt.timestep, m.opt.gravity[2], m.nq, m.nv, m.nu]),
-        ):  # fmt: skip
-            h.update(np.ascontiguousarray(arr, dtype=np.float64).round(12).tobytes())
-        h.update(self.foot_variant.encode())
-        return h.hexdigest()[:16]
+        return model_fingerprint(self.model, self.foot_variant)
 
     def describe(self) -> dict:
         """A JSON-ready summary (what ``mjbalance models`` prints)."""

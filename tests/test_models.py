@@ -164,3 +164,28 @@ def test_bad_model_input_is_one_clear_error(kwargs, message):
 def test_unknown_site_lists_the_valid_ones(model_cache):
     with pytest.raises(MjBalanceError, match="unknown site for two_link 'knee'; valid: head, chest, hip"):
         model_cache("two_link").site_id("knee")
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        lambda m: setattr(m.opt, "integrator", int(mujoco.mjtIntegrator.mjINT_RK4)),
+        lambda m: setattr(m.opt, "iterations", m.opt.iterations + 1),
+        lambda m: m.actuator_gear.__setitem__((0, 0), 2.0 * m.actuator_gear[0, 0]),
+        lambda m: m.dof_damping.__setitem__(0, m.dof_damping[0] + 0.1),
+        lambda m: m.geom_solref.__setitem__((0, 0), 2.0 * m.geom_solref[0, 0]),
+    ],
+)
+def test_fingerprint_covers_physics_options_actuators_and_damping(change) -> None:
+    """A table's gains are refused on a model stepped by another integrator or solver, or with other actuators or
+    damping: each such change moves the fingerprint, an untouched copy does not."""
+    import copy
+
+    from mjbalance.models import model_fingerprint
+
+    bm = load_model("two_link", foot="contact")
+    same = copy.deepcopy(bm.model)
+    assert model_fingerprint(same, bm.foot_variant) == bm.fingerprint
+    changed = copy.deepcopy(bm.model)
+    change(changed)
+    assert model_fingerprint(changed, bm.foot_variant) != bm.fingerprint
