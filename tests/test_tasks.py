@@ -399,6 +399,10 @@ def test_unknown_controller_policy_raises():
 # --- views: gymnasium and rendering --------------------------------------------------------------------------------
 
 
+# check_env's advice, not faults: the action space is the joint torques in N.m (the actuators' ranges, by design not
+# normalized) and the observations (velocities, forces) have no finite bounds
+@pytest.mark.filterwarnings("ignore:.*For Box action spaces, we recommend:UserWarning")
+@pytest.mark.filterwarnings("ignore:.*A Box observation space (minimum|maximum) value is:UserWarning")
 def test_gymnasium_view_passes_check_env():
     pytest.importorskip("shimmy")
     from gymnasium.utils.env_checker import check_env
