@@ -38,6 +38,10 @@ from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json, atomic_write_text
 
+TARGET_DRAWS = 8
+"""Draws of the push at 90% of the known-push max per comparison row (``CompareConfig.target_draws``): about 6
+minutes of the full report on 2 cores, most of it three_link's and four_link's constant rows."""
+QUICK_TARGET_DRAWS = 2
 QUICK_MODELS: tuple[str, ...] = ("one_link",)
 """Models of ``--quick``: one_link, whose physical bounds are exact closed forms; the other models' bounds come from
 trajectory optimization (about a minute each unless ``mjbalance.limits`` has them cached), too slow for the test
@@ -76,6 +80,11 @@ class ReportConfig:
     @property
     def directions(self) -> tuple[int, ...]:
         return (1,) if self.quick else (1, -1)
+
+    @property
+    def target_draws(self) -> int:
+        """Encoder-noise draws of the push at 90% of the known-push max per comparison row."""
+        return QUICK_TARGET_DRAWS if self.quick else TARGET_DRAWS
 
     @property
     def videos_dir(self) -> Path:
@@ -227,10 +236,10 @@ def section_contact(cfg: ReportConfig, ctx: dict) -> Section:
 def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
     """LQR vs the table with the push known (oracle) vs the online estimator (``mjbalance.compare``)."""
     cmp = _module("mjbalance.compare")
-    config = cmp.CompareConfig(directions=cfg.directions)
+    config = cmp.CompareConfig(directions=cfg.directions, target_draws=cfg.target_draws)
     result = cmp.compare(cfg.models, config)
     header = ["model", "push", "dir", "LQR", "optimized, push known", "online (EKF)", "online / known", "target met",
-              "braked on ideal detection"]  # fmt: skip
+              f"held at 90% (of {cfg.target_draws})", "braked on ideal detection"]  # fmt: skip
     table, notes = [], []
     for r in result["rows"]:
         if "error" in r:
@@ -238,7 +247,7 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
             continue
         met = {True: "yes", False: "no", None: "-"}[r.get("target_met")]
         table.append([r["model"], f"{r['kind']} ({r['unit']})", f"{r['direction']:+d}", r.get("lqr"),
-                      r.get("oracle"), r.get("online"), r.get("ratio"), met,
+                      r.get("oracle"), r.get("online"), r.get("ratio"), met, r.get("target_held", "-"),
                       r.get("detection_limited", "-")])  # fmt: skip
         if r.get("note"):
             notes.append(f"{r['model']} {r['kind']} {r['direction']:+d}: {r['note']}")
@@ -249,6 +258,10 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
         f"target: online at least {result['target_ratio']:.0%} of the known-push controller (`mjbalance compare`).",
         "",
         _md_table(header, table),
+        "",
+        f"*Held at 90%*: of {cfg.target_draws} encoder-noise draws of the push at 90% of the known-push max, those the "
+        "online controller recovers (`mjbalance compare --target-draws`): the target as a success rate, where the "
+        "online max rests on one draw per size.",
     ]
     det = [r for r in result["rows"] if "detection_limited" in r]
     if det:

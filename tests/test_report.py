@@ -68,3 +68,22 @@ def test_missing_module_says_not_available(tmp_path, monkeypatch):
     sec = rep._run_section("compare", absent, rep.ReportConfig(out_dir=tmp_path, quick=True), {})
     assert sec.status == "not available"
     assert "mjbalance.compare" in sec.markdown and not re.search(r"\d", sec.markdown.replace("mjbalance", ""))
+
+
+def test_compare_counts_the_draws_held_at_90_percent(report):
+    """The comparison's rows carry the success rate at 90% of the known-push max, and it is what the online
+    controller gives for those draws when run again on its own."""
+    from mjbalance.compare import CompareConfig, online_recovered
+    from mjbalance.models import load_model
+    from mjbalance.pushes import Push
+    from mjbalance.report import QUICK_TARGET_DRAWS
+    from mjbalance.table import cached_table
+
+    rows = json.loads((report / "compare.json").read_text())["rows"]
+    assert "Held at 90%" in (report / "README.md").read_text()
+    row = next(r for r in rows if r["model"] == "one_link" and r["kind"] == "impulse")
+    assert row["target_draws"] == QUICK_TARGET_DRAWS
+    assert row["target_size"] == pytest.approx(0.9 * row["oracle"], rel=1e-6)
+    pushes = [Push("impulse", row["target_size"], row["direction"], "head")] * QUICK_TARGET_DRAWS
+    again = online_recovered(load_model("one_link", "pinned"), pushes, cached_table("one_link"), CompareConfig())
+    assert row["target_held"] == int(again.sum())
