@@ -112,10 +112,8 @@ class CompareConfig:
             raise MjBalanceError("compare needs 0 < resolution < 1 and a horizon > 0 s")
         if self.noise_deg < 0:
             raise MjBalanceError(f"encoder noise must be >= 0 degrees, got {self.noise_deg!r}")
-        if isinstance(self.draws, bool) or not isinstance(self.draws, int) or self.draws < 1:
-            raise MjBalanceError(f"draws must be a whole number >= 1, got {self.draws!r}")
-        if isinstance(self.target_draws, bool) or not isinstance(self.target_draws, int) or self.target_draws < 0:
-            raise MjBalanceError(f"target_draws must be a whole number >= 0, got {self.target_draws!r}")
+        _check_count("draws", self.draws, 1)
+        _check_count("target_draws", self.target_draws, 0)
         if not 0 < self.false_alarm < 1:
             raise MjBalanceError(
                 f"false_alarm must be a probability strictly between 0 and 1, got {self.false_alarm!r}"
@@ -123,6 +121,11 @@ class CompareConfig:
         OnlineConfig(burst_as=self.burst_as, burst_constant_cap=self.burst_constant_cap,
                      limit_margin_rad=self.limit_margin_rad,
                      predict_horizon_s=self.predict_horizon_s)  # its checks, up front  # fmt: skip
+
+
+def _check_count(name: str, value: object, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise MjBalanceError(f"{name} must be a whole number >= {minimum}, got {value!r}")
 
 
 def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, config: CompareConfig) -> np.ndarray:
