@@ -4,11 +4,11 @@ Standing Control".
 The public names below are the library behind the ``mjbalance`` command: whatever the command does, these do too.
 """
 
+from mjbalance.core.lqr import LqrSolution, solve_lqr
+from mjbalance.core.models import BalanceModel, FootGeometry, load_model
+from mjbalance.core.pushes import Push, PushProfile, parse_push
+from mjbalance.core.sim import LinearFeedback, SimConfig, SimResult, simulate
 from mjbalance.errors import MjBalanceError, TableError
-from mjbalance.lqr import LqrSolution, solve_lqr
-from mjbalance.models import BalanceModel, FootGeometry, load_model
-from mjbalance.pushes import Push, PushProfile, parse_push
-from mjbalance.sim import LinearFeedback, SimConfig, SimResult, simulate
 
 __version__ = "0.1.0"
 

@@ -1,11 +1,10 @@
-"""Paths, MJCF names and the paper's fixed numbers, in one place.
-
-Nothing here is computed: these are names and the values the paper (Xing & Liu, 2011) states.
-"""
+"""Paths and MJCF names, in one place; the paper's timing and cost numbers come from ``paper``."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+from mjbalance import paper
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
@@ -36,13 +35,10 @@ STAND_KEY = "stand"
 SIDE_CAMERA = "side"
 TRACK_CAMERA = "track"
 
-# The paper's timing and cost (eq. 3, 6, 9).
-CONTROL_PERIOD_S = 0.01
-"""T: the controller's period and the cost's time step (paper: 0.01 s)."""
-TORQUE_COST_WEIGHT = 0.02
-"""Weight of squared torque relative to squared state error in the per-step cost."""
-IMPULSE_DURATION_S = 0.1
-"""Duration of an impulsive push (paper: 0.1 s), so force = impulse / 0.1 s."""
+# The paper's timing and cost (eq. 3, 6, 9), used by the simulation.
+CONTROL_PERIOD_S = paper.CONTROL_PERIOD_S
+TORQUE_COST_WEIGHT = paper.TORQUE_COST_WEIGHT
+IMPULSE_DURATION_S = paper.IMPULSE_DURATION_S
 GRAVITY_M_S2 = 9.81
 """Only for closed forms in messages; the simulation uses the compiled model's own gravity."""
 

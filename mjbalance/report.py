@@ -45,7 +45,8 @@ it three_link's and four_link's constant rows; 8 draws take about half."""
 QUICK_TARGET_DRAWS = 2
 QUICK_MODELS: tuple[str, ...] = ("one_link",)
 """Models of ``--quick``: one_link, whose physical bounds are exact closed forms; the other models' bounds come from
-trajectory optimization (about a minute each unless ``mjbalance.limits`` has them cached), too slow for the test
+trajectory optimization (about a minute each unless ``mjbalance.analysis.bounds.shooting`` has them cached), too slow
+for the test
 suite's 2 minutes."""
 
 
@@ -150,8 +151,8 @@ def _rel(path: Path, base: Path) -> str:
 
 # --- sections ------------------------------------------------------------------------------------------------------
 def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
-    """Table 1 side by side with the paper (``mjbalance.table1``)."""
-    t1 = _module("mjbalance.table1")
+    """Table 1 side by side with the paper (``mjbalance.analysis.table1``)."""
+    t1 = _module("mjbalance.analysis.table1")
     rows = t1.table1(models=cfg.models, feet=cfg.feet, directions=cfg.directions, nthread=cfg.nthread)
     ctx["table1_rows"] = rows
     by: dict[tuple, dict] = {}
@@ -184,7 +185,8 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
         table.append(line)
     errors = sorted({f"{r['model']} {r['foot']} {r['controller']}: {r['error']}" for r in rows if r.get("error")})
     md = [
-        "The largest push recovered at the head, found by simulation (`mjbalance.maxpush`: no failure within 6 s "
+        "The largest push recovered at the head, found by simulation (`mjbalance.analysis.maxpush`: no failure within 6"
+        " s "
         "and at rest over its last 0.5 s, for every size on a 1% grid up to the max, refined to 1%), "
         "beside the paper's Table 1 (optimized controller, pushes to the right; for two_link constant pushes also "
         "section 2.2's LQR / optimized range). `-` means not computed (see the notes below).",
@@ -195,7 +197,8 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
         md += [
             "",
             "bound: the largest push any controller could recover with the same torque and joint limits "
-            "(`mjbalance.limits`: exact for one_link, trajectory optimization above; on the contact foot with the "
+            "(`mjbalance.analysis.bounds.shooting`: exact for one_link, trajectory optimization above; on the contact"
+            " foot with the "
             "CoP kept on the sole and the friction cone).",
         ]
     if errors:
@@ -204,8 +207,8 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
 
 
 def section_contact(cfg: ReportConfig, ctx: dict) -> Section:
-    """The +-50 N.m verdict per model on the real foot (``mjbalance.validate``)."""
-    v = _module("mjbalance.validate")
+    """The +-50 N.m verdict per model on the real foot (``mjbalance.contact.validate``)."""
+    v = _module("mjbalance.contact.validate")
     config = v.ValidateConfig(nthread=cfg.nthread) if "nthread" in v.ValidateConfig.__dataclass_fields__ else None
     result = v.validate(models=cfg.models, **({"config": config} if config is not None else {}))
     md = [
@@ -235,8 +238,8 @@ def section_contact(cfg: ReportConfig, ctx: dict) -> Section:
 
 
 def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
-    """LQR vs the table with the push known (oracle) vs the online estimator (``mjbalance.compare``)."""
-    cmp = _module("mjbalance.compare")
+    """LQR vs the table with the push known (oracle) vs the online estimator (``mjbalance.analysis.compare``)."""
+    cmp = _module("mjbalance.analysis.compare")
     config = cmp.CompareConfig(directions=cfg.directions, target_draws=cfg.target_draws)
     result = cmp.compare(cfg.models, config)
     header = ["model", "push", "dir", "LQR", "optimized, push known", "online (EKF)", "online / known", "target met",
@@ -280,8 +283,8 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
 
 
 def section_figures(cfg: ReportConfig, ctx: dict) -> Section:
-    """The paper's figures (``mjbalance.figures``)."""
-    from mjbalance import figures
+    """The paper's figures (``mjbalance.media.figures``)."""
+    from mjbalance.media import figures
 
     out = cfg.out_dir / "figures"
     results = figures.make_figures(out, quick=cfg.quick)
@@ -323,8 +326,8 @@ def _video_sizes(model: str, ctx: dict) -> tuple[float, float | None, str, str]:
                 model, "pinned", row_ctrl, "impulse", 1
             ) and r.get("max"):  # fmt: skip
                 return float(r["max"]), r.get("smallest_failed"), controller, "Table 1 above"
-    mp = _module("mjbalance.maxpush")
-    from mjbalance.models import load_model
+    mp = _module("mjbalance.analysis.maxpush")
+    from mjbalance.core.models import load_model
 
     bm = load_model(model, foot="pinned")
     for controller in ("table", "lqr"):
@@ -332,7 +335,7 @@ def _video_sizes(model: str, ctx: dict) -> tuple[float, float | None, str, str]:
             r = mp.max_push(bm, "impulse", "head", 1, controller)
         except MjBalanceError:
             continue
-        return float(r.max), r.smallest_failed, controller, "mjbalance.maxpush"
+        return float(r.max), r.smallest_failed, controller, "mjbalance.analysis.maxpush"
     raise MjBalanceError(f"no max impulse for {model}")
 
 
@@ -350,9 +353,9 @@ def _fails(bm: Any, controller: str, sizes: Sequence[float]) -> list[bool]:
     """Which impulses at the head fall within ``FALL_SEARCH_HORIZON_S`` (one batch of simulations)."""
     import numpy as np
 
-    from mjbalance.figures import choose_controller
-    from mjbalance.pushes import Push
-    from mjbalance.sim import LinearFeedback, SimConfig, simulate
+    from mjbalance.core.pushes import Push
+    from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
+    from mjbalance.media.figures import choose_controller
 
     pushes = [Push("impulse", float(x), 1, "head") for x in sizes]
     chosen = [choose_controller(bm, controller, p) for p in pushes]
@@ -377,18 +380,18 @@ def _first_fall_above(bm: Any, controller: str, best: float) -> float:
 def _video_controller(bm: Any, controller: str, push: Any) -> tuple[Any, str]:
     """The controller of a video: the table's entry for the push, or past the table's frontier its largest entry's
     gains (``figures.choose_controller``: the table itself refuses to extrapolate)."""
-    from mjbalance.figures import choose_controller
-    from mjbalance.sim import LinearFeedback
+    from mjbalance.core.sim import LinearFeedback
+    from mjbalance.media.figures import choose_controller
 
     ch = choose_controller(bm, controller, push)
     return LinearFeedback(gains=ch.gains, desired_state=ch.desired_state), ch.note
 
 
 def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
-    """Per model, a recovery near its max impulse and the fall just above it (``mjbalance.render``)."""
-    from mjbalance import render
-    from mjbalance.models import load_model
-    from mjbalance.pushes import Push
+    """Per model, a recovery near its max impulse and the fall just above it (``mjbalance.media.render``)."""
+    from mjbalance.core.models import load_model
+    from mjbalance.core.pushes import Push
+    from mjbalance.media import render
 
     out = cfg.videos_dir
     models = ("one_link",) if cfg.quick else C.MODEL_NAMES
@@ -401,7 +404,8 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
     rows, files, md = [], [], []
     md.append(
         "Pinned foot, push at the head to the right: the largest impulse the controller keeps balanced (Table 1, "
-        "or `mjbalance.maxpush` when Table 1 is not run; the push table's controller where the model has a table, "
+        "or `mjbalance.analysis.maxpush` when Table 1 is not run; the push table's controller where the model has a"
+        " table, "
         "else LQR), and the smallest impulse above it seen to fall. The red arrow is the push (length 0.4 m per "
         "100 N), the green dot the centre of pressure, the overlay gives time, push, ankle torque and the "
         "simulator's verdict. "

@@ -23,7 +23,7 @@ from collections.abc import Callable
 from typing import Any
 
 # Headless by default: dm_control picks its OpenGL backend at import (GLFW needs a display); the user's choice wins.
-# (``mjbalance.render`` itself falls back from EGL to OSMesa when it is imported first.)
+# (``mjbalance.media.render`` itself falls back from EGL to OSMesa when it is imported first.)
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from dm_control.rl import control  # noqa: E402

@@ -9,7 +9,7 @@ keyframe of the contact foot is the same), one ``BalanceTask`` per episode kind:
 - ``varying``: a time-varying push (``PushProfile``): a random piecewise-linear force.
 
 A push enters through ``xfrc_applied`` with the moment that puts the force at its point (the rule of
-``mjbalance.sim``), as the mean force over each control period, so the delivered impulse is exact.
+``mjbalance.core.sim``), as the mean force over each control period, so the delivered impulse is exact.
 
 Reward. The paper's per-step cost (eq. 3/6/9) is ``L = T (|x - x_ref|^2 + 0.02 |tau|^2)`` with T = 0.01 s, x = (q,
 qdot) at the start of the step, tau the applied (clipped) torque and x_ref upright. The reward of that step is
@@ -19,7 +19,8 @@ qdot) at the start of the step, tau the applied (clipped) torque and x_ref uprig
 so full torque on every joint at zero state error earns 1 - 1/REWARD_COST_SPAN = 0.5, upright at rest with no torque
 earns 1, and r is affine in L wherever it is not clipped: the return of an episode that runs to its time limit is
 ``N - J / L_ref`` with J the paper's summed cost, so maximizing the return minimizes the paper's cost. A fall ends
-the episode with discount 0 (the rules of ``mjbalance.sim``: a joint leaves its range, a body geom touches the floor,
+the episode with discount 0 (the rules of ``mjbalance.core.sim``: a joint leaves its range, a body geom touches the
+floor,
 or the foot pitches past ``sim.FOOT_TIP_RAD``). Errors are measured from upright for every task; the paper measures
 the constant-push cost from the push's equilibrium posture instead, which this reward does not use.
 """
@@ -41,10 +42,11 @@ from dm_control.rl import control
 from dm_control.suite import base
 
 from mjbalance import constants as C
+from mjbalance import paper
+from mjbalance.core.models import BalanceModel, load_model
+from mjbalance.core.pushes import Push, PushLike, PushProfile
+from mjbalance.core.sim import FOOT_TIP_RAD
 from mjbalance.errors import MjBalanceError
-from mjbalance.models import BalanceModel, load_model
-from mjbalance.pushes import Push, PushLike, PushProfile
-from mjbalance.sim import FOOT_TIP_RAD
 
 CONTROL_TIMESTEP_S = C.CONTROL_PERIOD_S
 """The agent acts every 0.01 s (the paper's T); the physics steps 2 ms, so 5 substeps per action."""
@@ -55,10 +57,10 @@ DEFAULT_TIME_LIMIT_S = 4.0
 DEFAULT_START_RANGE_S = (0.2, 0.5)
 """A push begins at a time drawn from this range, so the agent sees the robot standing before it arrives."""
 
-PAPER_MAX_IMPULSE_NS: dict[str, float] = {"one_link": 10.0, "two_link": 12.0, "three_link": 14.0, "four_link": 19.0}
+PAPER_MAX_IMPULSE_NS: dict[str, float] = {m: v for (m, k), v in paper.TABLE1_HEAD.items() if k == "impulse"}
 """Paper, Table 1: the largest impulse at the head that its optimized controllers recover (N.s)."""
 
-PAPER_MAX_CONSTANT_N: dict[str, float] = {"one_link": 38.0, "two_link": 46.0, "three_link": 46.0, "four_link": 100.0}
+PAPER_MAX_CONSTANT_N: dict[str, float] = {m: v for (m, k), v in paper.TABLE1_HEAD.items() if k == "constant"}
 """Paper, Table 1: the largest constant push at the head that its optimized controllers hold (N)."""
 
 DEFAULT_STAND_LEAN_RAD = 0.05
@@ -324,7 +326,7 @@ class Physics(mujoco.Physics):
         """Put a horizontal force at a point into ``xfrc_applied`` (all other bodies' entries cleared).
 
         ``xfrc_applied`` acts at the body's CoM, so the moment (r - xipos) x F moves the force to its point (the
-        rule of ``mjbalance.sim``). It persists over the following physics steps.
+        rule of ``mjbalance.core.sim``). It persists over the following physics steps.
         """
         xfrc = self.data.xfrc_applied
         xfrc[:] = 0.0
@@ -337,7 +339,7 @@ class Physics(mujoco.Physics):
         xfrc[body, 5] = -r[1] * force_n
 
     def failure(self) -> str | None:
-        """Why the robot has fallen (the reasons and order of ``mjbalance.sim``), or None while it stands."""
+        """Why the robot has fallen (the reasons and order of ``mjbalance.core.sim``), or None while it stands."""
         q, qd = self.joint_angles(), self.joint_velocities()
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
             return "diverged"

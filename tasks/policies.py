@@ -6,7 +6,7 @@ One loop runs either an agent or a controller::
     policy = ControllerPolicy(env, "lqr")
     episode = run_episode(env, policy)
 
-``ControllerPolicy`` wraps ``mjbalance.controllers.make_controller(name, bm, push, ...)``: at each episode's first
+``ControllerPolicy`` wraps ``mjbalance.control.feedback.make_controller(name, bm, push, ...)``: at each episode's first
 step it builds the controller for the episode's push (``env.task.push``; the ``table`` controller reads it as an
 oracle, the ``online`` one must not), then feeds it the observed joint angles and velocities.
 """
@@ -20,8 +20,8 @@ import dm_env
 import numpy as np
 from dm_control.rl import control
 
-from mjbalance.controllers import make_controller
-from mjbalance.sim import Controller
+from mjbalance.control.feedback import make_controller
+from mjbalance.core.sim import Controller
 
 from .balance import CONTROL_TIMESTEP_S, BalanceTask, Physics
 
@@ -98,7 +98,7 @@ class Episode:
         rewards, discounts: per step (the discount of the last step is 0 after a fall).
         observations: the observation dicts, the first one included (steps + 1).
         actions: the actions taken.
-        fail_reason: why the robot fell (``mjbalance.sim``'s reasons), None if it stood to the time limit.
+        fail_reason: why the robot fell (``mjbalance.core.sim``'s reasons), None if it stood to the time limit.
     """
 
     rewards: np.ndarray

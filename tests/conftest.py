@@ -7,7 +7,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import pytest  # noqa: E402
 
-from mjbalance.models import load_model  # noqa: E402
+from mjbalance.core.models import load_model  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,7 @@
 
 import math
 
-from mjbalance.bench import BenchConfig, run_bench
+from mjbalance.bench.simulation import BenchConfig, run_bench
 
 
 def test_bench_document_small():
@@ -27,7 +27,7 @@ def test_bench_document_small():
 def test_bench_online_document_small():
     """``bench --online``: both controllers timed on the same batch; the per-case-second figures and the ratio agree
     with the wall times (no timing asserted)."""
-    from mjbalance.bench_online import bench_online
+    from mjbalance.bench.online import bench_online
 
     doc = bench_online(n_cases=2, horizon_s=0.2, repeats=1)
     for key in ("online_wall_s", "oracle_wall_s", "online_to_oracle"):

@@ -1,4 +1,5 @@
-"""Burst entries (``mjbalance.burst``): the switched controller, the lean blend, the table section, the chain's
+"""Burst entries (``mjbalance.synthesis.burst``): the switched controller, the lean blend, the table section, the
+chain's
 resume, and the online controller's use of them."""
 
 from __future__ import annotations
@@ -8,17 +9,17 @@ import shutil
 import numpy as np
 import pytest
 
-from mjbalance import burst
 from mjbalance import constants as C
-from mjbalance import table as table_mod
-from mjbalance.burst import BurstConfig, BurstSwitch, burst_cases, burst_desired_state
-from mjbalance.equilibrium import equilibrium_posture
+from mjbalance.control import table as table_mod
+from mjbalance.control.online import OnlineConfig, OnlineController
+from mjbalance.core.equilibrium import equilibrium_posture
+from mjbalance.core.lqr import closed_loop_equilibrium
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.lqr import closed_loop_equilibrium
-from mjbalance.models import load_model
-from mjbalance.online import OnlineConfig, OnlineController
-from mjbalance.pushes import Push
-from mjbalance.sim import simulate
+from mjbalance.synthesis import burst
+from mjbalance.synthesis.burst import BurstConfig, BurstSwitch, burst_cases, burst_desired_state
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +145,7 @@ def test_cli_bad_input(argv, message, capsys, tmp_path):
 def test_a_shipped_burst_entry_holds_both_outcomes_where_the_constant_entry_does_not():
     """three_link's shipped 20 N burst entry, simulated again on its true-state cases (6 s, the max-push rule); the
     table's 20 N constant entry with its full lean in its place loses every impulse case (measured: knee)."""
-    from mjbalance.maxpush import verify_config
+    from mjbalance.core.recovery import verify_config
 
     bm = load_model("three_link", foot="pinned")
     t = table_mod.cached_table("three_link")

@@ -5,13 +5,13 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from mjbalance.checks import COP_MARGIN_MIN_M, PITCH_MAX_RAD, Thresholds, check_result
-from mjbalance.contact import friction_coefficient
-from mjbalance.controllers import make_controller
-from mjbalance.lqr import solve_lqr
-from mjbalance.models import load_model
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.contact.checks import COP_MARGIN_MIN_M, PITCH_MAX_RAD, Thresholds, check_result
+from mjbalance.contact.readouts import friction_coefficient
+from mjbalance.control.feedback import make_controller
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 
 G = 9.81
 HEEL_M = 0.03  # a short heel: M g d_heel is about 14.7 N.m for the 50 kg one-link robot

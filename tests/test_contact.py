@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mjbalance import constants as C
-from mjbalance.contact import (
+from mjbalance.contact.readouts import (
     balance_cop_x_m,
     contact_trace,
     cop_penalty,
@@ -22,12 +22,12 @@ from mjbalance.contact import (
     sole_corner_penetration_m,
     sole_point_world,
 )
-from mjbalance.controllers import make_controller
+from mjbalance.control.feedback import make_controller
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.lqr import solve_lqr
-from mjbalance.models import load_model
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
 
 G = 9.81
 COP_TOL_M = 0.002  # the tolerance for the closed forms

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from mjbalance.controllers import controller_names, make_controller
-from mjbalance.equilibrium import desired_state
+from mjbalance.control.feedback import controller_names, make_controller
+from mjbalance.core.equilibrium import desired_state
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.pushes import parse_push
+from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.lqr import solve_lqr
-from mjbalance.pushes import parse_push
-from mjbalance.sim import SimConfig, simulate
 
 
 def test_lqr_switches_to_the_equilibrium_when_the_push_starts(model_cache):

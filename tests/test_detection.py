@@ -13,12 +13,12 @@ import pytest
 from scipy.stats import norm
 
 from mjbalance import constants as C
-from mjbalance import detection as D
-from mjbalance import limits
+from mjbalance.analysis import detection as D
+from mjbalance.analysis.bounds import exact
 from mjbalance.cli import main as cli_main
+from mjbalance.core.models import BalanceModel, load_model
+from mjbalance.core.pushes import Push
 from mjbalance.errors import MjBalanceError
-from mjbalance.models import BalanceModel, load_model
-from mjbalance.pushes import Push
 
 
 @pytest.fixture(scope="module")
@@ -83,16 +83,16 @@ def test_braking_deadline_is_the_closed_form(one_pinned: BalanceModel, force: fl
 
 
 def test_late_brake_at_the_onset_is_the_exact_bound(one_pinned: BalanceModel) -> None:
-    p = limits.pendulum_params(one_pinned, "head")
+    p = exact.pendulum_params(one_pinned, "head")
     for kind in ("constant", "impulse"):
-        bound = limits.exact_one_link(one_pinned, kind, "head").bound
-        assert limits.late_brake_recovered(p, kind, 0.999 * bound, 0.0)[0]
-        assert not limits.late_brake_recovered(p, kind, 1.001 * bound, 0.0)[0]
+        bound = exact.exact_one_link(one_pinned, kind, "head").bound
+        assert exact.late_brake_recovered(p, kind, 0.999 * bound, 0.0)[0]
+        assert not exact.late_brake_recovered(p, kind, 1.001 * bound, 0.0)[0]
     assert math.isnan(D.braking_deadline_s(one_pinned, "impulse", 1.01 * bound))
     early, late = (D.braking_deadline_s(one_pinned, "impulse", s) for s in (0.5 * bound, 0.9 * bound))
     assert early > late > 0
     with pytest.raises(MjBalanceError, match="brake start"):
-        limits.late_brake_recovered(p, "constant", 10.0, -0.1)
+        exact.late_brake_recovered(p, "constant", 10.0, -0.1)
 
 
 def test_detection_limited_max_without_noise_is_one_sample_late(one_pinned: BalanceModel) -> None:
@@ -117,12 +117,12 @@ def test_detection_limited_max_at_the_papers_noise(one_pinned: BalanceModel) -> 
     assert (alarm, snr) == (d["false_alarm_needed"], d["snr"])
     assert alarm == pytest.approx(norm.sf(snr), rel=1e-9) and alarm > 0.3
     # checked at its own detection time, the max is recovered and a little more is not
-    p = limits.pendulum_params(one_pinned, "head")
+    p = exact.pendulum_params(one_pinned, "head")
     t = D.detection_time_s(one_pinned, Push("constant", strict["max"], 1, "head"), 0.1, 0.01)
-    assert t == strict["detection_time_s"] and limits.late_brake_recovered(p, "constant", strict["max"], t)[0]
+    assert t == strict["detection_time_s"] and exact.late_brake_recovered(p, "constant", strict["max"], t)[0]
     more = 1.01 * strict["max"]
     t_more = D.detection_time_s(one_pinned, Push("constant", more, 1, "head"), 0.1, 0.01)
-    assert not limits.late_brake_recovered(p, "constant", more, t_more)[0]
+    assert not exact.late_brake_recovered(p, "constant", more, t_more)[0]
 
 
 def test_noise_needed_is_where_the_false_alarm_meets_its_target(one_pinned: BalanceModel) -> None:
@@ -137,10 +137,10 @@ def test_noise_needed_is_where_the_false_alarm_meets_its_target(one_pinned: Bala
     assert 0 < noise < 0.1
     alarm, _ = D.false_alarm_needed(one_pinned, push, noise, d["brake_by_s"])
     assert alarm == pytest.approx(0.01, rel=1e-6)
-    p = limits.pendulum_params(one_pinned, "head")
+    p = exact.pendulum_params(one_pinned, "head")
     for factor, recovered in ((0.98, True), (1.02, False)):
         t = D.detection_time_s(one_pinned, push, factor * noise, 0.01)
-        assert limits.late_brake_recovered(p, "constant", d["size"], t)[0] is recovered
+        assert exact.late_brake_recovered(p, "constant", d["size"], t)[0] is recovered
 
 
 def test_mirror_direction_and_impulse(one_pinned: BalanceModel) -> None:
@@ -184,10 +184,10 @@ def test_cli(capsys: pytest.CaptureFixture[str]) -> None:
 def test_compare_gives_one_links_detection_limit(monkeypatch: pytest.MonkeyPatch) -> None:
     """The comparison's one_link rows carry the detection-limited max for 90% of the oracle, two_link's do not (the
     oracle and online maxima are stubbed: only the extra columns are under test)."""
-    import mjbalance.compare as compare_mod
+    import mjbalance.analysis.compare as compare_mod
 
     bm = load_model("one_link", "pinned")
-    bound = limits.exact_one_link(bm, "constant", "head").bound
+    bound = exact.exact_one_link(bm, "constant", "head").bound
     monkeypatch.setattr(compare_mod, "max_push", lambda *a, **k: type("R", (), {"max": bound})())
     monkeypatch.setattr(compare_mod, "online_max_push", lambda *a, **k: {"max": 0.5 * bound, "smallest_failed": 1})
     cfg = compare_mod.CompareConfig(kinds=("constant",), directions=(1,), false_alarm=0.05)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from mjbalance.equilibrium import (
+from mjbalance.core.equilibrium import (
     LIMIT_MARGIN_RAD,
     NoEquilibriumError,
     desired_state,
@@ -13,7 +13,7 @@ from mjbalance.equilibrium import (
     one_link_angle_rad,
     static_torques,
 )
-from mjbalance.pushes import Push
+from mjbalance.core.pushes import Push
 
 
 @pytest.mark.parametrize("force", [5.0, 20.0, 38.0, -30.0])

@@ -7,11 +7,13 @@ import pytest
 import scipy.stats
 
 from mjbalance import constants as C
+from mjbalance.analysis.estimation import run_estimate, settle_time_s
+from mjbalance.control.estimating import EstimatingController
+from mjbalance.control.estimator import EstimatorConfig, PushEstimator
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push, knots_profile, parse_any_push, parse_push
+from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.estimate import EstimatingController, EstimatorConfig, PushEstimator, run_estimate, settle_time_s
-from mjbalance.models import load_model
-from mjbalance.pushes import Push, knots_profile, parse_any_push, parse_push
-from mjbalance.sim import SimConfig, simulate
 
 HEAD_PUSH_N = 30.0
 """The issue's example push (measured: every model keeps balance with the compensating controller)."""

@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from mjbalance import figures
 from mjbalance.cli import main
 from mjbalance.errors import MjBalanceError
+from mjbalance.media import figures
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,7 @@ def test_wheel_installs_and_loads_every_model(tmp_path):
                    check=True)  # fmt: skip
     script = textwrap.dedent(
         """
-        import mjbalance, mjbalance.models as m, mjbalance.constants as C
+        import mjbalance, mjbalance.core.models as m, mjbalance.constants as C
         from pathlib import Path
         assert "site-packages" in mjbalance.__file__ or "/env/" in mjbalance.__file__, mjbalance.__file__
         assert Path(C.MJCF_DIR).is_relative_to(Path(mjbalance.__file__).parent), C.MJCF_DIR

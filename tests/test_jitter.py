@@ -1,4 +1,5 @@
-"""The noise-driven shaking at rest (``mjbalance.jitter``): its closed form against a Monte Carlo of the same linear
+"""The noise-driven shaking at rest (``mjbalance.control.noise``): its closed form against a Monte Carlo of the same
+linear
 loop, and against MuJoCo with the extended Kalman filter in the loop."""
 
 from __future__ import annotations
@@ -9,13 +10,14 @@ import math
 import numpy as np
 import pytest
 
+from mjbalance.control.estimating import EstimatingController
+from mjbalance.control.estimator import EstimatorConfig, SiteFilter, pinned_model
+from mjbalance.control.noise import RestLoop, cost_rate, joint_speed_rms, rest_loop, stationary_covariance
+from mjbalance.control.table import cached_table
+from mjbalance.core.lqr import linearize, solve_lqr
+from mjbalance.core.models import load_model
+from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.estimate import EstimatingController, EstimatorConfig, SiteFilter, pinned_model
-from mjbalance.jitter import RestLoop, cost_rate, joint_speed_rms, rest_loop, stationary_covariance
-from mjbalance.lqr import linearize, solve_lqr
-from mjbalance.models import load_model
-from mjbalance.sim import SimConfig, simulate
-from mjbalance.table import cached_table
 
 CONFIG = EstimatorConfig(noise_deg=0.1, sites=("head",))
 
@@ -126,7 +128,7 @@ def test_the_online_controllers_rest_loop_is_the_same_loop(upright):
 def test_cli(capsys: pytest.CaptureFixture[str]) -> None:
     """``mjbalance jitter``: four_link at rest under 30 N to the left; the 34.6 N entry fails the rest test on the
     noise alone, the 39.8 N entry does not (the pair the online controller flipped between, module docstring of
-    ``mjbalance.online``); bad input is one line and exit code 2."""
+    ``mjbalance.control.online``); bad input is one line and exit code 2."""
     from mjbalance.cli import main
 
     args = ["jitter", "--model", "four_link", "--kind", "constant", "--direction", "-", "--force", "-30", "--json"]

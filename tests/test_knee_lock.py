@@ -7,12 +7,12 @@ import mujoco
 import numpy as np
 
 from mjbalance import constants as C
-from mjbalance.lqr import linearize, weighted_lqr_gains
-from mjbalance.maxpush import table_gains_for
-from mjbalance.optimize import STIFF_ANGLE_WEIGHT, stiff_lqr_gains
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
-from mjbalance.table import load_table
+from mjbalance.control.table import load_table
+from mjbalance.core.lqr import linearize, weighted_lqr_gains
+from mjbalance.core.pushes import Push
+from mjbalance.core.recovery import table_gains_for
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.synthesis.optimize import STIFF_ANGLE_WEIGHT, stiff_lqr_gains
 
 UNSTABLE_KNEE_GAIN_NM_PER_RAD = 3000.0
 """A knee angle gain this large, the stiff-knee LQR's other gains kept, is unstable at the control period."""

@@ -1,4 +1,4 @@
-"""Late entries (``mjbalance.late``): the cases, the search's simulation against an independent one, the table
+"""Late entries (``mjbalance.synthesis.late``): the cases, the search's simulation against an independent one, the table
 section, the chain's resume, the online controller's use of them, bad input and the shipped entries' claim."""
 
 from __future__ import annotations
@@ -8,16 +8,16 @@ import shutil
 import numpy as np
 import pytest
 
-from mjbalance import late
-from mjbalance import table as table_mod
-from mjbalance.controllers import LimitGuard
+from mjbalance.control import table as table_mod
+from mjbalance.control.feedback import LimitGuard
+from mjbalance.control.online import OnlineConfig, OnlineController
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.recovery import verify_config
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.late import LateConfig, late_cases
-from mjbalance.maxpush import verify_config
-from mjbalance.models import load_model
-from mjbalance.online import OnlineConfig, OnlineController
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.synthesis import late
+from mjbalance.synthesis.late import LateConfig, late_cases
 
 
 @pytest.fixture(scope="module")

@@ -13,13 +13,15 @@ import pytest
 import scipy.integrate
 
 from mjbalance import constants as C
-from mjbalance import limits
+from mjbalance.analysis.bounds import cache, exact, shooting
+from mjbalance.analysis.bounds.cache import viability_bound
+from mjbalance.analysis.bounds.exact import Bound
+from mjbalance.analysis.bounds.shooting import TrajoptConfig
 from mjbalance.cli import main as cli_main
+from mjbalance.core.models import BalanceModel, build_spec, load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.limits import Bound, TrajoptConfig, viability_bound
-from mjbalance.models import BalanceModel, build_spec, load_model
-from mjbalance.pushes import Push
-from mjbalance.sim import SimConfig, simulate
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +50,7 @@ def _mujoco_pendulum(bm: BalanceModel) -> tuple[float, float]:
 
 
 def test_pendulum_parameters_are_the_compiled_models(one_pinned: BalanceModel) -> None:
-    p = limits.pendulum_params(one_pinned, "head")
+    p = exact.pendulum_params(one_pinned, "head")
     inertia, mgl = _mujoco_pendulum(one_pinned)
     assert p.inertia_ankle_kgm2 == pytest.approx(inertia, rel=1e-9)
     assert p.mass_kg * p.gravity_m_s2 * p.com_m[1] == pytest.approx(mgl, rel=1e-6)
@@ -107,7 +109,7 @@ class _BangThenLqr:
     """Full backward ankle torque while the body still leans forward faster than it can stop, then LQR."""
 
     def __init__(self, bm: BalanceModel) -> None:
-        from mjbalance.lqr import solve_lqr
+        from mjbalance.core.lqr import solve_lqr
 
         self.k = solve_lqr(bm).gains
         self.tau = bm.torque_limit_nm[0]
@@ -131,13 +133,13 @@ def test_bound_holds_in_the_simulator(one_pinned: BalanceModel) -> None:
 
 def test_bounds_grow_with_the_torque_limit(one_pinned: BalanceModel) -> None:
     stronger = _with_torque_limit(one_pinned, 60.0)
-    for kind in limits.KINDS:
+    for kind in exact.KINDS:
         assert viability_bound(stronger, kind, "head").bound > viability_bound(one_pinned, kind, "head").bound
     assert viability_bound(stronger, "constant", "head").bound == pytest.approx(60.0 / 1.314, rel=1e-9)
 
 
 def test_bounds_fall_with_push_height(one_pinned: BalanceModel) -> None:
-    for kind in limits.KINDS:
+    for kind in exact.KINDS:
         values = [viability_bound(one_pinned, kind, s).bound for s in ("hip", "chest", "head")]
         assert values[0] > values[1] > values[2]
 
@@ -167,7 +169,7 @@ def test_heel_limits_the_backward_impulse() -> None:
     assert back.limited_by == "foot"
     assert back.bound < 0.6 * fwd.bound
     # it stops where the CoM is just over the heel edge (the static CoP limit)
-    p = limits.pendulum_params(bm, "head", -1)
+    p = exact.pendulum_params(bm, "head", -1)
     g = p.gravity_m_s2
     edge = math.asin(
         (p.toe_m * (p.mass_kg + p.foot_mass_kg) - p.foot_com_x_m * p.foot_mass_kg) / (p.mass_kg * p.com_m[1])
@@ -192,7 +194,7 @@ def test_foot_sensor_cop_matches_the_contact_model() -> None:
         mujoco.mj_forward(m, dc)
         sl = contact.sensor_slice(C.FOOT_FLOOR_SENSOR)
         grf, cop = dc.sensordata[sl][1:4], dc.sensordata[sl][7] - dc.xanchor[m.joint("ankle").id][0]
-        traj = limits._trajopt_model(contact, "head")
+        traj = shooting._trajopt_model(contact, "head")
         d = mujoco.MjData(traj)
         d.qpos[:] = dc.qpos[contact.qpos_adr]
         d.qvel[:] = dc.qvel[contact.dof_adr]
@@ -210,8 +212,8 @@ def test_ground_wrench_removes_the_push() -> None:
     """The push is an actuator in the optimization's model; the foot sensor would count it as carried by the ground.
     The corrected wrench equals the sensor's reading with the same push applied as ``xfrc_applied`` instead."""
     bm = load_model("two_link", "human")
-    m = limits._trajopt_model(bm, "head")
-    prob = limits._Problem(bm, m, "impulse", -1, True, TrajoptConfig(), 0.05, 0.2, 1.0, 490.0)
+    m = shooting._trajopt_model(bm, "head")
+    prob = shooting._Problem(bm, m, "impulse", -1, True, TrajoptConfig(), 0.05, 0.2, 1.0, 490.0)
     force = -80.0
     sid = m.site("limits_push").id
     d1, d2 = mujoco.MjData(m), mujoco.MjData(m)
@@ -261,10 +263,10 @@ def test_no_controller_exceeds_its_bound(foot: str, direction: int) -> None:
     """The LQR's verified max push (issue 3's bisection in the simulator) stays below the one-link bound; a push
     recovered above it would reveal a bug in the pushes, the simulator or the bound. The human foot's backward bound
     is set by the heel (CoP), so this also holds the CoP derivation to MuJoCo's soft contact."""
-    from mjbalance.maxpush import max_push
+    from mjbalance.analysis.maxpush import max_push
 
     bm = load_model("one_link", foot)
-    for kind in limits.KINDS:
+    for kind in exact.KINDS:
         bound = viability_bound(bm, kind, "head", direction).bound
         reached = max_push(bm, kind, "head", direction, controller="lqr").max
         assert 0 < reached <= bound
@@ -272,19 +274,19 @@ def test_no_controller_exceeds_its_bound(foot: str, direction: int) -> None:
 
 @pytest.mark.skipif(not (C.TABLES_DIR / "one_link.json").is_file(), reason="no shipped one_link push table")
 def test_table_controller_stays_below_the_bound(one_pinned: BalanceModel) -> None:
-    from mjbalance.maxpush import max_push
+    from mjbalance.analysis.maxpush import max_push
 
-    for kind in limits.KINDS:
+    for kind in exact.KINDS:
         bound = viability_bound(one_pinned, kind, "head").bound
         reached = max_push(one_pinned, kind, "head", 1, controller="table").max
         assert 0.5 * bound < reached <= bound
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", limits.KINDS)
+@pytest.mark.parametrize("kind", exact.KINDS)
 def test_lqr_stays_below_the_two_link_trajopt_bound(kind: str) -> None:
     """The trajectory optimization must find at least what the LQR recovers (else the optimizer missed it)."""
-    from mjbalance.maxpush import max_push
+    from mjbalance.analysis.maxpush import max_push
 
     bm = load_model("two_link", "pinned")
     b = viability_bound(bm, kind, "head", allow_compute=True)  # the shipped cache, or minutes of optimization
@@ -299,7 +301,7 @@ def test_cache_is_keyed_by_version_and_fingerprint(tmp_path, monkeypatch) -> Non
         calls.append(bm.fingerprint)
         return Bound(1.0 + len(calls), "N", "trajopt", bm.name, bm.foot_variant, kind, site, direction, "trajopt")
 
-    monkeypatch.setattr(limits, "trajopt_bound", fake)
+    monkeypatch.setattr(cache, "trajopt_bound", fake)
     path = tmp_path / "cache.json"
     bm = load_model("two_link", "pinned")
     with pytest.raises(MjBalanceError, match="no cached constant bound"):
@@ -323,7 +325,7 @@ def test_refresh_recomputes_and_keeps_the_larger_certificate(tmp_path, monkeypat
     def fake(bm, kind, site, direction, config):
         return Bound(next(values), "N", "trajopt", bm.name, bm.foot_variant, kind, site, direction, "trajopt")
 
-    monkeypatch.setattr(limits, "trajopt_bound", fake)
+    monkeypatch.setattr(cache, "trajopt_bound", fake)
     path = tmp_path / "cache.json"
     bm = load_model("two_link", "pinned")
     assert viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True).bound == 20.0
@@ -365,7 +367,7 @@ def test_controller_start_recovers_the_exact_one_link_bound(one_pinned: BalanceM
     """The default multi-link method (feed-forward on top of the best verified controller, here one_link's table at
     13.1 N.s) climbs to the exact impulse bound within 1%, and never ends below the controller it started from."""
     exact = viability_bound(one_pinned, "impulse", "head").bound
-    b = limits.trajopt_bound(one_pinned, "impulse", "head", 1, limits.CONTROLLER_CONFIG)
+    b = shooting.trajopt_bound(one_pinned, "impulse", "head", 1, shooting.CONTROLLER_CONFIG)
     start = b.details["controller"]
     assert start["controller"] == "table" and start["push"] < 0.99 * exact  # the climb is the optimizer's
     assert b.bound == pytest.approx(exact, rel=0.01) and b.bound >= start["push"]
@@ -379,11 +381,11 @@ def test_bounds_cached_before_later_settings_keep_their_keys(monkeypatch) -> Non
     def refuse(*args, **kwargs):
         raise AssertionError("recomputed a cached bound")
 
-    monkeypatch.setattr(limits, "trajopt_bound", refuse)
+    monkeypatch.setattr(cache, "trajopt_bound", refuse)
     bm = load_model("two_link", "pinned")
     knot = viability_bound(bm, "impulse", "head", 1, config=TrajoptConfig())
     assert knot.method == "trajopt" and knot.bound > 0
-    assert TrajoptConfig(max_rounds=6).key() != TrajoptConfig().key() != limits.CONTROLLER_CONFIG.key()
+    assert TrajoptConfig(max_rounds=6).key() != TrajoptConfig().key() != shooting.CONTROLLER_CONFIG.key()
     best = viability_bound(bm, "impulse", "head", 1)
     starts = {c["start"]: c for c in best.details["certificates"]}
     assert set(starts) == {"controller", "knot_lqr"}
@@ -401,7 +403,7 @@ def test_bounds_cached_before_later_settings_keep_their_keys(monkeypatch) -> Non
 def test_no_verified_controller_exceeds_a_shipped_multi_link_bound(model, foot, kind, direction) -> None:
     """The push table's and the LQR's max pushes, found again here by bisection in the simulator, stay at or below
     the shipped bound, and the bound's certificate replays balanced on the same foot."""
-    from mjbalance.maxpush import max_push
+    from mjbalance.analysis.maxpush import max_push
 
     bm = load_model(model, foot)
     b = viability_bound(bm, kind, "head", direction)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from mjbalance import constants as C
-from mjbalance.lqr import linearize, solve_lqr
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.core.lqr import linearize, solve_lqr
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 
 
 @pytest.mark.parametrize("name", C.MODEL_NAMES)

@@ -7,8 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from mjbalance.maxpush import balanced_sizes, bisect_max, lqr_gains_for, max_push
-from mjbalance.table import load_table
+from mjbalance.analysis.maxpush import max_push
+from mjbalance.control.table import load_table
+from mjbalance.core.recovery import balanced_sizes, bisect_max, lqr_gains_for
 
 
 @pytest.mark.parametrize("site", ["head", "chest"])
@@ -65,7 +66,7 @@ def test_shipped_table_not_worse_than_lqr(model_cache):
 def test_shipped_tables_keep_pushes_to_the_left_that_the_papers_lqr_loses(model_cache, model):
     """The stiff-knee entries (tables README, step 13): 12 N.s and 40 N to the left at the head, pinned foot, hold
     for 6 s and come to rest with the table; the paper's LQR loses both (its -x maxima are 0.44-5.1)."""
-    from mjbalance.maxpush import table_gains_for
+    from mjbalance.core.recovery import table_gains_for
 
     bm = model_cache(model, "pinned")
     table = load_table(model)
@@ -95,12 +96,12 @@ def test_cli_json_and_errors():
 def test_max_push_reports_the_state_at_the_horizon():
     """The max-size case's distance from x_d and speed at the horizon, as an independent replay of it gives them
     (the leaning equilibrium of a constant push, so the desired state's angles are what is measured from)."""
-    from mjbalance.equilibrium import desired_state
-    from mjbalance.lqr import solve_lqr
-    from mjbalance.maxpush import max_push
-    from mjbalance.models import load_model
-    from mjbalance.pushes import Push
-    from mjbalance.sim import LinearFeedback, SimConfig, simulate
+    from mjbalance.analysis.maxpush import max_push
+    from mjbalance.core.equilibrium import desired_state
+    from mjbalance.core.lqr import solve_lqr
+    from mjbalance.core.models import load_model
+    from mjbalance.core.pushes import Push
+    from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 
     bm = load_model("two_link", "pinned")
     r = max_push(bm, "constant", "head", 1, controller="lqr", resolution=0.05, horizon_s=1.5)
@@ -119,7 +120,7 @@ def test_shipped_three_link_keeps_the_evolution_entries_pushes_to_the_right(mode
     """Above 16.05 N.s (where SLSQP and every LQR-family start had stalled) three_link's pinned head chain continues
     with entries from the differential-evolution start (tables README, step 14); 16.6 and 17.2 N.s hold for 6 s and
     come to rest with the table, and LQR loses both."""
-    from mjbalance.maxpush import table_gains_for
+    from mjbalance.core.recovery import table_gains_for
 
     bm = model_cache("three_link", "pinned")
     table = load_table("three_link")

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from mjbalance import constants as C
+from mjbalance.core.models import FOOT_PRESETS, foot_geometry, load_model
 from mjbalance.errors import MjBalanceError
-from mjbalance.models import FOOT_PRESETS, foot_geometry, load_model
 
 # The paper's masses (kg) and link lengths (m), Sections 1-4.
 PAPER_MASS_KG = {"one_link": 48.97, "two_link": 19.5 + 29.5, "three_link": 5.78 + 13.7 + 29.5,
@@ -181,7 +181,7 @@ def test_fingerprint_covers_physics_options_actuators_and_damping(change) -> Non
     damping: each such change moves the fingerprint, an untouched copy does not."""
     import copy
 
-    from mjbalance.models import model_fingerprint
+    from mjbalance.core.models import model_fingerprint
 
     bm = load_model("two_link", foot="contact")
     same = copy.deepcopy(bm.model)

@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import mjbalance.table as table_mod
+import mjbalance.control.table as table_mod
+from mjbalance.analysis.compare import step_following
 from mjbalance.cli import main
-from mjbalance.compare import step_following
-from mjbalance.controllers import LimitGuard, controller_names, make_controller
+from mjbalance.control.feedback import LimitGuard, controller_names, make_controller
+from mjbalance.control.online import OnlineConfig, OnlineController
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push, parse_any_push
+from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError, TableError
-from mjbalance.models import load_model
-from mjbalance.online import OnlineConfig, OnlineController
-from mjbalance.pushes import Push, parse_any_push
-from mjbalance.sim import SimConfig, simulate
 
 
 def _shipped_table(model: str, kinds: tuple[str, ...] = ("impulse", "constant")):
@@ -59,7 +59,7 @@ def test_never_reads_the_push(one_link):
 def test_constant_push_follows_the_estimate(one_link):
     """Without the predicted choice the entry is the table's at the estimate; with it, one of the balanced
     entries from PREDICT_FLOOR x the estimate up, its desired state the rest target under (about) the estimate."""
-    from mjbalance.online import PREDICT_FLOOR, RESELECT_FRACTION
+    from mjbalance.control.online import PREDICT_FLOOR, RESELECT_FRACTION
 
     table = _shipped_table("one_link")
     p = Push("constant", 20.0, 1, "head")
@@ -82,8 +82,8 @@ def test_constant_push_follows_the_estimate(one_link):
     assert np.array_equal(gains, want.gains)
     # the desired state is the rest target under the estimated force (rounded to REST_FORCE_STEP_N): for one link
     # the paper's eq. (4) lean, which the table's interpolated desired state follows too
-    from mjbalance.equilibrium import one_link_angle_rad
-    from mjbalance.online import REST_FORCE_STEP_N
+    from mjbalance.control.online import REST_FORCE_STEP_N
+    from mjbalance.core.equilibrium import one_link_angle_rad
 
     force = round(est.size / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
     g = -float(one_link.model.opt.gravity[2])
@@ -139,7 +139,7 @@ def test_a_burst_taken_as_an_impulse_gets_a_predicted_impulse_entry(monkeypatch)
     """three_link, 10 N.s to the left: during the burst (about 100 N, above 1.5 x the constant frontier) the gains
     are an impulse entry of at least the projected impulse, chosen by prediction; with ``PREDICT_BURST_IMPULSE``
     off, the entry at the projected size, unpredicted."""
-    import mjbalance.online as online_mod
+    import mjbalance.control.online as online_mod
 
     bm = load_model("three_link", foot="pinned")
     table = _shipped_table("three_link", ("impulse",))
@@ -286,7 +286,7 @@ def test_compare_refuses_bad_online_settings_before_simulating(capsys, flag, val
 def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bursts, horizon):
     """``--no-limit-guard``, ``--burst-entries`` and ``--predict-horizon`` reach the OnlineConfig of every online run
     (the controller is captured, not simulated)."""
-    import mjbalance.compare as compare_mod
+    import mjbalance.analysis.compare as compare_mod
 
     seen = []
 
@@ -308,8 +308,8 @@ def test_rest_target_is_where_the_closed_loop_rests_inside_the_ranges():
     one whose closed loop rests at the least-effort posture 0.04 rad inside every range: checked against an
     independent root solve of -K_q (q - q_d) = static torques (``lqr.closed_loop_equilibrium``), and the posture has
     zero static ankle torque."""
-    from mjbalance.equilibrium import static_torques
-    from mjbalance.lqr import closed_loop_equilibrium
+    from mjbalance.core.equilibrium import static_torques
+    from mjbalance.core.lqr import closed_loop_equilibrium
 
     for name in ("three_link", "four_link"):
         bm = load_model(name, "pinned")
@@ -335,7 +335,7 @@ def test_rest_target_follows_a_push_inside_the_dead_band():
     """A -3 N push at four_link's head is inside the estimator's 4 N dead band (no push detected). Under it the
     zero-push rest target lets the knee rest past its stop (-0.0102 rad against -0.01); the rest target for the
     estimated force rests it 0.04 rad inside (independent root solve, ``lqr.closed_loop_equilibrium``)."""
-    from mjbalance.lqr import closed_loop_equilibrium
+    from mjbalance.core.lqr import closed_loop_equilibrium
 
     bm = load_model("four_link", "pinned")
     ctl = OnlineController(bm, None, OnlineConfig(seed=0))
@@ -355,7 +355,7 @@ def test_multi_link_bursts_wait_for_three_sigma():
     (seeded, the same draws). Measured with the constant entries during the burst (``burst_entries=False``),
     without the joint-limit guard (``limit_guard=None``), the predicted choice and the rule that the bank's sites
     agree on the direction: with the shipped burst entries, or with the guard, 0.5 sigma holds all 16 as well."""
-    from mjbalance.online import SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS
+    from mjbalance.control.online import SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS
 
     class Unguarded(OnlineController):
         def _sites_agree(self, case, direction):
@@ -409,7 +409,7 @@ def test_limit_guard_keeps_four_link_small_impulses_off_the_knee_stop():
     """four_link, 2 N.s at the head, 0.1 degree encoders, 8 seeded draws, 6 s: without the guard the recovery
     overshoots the knee past its stop (-0.01 rad, 0.5-0.7 s) in most draws; with it every draw is recovered.
     Measured without the predicted choice (which alone keeps 7 of the 8 off the stop; with the guard 8)."""
-    from mjbalance.maxpush import verify_config
+    from mjbalance.core.recovery import verify_config
 
     bm = load_model("four_link", "pinned")
     pushes = [Push("impulse", 2.0, 1, "head")] * 8
@@ -426,7 +426,7 @@ def test_detector_does_not_end_a_burst_when_another_site_takes_over():
     """A burst ends when its estimate swings through zero, but not when the bank's likeliest filter changes to
     another site whose estimate has the other sign (two_link, -36 N at the head: the hip's filter read +40 N for
     three periods): that period is neither an end nor part of the burst's impulse. Without sites, the old rule."""
-    from mjbalance.estimate import PushDetector
+    from mjbalance.control.estimator import PushDetector
 
     dt = 0.01
     stream = [(-40.0, "head")] * 4 + [(40.0, "hip")] * 3 + [(-40.0, "head")] * 3
@@ -444,7 +444,7 @@ def test_detector_does_not_end_a_burst_when_another_site_takes_over():
 
 
 def _burst_estimate(bm, time_s: float, force_n: float, std_n: float, site: str = "head"):
-    from mjbalance.estimate import PushEstimate
+    from mjbalance.control.estimator import PushEstimate
 
     n = bm.n_joints
     return PushEstimate(time_s=time_s, force_n=force_n, force_std_n=std_n, moment_nm=force_n * 1.3, site=site,
@@ -456,7 +456,7 @@ def _burst_estimate(bm, time_s: float, force_n: float, std_n: float, site: str =
 def test_a_long_burst_is_looked_up_as_the_constant_push_it_is():
     """During the first 0.16 s of a burst the constant lookup is capped (it may be an impulse); later a 0.1 s impulse
     would have been seen to end, so the burst gets the uncapped constant entry at the estimate."""
-    from mjbalance.online import BURST_CONSTANT_CAP, BURST_NOT_IMPULSE_S
+    from mjbalance.control.online import BURST_CONSTANT_CAP, BURST_NOT_IMPULSE_S
 
     bm = load_model("two_link", "pinned")
     ctl = OnlineController(bm, None, OnlineConfig(seed=0, predict_horizon_s=0.0))
@@ -475,8 +475,8 @@ def test_a_long_burst_is_looked_up_as_the_constant_push_it_is():
 def test_compare_draws_count_a_size_only_if_every_draw_recovers(monkeypatch, capsys):
     """``CompareConfig.draws``: every size runs that many encoder-noise draws in one batch, and counts as recovered
     only if all of them are (the simulator is stubbed: only the bookkeeping is under test)."""
-    import mjbalance.compare as compare_mod
-    from mjbalance.compare import CompareConfig, online_balanced
+    import mjbalance.analysis.compare as compare_mod
+    from mjbalance.analysis.compare import CompareConfig, online_balanced
 
     seen = {}
 
@@ -503,8 +503,8 @@ def test_compare_target_draws_count_the_recovered_draws_at_90_percent(monkeypatc
     """``CompareConfig.target_draws``: each row runs that many draws of the push at 90% of the oracle's max in one
     batch and counts the recovered ones (the simulator and the max pushes are stubbed: only the bookkeeping is under
     test)."""
-    import mjbalance.compare as compare_mod
-    from mjbalance.compare import CompareConfig
+    import mjbalance.analysis.compare as compare_mod
+    from mjbalance.analysis.compare import CompareConfig
 
     batches = []
 
@@ -535,8 +535,8 @@ def test_predicted_candidates_spread_evenly_in_size_not_by_order():
     predicted choice's candidates are the entries nearest evenly spaced sizes over the chain, from its smallest to
     its largest entry, so no stretch of the chain goes without one (by order, 5 of the 8 candidates among its 23
     entries were at 16.7 N.s and above, none between 5.53 and 13.6 N.s)."""
-    from mjbalance.online import PREDICT_CANDIDATES
-    from mjbalance.table import load_table
+    from mjbalance.control.online import PREDICT_CANDIDATES
+    from mjbalance.control.table import load_table
 
     bm = load_model("four_link", foot="pinned")
     table = load_table("four_link")
@@ -558,7 +558,7 @@ def test_an_impulse_hypothesis_dates_the_burst_from_before_it_was_first_seen():
     estimator last left ``none`` (checked against the estimates it saw)."""
     import types
 
-    import mjbalance.online as online_mod
+    import mjbalance.control.online as online_mod
 
     bm = load_model("two_link", foot="pinned")
     ctl = OnlineController(bm, _shipped_table("two_link", ("impulse",)), OnlineConfig(hold_s=0.5))

@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
-from mjbalance.lqr import solve_lqr
-from mjbalance.optimize import (
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.synthesis.optimize import (
     N_CASES,
     OptimizeConfig,
     evaluate_gains,
@@ -12,8 +14,6 @@ from mjbalance.optimize import (
     optimize_gains,
     push_cases,
 )
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
 
 H = 0.6  # short horizons keep these tests at a second or two
 
@@ -111,8 +111,8 @@ def test_bad_config():
 
 
 def test_weighted_lqr_gains_reduce_to_the_paper_weights(model_cache):
+    from mjbalance.core.lqr import weighted_lqr_gains
     from mjbalance.errors import MjBalanceError
-    from mjbalance.lqr import weighted_lqr_gains
 
     bm = model_cache("two_link", "pinned")
     k = weighted_lqr_gains(bm, np.ones(4), 0.02 * np.ones(2))
@@ -141,7 +141,7 @@ def test_weighted_lqr_gains_reduce_to_the_paper_weights(model_cache):
 def test_weighted_lqr_starts_join_the_starts(model_cache):
     """With the start search on, the start is the cheapest of LQR and the search's best, all on the entry's cases;
     the search is seeded (same seed, same gains) and its best costs no more than the paper's LQR there."""
-    from mjbalance.optimize import weighted_lqr_start
+    from mjbalance.synthesis.optimize import weighted_lqr_start
 
     bm = model_cache("two_link", "pinned")
     cases = push_cases(bm, Push("impulse", 12.0))
@@ -167,7 +167,7 @@ def test_lift_gains_embeds_a_smaller_model(model_cache):
     """three_link gains on four_link: same entries by joint name, the shoulder held by four_link's own LQR angle
     and velocity gains; the lifted controller stabilizes four_link (its body with the shoulder held is three_link's)."""
     from mjbalance.errors import MjBalanceError
-    from mjbalance.optimize import lift_gains
+    from mjbalance.synthesis.optimize import lift_gains
 
     b3, b4 = model_cache("three_link", "pinned"), model_cache("four_link", "pinned")
     k3 = solve_lqr(b3).gains
@@ -188,8 +188,8 @@ def test_stiff_knee_lqr_keeps_a_backward_push_the_papers_lqr_loses(model_cache):
     """three_link stands with its knee 0.01 rad above the stop. A -x impulse of 4 N.s at the head bends the knee past
     it under the paper's LQR; the LQR with the knee's angle weighted ``STIFF_ANGLE_WEIGHT`` times keeps it (both
     stable at the control period, the stiff one with a larger knee angle gain)."""
-    from mjbalance.lqr import linearize
-    from mjbalance.optimize import stiff_lqr_gains
+    from mjbalance.core.lqr import linearize
+    from mjbalance.synthesis.optimize import stiff_lqr_gains
 
     bm = model_cache("three_link", "pinned")
     k_paper, k_stiff = solve_lqr(bm).gains, stiff_lqr_gains(bm, ("knee",))
@@ -243,7 +243,7 @@ def test_cli_bad_optimize_setting_is_one_line_exit_2_before_any_file(tmp_path, f
 def test_differential_evolution_start_crosses_the_fall_plateau(model_cache):
     """two_link, 13.5 N.s at the head (above the paper's LQR max, 12.2 N.s): LQR loses a case; the evolution start
     from it (one batch per generation) finds a set that keeps every case, costs less, and stops early once it has."""
-    from mjbalance.optimize import differential_evolution_start, gain_scale
+    from mjbalance.synthesis.optimize import differential_evolution_start, gain_scale
 
     bm = model_cache("two_link", "pinned")
     cases = push_cases(bm, Push("impulse", 13.5))

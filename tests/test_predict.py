@@ -1,4 +1,4 @@
-"""The predicted choice among table controllers (``mjbalance.predict``): its rollouts are the closed loops they
+"""The predicted choice among table controllers (``mjbalance.control.predict``): its rollouts are the closed loops they
 stand for, its ranking is the documented one, and the online controller with it holds constant pushes that the
 entry at the estimate loses."""
 
@@ -7,14 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import mjbalance.table as table_mod
+import mjbalance.control.table as table_mod
+from mjbalance.control.online import OnlineConfig, OnlineController
+from mjbalance.control.predict import Candidate, Hypothesis, Prediction, best_candidate, predict
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.lqr import solve_lqr
-from mjbalance.models import load_model
-from mjbalance.online import OnlineConfig, OnlineController
-from mjbalance.predict import Candidate, Hypothesis, Prediction, best_candidate, predict
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from mjbalance import constants as C
-from mjbalance.errors import MjBalanceError
-from mjbalance.models import load_model
-from mjbalance.pushes import (
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import (
     Push,
     PushProfile,
     move_profile,
@@ -19,7 +18,8 @@ from mjbalance.pushes import (
     reverse_profile,
     step_profile,
 )
-from mjbalance.sim import push_schedule
+from mjbalance.core.sim import push_schedule
+from mjbalance.errors import MjBalanceError
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 
+from mjbalance.core.pushes import Push, PushProfile, parse_push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.pushes import Push, PushProfile, parse_push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
 
 
 def test_text_form_round_trips():

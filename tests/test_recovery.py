@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 
 from mjbalance import constants as C
-from mjbalance.equilibrium import desired_state, static_torques
+from mjbalance.analysis.maxpush import max_push
+from mjbalance.core.equilibrium import desired_state, static_torques
+from mjbalance.core.lqr import closed_loop_equilibrium, closed_loop_radius, linearize, radius_function, solve_lqr
+from mjbalance.core.pushes import Push
+from mjbalance.core.recovery import bisect_max, lqr_gains_for
+from mjbalance.core.sim import REST_SPEED_RAD_S, LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.lqr import closed_loop_equilibrium, closed_loop_radius, linearize, radius_function, solve_lqr
-from mjbalance.maxpush import lqr_gains_for, max_push
-from mjbalance.optimize import evaluate_gains, push_cases
-from mjbalance.pushes import Push
-from mjbalance.sim import REST_SPEED_RAD_S, LinearFeedback, SimConfig, simulate
+from mjbalance.synthesis.optimize import evaluate_gains, push_cases
 
 
 def test_rest_window_fails_a_case_still_moving_at_the_end(model_cache):
@@ -37,7 +38,7 @@ def test_rest_window_fails_a_case_still_moving_at_the_end(model_cache):
 def test_max_is_below_every_failing_size(model_cache, monkeypatch):
     """A controller that loses a band of sizes far below its bisection answer: the max stops below the band. The
     band lies between the 0.5 N.s steps of the bisection's first grid, so a bisection alone steps over it."""
-    import mjbalance.maxpush as mp
+    import mjbalance.analysis.maxpush as mp
 
     bm = model_cache("one_link", "pinned")
     lqr = lqr_gains_for(bm)
@@ -47,7 +48,7 @@ def test_max_is_below_every_failing_size(model_cache, monkeypatch):
         k, xd = lqr(size)
         return (np.zeros_like(k), xd) if band[0] <= size <= band[1] else (k, xd)
 
-    lo, _, _ = mp.bisect_max(bm, "impulse", "head", 1, gains_for, horizon_s=3.0)
+    lo, _, _ = bisect_max(bm, "impulse", "head", 1, gains_for, horizon_s=3.0)
     assert lo > 10  # bisection alone never sees the band
     monkeypatch.setattr(mp, "lqr_gains_for", lambda *a, **k: gains_for)
     r = max_push(bm, "impulse", "head", 1, "lqr", horizon_s=3.0)
@@ -91,7 +92,7 @@ def test_closed_loop_equilibrium_under_a_constant_push_is_at_rest(model_cache):
     tau = static_torques(bm, q, push.force_n, "head")
     assert tau == pytest.approx(-k[:, : bm.n_joints] @ (q - xd[: bm.n_joints]), abs=1e-8)
     assert np.abs(q - xd[: bm.n_joints]).max() > 1e-4  # not x_d itself: the knee and hip hold static torques
-    from mjbalance.lqr import _PUSH_ACTUATOR, _push_model
+    from mjbalance.core.lqr import _PUSH_ACTUATOR, _push_model
 
     m = _push_model(bm.name, "head")
     d = mujoco.MjData(m)
@@ -121,8 +122,8 @@ def test_unstable_gains_cost_more_and_do_not_count_as_balanced(model_cache):
 
 
 def test_recheck_flags_an_unstable_entry_and_keeps_the_others(tmp_path, model_cache):
-    from mjbalance.sweep import ChainSpec, recheck, sweep
-    from mjbalance.table import load_table
+    from mjbalance.control.table import load_table
+    from mjbalance.synthesis.sweep import ChainSpec, recheck, sweep
 
     out = tmp_path / "t.json"
     cfg = {"horizon_s": 0.5, "verify_horizon_s": 3.0, "maxiter": 1}

@@ -12,12 +12,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjbalance import render
-from mjbalance.controllers import make_controller
+from mjbalance.control.feedback import make_controller
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.models import load_model
-from mjbalance.pushes import Push
-from mjbalance.sim import SimConfig, simulate
+from mjbalance.media import render
 
 pytestmark = pytest.mark.render
 
@@ -194,7 +194,7 @@ def test_broken_egl_falls_back_or_says_what_to_install():
         "    print('ERROR', e)\n"
         "else:\n"
         "    import mujoco\n"
-        "    from mjbalance.models import load_model\n"
+        "    from mjbalance.core.models import load_model\n"
         "    bm = load_model('one_link')\n"
         "    d = mujoco.MjData(bm.model); mujoco.mj_forward(bm.model, d)\n"
         "    with render.FrameRenderer(bm.model, render.VideoConfig(width_px=64, height_px=48)) as r:\n"

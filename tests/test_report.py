@@ -63,21 +63,21 @@ def test_missing_module_says_not_available(tmp_path, monkeypatch):
     from mjbalance import report as rep
 
     def absent(cfg, ctx):
-        raise rep.ModuleMissing("mjbalance.compare")
+        raise rep.ModuleMissing("mjbalance.analysis.compare")
 
     sec = rep._run_section("compare", absent, rep.ReportConfig(out_dir=tmp_path, quick=True), {})
     assert sec.status == "not available"
-    assert "mjbalance.compare" in sec.markdown and not re.search(r"\d", sec.markdown.replace("mjbalance", ""))
+    assert "mjbalance.analysis.compare" in sec.markdown and not re.search(r"\d", sec.markdown.replace("mjbalance", ""))
 
 
 def test_compare_counts_the_draws_held_at_90_percent(report):
     """The comparison's rows carry the success rate at 90% of the known-push max, and it is what the online
     controller gives for those draws when run again on its own."""
-    from mjbalance.compare import CompareConfig, online_recovered
-    from mjbalance.models import load_model
-    from mjbalance.pushes import Push
+    from mjbalance.analysis.compare import CompareConfig, online_recovered
+    from mjbalance.control.table import cached_table
+    from mjbalance.core.models import load_model
+    from mjbalance.core.pushes import Push
     from mjbalance.report import QUICK_TARGET_DRAWS
-    from mjbalance.table import cached_table
 
     rows = json.loads((report / "compare.json").read_text())["rows"]
     assert "Held at 90%" in (report / "README.md").read_text()

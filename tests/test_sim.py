@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from mjbalance import constants as C
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.pushes import Push, parse_push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.lqr import solve_lqr
-from mjbalance.pushes import Push, parse_push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
 
 
 def _lqr(bm):
@@ -119,7 +119,7 @@ def test_torques_are_clipped_to_the_limits(model_cache):
 def test_a_short_foot_tilts_where_the_default_foot_stays_flat(model_cache):
     """Under 20 N at the head the LQR's ankle saturates at 50 N.m: far above M g d_toe = 24.5 N.m of a 0.1 m sole,
     which tilts within a fraction of a second, and below the 59 N.m of the default 0.24 m sole, which stays flat."""
-    from mjbalance.models import load_model
+    from mjbalance.core.models import load_model
 
     push = [parse_push("constant:20@head")]
     config = SimConfig(horizon_s=1.0, nthread=1)
@@ -169,7 +169,7 @@ def test_bad_config_and_state_are_refused(model_cache):
 
 def test_recorded_cop_is_the_centre_of_pressure_of_the_contact_forces(model_cache):
     """The recorded CoP (sensor point less tau_y / F_z) matches one computed from MuJoCo's contact list."""
-    from mjbalance import contact
+    from mjbalance.contact import readouts as contact
 
     bm = model_cache("two_link")
     push = parse_push("impulse:12@head")

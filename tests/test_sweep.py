@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from mjbalance.sweep import ChainSpec, plan_chains, sweep
-from mjbalance.table import load_table
+from mjbalance.control.table import load_table
+from mjbalance.synthesis.sweep import ChainSpec, plan_chains, sweep
 
 CFG = {"horizon_s": 0.5, "verify_horizon_s": 3.0, "maxiter": 2}  # verified to rest (3 s)
 
@@ -102,9 +102,9 @@ def test_killed_run_keeps_every_entry_and_resumes(tmp_path):
 def test_lift_from_a_smaller_table_joins_the_starts(tmp_path, monkeypatch):
     """``lift_from``: each entry's starts include the smaller model's shipped entry (the balanced one at or above the
     size), lifted; the chain records it."""
-    import mjbalance.optimize as opt
-    from mjbalance.models import load_model
-    from mjbalance.table import foot_key
+    import mjbalance.synthesis.optimize as opt
+    from mjbalance.control.table import foot_key
+    from mjbalance.core.models import load_model
 
     seen = []
     real = opt.optimize_gains
@@ -137,7 +137,7 @@ def test_lift_from_a_smaller_table_joins_the_starts(tmp_path, monkeypatch):
 def test_rerun_done_runs_a_finished_chain_again(tmp_path, monkeypatch):
     """A finished frontier chain is skipped; ``rerun_done`` runs it again under the new settings (recorded as an
     extension), with the file's entries passed to be read back, and its frontier replaced by the new run's."""
-    import mjbalance.sweep as sw
+    import mjbalance.synthesis.sweep as sw
 
     calls = []
 

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from mjbalance.constants import MODEL_NAMES
-from mjbalance.controllers import make_controller
+from mjbalance.control.feedback import make_controller
+from mjbalance.control.table import PushTable, _checksum, default_path, foot_key, load_table
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import LinearFeedback
 from mjbalance.errors import TableError
-from mjbalance.models import load_model
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback
-from mjbalance.table import PushTable, _checksum, default_path, foot_key, load_table
 
 
 def _entry(size, state, gain, balanced=True, kind="constant", site="head", direction=1):

@@ -1,5 +1,5 @@
 """mjbalance.tasks: the dm_control suite, over every registered task (in the manner of dm_control's suite_test),
-and its physics held to closed forms and to mjbalance.sim."""
+and its physics held to closed forms and to mjbalance.core.sim."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ import pytest
 from dm_control.rl import control
 
 from mjbalance import tasks
+from mjbalance.analysis.maxpush import max_push
 from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES
-from mjbalance.controllers import controller_names, make_controller
+from mjbalance.control.feedback import controller_names, make_controller
+from mjbalance.core.pushes import Push, PushProfile
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.maxpush import max_push
-from mjbalance.pushes import Push, PushProfile
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.tasks.policies import ControllerPolicy, RandomPolicy, ZeroPolicy, run_episode
 
 SHORT_S = 0.3
@@ -297,13 +297,14 @@ def test_contact_foot_at_rest_carries_the_weight_under_the_ankle(model):
     np.testing.assert_allclose(env.physics.center_of_mass()[0], 0.0, atol=1e-9)
 
 
-# --- the same physics as mjbalance.sim ----------------------------------------------------------------------------
+# --- the same physics as mjbalance.core.sim
+# ----------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(("model", "task"), [("one_link", "impulse"), ("two_link", "impulse_pinned"),
                                              ("three_link", "constant"), ("four_link", "varying_pinned")])  # fmt: skip
 def test_lqr_episode_matches_sim(model, task):
-    """The LQR policy in the environment and the LQR controller in mjbalance.sim give the same trajectory and the
+    """The LQR policy in the environment and the LQR controller in mjbalance.core.sim give the same trajectory and the
     same paper cost (sum of (1 - r) L_ref). Not bit-exact with a push: sim takes the push's lever arm from the body
     positions of the period's last substep, the environment from the current ones (differences ~1e-6 rad)."""
     horizon = 1.0
@@ -324,7 +325,7 @@ def test_lqr_episode_matches_sim(model, task):
 
 @pytest.mark.parametrize("model", ["one_link", "three_link"])
 def test_fall_matches_sim_and_ends_with_discount_zero(model):
-    """Zero torque under a push: the episode ends at the step and for the reason mjbalance.sim reports."""
+    """Zero torque under a push: the episode ends at the step and for the reason mjbalance.core.sim reports."""
     env = tasks.load(model, "impulse", task_kwargs={"size": 6.0, "direction": 1, "start_s": 0.2})
     episode = run_episode(env, ZeroPolicy(env))
     bm, push = env.physics.balance_model, env.task.push

@@ -3,15 +3,11 @@
 import numpy as np
 import pytest
 
-from mjbalance.checks import Verdict
 from mjbalance.cli import main
-from mjbalance.contact import contact_trace
-from mjbalance.footsweep import _shortest
-from mjbalance.lqr import solve_lqr
-from mjbalance.models import load_model
-from mjbalance.pushes import Push
-from mjbalance.sim import LinearFeedback, SimConfig, simulate
-from mjbalance.validate import (
+from mjbalance.contact.checks import Verdict
+from mjbalance.contact.footsweep import _shortest
+from mjbalance.contact.readouts import contact_trace
+from mjbalance.contact.validate import (
     PAPER_TABLE1_HEAD,
     classify_limit,
     gains_for,
@@ -20,6 +16,10 @@ from mjbalance.validate import (
     static_cop_m,
     static_envelope,
 )
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 
 
 def test_static_cop_includes_the_off_centre_foot_weight():

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from mjbalance.bench import BenchConfig, run_bench
+from mjbalance.bench.simulation import BenchConfig, run_bench
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import positive_float
 from mjbalance.errors import MjBalanceError
@@ -35,13 +35,13 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     )
     if args.optimize:
         try:
-            from mjbalance.bench_optimize import bench_optimize
+            from mjbalance.bench.optimize import bench_optimize
         except ModuleNotFoundError as e:
             raise MjBalanceError("the optimizer benchmark is not available in this build") from e
         result["optimize"] = bench_optimize()
         text += "\noptimize: " + ", ".join(f"{k}: {v}" for k, v in result["optimize"].items())
     if args.online:
-        from mjbalance.bench_online import bench_online
+        from mjbalance.bench.online import bench_online
 
         result["online"] = o = bench_online()
         text += (

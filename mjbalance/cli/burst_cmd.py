@@ -1,4 +1,4 @@
-"""``mjbalance burst``: optimize burst entries (``mjbalance.burst``) into a push table, resumable."""
+"""``mjbalance burst``: optimize burst entries (``mjbalance.synthesis.burst``) into a push table, resumable."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance.burst import BurstConfig, burst_chain
+    from mjbalance.synthesis.burst import BurstConfig, burst_chain
 
     bm = chain_table_model(args)
     model = bm.name

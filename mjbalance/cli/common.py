@@ -6,8 +6,8 @@ import argparse
 import math
 
 from mjbalance import constants as C
+from mjbalance.core.models import BalanceModel, load_model
 from mjbalance.errors import MjBalanceError
-from mjbalance.models import BalanceModel, load_model
 
 
 def add_model_args(parser: argparse.ArgumentParser, default_foot: str = "contact") -> None:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 
 from mjbalance import constants as C
+from mjbalance.analysis.compare import CompareConfig, compare, format_table
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import csv_choices, csv_list, positive_float
 from mjbalance.cli.common import directions as parse_directions
-from mjbalance.compare import CompareConfig, compare, format_table
 from mjbalance.errors import MjBalanceError
 
 
@@ -52,7 +52,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--burst-entries",
         action="store_true",
-        help="online: during a burst use the table's burst entries (mjbalance.burst) where it has them (default: "
+        help="online: during a burst use the table's burst entries (mjbalance.synthesis.burst) where it has them"
+        " (default: "
         "--burst-as and the cap decide)",
     )
     p.add_argument(
@@ -71,7 +72,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--no-late-entries",
         action="store_true",
         help="online: the predicted choice weighs the table's constant entries only, not its late entries "
-        "(mjbalance.late)",
+        "(mjbalance.synthesis.late)",
     )
     p.add_argument(
         "--no-guard-in-prediction",

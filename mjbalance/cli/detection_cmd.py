@@ -5,17 +5,17 @@ from __future__ import annotations
 import argparse
 import math
 
-from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import add_model_args, direction, model_from_args
-from mjbalance.detection import (
+from mjbalance.analysis.detection import (
     DETECTION,
     FALSE_ALARM,
     detection_limited_max,
     detection_time_s,
     site_confusion_time_s,
 )
+from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import add_model_args, direction, model_from_args
+from mjbalance.core.pushes import Push
 from mjbalance.errors import MjBalanceError
-from mjbalance.pushes import Push
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

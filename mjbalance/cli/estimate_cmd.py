@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from mjbalance.analysis.estimation import run_estimate
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, model_from_args, positive_float
+from mjbalance.control.estimator import EstimatorConfig
+from mjbalance.core.pushes import parse_any_push
 from mjbalance.errors import MjBalanceError
-from mjbalance.estimate import EstimatorConfig, run_estimate
-from mjbalance.pushes import parse_any_push
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

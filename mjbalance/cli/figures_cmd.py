@@ -18,7 +18,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance.figures import make_figures
+    from mjbalance.media.figures import make_figures
 
     names = [n.strip() for n in args.only.split(",") if n.strip()] if args.only else None
     results = make_figures(args.out, names, foot=args.foot, quick=args.quick)

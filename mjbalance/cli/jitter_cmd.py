@@ -9,15 +9,15 @@ import numpy as np
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import direction, positive_float
 from mjbalance.constants import MODEL_NAMES
-from mjbalance.equilibrium import cached_equilibrium_posture
+from mjbalance.control.estimator import EstimatorConfig
+from mjbalance.control.noise import cost_rate, joint_speed_rms, rest_loop
+from mjbalance.control.table import cached_table
+from mjbalance.core.equilibrium import cached_equilibrium_posture
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import PUSH_KINDS
+from mjbalance.core.sim import REST_SPEED_RAD_S
 from mjbalance.errors import MjBalanceError
-from mjbalance.estimate import EstimatorConfig
-from mjbalance.jitter import cost_rate, joint_speed_rms, rest_loop
-from mjbalance.lqr import solve_lqr
-from mjbalance.models import load_model
-from mjbalance.pushes import PUSH_KINDS
-from mjbalance.sim import REST_SPEED_RAD_S
-from mjbalance.table import cached_table
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -1,4 +1,4 @@
-"""``mjbalance late``: optimize late entries (``mjbalance.late``) into a push table, resumable."""
+"""``mjbalance late``: optimize late entries (``mjbalance.synthesis.late``) into a push table, resumable."""
 
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance.late import LateConfig, late_chain
+    from mjbalance.synthesis.late import LateConfig, late_chain
 
     bm = chain_table_model(args)
     model = bm.name

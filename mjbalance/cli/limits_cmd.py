@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 
+from mjbalance.analysis.bounds.cache import viability_bound
+from mjbalance.analysis.bounds.exact import KINDS
+from mjbalance.analysis.bounds.shooting import OTHER_CERTIFICATES
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, direction, model_from_args
 from mjbalance.errors import MjBalanceError
-from mjbalance.limits import KINDS, OTHER_CERTIFICATES, viability_bound
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -32,8 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance.maxpush import VERIFY_HORIZON_S, max_push
-    from mjbalance.pushes import PUSH_KINDS
+    from mjbalance.analysis.maxpush import max_push
+    from mjbalance.core.pushes import PUSH_KINDS
+    from mjbalance.core.recovery import VERIFY_HORIZON_S
 
     if args.kind not in PUSH_KINDS:
         raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(PUSH_KINDS)}")

@@ -6,7 +6,7 @@ import argparse
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.models import load_model
+from mjbalance.core.models import load_model
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -9,8 +9,8 @@ from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import csv_choices, csv_list, positive_float, positive_sizes
 from mjbalance.cli.common import directions as parse_directions
+from mjbalance.core.pushes import PUSH_KINDS
 from mjbalance.errors import MjBalanceError
-from mjbalance.pushes import PUSH_KINDS
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -80,14 +80,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance.sweep import DEFAULT_RESOLUTION, plan_chains, sweep
+    from mjbalance.synthesis.sweep import DEFAULT_RESOLUTION, plan_chains, sweep
 
     if args.model not in C.MODEL_NAMES:
         raise MjBalanceError(f"unknown model {args.model!r}; valid: {', '.join(C.MODEL_NAMES)}")
     feet = csv_choices(args.foot, C.FOOT_VARIANTS, "foot")
     kinds = csv_choices(args.kind, PUSH_KINDS, "push kind")
     directions = parse_directions(args.directions)
-    from mjbalance.models import load_model
+    from mjbalance.core.models import load_model
 
     bm = load_model(args.model, foot="pinned")
     sites = csv_list(args.sites)
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.de_population is not None:
         cfg["de_population"] = args.de_population
     if args.stiff_joints is not None:
-        from mjbalance.optimize import stiff_lqr_gains
+        from mjbalance.synthesis.optimize import stiff_lqr_gains
 
         stiff = tuple(csv_list(args.stiff_joints))
         try:
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["stiff_joints"] = stiff
     if args.max_radius is not None:
         cfg["max_radius"] = args.max_radius  # OptimizeConfig refuses a negative one
-    from mjbalance.optimize import OptimizeConfig
+    from mjbalance.synthesis.optimize import OptimizeConfig
 
     OptimizeConfig(**cfg)  # bad settings refused here, before a progress bar or a table file
     if args.lift_from is not None:
@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     specs = plan_chains(args.model, feet, kinds, sites, directions, sizes, args.resolution or DEFAULT_RESOLUTION,
                         args.lift_from)  # fmt: skip
     if args.recheck:
-        from mjbalance.sweep import recheck
+        from mjbalance.synthesis.sweep import recheck
 
         doc = recheck(specs, args.out, cfg)
         lines = [f"{args.out}: {doc['checked']} entries verified again, {len(doc['changed'])} changed"]
@@ -166,8 +166,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     finally:
         if bar is not None:
             bar.close()
-    from mjbalance.sweep import frontier_summary
-    from mjbalance.table import load_table
+    from mjbalance.control.table import load_table
+    from mjbalance.synthesis.sweep import frontier_summary
 
     table = load_table(args.model, args.out)
     summary["frontiers"] = frontier_summary(table)

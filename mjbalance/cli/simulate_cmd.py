@@ -6,10 +6,10 @@ import argparse
 
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, check_threads, model_from_args, positive_float
-from mjbalance.controllers import controller_names, make_controller
+from mjbalance.control.feedback import controller_names, make_controller
+from mjbalance.core.pushes import parse_any_push
+from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.io import atomic_write_npz
-from mjbalance.pushes import parse_any_push
-from mjbalance.sim import SimConfig, simulate
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

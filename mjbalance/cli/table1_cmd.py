@@ -8,7 +8,7 @@ from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import csv_choices
 from mjbalance.cli.common import directions as parse_directions
-from mjbalance.pushes import PUSH_KINDS
+from mjbalance.core.pushes import PUSH_KINDS
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -19,13 +19,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--directions", default="+1,-1", help="+1 (the paper's), -1, or both (default)")
     p.add_argument("--table-dir", default=None, help="folder of <model>.json tables (default: the shipped ones)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-bounds", action="store_true", help="leave out the physical bounds (mjbalance.limits)")
+    p.add_argument(
+        "--no-bounds", action="store_true", help="leave out the physical bounds (mjbalance.analysis.bounds.shooting)"
+    )
     add_json_flag(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> tuple[list, str]:
-    from mjbalance.table1 import render, table1
+    from mjbalance.analysis.table1 import render, table1
 
     models = csv_choices(args.models, C.MODEL_NAMES, "model")
     feet = csv_choices(args.feet, C.FOOT_VARIANTS, "foot")

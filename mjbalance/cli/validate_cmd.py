@@ -7,9 +7,9 @@ import argparse
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import check_threads, positive_float
+from mjbalance.contact.validate import ALL_CONTROLLERS, CONTROLLERS, ValidateConfig, format_text, validate
 from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json
-from mjbalance.validate import ALL_CONTROLLERS, CONTROLLERS, ValidateConfig, format_text, validate
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -48,12 +48,12 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     report = validate(args.models, args.controllers, config)
     text = format_text(report)
     if args.table1:
-        from mjbalance.validate import format_table1, real_foot_table1
+        from mjbalance.contact.validate import format_table1, real_foot_table1
 
         report["table1_real_foot"] = real_foot_table1(args.models, controllers=args.controllers, config=config)
         text += "\n" + format_table1(report["table1_real_foot"])
     if args.foot_aware:
-        from mjbalance.validate import foot_aware_comparison
+        from mjbalance.contact.validate import foot_aware_comparison
 
         rows = []
         for m in args.models:
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         report["foot_aware"] = rows
         text += "\n" + "\n".join(str(r) for r in rows)
     if args.foot_sweep:
-        from mjbalance.footsweep import foot_sweep, format_sweep, static_checks
+        from mjbalance.contact.footsweep import foot_sweep, format_sweep, static_checks
 
         report["foot_sweep"] = {m: foot_sweep(m, config=config) for m in args.models}
         report["static_checks"] = static_checks()

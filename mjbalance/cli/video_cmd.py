@@ -11,7 +11,7 @@ from mjbalance.cli.common import add_model_args, model_from_args, positive_float
 from mjbalance.errors import MjBalanceError
 
 if TYPE_CHECKING:
-    from mjbalance.render import VideoConfig
+    from mjbalance.media.render import VideoConfig
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -32,7 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance import render
+    from mjbalance.media import render
 
     width, height = render.parse_size(args.size)
     config = render.VideoConfig(width_px=width, height_px=height, fps=args.fps, camera=args.camera)
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         return out, text
     if not args.push:
         raise MjBalanceError("give --push (e.g. impulse:15@head) or --task")
-    from mjbalance.pushes import parse_push
+    from mjbalance.core.pushes import parse_push
 
     bm = model_from_args(args)
     push = parse_push(args.push)
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
 
 def _task_video(args: argparse.Namespace, config: VideoConfig) -> dict:
     """One episode of an ``mjbalance.tasks`` environment under a controller policy."""
-    from mjbalance import render
+    from mjbalance.media import render
 
     try:
         tasks = importlib.import_module("mjbalance.tasks")

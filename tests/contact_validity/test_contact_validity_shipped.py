@@ -16,10 +16,10 @@ import mujoco
 import pytest
 
 from mjbalance import constants as C
-from mjbalance.footsweep import static_hold
-from mjbalance.models import load_model
-from mjbalance.pushes import Push
-from mjbalance.validate import ValidateConfig, _load_table, gains_for, run_pushes
+from mjbalance.contact.footsweep import static_hold
+from mjbalance.contact.validate import ValidateConfig, _load_table, gains_for, run_pushes
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
 
 pytestmark = pytest.mark.contact
 
@@ -114,7 +114,7 @@ def _sweep_cases(doc):
 
 
 def test_stated_shortest_feet_still_hold_and_shorter_ones_still_tilt(report):
-    from mjbalance.footsweep import pushes_hold, sweep_pushes
+    from mjbalance.contact.footsweep import pushes_hold, sweep_pushes
 
     cases = _sweep_cases(report)
     assert cases, "the shipped report has no foot sweep (write it with mjbalance validate --foot-sweep --out ...)"

@@ -198,32 +198,32 @@ class PlanarChain:
         """qdd of the chain under torques and a push (as symbols or numbers)."""
         return self.qacc_function(q, qd, tau, self.push_generalized(q, site, force, q_stale))
 
-    def period_function(self, site: str) -> ca.Function:
-        """One control period: (x, tau, force, q_stale) -> (x_next, q_sub (n, substeps), q_stale_next, qdd_sub).
+    def period_function(self, site: str, wrench: bool = False) -> ca.Function:
+        """One control period: (x, tau, force, q_stale) -> (x_next, q_sub (n, substeps), q_stale_next[, wrench_sub]).
 
         The torque and the push force are held; the push moment uses q_stale; q_sub holds q after each substep (its
-        last column is x_next's q); q_stale_next is q at the start of the last substep; qdd_sub the accelerations of
-        every substep (for the ground wrench).
+        last column is x_next's q); q_stale_next is q at the start of the last substep. With ``wrench`` also the
+        ground wrench (3, substeps) at the start of every substep (``ground_wrench``, for the contact foot).
         """
         n, hstep = self.n, self.timestep_s
         x, tau = ca.SX.sym("x", 2 * n), ca.SX.sym("tau", n)
         force, q_stale = ca.SX.sym("f"), ca.SX.sym("qs", n)
         q, qd = x[:n], x[n:]
-        qs, qdds, stale_next = [], [], q
+        qs, wrenches, stale_next = [], [], q
         for _ in range(self.substeps):
             qdd = self.qacc(q, qd, tau, site, force, q_stale)
-            qdds.append(qdd)
+            if wrench:
+                wrenches.append(self.ground_wrench(q, qd, qdd, site, force, q_stale))
             stale_next = q
             qd = qd + hstep * qdd
             q = q + hstep * qd
             qs.append(q)
-        return ca.Function(
-            "period",
-            [x, tau, force, q_stale],
-            [ca.vertcat(q, qd), ca.horzcat(*qs), stale_next, ca.horzcat(*qdds)],
-            ["x", "tau", "f", "q_stale"],
-            ["x_next", "q_sub", "q_stale_next", "qdd_sub"],
-        )
+        outs = [ca.vertcat(q, qd), ca.horzcat(*qs), stale_next]
+        names = ["x_next", "q_sub", "q_stale_next"]
+        if wrench:
+            outs.append(ca.horzcat(*wrenches))
+            names.append("wrench_sub")
+        return ca.Function("period", [x, tau, force, q_stale], outs, ["x", "tau", "f", "q_stale"], names)
 
     def hold_torques(self, q: ca.SX, site: str, force: ca.SX) -> ca.SX:
         """Torques (N m) that hold posture q at rest under a constant push ``force`` at ``site`` (moment at q)."""

@@ -125,7 +125,7 @@ done
 # not balanced; these sizes, just below the bound, put the chest frontier back within 2% of it
 .venv/bin/mjbalance optimize --model one_link --foot pinned --kind constant --sites chest --directions +1,-1 \
   --sizes 46.8,47.2,47.5 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/one_link.json
-# 12. burst entries (mjbalance.burst): gains for the first instants of a push whose kind is not known yet, for the
+# 12. burst entries (mjbalance.synthesis.burst): gains for the first instants of a push whose kind is not known yet, for the
 #     online controller; pinned foot, head, +x, where the detection delay cost the online controller most
 #     (three_link, four_link small impulses). Each entry optimized independently from the impulse and constant
 #     entries' gains (30 SLSQP iterations, true state plus two noisy-estimate copies), 5 N apart.
@@ -190,7 +190,7 @@ de15 17.52,17.7,17.9
 de15 17.75,17.8,17.85,17.92,17.95,18.05
 de15 17.08,17.11,17.14,17.38
 de15 17.155,17.16,17.165,17.18,17.385,18.04,18.045
-# 16. late entries (mjbalance.late): constant-push gains for a push that the online controller sees 0-0.1 s late,
+# 16. late entries (mjbalance.synthesis.late): constant-push gains for a push that the online controller sees 0-0.1 s late,
 #     pinned foot, head, from 0.6 x the constant frontier up to it every 2 N (the default); the oracle and Table 1
 #     never use them. Run in this order (15 Dec). The +x chains and two_link's -x chain were made before the cases
 #     carried the online controller's joint-limit guard (hence --no-limit-guard here). three_link's -x chain was

@@ -1,0 +1,1 @@
+"""What the suite concludes: max pushes, Table 1, online vs oracle, detection limits, bounds."""

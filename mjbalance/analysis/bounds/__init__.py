@@ -1,0 +1,1 @@
+"""Physical bounds on the largest recoverable push."""

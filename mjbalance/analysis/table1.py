@@ -1,0 +1,97 @@
+"""The paper's Table 1 side by side with ours, every figure verified by simulation.
+
+For each model, impulsive and constant pushes at the head, to the right (+x, the paper's Table 1) and to the left,
+for the pinned foot (the paper's idealization) and the contact foot: the largest push kept balanced by LQR and by
+the optimized push table (``maxpush.max_push``, 1%). The table's entries come from the table file, but each max is
+found again by simulating pushes with the looked-up gains, not read back from the file.
+
+Unless ``bounds=False``, each row also carries the physical bound (``analysis.bounds``) and the fraction of it reached.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from mjbalance import constants as C
+from mjbalance import paper
+from mjbalance.analysis.bounds.cache import viability_bound
+from mjbalance.analysis.maxpush import max_push
+from mjbalance.core.models import load_model
+from mjbalance.errors import MjBalanceError
+
+
+def table1(
+    models: Sequence[str] = C.MODEL_NAMES,
+    feet: Sequence[str] = ("pinned", "contact"),
+    kinds: Sequence[str] = ("impulse", "constant"),
+    directions: Sequence[int] = (1, -1),
+    site: str = "head",
+    table_dir: str | Path | None = None,
+    nthread: int = 1,
+    bounds: bool = True,
+) -> list[dict]:
+    """Rows: model, foot, controller (lqr|optimized), kind, site, direction, max, unit, paper (+ bound, fraction)."""
+    rows = []
+    for model in models:
+        table = None if table_dir is None else Path(table_dir) / f"{model}.json"
+        for foot in feet:
+            bm = load_model(model, foot=foot)
+            for kind in kinds:
+                for d in directions:
+                    bound = None
+                    if bounds:
+                        try:
+                            bound = viability_bound(bm, kind, site, d)
+                        except MjBalanceError:
+                            bound = None
+                    for controller in ("lqr", "optimized"):
+                        row = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
+                               "direction": d}  # fmt: skip
+                        try:
+                            r = max_push(bm, kind, site, d, "lqr" if controller == "lqr" else "table", table,
+                                         nthread=nthread)  # fmt: skip
+                            row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None,
+                                       final_deviation_rad=r.final_deviation_rad,
+                                       final_speed_rad_s=r.final_speed_rad_s)  # fmt: skip
+                        except MjBalanceError as e:
+                            row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None,
+                                       error=str(e))  # fmt: skip
+                        row["paper"] = paper.table1_value(model, controller, kind, d)
+                        if bound is not None and bound.bound is not None:
+                            row["bound"] = float(bound.bound)
+                            row["bound_method"] = bound.method
+                            row["fraction_of_bound"] = (
+                                row["max"] / float(bound.bound) if row["max"] is not None and bound.bound > 0 else None
+                            )
+                        rows.append(row)
+    return rows
+
+
+def render(rows: list[dict]) -> str:
+    """A text table: one line per model, foot, kind and direction; LQR and optimized side by side with the paper."""
+    by = {}
+    for r in rows:
+        by.setdefault((r["model"], r["foot"], r["kind"], r["direction"]), {})[r["controller"]] = r
+    has_bound = any("bound" in r for r in rows)
+    head = f"{'model':<11}{'foot':<9}{'kind':<9}{'dir':>4}  {'paper':>7}  {'LQR':>8}  {'optimized':>9}  unit"
+    head += "   bound  opt/bound" if has_bound else ""
+    lines = [head]
+
+    def fmt(x):
+        return "-" if x is None else f"{x:.4g}"
+
+    for (model, foot, kind, d), pair in by.items():
+        lqr, opt = pair.get("lqr", {}), pair.get("optimized", {})
+        paper = opt.get("paper")
+        if lqr.get("paper") is not None:
+            paper = f"{fmt(lqr['paper'])}/{fmt(opt.get('paper'))}"
+        line = (f"{model:<11}{foot:<9}{kind:<9}{d:>+4d}  {paper if isinstance(paper, str) else fmt(paper):>7}  "
+                f"{fmt(lqr.get('max')):>8}  {fmt(opt.get('max')):>9}  {opt.get('unit', '')}")  # fmt: skip
+        if has_bound:
+            line += f"  {fmt(opt.get('bound')):>6}  {fmt(opt.get('fraction_of_bound')):>9}"
+        if opt.get("error"):
+            line += f"   ({opt['error'][:60]})"
+        lines.append(line)
+    lines.append("paper: Table 1 (optimized, pushes to the right); two_link constant: section 2.2 LQR/optimized.")
+    return "\n".join(lines)

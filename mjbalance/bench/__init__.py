@@ -1,0 +1,1 @@
+"""Benchmarks (JSON): simulation speed, optimizer speed, online controller speed, the report."""

@@ -1,0 +1,1 @@
+"""Pictures and videos of results; they draw, they compute nothing."""

@@ -1,0 +1,1 @@
+"""Making push-table entries: optimized gains, sweeps over push sizes, late entries."""
