@@ -39,8 +39,8 @@ from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json, atomic_write_text
 
 TARGET_DRAWS = 8
-"""Draws of the push at 90% of the known-push max per comparison row (``CompareConfig.target_draws``). Measured in
-session 15: 16 draws of every row took 1339 s summed over the rows (two or three processes sharing 2 cores), 69% of
+"""Draws of the push at 90% of the known-push max per comparison row (``CompareConfig.target_draws``). Measured: 16
+draws of every row took 1339 s summed over the rows (two or three processes sharing 2 cores), 69% of
 it three_link's and four_link's constant rows; 8 draws take about half."""
 QUICK_TARGET_DRAWS = 2
 QUICK_MODELS: tuple[str, ...] = ("one_link",)

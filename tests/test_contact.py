@@ -30,7 +30,7 @@ from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
 
 G = 9.81
-COP_TOL_M = 0.002  # the tolerance for the closed forms
+COP_TOL_M = 0.002  # tolerance of the closed forms (docs/contact_validity.md)
 SETTLE_S = 3.0
 
 

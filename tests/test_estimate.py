@@ -1,4 +1,4 @@
-"""The EKF push estimator: accuracy against the issue's targets, site choice, consistency (NEES), bad input."""
+"""The EKF push estimator: accuracy (within 5% in half a second), site choice, consistency (NEES), bad input."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError
 
 HEAD_PUSH_N = 30.0
-"""The issue's example push (measured: every model keeps balance with the compensating controller)."""
+"""A constant head push, N (measured: every model keeps balance with the compensating controller)."""
 
 
 @pytest.mark.parametrize("seed", [0, 3])

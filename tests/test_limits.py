@@ -260,7 +260,7 @@ def test_trajopt_recovers_the_exact_bound_with_a_foot() -> None:
     ("foot", "direction"), [("pinned", 1), ("human", 1), ("human", -1)], ids=["pinned", "human+", "human-"]
 )
 def test_no_controller_exceeds_its_bound(foot: str, direction: int) -> None:
-    """The LQR's verified max push (issue 3's bisection in the simulator) stays below the one-link bound; a push
+    """The LQR's verified max push (the bisection in the simulator) stays below the one-link bound; a push
     recovered above it would reveal a bug in the pushes, the simulator or the bound. The human foot's backward bound
     is set by the heel (CoP), so this also holds the CoP derivation to MuJoCo's soft contact."""
     from mjbalance.analysis.maxpush import max_push

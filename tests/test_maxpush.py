@@ -49,7 +49,7 @@ def test_shipped_table_one_link_pinned_constant_head_within_2_percent(model_cach
 
 @pytest.mark.parametrize("direction", [1, -1])
 def test_shipped_table_one_link_pinned_constant_chest_within_2_percent_below_the_bound(model_cache, direction):
-    """The issue's lower site: within 2% of tau_max / h at the chest, computed from the model, and not above it."""
+    """A lower site: within 2% of tau_max / h at the chest, computed from the model, and not above it."""
     bm = model_cache("one_link", "pinned")
     bound = bm.torque_limit_nm[0] / bm.site_height_m("chest")
     r = max_push(bm, "constant", "chest", direction, "table")
@@ -133,9 +133,8 @@ def test_shipped_three_link_keeps_the_evolution_entries_pushes_to_the_right(mode
 
 @pytest.mark.slow
 def test_shipped_tables_impulse_max_does_not_fall_with_more_links(model_cache):
-    """Issue 3's target, as Table 1 measures it: the table controller's max impulse at the head to the right (pinned
-    foot, 1% grid) grows or stays equal from one_link to four_link. It failed at three_link (17.39 against two_link's
-    17.90 N.s) until the tables' step 15."""
+    """As Table 1 measures it: the table controller's max impulse at the head to the right (pinned
+    foot, 1% grid) grows or stays equal from one_link to four_link."""
     maxima = [max_push(model_cache(m, "pinned"), "impulse", "head", 1, controller="table").max
               for m in ("one_link", "two_link", "three_link", "four_link")]  # fmt: skip
     assert maxima == sorted(maxima), maxima

@@ -13,7 +13,7 @@ balanced:
   every size is run with that many encoder-noise draws and counts as recovered only if every draw recovers (the
   online max then holds for all of them; one draw, the default, leaves the max to that draw's luck near the edge).
 
-The ratio online / oracle is the issue's target (at least 0.9 for every model and kind). With ``target_draws`` > 0
+The ratio online / oracle is held against ``TARGET_RATIO`` (0.9) for every model and kind. With ``target_draws`` > 0
 each row also runs that many encoder-noise draws of the push at 90% of the oracle's max and counts those recovered
 (``target_held``): the target's own test as a success rate, where the max above rests on one draw per size.
 
@@ -47,7 +47,7 @@ from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError, TableError
 
 TARGET_RATIO = 0.9
-"""The issue's target: online keeps at least 90% of the oracle's max push."""
+"""The ratio online / oracle max push that a row must reach to pass (0.9)."""
 ONLINE_GRID_TOP = 1.1
 """The first online grid reaches this multiple of the oracle's max (the online controller may do a bit better)."""
 ONLINE_GRID_POINTS = 20

@@ -15,7 +15,7 @@ from mjbalance.core.models import BalanceModel
 from mjbalance.errors import MjBalanceError
 
 TARGET_FRACTION = 0.05
-"""The issue's accuracy target: the estimate within 5% of the true size."""
+"""Settled means: the estimate within this fraction (5%) of the true size."""
 
 
 def settle_time_s(time_s: np.ndarray, estimate: np.ndarray, truth: np.ndarray, fraction: float = TARGET_FRACTION):

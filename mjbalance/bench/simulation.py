@@ -35,7 +35,7 @@ from mjbalance.core.sim import FOOT_TIP_RAD, LinearFeedback, SimConfig, simulate
 
 @dataclass(frozen=True)
 class BenchConfig:
-    """What the benchmark runs (the issue's target setting by default)."""
+    """What the benchmark runs (default: 256 cases of four_link on the contact foot, 1 s each, on 2 threads)."""
 
     model: str = "four_link"
     foot: str = "contact"

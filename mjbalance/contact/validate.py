@@ -100,7 +100,7 @@ GainsFor = Callable[[Push], "tuple[np.ndarray, np.ndarray] | None"]
 
 
 def _load_table(name: str):
-    """The shipped table of ``name`` (issue 3's ``mjbalance.control.table``), or None when either is missing."""
+    """The shipped table of ``name`` (``mjbalance.control.table``), or None when either is missing."""
     try:
         from mjbalance.control import table as table_mod
     except ModuleNotFoundError:
@@ -137,7 +137,7 @@ def gains_for(controller: str, name: str) -> GainsFor:
 
     - ``lqr``: LQR gains with the paper's desired state (upright for an impulse, the leaning equilibrium for a
       constant push, ``equilibrium.desired_state``; None where no equilibrium lies within the joint limits), as
-      issue 3's ``maxpush`` uses them;
+      ``analysis.maxpush`` uses them;
     - ``table``: the shipped table's *pinned-foot* lookup (the paper's gains, used unchanged on the real foot: the
       assumption under test);
     - ``table_contact``: the same table's contact-foot chains (optimized on the real foot), where it has them.
@@ -487,7 +487,7 @@ def limiting_factor(
                                          f"{direction:+d}")  # fmt: skip
                 upper = float(es[-1]["size"])
     out = contact_max_push(bm, gains_for(controller, name), kind, site, direction, upper, resolution, config)
-    if controller == "lqr":  # the pinned foot's own LQR maximum (issue 3's maxpush), for the side-by-side
+    if controller == "lqr":  # the pinned foot's own LQR maximum (analysis.maxpush), for the side-by-side
         try:
             from mjbalance.analysis.maxpush import max_push
 
@@ -564,7 +564,7 @@ def foot_aware_comparison(
     foot over the sizes ``FOOT_AWARE_GRID`` x P; ``holds_up_to`` is the largest grid size up to which every size
     passes the contact checks. Variants: ``table_lookup`` (the table's gains per size, as validate uses them; None
     above P), ``frontier_entry`` (the frontier entry's gains at every size), ``reoptimized`` (that entry optimized
-    again on the contact foot by issue 3's ``optimize_gains``, started from it) and ``foot_aware`` (the same with
+    again on the contact foot by ``optimize_gains``, started from it) and ``foot_aware`` (the same with
     ``contact.cop_penalty`` added). Desired states: the table's lookup (the frontier's above P).
     """
     from mjbalance.contact.readouts import cop_penalty

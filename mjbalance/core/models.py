@@ -59,7 +59,7 @@ class FootGeometry:
 
 
 FOOT_PRESETS: dict[str, FootGeometry] = {
-    # The default: 0.24 m sole with the ankle above its middle (the paper puts the CoP at the foot centre).
+    # The default: 0.24 m sole with the ankle above its middle (the paper puts the CoP at the foot centre).
     "default": FootGeometry(),
     # A human-proportioned foot: heel about 0.05 m behind the ankle, toe about 0.20 m ahead.
     "human": FootGeometry(toe_m=0.20, heel_m=0.05),
