@@ -95,3 +95,51 @@ def render(rows: list[dict]) -> str:
         lines.append(line)
     lines.append("paper: Table 1 (optimized, pushes to the right); two_link constant: section 2.2 LQR/optimized.")
     return "\n".join(lines)
+
+
+BOUND_LABELS: dict[str, str] = {"exact": "exact", "trajopt": "found"}
+"""How ``markdown`` labels a bound by its method: ``exact``, a closed form that no controller can beat; ``found``, the
+largest push for which trajectory optimization found a recovery (``bounds.shooting``), so physics allows at least
+that much. Any other method is shown by its own name."""
+
+
+def markdown(rows: list[dict]) -> str:
+    """The README's headline table from ``table1`` rows: per direction, one line per model and foot with the paper,
+    LQR, optimized and bound for each push kind. The paper's figures are for the pinned ankle, so they appear on
+    pinned rows only; each bound carries its method's label (``BOUND_LABELS``)."""
+
+    def num(x: float | None) -> str:
+        return "-" if x is None else f"{x:.4g}"
+
+    def paper_cell(lqr: dict, opt: dict) -> str:
+        if opt.get("foot") != "pinned" or opt.get("paper") is None:
+            return "-"
+        return num(opt["paper"]) + ("" if lqr.get("paper") is None else f" (LQR {num(lqr['paper'])})")
+
+    def bound_cell(opt: dict) -> str:
+        if opt.get("bound") is None:
+            return "-"
+        method = str(opt.get("bound_method"))
+        return f"{num(opt['bound'])} ({BOUND_LABELS.get(method, method)})"
+
+    by: dict[tuple, dict[str, dict]] = {}
+    for r in rows:
+        by.setdefault((r["direction"], r["model"], r["foot"], r["kind"]), {})[r["controller"]] = r
+    kinds = list(dict.fromkeys(r["kind"] for r in rows))
+    units = {r["kind"]: r["unit"] for r in rows}
+    blocks = []
+    for d in dict.fromkeys(r["direction"] for r in rows):
+        side = "to the right (+x, the paper's Table 1)" if d > 0 else "to the left (-x)"
+        lines = [f"Largest push at the head {side}:", "", "| model | foot |", "|---|---|"]
+        for kind in kinds:
+            lines[2] += f" {kind} ({units[kind]}): paper | LQR | optimized | bound |"
+            lines[3] += "---:|---:|---:|---:|"
+        for model, foot in dict.fromkeys((m, f) for (dd, m, f, _) in by if dd == d):
+            line = f"| {model} | {foot} |"
+            for kind in kinds:
+                pair = by.get((d, model, foot, kind), {})
+                lqr, opt = pair.get("lqr", {}), pair.get("optimized", {})
+                line += f" {paper_cell(lqr, opt)} | {num(lqr.get('max'))} | {num(opt.get('max'))} | {bound_cell(opt)} |"
+            lines.append(line)
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks) + "\n"

@@ -22,12 +22,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-bounds", action="store_true", help="leave out the physical bounds (mjbalance.analysis.bounds.shooting)"
     )
+    p.add_argument("--markdown", action="store_true", help="print the README's headline table (Markdown)")
     add_json_flag(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> tuple[list, str]:
-    from mjbalance.analysis.table1 import render, table1
+    from mjbalance.analysis.table1 import markdown, render, table1
 
     models = csv_choices(args.models, C.MODEL_NAMES, "model")
     feet = csv_choices(args.feet, C.FOOT_VARIANTS, "foot")
@@ -41,4 +42,4 @@ def run(args: argparse.Namespace) -> tuple[list, str]:
         nthread=args.threads,
         bounds=not args.no_bounds,
     )
-    return rows, render(rows)
+    return rows, markdown(rows) if args.markdown else render(rows)
