@@ -153,7 +153,7 @@ done
 #     above the pinned head +x impulse frontiers, where SLSQP from LQR, the previous entry, 96 weighted-LQR starts and
 #     the lift had stalled (three_link 16.05 N.s, four_link 16.7 N.s). Sizes already in the file (failed entries of
 #     steps 5-10) are kept as they are and not run again. Every model's chain gets it (two_link's and one_link's too),
-#     so that Table 1's optimized column has had the same search on every row. Run as listed (15 Dec): the four_link
+#     so that Table 1's optimized column has had the same search on every row. Run as listed: the four_link
 #     line with 16.8-17.15 read three_link.json before three_link's lines here; it was stopped during 17.3 (no entry).
 de_step() {  # MODEL SIZES [more flags: a later flag overrides the defaults here]
   local m=$1 sizes=$2
@@ -178,7 +178,7 @@ de_step three_link 17.39 --de-generations 300 --de-population 400 --start-seed 2
 #     16.8 entry loses (as step 11)
 de_step four_link 16.73,16.76,16.78 --lift-from three_link
 # 15. three_link's +x head impulse chain above 17.39 N.s with two more starts (two_link's entries lifted, the knee held
-#     by LQR; and the stiff-knee LQR) and start seed 3 (15 Dec). The first line asked 17.52, 17.7 and 17.9: 17.9 was
+#     by LQR; and the stiff-knee LQR) and start seed 3. The first line asked 17.52, 17.7 and 17.9: 17.9 was
 #     already in the file (failed, step 5) and was read back. Then fill-ins where the table controller lost sizes
 #     (the entry above each such size had lost it): first on a 0.025 N.s grid from 15 N.s, then on a 0.005 N.s grid
 #     from 14 to 18.05 N.s: the sizes `maxpush.balanced_sizes` lost on that grid with the table controller, rounded
@@ -192,7 +192,7 @@ de15 17.08,17.11,17.14,17.38
 de15 17.155,17.16,17.165,17.18,17.385,18.04,18.045
 # 16. late entries (mjbalance.synthesis.late): constant-push gains for a push that the online controller sees 0-0.1 s late,
 #     pinned foot, head, from 0.6 x the constant frontier up to it every 2 N (the default); the oracle and Table 1
-#     never use them. Run in this order (15 Dec). The +x chains and two_link's -x chain were made before the cases
+#     never use them. Run in this order. The +x chains and two_link's -x chain were made before the cases
 #     carried the online controller's joint-limit guard (hence --no-limit-guard here). three_link's -x chain was
 #     first run that way too, stopped after 38 N with none of 28-38 N balanced (under the zero-push entry alone the
 #     knee passes its stop within 0.05 s), and its records removed; the -x chains of three_link and four_link below
@@ -206,11 +206,11 @@ late_step two_link -1 --no-limit-guard
 late_step three_link +1 --no-limit-guard
 late_step four_link +1 --no-limit-guard
 late_step three_link -1
-# 17. (session 13) four_link's -x late entries again, at the top of its constant chain only, with the guard: 40, 42
+# 17. four_link's -x late entries again, at the top of its constant chain only, with the guard: 40, 42
 #     and 44 N balanced, 36 and 38 N not. With them the online controller held 38 of 39 constant pushes to the left of
 #     16-44 N (13 forces x seeds 0-2), 29 of 39 without (it lost 36-44 N).
 late_step four_link -1 --sizes 36,38,40,42,44
-# 18. (session 14) two_link's -x late chain 37-39 N with the zero-push entry on for at most 0.06 s (the online
+# 18. two_link's -x late chain 37-39 N with the zero-push entry on for at most 0.06 s (the online
 #     controller's delay there); 38 N was in the file unbalanced from step 16, hence --retry-failed: 37 and 38 N
 #     balanced, 39 N not.
 late_step two_link -1 --sizes 37,38,39 --start-delays 0,0.03,0.06 --no-limit-guard --retry-failed
