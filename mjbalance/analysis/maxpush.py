@@ -27,8 +27,10 @@ all in one batch, not only the ones a bisection visits.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,10 +39,12 @@ from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.recovery import (
     RESOLUTION,
     VERIFY_HORIZON_S,
-    balanced_sizes,
-    bisect_max,
-    grid_max,
+    Search,
+    SearchRow,
+    bisect_max_steps,
+    grid_max_steps,
     lqr_gains_for,
+    run_searches,
     table_gains_for,
     verify_config,
 )
@@ -72,6 +76,18 @@ class MaxPushResult:
         return dict(self.__dict__)
 
 
+@dataclass(frozen=True)
+class MaxPushQuery:
+    """One max push to find (``max_pushes``): the push's kind, site and direction, and the controller (``lqr``,
+    ``lqr_upright`` or ``table``, with ``table`` a path, a loaded table or None for the shipped one)."""
+
+    kind: str
+    site: str = "head"
+    direction: int = 1
+    controller: str = "lqr"
+    table: Any = None
+
+
 def max_push(
     bm: BalanceModel,
     kind: str,
@@ -85,13 +101,80 @@ def max_push(
 ) -> MaxPushResult:
     """The largest push of ``kind`` at ``site`` the controller recovers (``lqr`` or ``table``), to 1% (module
     docstring: every size below it on a 1% grid is recovered too)."""
-    from mjbalance.control.table import cached_table, foot_key
+    out = max_pushes(bm, [MaxPushQuery(kind, site, direction, controller, table)], resolution, horizon_s, nthread)[0]
+    if isinstance(out, MjBalanceError):
+        raise out
+    return out
 
-    if controller in ("lqr", "lqr_upright"):
-        gains_for = lqr_gains_for(bm, kind, site, direction, upright=controller == "lqr_upright")
-        upper = None
-    elif controller == "table":
-        t = table if hasattr(table, "lookup") else cached_table(bm.name, table)
+
+def max_pushes(
+    bm: BalanceModel,
+    queries: Sequence[MaxPushQuery],
+    resolution: float = RESOLUTION,
+    horizon_s: float = VERIFY_HORIZON_S,
+    nthread: int = 1,
+    on_round: Callable[[int, int], None] | None = None,
+) -> list[MaxPushResult | MjBalanceError]:
+    """``max_push`` for every query on one model at once: all their searches share each round's ``simulate`` call
+    (``recovery.run_searches``), with the same answers as one at a time. Per query its result, or the
+    ``MjBalanceError`` it raised (the others go on). ``on_round(queries finished, simulations)`` reports progress."""
+    rows: list[SearchRow] = []
+    searches: list[Search] = []
+    live: list[int] = []
+    out: list[Any] = [None] * len(queries)
+    for i, q in enumerate(queries):
+        try:
+            gains_for, upper, frontier_failed = _controller(bm, q)
+        except MjBalanceError as e:
+            out[i] = e
+            continue
+        rows.append(SearchRow(q.kind, q.site, q.direction, gains_for))
+        searches.append(_max_push_steps(q.kind, upper, frontier_failed, resolution))
+        live.append(i)
+    found = run_searches(bm, rows, searches, horizon_s, nthread, on_round)
+    finals = [(row, lo) for row, r in zip(rows, found, strict=True) if not isinstance(r, MjBalanceError)
+              for lo in [r[0]] if lo > 0]  # fmt: skip
+    states = iter(_final_states(bm, finals, horizon_s, nthread))
+    from mjbalance.control.table import foot_key
+
+    for i, row, r in zip(live, rows, found, strict=True):
+        if isinstance(r, MjBalanceError):
+            out[i] = r
+            continue
+        lo, hi, sims = r
+        deviation, speed = next(states) if lo > 0 else (None, None)
+        out[i] = MaxPushResult(
+            model=bm.name,
+            foot=foot_key(bm),
+            controller=queries[i].controller,
+            kind=row.kind,
+            site=row.site,
+            direction=row.direction,
+            max=float(lo),
+            unit=PUSH_UNITS[row.kind],
+            smallest_failed=None if hi is None else float(hi),
+            resolution=resolution,
+            simulations=sims,
+            horizon_s=horizon_s,
+            final_deviation_rad=deviation,
+            final_speed_rad_s=speed,
+        )
+    return out
+
+
+def _controller(bm: BalanceModel, q: MaxPushQuery) -> tuple[Callable, float | None, float | None]:
+    """(gains_for, the grid's top or None to bisect for it, the frontier's smallest failed size) of a query."""
+    from mjbalance.control.table import cached_table
+
+    kind, site, direction = q.kind, q.site, q.direction
+    if q.controller in ("lqr", "lqr_upright"):
+        if kind not in PUSH_UNITS:
+            raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(PUSH_UNITS)}")
+        gains_for = lqr_gains_for(bm, kind, site, direction, upright=q.controller == "lqr_upright")
+        bm.push_point(site)
+        return gains_for, None, None
+    if q.controller == "table":
+        t = q.table if hasattr(q.table, "lookup") else cached_table(bm.name, q.table)
         key = t.check_model(bm)
         if site not in t.sites(key, kind):
             bm.push_point(site)
@@ -99,58 +182,42 @@ def max_push(
         es = t.balanced_entries(key, kind, site, direction)
         if not es:
             raise TableError(f"table has no balanced {kind} entries at {site} direction {direction:+d} ({key})")
-        gains_for = table_gains_for(bm, t, kind, site, direction)
-        upper = es[-1]["size"]
         frontier_failed = t.frontier(key, kind, site, direction)["smallest_failed"]
-    else:
-        raise MjBalanceError(f"unknown controller {controller!r} for maxpush; valid: lqr, lqr_upright, table")
+        return table_gains_for(bm, t, kind, site, direction), es[-1]["size"], frontier_failed
+    raise MjBalanceError(f"unknown controller {q.controller!r} for maxpush; valid: lqr, lqr_upright, table")
+
+
+def _max_push_steps(kind: str, upper: float | None, hi: float | None, resolution: float) -> Search:
+    """The max (module docstring) as a search: the grid's top by bisection unless given, then every size on a grid of
+    spacing ``resolution`` x top, bisecting below its first failure; returns (max, smallest failed, simulations)."""
     sims = 0
     if upper is None:
-        upper, hi, sims = bisect_max(bm, kind, site, direction, gains_for, resolution, horizon_s=horizon_s,
-                                     nthread=nthread)  # fmt: skip
-    else:
-        hi = frontier_failed
+        upper, hi, sims = yield from bisect_max_steps(kind, resolution)
     lo = 0.0
     if upper > 0:
-        # every size on a grid of spacing resolution x upper, each with its own controller, in one batch; bisect
-        # below the first failure if there is one
         n = math.ceil(1.0 / resolution - 1e-9)
-        lo, failed, s2 = grid_max(
-            lambda sizes: balanced_sizes(bm, kind, site, direction, sizes, gains_for, horizon_s, nthread),
-            upper * np.arange(1, n + 1) / n,
-            resolution,
-        )
+        lo, failed, s2 = yield from grid_max_steps(upper * np.arange(1, n + 1) / n, resolution)
         sims += s2
         hi = hi if failed is None else failed
-    deviation, speed = _final_state(bm, kind, site, direction, gains_for, lo, horizon_s) if lo > 0 else (None, None)
-    return MaxPushResult(
-        model=bm.name,
-        foot=foot_key(bm),
-        controller=controller,
-        kind=kind,
-        site=site,
-        direction=direction,
-        max=float(lo),
-        unit=PUSH_UNITS[kind],
-        smallest_failed=None if hi is None else float(hi),
-        resolution=resolution,
-        simulations=sims,
-        horizon_s=horizon_s,
-        final_deviation_rad=deviation,
-        final_speed_rad_s=speed,
-    )
+    return lo, hi, sims
 
 
-def _final_state(bm, kind, site, direction, gains_for, size, horizon_s) -> tuple[float | None, float | None]:
-    """(largest |q - q_d|, largest |qdot|) at the horizon of the case at ``size`` (one more simulation)."""
-    g = gains_for(float(size))
-    if g is None:
-        return None, None
-    res = simulate(bm, LinearFeedback(gains=g[0], desired_state=g[1]), [Push(kind, float(size), direction, site)],
-                   config=verify_config(horizon_s))  # fmt: skip
+def _final_states(bm: BalanceModel, cases: Sequence[tuple[SearchRow, float]], horizon_s: float,
+                  nthread: int = 1) -> list[tuple[float | None, float | None]]:  # fmt: skip
+    """Per (row, size), (largest |q - q_d|, largest |qdot|) at the horizon of that case, all in one batch."""
+    chosen = [(i, row, size, row.gains_for(float(size))) for i, (row, size) in enumerate(cases)]
+    out: list[tuple[float | None, float | None]] = [(None, None)] * len(cases)
+    run = [c for c in chosen if c[3] is not None]
+    if not run:
+        return out
+    ctrl = LinearFeedback(gains=np.stack([g[0] for *_, g in run]), desired_state=np.stack([g[1] for *_, g in run]))
+    pushes = [Push(row.kind, float(size), row.direction, row.site) for _, row, size, _ in run]
+    res = simulate(bm, ctrl, pushes, config=verify_config(horizon_s, nthread))
     n = bm.n_joints
-    q, qd = res.final_qpos[0][bm.qpos_adr], res.final_qvel[0][bm.dof_adr]
-    return float(np.abs(q - np.asarray(g[1])[:n]).max()), float(np.abs(qd).max())
+    for c, (i, _, _, g) in enumerate(run):
+        q, qd = res.final_qpos[c][bm.qpos_adr], res.final_qvel[c][bm.dof_adr]
+        out[i] = (float(np.abs(q - np.asarray(g[1])[:n]).max()), float(np.abs(qd).max()))
+    return out
 
 
 def optimized_frontier(

@@ -6,19 +6,28 @@ the optimized push table (``maxpush.max_push``, 1%). The table's entries come fr
 found again by simulating pushes with the looked-up gains, not read back from the file.
 
 Unless ``bounds=False``, each row also carries the physical bound (``analysis.bounds``) and the fraction of it reached.
+Bounds are only read: exact for one_link, from the shipped cache of certificates above
+(``bounds.cache.viability_bound``); a bound that is not cached is left out (``compute_bounds=True`` runs the
+trajectory optimization for it instead, minutes per bound).
+
+All rows of one model and foot are searched together (``maxpush.max_pushes``): each round of their bisections is one
+``mujoco.batch`` call on ``nthread`` threads (0: one per CPU), with the same answers as one row at a time.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from mjbalance import constants as C
 from mjbalance import paper
 from mjbalance.analysis.bounds.cache import viability_bound
-from mjbalance.analysis.maxpush import max_push
+from mjbalance.analysis.maxpush import MaxPushQuery, max_pushes
 from mjbalance.core.models import load_model
 from mjbalance.errors import MjBalanceError
+
+CONTROLLERS = ("lqr", "optimized")
+"""Per push, the paper's LQR and the optimized push table (``maxpush``'s ``table`` controller)."""
 
 
 def table1(
@@ -28,44 +37,71 @@ def table1(
     directions: Sequence[int] = (1, -1),
     site: str = "head",
     table_dir: str | Path | None = None,
-    nthread: int = 1,
+    nthread: int = 0,
     bounds: bool = True,
+    compute_bounds: bool = False,
+    bound_cache: Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> list[dict]:
-    """Rows: model, foot, controller (lqr|optimized), kind, site, direction, max, unit, paper (+ bound, fraction)."""
+    """Rows: model, foot, controller (lqr|optimized), kind, site, direction, max, unit, paper (+ bound, fraction).
+
+    Args:
+        nthread: MuJoCo threads per batch (0: one per CPU).
+        bounds: add each row's physical bound; read from the cache only unless ``compute_bounds``.
+        bound_cache: another bounds cache file (tests).
+        progress: ``progress(rows done, rows in all)``, called as rows finish.
+    """
+    groups = [(model, foot) for model in models for foot in feet]
+    per_group = len(kinds) * len(directions) * len(CONTROLLERS)
+    total = len(groups) * per_group
     rows = []
-    for model in models:
+    for g, (model, foot) in enumerate(groups):
         table = None if table_dir is None else Path(table_dir) / f"{model}.json"
-        for foot in feet:
-            bm = load_model(model, foot=foot)
-            for kind in kinds:
-                for d in directions:
-                    bound = None
-                    if bounds:
-                        try:
-                            bound = viability_bound(bm, kind, site, d)
-                        except MjBalanceError:
-                            bound = None
-                    for controller in ("lqr", "optimized"):
-                        row = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
-                               "direction": d}  # fmt: skip
-                        try:
-                            r = max_push(bm, kind, site, d, "lqr" if controller == "lqr" else "table", table,
-                                         nthread=nthread)  # fmt: skip
-                            row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None,
-                                       final_deviation_rad=r.final_deviation_rad,
-                                       final_speed_rad_s=r.final_speed_rad_s)  # fmt: skip
-                        except MjBalanceError as e:
-                            row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None,
-                                       error=str(e))  # fmt: skip
-                        row["paper"] = paper.table1_value(model, controller, kind, d)
-                        if bound is not None and bound.bound is not None:
-                            row["bound"] = float(bound.bound)
-                            row["bound_method"] = bound.method
-                            row["fraction_of_bound"] = (
-                                row["max"] / float(bound.bound) if row["max"] is not None and bound.bound > 0 else None
-                            )
-                        rows.append(row)
+        bm = load_model(model, foot=foot)
+        keys = [(kind, d, controller) for kind in kinds for d in directions for controller in CONTROLLERS]
+        queries = [MaxPushQuery(kind, site, d, "lqr" if controller == "lqr" else "table", table)
+                   for kind, d, controller in keys]  # fmt: skip
+        done_before = g * per_group
+
+        def on_round(done: int, sims: int, base: int = done_before) -> None:
+            if progress is not None:
+                progress(base + done, total)
+
+        found = max_pushes(bm, queries, nthread=nthread, on_round=on_round)
+        bound_of = {}
+        for kind in kinds:
+            for d in directions:
+                bound_of[kind, d] = _bound(bm, kind, site, d, compute_bounds, bound_cache) if bounds else None
+        for (kind, d, controller), r in zip(keys, found, strict=True):
+            row = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
+                   "direction": d}  # fmt: skip
+            if isinstance(r, MjBalanceError):
+                row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None, error=str(r))
+            else:
+                row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None,
+                           final_deviation_rad=r.final_deviation_rad,
+                           final_speed_rad_s=r.final_speed_rad_s)  # fmt: skip
+            row["paper"] = paper.table1_value(model, controller, kind, d)
+            bound = bound_of[kind, d]
+            if bound is not None and bound.bound is not None:
+                row["bound"] = float(bound.bound)
+                row["bound_method"] = bound.method
+                row["fraction_of_bound"] = (
+                    row["max"] / float(bound.bound) if row["max"] is not None and bound.bound > 0 else None
+                )
+            rows.append(row)
+        if progress is not None:
+            progress(done_before + per_group, total)
     return rows
+
+
+def _bound(bm, kind: str, site: str, direction: int, compute: bool, cache_path: Path | None):
+    """The row's physical bound: exact or read from the cache (computed only with ``compute``); None where there is
+    none."""
+    try:
+        return viability_bound(bm, kind, site, direction, cache_path=cache_path, allow_compute=compute)
+    except MjBalanceError:
+        return None
 
 
 def render(rows: list[dict]) -> str:

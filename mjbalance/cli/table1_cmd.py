@@ -6,7 +6,7 @@ import argparse
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import csv_choices
+from mjbalance.cli.common import check_threads, csv_choices
 from mjbalance.cli.common import directions as parse_directions
 from mjbalance.core.pushes import PUSH_KINDS
 
@@ -18,10 +18,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--kinds", default="impulse,constant", help="push kinds (default both)")
     p.add_argument("--directions", default="+1,-1", help="+1 (the paper's), -1, or both (default)")
     p.add_argument("--table-dir", default=None, help="folder of <model>.json tables (default: the shipped ones)")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=int, default=0, help="MuJoCo threads per batch (default 0: one per CPU)")
     p.add_argument(
         "--no-bounds", action="store_true", help="leave out the physical bounds (mjbalance.analysis.bounds.shooting)"
     )
+    p.add_argument(
+        "--compute-bounds",
+        action="store_true",
+        help="run the trajectory optimization for bounds not in the cache (minutes each; default: leave them out)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--markdown", action="store_true", help="print the README's headline table (Markdown)")
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -39,7 +45,27 @@ def run(args: argparse.Namespace) -> tuple[list, str]:
         csv_choices(args.kinds, PUSH_KINDS, "push kind"),
         directions,
         table_dir=args.table_dir,
-        nthread=args.threads,
+        nthread=check_threads(args.threads),
         bounds=not args.no_bounds,
+        compute_bounds=args.compute_bounds,
+        progress=None if args.no_progress else _bar(),
     )
     return rows, markdown(rows) if args.markdown else render(rows)
+
+
+def _bar():
+    """A tqdm bar on stderr counting finished rows (its ETA from the rows done so far)."""
+    import sys
+
+    from tqdm import tqdm
+
+    bar = tqdm(desc="table1", unit="row", file=sys.stderr, leave=False, disable=None)
+
+    def update(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+        if done >= total:
+            bar.close()
+
+    return update
