@@ -173,6 +173,17 @@ def test_table1_is_what_table1_markdown_prints() -> None:
     )
 
 
+def _python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", _readme(), re.DOTALL)
+
+
+@pytest.mark.parametrize("index", range(len(_python_blocks())))
+def test_python_examples_run(index: int, capsys: pytest.CaptureFixture[str]) -> None:
+    """Every Python example runs as written and prints something (they are the README's usage, not decoration)."""
+    exec(compile(_python_blocks()[index], f"README.md python block {index}", "exec"), {})
+    assert capsys.readouterr().out.strip()
+
+
 def test_test_command_is_the_one_ci_runs() -> None:
     assert TEST_COMMAND in _readme().splitlines()
     assert TEST_COMMAND in (ROOT / ".ci" / "run").read_text().splitlines()
