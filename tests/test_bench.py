@@ -35,3 +35,22 @@ def test_bench_online_document_small():
     assert math.isclose(doc["online_s_per_case_second"], doc["online_wall_s"] / (2 * 0.2))
     assert math.isclose(doc["online_to_oracle"], doc["online_wall_s"] / doc["oracle_wall_s"])
     assert doc["balanced"] == {"online": 2, "oracle": 2}
+
+
+def test_bench_report_document(monkeypatch, tmp_path):
+    """``bench --report``: one wall and CPU time and the load per command, for the commands asked (stubs stand in
+    for the minutes-long runs; no timing asserted beyond wall >= the stub's sleep)."""
+    import time
+
+    import mjbalance.analysis.table1 as t1
+    import mjbalance.bench.report as br
+
+    calls = []
+    monkeypatch.setattr(t1, "table1", lambda: calls.append("table1") or time.sleep(0.2))
+    monkeypatch.setattr(br, "make_report", lambda cfg, progress: calls.append(("report", cfg.quick, cfg.out_dir)))
+    doc = br.bench_report(out_dir=tmp_path)
+    assert calls == ["table1", ("report", True, tmp_path / "quick"), ("report", False, tmp_path / "full")]
+    assert doc["cores"] >= 1 and doc["table1_s"] >= 0.2
+    for key in ("table1", "report_quick", "report"):
+        assert doc[f"{key}_s"] >= 0 and doc[f"{key}_cpu_s"] >= 0 and len(doc[f"{key}_load"]) == 2
+    assert "report_s" not in br.bench_report(full=False, out_dir=tmp_path)

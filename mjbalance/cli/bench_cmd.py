@@ -1,5 +1,6 @@
 """``mjbalance bench``: closed-loop batch vs open-loop rollout vs a plain Python loop (and, with --optimize, the
-optimizer's cost per table entry; with --online, the online controller's against the oracle's)."""
+optimizer's cost per table entry; with --online, the online controller's against the oracle's; with --report,
+the wall time of ``mjbalance table1``, ``mjbalance report --quick`` and ``mjbalance report``)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--online", action="store_true", help="also time the online controller against the oracle (two_link, 8 cases)"
     )
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="only time table1, report --quick and report (minutes; on an otherwise idle machine)",
+    )
+    p.add_argument("--no-full", action="store_true", help="with --report: leave out the full report")
     add_json_flag(p)
     p.set_defaults(run=run)
 
@@ -27,6 +34,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.cases < 1 or args.threads < 1:
         raise MjBalanceError(f"--cases and --threads must be >= 1, got {args.cases} and {args.threads}")
+    if args.report:
+        from mjbalance.bench.report import bench_report
+
+        doc = bench_report(full=not args.no_full)
+        text = f"{doc['cores']} cores: " + ", ".join(
+            f"{k.removesuffix('_s')} {doc[k]:.0f} s (CPU {doc[k.removesuffix('_s') + '_cpu_s']:.0f} s, load "
+            f"{doc[k.removesuffix('_s') + '_load'][0]:.1f})"
+            for k in ("table1_s", "report_quick_s", "report_s")
+            if k in doc
+        )
+        return doc, text
     result = run_bench(BenchConfig(n_cases=args.cases, nthread=args.threads, horizon_s=args.horizon))
     text = (
         f"closed loop {result['closed_loop_steps_per_s']:.3g} steps/s, open loop {result['open_loop_steps_per_s']:.3g},"
