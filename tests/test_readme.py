@@ -123,14 +123,13 @@ def test_contact_table_counts_add_up() -> None:
         assert t["foot_flat"] == (t["contact_violated"] == 0), model
 
 
-def test_table1_paper_and_bound_columns_are_the_sources() -> None:
+def test_table1_paper_and_bound_columns_are_the_sources(model_cache) -> None:
     """Fast part of the check below: with the README's own LQR and optimized figures put back into the rows, the
     paper's figures (``mjbalance.paper``) and the bounds (exact, or read from the shipped cache) give the same table."""
     from mjbalance import constants as C
     from mjbalance import paper
     from mjbalance.analysis.bounds.cache import viability_bound
     from mjbalance.analysis.table1 import markdown
-    from mjbalance.core.models import load_model
     from mjbalance.errors import MjBalanceError
 
     shown = block(_readme(), "table1")
@@ -145,7 +144,7 @@ def test_table1_paper_and_bound_columns_are_the_sources() -> None:
     assert cells, "the table1 block has no rows"
     rows = []
     for (d, model, foot), values in cells.items():
-        bm = load_model(model, foot=foot)
+        bm = model_cache(model, foot)
         for i, (kind, unit) in enumerate((("impulse", "N.s"), ("constant", "N"))):
             try:
                 bound = viability_bound(bm, kind, "head", d)
