@@ -47,7 +47,7 @@ def atomic_write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
     import io
 
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
     return atomic_write_bytes(path, buf.getvalue())
 
 

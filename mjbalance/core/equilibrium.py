@@ -94,9 +94,10 @@ def equilibrium_posture(
         g = -float(pb.model.opt.gravity[2])
         q = np.array([one_link_angle_rad(force_n, height, pb.body_mass_kg, pb.com_height_m, g)])
     else:
-        q = _least_effort(pb, force_n, location, lo, hi, tau_max)
-        if q is None:
+        found = _least_effort(pb, force_n, location, lo, hi, tau_max)
+        if found is None:
             raise NoEquilibriumError(f"{what}: no posture with zero ankle torque lies within the joint limits")
+        q = found
     tau = static_torques(pb, q, force_n, location)
     if not (np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9)):
         raise NoEquilibriumError(

@@ -50,7 +50,8 @@ def linearize(bm: BalanceModel, eps: float = 1e-6, state: np.ndarray | None = No
     force = 0.0 if push is None or push.kind != "constant" else float(push.force_n)
     if force != 0.0 and state is None:
         raise MjBalanceError("linearize under a constant push needs the state to linearize about")
-    m = bm.model if force == 0.0 else _push_model(bm.name, push.location)
+    location = push.location if push is not None else ""
+    m = bm.model if force == 0.0 else _push_model(bm.name, location)
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, m.key(C.STAND_KEY).id)
     n = bm.n_joints
@@ -60,7 +61,7 @@ def linearize(bm: BalanceModel, eps: float = 1e-6, state: np.ndarray | None = No
         if force != 0.0:
             from mjbalance.core.equilibrium import static_torques
 
-            d.ctrl[bm.actuator_ids] = static_torques(bm, x[:n], force, push.location)
+            d.ctrl[bm.actuator_ids] = static_torques(bm, x[:n], force, location)
             d.ctrl[m.actuator(_PUSH_ACTUATOR).id] = force
     mujoco.mj_forward(m, d)
     nv, nu = m.nv, m.nu

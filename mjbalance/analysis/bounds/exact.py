@@ -107,9 +107,9 @@ class PendulumParams:
 
 def _rot_y_inertia(inertia: np.ndarray, quat: np.ndarray) -> float:
     """The yy entry of a principal inertia rotated by quat into its parent (= world when upright)."""
-    r = np.zeros(9)
-    mujoco.mju_quat2Mat(r, quat)
-    r = r.reshape(3, 3)
+    flat = np.zeros(9)
+    mujoco.mju_quat2Mat(flat, quat)
+    r = flat.reshape(3, 3)
     return float((r @ np.diag(inertia) @ r.T)[1, 1])
 
 

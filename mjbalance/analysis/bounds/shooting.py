@@ -535,9 +535,12 @@ def controller_start(bm: BalanceModel, kind: str, location: str, direction: int)
         return None
     size, name = max(found)
     if name == "lqr":
-        gains, xd = lqr_gains_for(bm, kind, location, direction)(size)
+        chosen = lqr_gains_for(bm, kind, location, direction)(size)
     else:
-        gains, xd = table_gains_for(bm, cached_table(bm.name), kind, location, direction)(size)
+        chosen = table_gains_for(bm, cached_table(bm.name), kind, location, direction)(size)
+    if chosen is None:
+        return None
+    gains, xd = chosen
     return {"controller": name, "push": float(size), "gains": np.asarray(gains, float),
             "desired_state": np.asarray(xd, float), "maxes": {n: float(m) for m, n in found}}  # fmt: skip
 
@@ -568,6 +571,7 @@ def replay(bm: BalanceModel, kind: str, location: str, direction: int, z: np.nda
         variants.append((bm.foot_variant, bm))
     for name, model in variants:
         res = simulate(model, Replay(), [push], config=SimConfig(horizon_s=prob.cfg.horizon_s, nthread=1))
+        assert res.qd is not None  # recorded
         out[name] = {**res.case_summary(0), "final_speed_rad_s": float(np.abs(res.qd[0, -1]).max())}
     return out
 
