@@ -48,5 +48,5 @@ TABLES_DIR: Path = DATA_DIR / "tables"
 """Shipped push tables, one JSON file per model: ``<model>.json``."""
 
 REST_MARGIN_RAD = 0.04
-"""How far inside every joint range the online controller's closed loop comes to rest (``online.LIMIT_MARGIN_RAD``,
-where it is measured) and where the burst entries' rest targets lie (``burst.BurstConfig.margin_rad``)."""
+"""How far inside every joint range (rad) the online controller's closed loop comes to rest
+(``online.LIMIT_MARGIN_RAD``) and where the late entries' rest targets lie (``late.LateConfig.margin_rad``)."""

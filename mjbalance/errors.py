@@ -13,7 +13,3 @@ class MjBalanceError(ValueError):
 
 class TableError(MjBalanceError):
     """A push table that is missing, corrupted, or made for another model, foot or MuJoCo version."""
-
-
-class SimulationFailure(MjBalanceError):
-    """A simulation that could not be run at all (not a fall: falls are results)."""

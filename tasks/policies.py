@@ -6,7 +6,7 @@ One loop runs either an agent or a controller::
     policy = ControllerPolicy(env, "lqr")
     episode = run_episode(env, policy)
 
-``ControllerPolicy`` wraps ``mjbalance.control.feedback.make_controller(name, bm, push, ...)``: at each episode's first
+``ControllerPolicy`` wraps ``mjbalance.control.registry.make_controller(name, bm, push, ...)``: at each episode's first
 step it builds the controller for the episode's push (``env.task.push``; the ``table`` controller reads it as an
 oracle, the ``online`` one must not), then feeds it the observed joint angles and velocities.
 """
@@ -20,7 +20,7 @@ import dm_env
 import numpy as np
 from dm_control.rl import control
 
-from mjbalance.control.feedback import make_controller
+from mjbalance.control.registry import make_controller
 from mjbalance.core.sim import Controller
 
 from .balance import CONTROL_TIMESTEP_S, BalanceTask, Physics

@@ -7,7 +7,7 @@ import pytest
 
 from mjbalance.contact.checks import COP_MARGIN_MIN_M, PITCH_MAX_RAD, Thresholds, check_result
 from mjbalance.contact.readouts import friction_coefficient
-from mjbalance.control.feedback import make_controller
+from mjbalance.control.registry import make_controller
 from mjbalance.core.lqr import solve_lqr
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push

@@ -22,7 +22,7 @@ from mjbalance.contact.readouts import (
     sole_corner_penetration_m,
     sole_point_world,
 )
-from mjbalance.control.feedback import make_controller
+from mjbalance.control.registry import make_controller
 from mjbalance.core.lqr import solve_lqr
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push

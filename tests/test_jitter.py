@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from mjbalance.control.estimating import EstimatingController
-from mjbalance.control.estimator import EstimatorConfig, SiteFilter, pinned_model
+from mjbalance.control.estimator import EstimatorConfig, pinned_model
 from mjbalance.control.noise import RestLoop, cost_rate, joint_speed_rms, rest_loop, stationary_covariance
+from mjbalance.control.site_filter import SiteFilter
 from mjbalance.control.table import cached_table
 from mjbalance.core.lqr import linearize, solve_lqr
 from mjbalance.core.models import load_model

@@ -9,8 +9,9 @@ import pytest
 import mjbalance.control.table as table_mod
 from mjbalance.analysis.compare import step_following
 from mjbalance.cli import main
-from mjbalance.control.feedback import LimitGuard, controller_names, make_controller
+from mjbalance.control.feedback import LimitGuard
 from mjbalance.control.online import OnlineConfig, OnlineController
+from mjbalance.control.registry import controller_names, make_controller
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push, parse_any_push
 from mjbalance.core.sim import SimConfig, simulate
@@ -202,7 +203,7 @@ def test_late_entries_are_no_candidates_for_a_burst_above_the_constant_frontier(
 
 
 STEPS = ("step:15>30@head,t=1", "step:30>15@head,t=1", "reverse:10@head,t=1", "step:-10>-20@head,t=1")
-"""The issue's step changes: size up, size down, direction, size up to the left (``compare.step_following``)."""
+"""Step changes: size up, size down, direction, size up to the left (``compare.step_following``)."""
 
 
 @pytest.mark.parametrize(
@@ -277,15 +278,15 @@ def test_compare_refuses_bad_online_settings_before_simulating(capsys, flag, val
 
 
 @pytest.mark.parametrize(
-    "flags, guard, bursts, horizon",
+    "flags, guard, horizon",
     [
-        ([], True, False, OnlineConfig.predict_horizon_s),
-        (["--no-limit-guard", "--burst-entries", "--predict-horizon", "0"], False, True, 0.0),
+        ([], True, OnlineConfig.predict_horizon_s),
+        (["--no-limit-guard", "--predict-horizon", "0"], False, 0.0),
     ],
 )
-def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bursts, horizon):
-    """``--no-limit-guard``, ``--burst-entries`` and ``--predict-horizon`` reach the OnlineConfig of every online run
-    (the controller is captured, not simulated)."""
+def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, horizon):
+    """``--no-limit-guard`` and ``--predict-horizon`` reach the OnlineConfig of every online run (the controller is
+    captured, not simulated)."""
     import mjbalance.analysis.compare as compare_mod
 
     seen = []
@@ -298,8 +299,7 @@ def test_compare_flags_reach_the_online_controller(monkeypatch, flags, guard, bu
     monkeypatch.setattr(compare_mod, "OnlineController", Captured)
     monkeypatch.setattr(compare_mod, "max_push", lambda *a, **k: type("R", (), {"max": 1.0})())
     assert main(["compare", "--models", "one_link", "--kinds", "impulse", "--directions", "+1", *flags]) != 0
-    assert seen and seen[0].burst_entries is bursts
-    assert seen[0].limit_guard == (LimitGuard() if guard else None)
+    assert seen and seen[0].limit_guard == (LimitGuard() if guard else None)
     assert seen[0].predict_horizon_s == horizon
 
 
@@ -352,9 +352,8 @@ def test_rest_target_follows_a_push_inside_the_dead_band():
 def test_multi_link_bursts_wait_for_three_sigma():
     """With two links and more the controller acts on a burst only at 3 standard deviations: at 0.5 sigma the
     prior's 60 N uncertainty turns encoder noise into leans that fell three_link at 1-2 N pushes within 0.5 s
-    (seeded, the same draws). Measured with the constant entries during the burst (``burst_entries=False``),
-    without the joint-limit guard (``limit_guard=None``), the predicted choice and the rule that the bank's sites
-    agree on the direction: with the shipped burst entries, or with the guard, 0.5 sigma holds all 16 as well."""
+    (seeded, the same draws). Measured without the joint-limit guard (``limit_guard=None``), the predicted choice
+    and the rule that the bank's sites agree on the direction: with the guard 0.5 sigma holds all 16 as well."""
     from mjbalance.control.online import SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS
 
     class Unguarded(OnlineController):
@@ -365,7 +364,7 @@ def test_multi_link_bursts_wait_for_three_sigma():
     pushes = [Push("constant", 2.0, 1, "head")] * 16
     counts = {}
     for sigma in (SIGNIFICANT_SIGMA, SIGNIFICANT_SIGMA_LINKS):
-        config = OnlineConfig(seed=0, burst_entries=False, limit_guard=None, predict_horizon_s=0.0)
+        config = OnlineConfig(seed=0, limit_guard=None, predict_horizon_s=0.0)
         ctl = Unguarded(bm, None, config)
         assert ctl.significant_sigma == SIGNIFICANT_SIGMA_LINKS
         ctl.significant_sigma = sigma
@@ -391,7 +390,7 @@ def test_limit_guard_is_a_one_sided_spring_damper_inside_its_band():
     np.testing.assert_array_equal(LimitGuard().torques(np.zeros(2), np.zeros(2), ranges), [0.0, 0.0])
     with pytest.raises(MjBalanceError, match="stiffness_nm_per_rad"):
         LimitGuard(stiffness_nm_per_rad=-1.0)
-    with pytest.raises(MjBalanceError, match="limit_guard must be a controllers.LimitGuard or None"):
+    with pytest.raises(MjBalanceError, match="limit_guard must be a feedback.LimitGuard or None"):
         OnlineConfig(limit_guard=1000.0)
 
 
@@ -399,9 +398,9 @@ def test_the_registry_builder_sets_every_online_config_field(one_link):
 
     assert make_controller("online", one_link).online == OnlineConfig()
     assert make_controller("online", one_link).online.limit_guard == LimitGuard()
-    built = make_controller("online", one_link, limit_guard=None, burst_entries=True, limit_margin_rad=0.02, seed=3,
+    built = make_controller("online", one_link, limit_guard=None, late_entries=False, limit_margin_rad=0.02, seed=3,
                             horizon_s=2.0)  # fmt: skip
-    assert built.online == OnlineConfig(limit_guard=None, burst_entries=True, limit_margin_rad=0.02, seed=3)
+    assert built.online == OnlineConfig(limit_guard=None, late_entries=False, limit_margin_rad=0.02, seed=3)
 
 
 @pytest.mark.slow
@@ -426,7 +425,7 @@ def test_detector_does_not_end_a_burst_when_another_site_takes_over():
     """A burst ends when its estimate swings through zero, but not when the bank's likeliest filter changes to
     another site whose estimate has the other sign (two_link, -36 N at the head: the hip's filter read +40 N for
     three periods): that period is neither an end nor part of the burst's impulse. Without sites, the old rule."""
-    from mjbalance.control.estimator import PushDetector
+    from mjbalance.control.detector import PushDetector
 
     dt = 0.01
     stream = [(-40.0, "head")] * 4 + [(40.0, "hip")] * 3 + [(-40.0, "head")] * 3
@@ -575,25 +574,3 @@ def test_an_impulse_hypothesis_dates_the_burst_from_before_it_was_first_seen():
     simulate(bm, ctl, [Push("impulse", 8.0, 1, "head")], config=SimConfig(horizon_s=0.3, nthread=1))
     first_seen = next(e.time_s for e in ctl.history[0] if e.phase != "none")
     assert ctl._onset[0] == pytest.approx(first_seen)
-
-
-def test_an_unguarded_recovery_lasts_for_its_burst_and_hold_only():
-    """``_guard_off``: on while the burst it was chosen for is on or its impulse held; off for good once a new burst
-    begins or the hold ends."""
-    import types
-
-    bm = load_model("two_link", foot="pinned")
-    ctl = OnlineController(bm, _shipped_table("two_link", ("impulse",)), OnlineConfig(hold_s=0.5))
-    ctl.reset(1)
-    det = ctl.estimators[0].detector
-    det.burst_start_s = 0.05
-    assert not ctl._guard_off(0, types.SimpleNamespace(phase="burst", time_s=0.06))  # never chosen unguarded
-    ctl._unguarded[0] = 0.05
-    assert ctl._guard_off(0, types.SimpleNamespace(phase="burst", time_s=0.06))
-    ctl._held[0] = (10.0, 1, "head", 0.15)  # the impulse it became, held from 0.15 s
-    assert ctl._guard_off(0, types.SimpleNamespace(phase="impulse", time_s=0.5))
-    assert not ctl._guard_off(0, types.SimpleNamespace(phase="impulse", time_s=0.7))  # the hold is over
-    assert ctl._unguarded[0] is None
-    ctl._unguarded[0] = 0.05
-    det.burst_start_s = 0.4  # another burst
-    assert not ctl._guard_off(0, types.SimpleNamespace(phase="burst", time_s=0.41)) and ctl._unguarded[0] is None

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjbalance.control.feedback import make_controller
+from mjbalance.control.registry import make_controller
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import SimConfig, simulate

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mjbalance.constants import MODEL_NAMES
-from mjbalance.control.feedback import make_controller
+from mjbalance.control.registry import make_controller
 from mjbalance.control.table import PushTable, _checksum, default_path, foot_key, load_table
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
@@ -148,3 +148,25 @@ def test_cli_corrupted_table_is_one_line_exit_2(small_table):
     )  # fmt: skip
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "truncated or corrupted" in r.stderr
+
+
+def test_a_site_without_entries_is_looked_up_at_the_nearest_site_at_the_same_ankle_moment(model_cache):
+    """``at_nearest_site``: the site with entries nearest in height, the size scaled so that F h stays the same; the
+    late section's sites are those with balanced late entries that way; None where no site has entries."""
+    bm = model_cache("one_link", "pinned")
+    t = PushTable.new("one_link")
+    t.add_fingerprint(bm)
+    t.put_entry(_entry(10.0, 0.1, 100.0, site="head"))
+    t.put_entry(_entry(10.0, 0.1, 100.0, site="hip"))
+    h = {s: bm.site_height_m(s) for s in ("head", "chest", "hip")}
+    near = "head" if abs(h["chest"] - h["head"]) < abs(h["chest"] - h["hip"]) else "hip"  # chest: 1.05 m
+    site, size = t.at_nearest_site(bm, "constant", 20.0, "chest")
+    assert site == near == "head" and size * h["head"] == pytest.approx(20.0 * h["chest"], rel=1e-15)
+    assert t.at_nearest_site(bm, "constant", 20.0, "hip") == ("hip", 20.0)
+    assert t.nearest_site(bm, "constant", 0.7) == "hip" and t.nearest_site(bm, "constant", 1.2) == "head"
+    assert t.at_nearest_site(bm, "impulse", 5.0, "chest") is None  # no impulse entries at all
+    assert t.at_nearest_site(bm, "late", 20.0, "chest", 1) is None
+    t.put_late("pinned", "hip", 1, {"size": 30.0, "gains": [[1.0, 1.0]], "all_balanced": True}, {})
+    t.put_late("pinned", "head", -1, {"size": 30.0, "gains": [[1.0, 1.0]], "all_balanced": True}, {})
+    assert t.at_nearest_site(bm, "late", 20.0, "chest", 1) == ("hip", pytest.approx(20.0 * h["chest"] / h["hip"]))
+    assert t.at_nearest_site(bm, "late", 20.0, "chest", -1)[0] == "head"

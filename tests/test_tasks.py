@@ -14,7 +14,7 @@ from dm_control.rl import control
 from mjbalance import tasks
 from mjbalance.analysis.maxpush import max_push
 from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES
-from mjbalance.control.feedback import controller_names, make_controller
+from mjbalance.control.registry import controller_names, make_controller
 from mjbalance.core.pushes import Push, PushProfile
 from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError

@@ -68,10 +68,8 @@ class CompareConfig:
         horizon_s: simulated time per candidate.
         seed: encoder noise seed of the online runs.
         noise_deg: encoder noise of the online runs, degrees.
-        burst_as: the online controller's ``OnlineConfig.burst_as``.
         burst_constant_cap: the online controller's ``OnlineConfig.burst_constant_cap``.
         limit_margin_rad: the online controller's ``OnlineConfig.limit_margin_rad``.
-        burst_entries: the online controller's ``OnlineConfig.burst_entries``.
         limit_guard: the online controller with its default ``OnlineConfig.limit_guard`` (True) or none (False).
         predict_horizon_s: the online controller's ``OnlineConfig.predict_horizon_s`` (0: no predicted choice).
         late_entries: the online controller's ``OnlineConfig.late_entries``.
@@ -91,10 +89,8 @@ class CompareConfig:
     horizon_s: float = VERIFY_HORIZON_S
     seed: int = 0
     noise_deg: float = 0.1
-    burst_as: str = OnlineConfig.burst_as
     burst_constant_cap: float = OnlineConfig.burst_constant_cap
     limit_margin_rad: float = OnlineConfig.limit_margin_rad
-    burst_entries: bool = OnlineConfig.burst_entries
     limit_guard: bool = True
     predict_horizon_s: float = OnlineConfig.predict_horizon_s
     late_entries: bool = OnlineConfig.late_entries
@@ -120,7 +116,7 @@ class CompareConfig:
             raise MjBalanceError(
                 f"false_alarm must be a probability strictly between 0 and 1, got {self.false_alarm!r}"
             )
-        OnlineConfig(burst_as=self.burst_as, burst_constant_cap=self.burst_constant_cap,
+        OnlineConfig(burst_constant_cap=self.burst_constant_cap,
                      limit_margin_rad=self.limit_margin_rad,
                      predict_horizon_s=self.predict_horizon_s)  # its checks, up front  # fmt: skip
 
@@ -147,10 +143,8 @@ def online_recovered(bm, pushes: list[Push], table, config: CompareConfig) -> np
         table,
         OnlineConfig(
             seed=config.seed,
-            burst_as=config.burst_as,
             burst_constant_cap=config.burst_constant_cap,
             limit_margin_rad=config.limit_margin_rad,
-            burst_entries=config.burst_entries,
             limit_guard=OnlineConfig.limit_guard if config.limit_guard else None,
             predict_horizon_s=config.predict_horizon_s,
             late_entries=config.late_entries,
@@ -225,10 +219,8 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "site": config.site,
         "noise_deg": config.noise_deg,
         "seed": config.seed,
-        "burst_as": config.burst_as,
         "burst_constant_cap": config.burst_constant_cap,
         "limit_margin_rad": config.limit_margin_rad,
-        "burst_entries": config.burst_entries,
         "limit_guard": asdict(OnlineConfig.limit_guard) if config.limit_guard else None,
         "predict_horizon_s": config.predict_horizon_s,
         "late_entries": config.late_entries,
@@ -305,11 +297,8 @@ class OracleProfileController:
                 self._lookups[key] = (e.gains, np.zeros(2 * n))
             else:
                 # as the online controller does: the nearest site with entries, at the same ankle moment
-                sites = self.table.sites(self.table.check_model(self.bm), "constant")
-                h = self.bm.site_height_m(location)
-                near = min(sites, key=lambda s: abs(self.bm.site_height_m(s) - h))
-                e = self.table.lookup(self.bm, "constant", abs(force) * h / self.bm.site_height_m(near),
-                                      1 if force > 0 else -1, site=near)  # fmt: skip
+                near, size = self.table.at_nearest_site(self.bm, "constant", abs(force), location)
+                e = self.table.lookup(self.bm, "constant", size, 1 if force > 0 else -1, site=near)
                 self._lookups[key] = (e.gains, e.desired_state)
         return self._lookups[key]
 

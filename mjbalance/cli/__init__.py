@@ -21,7 +21,6 @@ SUBCOMMANDS: tuple[str, ...] = (
     "simulate",
     "bench",
     "optimize",
-    "burst",
     "late",
     "maxpush",
     "table1",

@@ -45,7 +45,7 @@ def csv_list(text: str) -> list[str]:
 
 
 def add_chain_table_args(parser: argparse.ArgumentParser) -> None:
-    """The arguments of a command that optimizes a chain of entries into a push table (``burst``, ``late``)."""
+    """The arguments of a command that optimizes a chain of entries into a push table (``late``)."""
     parser.add_argument("--model", required=True, help=f"one of {', '.join(C.MODEL_NAMES)}")
     parser.add_argument("--foot", default="pinned", help="pinned (default) or contact")
     parser.add_argument("--site", default="head")

@@ -50,13 +50,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "most on the range)",
     )
     p.add_argument(
-        "--burst-entries",
-        action="store_true",
-        help="online: during a burst use the table's burst entries (mjbalance.synthesis.burst) where it has them"
-        " (default: "
-        "--burst-as and the cap decide)",
-    )
-    p.add_argument(
         "--no-limit-guard",
         action="store_true",
         help="online: no joint-limit guard (controllers.LimitGuard) on top of the feedback",
@@ -87,7 +80,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="one_link: the ideal detector's false-alarm probability per decision for the detection-limited max "
         "(default %(default)s)",
     )
-    p.add_argument("--burst-as", default="constant", help="online: a burst looked up as constant (default) or impulse")
     p.add_argument("--horizon", type=positive_float, default=CompareConfig.horizon_s)
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -106,10 +98,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         horizon_s=args.horizon,
         seed=args.seed,
         noise_deg=args.noise_deg,
-        burst_as=args.burst_as,
         burst_constant_cap=args.burst_constant_cap,
         limit_margin_rad=args.limit_margin,
-        burst_entries=args.burst_entries,
         limit_guard=not args.no_limit_guard,
         predict_horizon_s=args.predict_horizon,
         late_entries=not args.no_late_entries,

@@ -19,7 +19,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--population", type=int, default=None, help="gain sets per generation (100)")
     p.add_argument("--seed", type=int, default=None, help="seed of the evolution (0)")
     p.add_argument("--no-limit-guard", action="store_true",
-                   help="cases without the online controller's joint-limit guard (controllers.LimitGuard)")  # fmt: skip
+                   help="cases without the online controller's joint-limit guard (feedback.LimitGuard)")  # fmt: skip
     p.add_argument("--retry-failed", action="store_true",
                    help="search again the forces whose entry in the file is not balanced (e.g. with another --seed "
                    "or more --generations); the new one is kept if balanced or cheaper")  # fmt: skip

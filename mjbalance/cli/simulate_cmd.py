@@ -6,7 +6,7 @@ import argparse
 
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import add_model_args, check_threads, model_from_args, positive_float
-from mjbalance.control.feedback import controller_names, make_controller
+from mjbalance.control.registry import controller_names, make_controller
 from mjbalance.core.pushes import parse_any_push
 from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.io import atomic_write_npz

@@ -1,25 +1,18 @@
-"""Controllers behind one small interface (``sim.Controller``), built by name.
+"""The paper's full-state feedback and what is added on top of it.
 
-- ``lqr``: the paper's baseline, LQR gains for upright standing, aimed at the paper's desired state for the push:
-  upright for an impulse, the leaning equilibrium for a constant push (paper Sec. 2.2, Fig. 8: the LQR trajectories
-  "move to the equilibrium state"); upright where the push is unknown, time-varying or has no equilibrium inside
-  the joint limits.
-- ``lqr_upright``: the same gains, always aimed upright.
-- ``table``: desired state and gains looked up in the push table for the (known) push (``mjbalance.control.table``).
-- ``online``: the push estimated online by the EKF, then looked up (``mjbalance.control.estimator``).
-
-``LimitGuard`` is a torque term a controller may add on top of its feedback: a one-sided spring-damper near the
-paper's state constraints (the online controller uses it, ``mjbalance.control.online``).
-
-Each builder takes the model and the push the case will see (the ``table`` controller reads it as an oracle; the
-``online`` one must not) and returns a batched controller for one case.
+- ``SwitchingFeedback``: tau = -K (x - x_d) whose gains and desired state change per case at a switch time; the
+  one switching controller of the package (LQR aimed at a constant push's equilibrium from the push's start, a
+  predicted candidate replaced once an impulse's end would be seen, the zero-push entry until a late entry acts).
+- ``LimitGuard``: a one-sided spring-damper near the paper's state constraints (the online controller adds it).
+- ``Guarded``: a batched controller with a ``LimitGuard``'s torques added.
+- ``lqr_controller`` and ``lqr_upright_controller``: the paper's LQR baseline (``control.registry`` builds every
+  controller by name).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -27,30 +20,39 @@ import numpy as np
 from mjbalance.core.lqr import solve_lqr
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import PushLike
-from mjbalance.core.sim import Controller, LinearFeedback, check_state
+from mjbalance.core.sim import Controller, LinearFeedback, check_gains, check_state
 from mjbalance.errors import MjBalanceError
 
 
 @dataclass
-class SwitchedTarget(LinearFeedback):
-    """The paper's feedback whose desired state switches from ``desired_state`` (upright) to ``after`` (the push's
-    equilibrium) when the push starts; the cost is measured from ``after``, the state the controller settles to."""
+class SwitchingFeedback(LinearFeedback):
+    """``LinearFeedback`` whose gains and desired state become ``gains_after`` and ``desired_after`` from
+    ``switch_s`` on (s, per case or one for all; ``np.inf``: never). ``gains_after`` None keeps the gains,
+    ``desired_after`` None keeps the desired state. The cost is measured from ``desired_after``, where the loop
+    settles once it switched."""
 
-    after: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    switch_time_s: float = 0.0
+    switch_s: np.ndarray | float = math.inf
+    gains_after: np.ndarray | None = None
+    desired_after: np.ndarray | None = None
 
     def reset(self, n_cases: int) -> None:
         super().reset(n_cases)
-        self.after = check_state(self.after, self.gains.shape[-2], n_cases, "desired state after the push starts")
+        n = self.gains.shape[-2]
+        after = self.gains if self.gains_after is None else self.gains_after
+        self.gains_after = check_gains(after, n, n_cases)
+        after = self.desired_state if self.desired_after is None else self.desired_after
+        self.desired_after = check_state(after, n, n_cases, "desired state after the switch")
+        self.switch_s = np.broadcast_to(np.asarray(self.switch_s, float), (n_cases,))
 
     def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        target = self.after if time_s >= self.switch_time_s - 1e-9 else self.desired_state
-        err = np.concatenate([q, qd], axis=1) - target
-        return -np.einsum("cij,cj->ci", self.gains, err)
+        after = time_s >= self.switch_s - 1e-9
+        k = np.where(after[:, None, None], self.gains_after, self.gains)
+        xd = np.where(after[:, None], self.desired_after, self.desired_state)
+        return -np.einsum("cij,cj->ci", k, np.concatenate([q, qd], axis=1) - xd)
 
     @property
     def cost_reference(self) -> np.ndarray:
-        return self.after
+        return self.desired_state if self.desired_after is None else self.desired_after
 
 
 @dataclass(frozen=True)
@@ -99,36 +101,10 @@ class Guarded:
         return self.inner.torques(time_s, q, qd) + self.guard.torques(q, qd, self.joint_range_rad)
 
 
-ControllerBuilder = Callable[..., Controller]
-_BUILDERS: dict[str, ControllerBuilder] = {}
-
-
-def register(name: str) -> Callable[[ControllerBuilder], ControllerBuilder]:
-    """Register a controller builder under a name (used by ``make_controller`` and the command line)."""
-
-    def deco(fn: ControllerBuilder) -> ControllerBuilder:
-        _BUILDERS[name] = fn
-        return fn
-
-    return deco
-
-
-def controller_names() -> tuple[str, ...]:
-    _load_optional()
-    return tuple(_BUILDERS)
-
-
-def make_controller(name: str, bm: BalanceModel, push: PushLike | None = None, **options: Any) -> Controller:
-    """Build the named controller for one case of ``bm`` under ``push``."""
-    _load_optional()
-    if name not in _BUILDERS:
-        raise MjBalanceError(f"unknown controller {name!r}; valid: {', '.join(_BUILDERS)}")
-    return _BUILDERS[name](bm, push, **options)
-
-
-@register("lqr")
 def lqr_controller(bm: BalanceModel, push: PushLike | None = None, **_: Any) -> Controller:
-    """LQR gains aimed at the paper's desired state for ``push`` (the equilibrium for a constant push)."""
+    """LQR gains for upright standing aimed at the paper's desired state for ``push``: upright, and from a constant
+    push's start its equilibrium (paper Sec. 2.2, Fig. 8: the LQR trajectories "move to the equilibrium state");
+    upright where the push is unknown, time-varying or has no equilibrium inside the joint limits."""
     from mjbalance.core.equilibrium import NoEquilibriumError, desired_state
     from mjbalance.core.pushes import Push
 
@@ -136,25 +112,12 @@ def lqr_controller(bm: BalanceModel, push: PushLike | None = None, **_: Any) -> 
     gains = solve_lqr(bm).gains
     if isinstance(push, Push) and push.kind == "constant" and push.size > 0:
         try:
-            return SwitchedTarget(gains, upright, desired_state(bm, push), push.start_s)
+            return SwitchingFeedback(gains, upright, push.start_s, desired_after=desired_state(bm, push))
         except NoEquilibriumError:
             pass
     return LinearFeedback(gains=gains, desired_state=upright)
 
 
-@register("lqr_upright")
 def lqr_upright_controller(bm: BalanceModel, push: PushLike | None = None, **_: Any) -> Controller:
     """LQR for standing upright, whatever the push."""
     return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=np.zeros(2 * bm.n_joints))
-
-
-def _load_optional() -> None:
-    """Import the modules that register further controllers (table, online) if they are present."""
-    import importlib
-
-    for module in ("mjbalance.control.table", "mjbalance.control.online"):
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name != module:
-                raise

@@ -16,14 +16,14 @@ All candidates x hypotheses are one batched ``sim.simulate`` call. ``online.Onli
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from mjbalance.control.feedback import Guarded, LimitGuard
+from mjbalance.control.feedback import Guarded, LimitGuard, SwitchingFeedback
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
-from mjbalance.core.sim import LinearFeedback, SimConfig, check_gains, check_state, simulate
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
 
 
@@ -46,29 +46,6 @@ class Hypothesis:
     rest_state: np.ndarray
     switch_s: float | None = None
     switch_to: Candidate | None = None
-
-
-@dataclass
-class SwitchingFeedback(LinearFeedback):
-    """``LinearFeedback`` whose gains and desired state are replaced per case at ``switch_s`` (``np.inf``: never) by
-    ``gains_after`` and ``desired_after``."""
-
-    switch_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    gains_after: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    desired_after: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
-    def reset(self, n_cases: int) -> None:
-        super().reset(n_cases)
-        n = self.gains.shape[-2]
-        self.gains_after = check_gains(self.gains_after, n, n_cases)
-        self.desired_after = check_state(self.desired_after, n, n_cases, "desired state after the switch")
-        self.switch_s = np.broadcast_to(np.asarray(self.switch_s, float), (n_cases,))
-
-    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        after = time_s >= self.switch_s - 1e-9
-        k = np.where(after[:, None, None], self.gains_after, self.gains)
-        xd = np.where(after[:, None], self.desired_after, self.desired_state)
-        return -np.einsum("cij,cj->ci", k, np.concatenate([q, qd], axis=1) - xd)
 
 
 @dataclass(frozen=True)

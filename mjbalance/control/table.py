@@ -10,7 +10,6 @@ File layout (``SCHEMA_VERSION`` 1)::
      "chains": {"pinned/impulse/head/+1": {"done", "lqr_max", "stiff_lqr_max", "largest_balanced",
                                            "smallest_failed", "stop_reason", "attempts", "settings",
                                            "extensions"}},
-     "bursts": {"pinned/head/+1": {"entries": [...], "settings"}},  # optional: mjbalance.synthesis.burst
      "late": {"pinned/head/+1": {"entries": [...], "settings"}},    # optional: mjbalance.synthesis.late
      "checksum": "<sha256 of everything else>"}
 
@@ -26,6 +25,13 @@ function of the force, so this is exact to second order, while gains, which do n
 separately optimized entries, are not interpolated. A push above the largest entry raises ``TableError`` naming
 the table's frontier; no silent extrapolation. A push height instead of a site picks the site with entries whose
 height above the ankle is nearest.
+
+**Another site** (``PushTable.at_nearest_site``): a push at a site without entries is looked up at the site with
+entries nearest in height, its size scaled to the same moment about the ankle (s h / h_near), the quantity the lean
+depends on (exact for a rigid link).
+
+Sections that this version no longer reads (the three_link table's ``bursts``) are kept as they are: the checksum
+covers them.
 """
 
 from __future__ import annotations
@@ -42,7 +48,6 @@ import mujoco
 import numpy as np
 
 from mjbalance import constants as C
-from mjbalance.control.feedback import register
 from mjbalance.core.models import FOOT_PRESETS, BalanceModel, load_model
 from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.sim import Controller, LinearFeedback
@@ -80,8 +85,8 @@ def chain_key(foot: str, kind: str, site: str, direction: int) -> str:
     return f"{foot}/{kind}/{site}/{direction:+d}"
 
 
-def burst_key(foot: str, site: str, direction: int) -> str:
-    """Key of a burst or late chain in the table's ``bursts`` or ``late`` section, e.g. ``pinned/head/+1``."""
+def late_key(foot: str, site: str, direction: int) -> str:
+    """Key of a late chain in the table's ``late`` section, e.g. ``pinned/head/+1``."""
     return f"{foot}/{site}/{int(direction):+d}"
 
 
@@ -169,10 +174,8 @@ class PushTable:
         self.path = path
         return path
 
-    # --- burst entries (``mjbalance.synthesis.burst``)
-    # ---------------------------------------------------------------------
     def _put_chain_entry(self, section: str, foot: str, site: str, direction: int, record: dict, settings: dict):
-        chain = self.doc.setdefault(section, {}).setdefault(burst_key(foot, site, direction), {"entries": []})
+        chain = self.doc.setdefault(section, {}).setdefault(late_key(foot, site, direction), {"entries": []})
         if chain.get("settings") not in (None, settings):
             record = dict(record, settings=settings)  # made otherwise than the chain: its own settings
         else:
@@ -182,31 +185,10 @@ class PushTable:
                                   key=lambda e: e["size"])  # fmt: skip
 
     def _chain_entries(self, section: str, foot: str, site: str, direction: int, balanced_only: bool) -> list[dict]:
-        chain = self.doc.get(section, {}).get(burst_key(foot, site, direction), {})
+        chain = self.doc.get(section, {}).get(late_key(foot, site, direction), {})
         return [e for e in chain.get("entries", []) if e.get("all_balanced") or not balanced_only]
 
-    def put_burst(self, foot: str, site: str, direction: int, record: dict, settings: dict) -> None:
-        """Add or replace the burst entry of the same size in the chain (foot, site, direction)."""
-        self._put_chain_entry("bursts", foot, site, direction, record, settings)
-
-    def finish_bursts(self, foot: str, site: str, direction: int, stop_reason: str | None) -> None:
-        chain = self.doc.setdefault("bursts", {}).setdefault(burst_key(foot, site, direction), {"entries": []})
-        chain["done"], chain["stop_reason"] = True, stop_reason
-
-    def burst_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:
-        """The burst entries of one chain by increasing force (only those whose cases all kept balance)."""
-        return self._chain_entries("bursts", foot, site, direction, balanced_only)
-
-    def burst_sites(self, foot: str) -> list[str]:
-        sites = set()
-        for key, chain in self.doc.get("bursts", {}).items():
-            f, s, _ = key.rsplit("/", 2)
-            if f == foot and any(e.get("all_balanced") for e in chain.get("entries", [])):
-                sites.add(s)
-        return sorted(sites)
-
-    # --- late entries (``mjbalance.synthesis.late``)
-    # ----------------------------------------------------------------------
+    # --- late entries (``mjbalance.synthesis.late``) ------------------------------------------------------------
     def put_late(self, foot: str, site: str, direction: int, record: dict, settings: dict) -> None:
         """Add or replace the late entry of the same force in the chain (foot, site, direction). The chain records the
         settings of its first entries; an entry made with other settings carries its own (``settings``)."""
@@ -214,11 +196,11 @@ class PushTable:
 
     def late_settings(self, foot: str, site: str, direction: int, size: float) -> dict:
         """The settings the late entry of ``size`` was made with: its own where it carries them, else its chain's."""
-        chain = self.doc.get("late", {}).get(burst_key(foot, site, direction), {})
+        chain = self.doc.get("late", {}).get(late_key(foot, site, direction), {})
         rounded = round(float(size), SIZE_DECIMALS)
         entry = next((e for e in chain.get("entries", []) if e["size"] == rounded), None)
         if entry is None:
-            raise TableError(f"no late entry of {size:g} N in {burst_key(foot, site, direction)}")
+            raise TableError(f"no late entry of {size:g} N in {late_key(foot, site, direction)}")
         return entry.get("settings") or chain["settings"]
 
     def late_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:
@@ -254,7 +236,30 @@ class PushTable:
         return sorted(es, key=lambda e: e["size"])
 
     def sites(self, foot: str, kind: str) -> list[str]:
+        """The sites with ``kind`` entries for ``foot`` (balanced or not), sorted by name."""
         return sorted({e["site"] for e in self.entries if e["foot"] == foot and e["kind"] == kind})
+
+    def nearest_site(self, bm: BalanceModel, kind: str, height_m: float, direction: int | None = None) -> str | None:
+        """The site with entries whose height above the ankle is nearest ``height_m`` (m); None if no site has any.
+
+        ``kind``: ``impulse`` or ``constant`` (the sites of ``sites``), or ``late`` (the model's sites with balanced
+        late entries toward ``direction``). Ties go to the first site in that order."""
+        foot = self.check_model(bm)
+        if kind == "late":
+            have = [s for s in bm.site_names if self.late_entries(foot, s, int(direction or 0))]
+        else:
+            have = self.sites(foot, kind)
+        return min(have, key=lambda s: abs(bm.site_height_m(s) - height_m)) if have else None
+
+    def at_nearest_site(
+        self, bm: BalanceModel, kind: str, size: float, site: str, direction: int | None = None
+    ) -> tuple[str, float] | None:
+        """Where a ``kind`` push of ``size`` at ``site`` is looked up (module docstring, *Another site*): the
+        nearest site with entries (``nearest_site``) and the size there with the same ankle moment, size h / h_near
+        (N or N.s, whatever ``size`` is in); None if no site has entries."""
+        height = bm.site_height_m(site)
+        near = self.nearest_site(bm, kind, height, direction)
+        return None if near is None else (near, size * height / bm.site_height_m(near))
 
     def frontier(self, foot: str, kind: str, site: str, direction: int) -> dict:
         """The largest size whose optimization kept every case balanced, and the smallest that did not (or None)."""
@@ -300,9 +305,9 @@ class PushTable:
         if site is None:
             if height_m is None:
                 raise TableError("lookup needs a site or a push height")
-            if not have_sites:
+            site = self.nearest_site(bm, kind, height_m)
+            if site is None:
                 raise TableError(f"table has no {kind} entries for {bm.name} ({foot})")
-            site = min(have_sites, key=lambda s: abs(bm.site_height_m(s) - height_m))
         if site not in have_sites:
             bm.push_point(site)  # unknown site: the model's message
             raise TableError(
@@ -397,7 +402,6 @@ def cached_table(model: str, path: str | Path | None = None) -> PushTable:
     return _cached_table(model, str(p), mtime)
 
 
-@register("table")
 def table_controller(bm: BalanceModel, push: Any = None, table: str | Path | PushTable | None = None,
                      **_: Any) -> Controller:  # fmt: skip
     """The paper's controller with the gains and desired state the push table gives for this (known) push."""

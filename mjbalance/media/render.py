@@ -595,7 +595,7 @@ def simulate_for_video(
     ``controller`` is a registered name (built for this push) or a ready ``sim.Controller``. The verdict (``failed``,
     ``fail_time_s``, ``fail_reason``) is the simulator's first failure, as everywhere else.
     """
-    from mjbalance.control.feedback import make_controller
+    from mjbalance.control.registry import make_controller
     from mjbalance.core.sim import SimConfig, simulate
 
     ctrl = make_controller(controller, bm, push, **controller_options) if isinstance(controller, str) else controller

@@ -1,40 +1,35 @@
 """Late entries: constant-push gains for a push that the controller sees late.
 
 The table's constant entries (``mjbalance.synthesis.optimize``) are optimized, as in the paper, for a push known from
-its first
-instant: every case starts at rest and the entry acts from t = 0. The online controller (``mjbalance.control.online``)
-cannot
-do that: it keeps the zero-push entry until the estimator has told the push from encoder noise (0.03-0.1 s at the
-head, 0.1 degree encoders), and near the constant frontier the table's entries do not survive that delay (measured in
-the ``online`` module docstring, *A late start near the constant frontier*: two_link, with the true state and push,
-the zero-push entry for 0.02 s and then the entry at 54-60 N falls). A **late entry** for force F is one gain set
-optimized for that start (our addition; the paper's Fig. 2 does not say what a push seen late gets):
+its first instant: every case starts at rest and the entry acts from t = 0. The online controller
+(``mjbalance.control.online``) cannot do that: it keeps the zero-push entry until the estimator has told the push
+from encoder noise (0.03-0.1 s at the head, 0.1 degree encoders), and near the constant frontier the table's entries
+do not survive that delay. A **late entry** for force F is one gain set optimized for that start (our addition; the
+paper's Fig. 2 does not say what a push seen late gets):
 
 - **Cases.** The constant push F at ``site`` from t = 0, the robot upright at rest; until each of
   ``start_delays_s`` the table's zero-push entry acts (the smallest impulse entry at the head, upright: what the online
   controller applies before it sees a push), after it the late entry's gains with the desired state whose closed loop
   rests at the least-effort posture ``margin_rad`` inside every joint range under F (``equilibrium.rest_desired_state``,
-  the online controller's rest target). Every case on the true state (the estimator's noise is not modelled here).
-- **Joint-limit guard.** ``limit_guard`` (default ``controllers.LimitGuard()``, the online controller's) is added to
-  the torques throughout, before and after the switch, as the online controller adds it. Without it a push to the
-  left bends three_link's and four_link's knee past its stop under the zero-push entry within 0.04-0.06 s (28-38 N at
-  the head), before any late entry acts; with it the zero-push entry holds them 0.3-0.9 s. Chains recorded without the
-  setting were made without the guard.
-- **Cost** as ``mjbalance.synthesis.optimize``: the paper's cost measured from that desired state plus the fall penalty
-per
-  failed case (``optimize.penalized_case_costs``). The simulation is the max-push rule's own
-  (``maxpush.verify_config``: ``horizon_s``, at rest over its last 0.5 s), so "balanced" during the search is the
+  the online controller's rest target); one ``feedback.SwitchingFeedback``. Every case on the true state (the
+  estimator's noise is not modelled here).
+- **Joint-limit guard.** ``limit_guard`` (default ``feedback.LimitGuard()``, the online controller's) is added to the
+  torques throughout, before and after the switch, as the online controller adds it: without it a push to the left
+  bends three_link's and four_link's knee past its stop under the zero-push entry before any late entry acts. Chains
+  recorded without the setting were made without the guard.
+- **Cost** as ``mjbalance.synthesis.optimize``: the paper's cost measured from that desired state plus the fall
+  penalty per failed case (``optimize.penalized_case_costs``). The simulation is the max-push rule's own
+  (``recovery.verify_config``: ``horizon_s``, at rest over its last 0.5 s), so "balanced" during the search is the
   verified result.
 - **Optimizer.** SciPy's ``differential_evolution`` (vectorized: one generation is one batched simulation), its first
   population around the cheapest start (the table's constant entry at or above F, and the previous late entry of the
   chain), stopped as soon as the best set keeps every case balanced. The delays make the cost a plateau of fall
-  penalties where SLSQP's finite differences find no slope (measured: the table's 55 N entry, two_link, falls in all
-  late cases); a population crosses it.
+  penalties where SLSQP's finite differences find no slope; a population crosses it.
 
 Entries live in the push table's ``late`` section (``PushTable.put_late``), keyed by foot, site and direction, each
-with its force, gains, desired state and search record. The online controller adds the balanced ones at or above
-``online.PREDICT_FLOOR`` x the estimate to its predicted choice's candidates (``OnlineConfig.late_entries``); the
-oracle and ``mjbalance table1`` never use them.
+with its force, gains, desired state and search record. The online controller adds the balanced ones to its
+predicted choice's candidates (``OnlineConfig.late_entries``); the oracle and ``mjbalance table1`` never use them.
+Measurements: ``docs/notes/2026-12-18-online-controller-findings.md``.
 """
 
 from __future__ import annotations
@@ -49,13 +44,12 @@ import numpy as np
 import scipy.optimize
 
 from mjbalance import constants as C
-from mjbalance.control.feedback import Guarded, LimitGuard
+from mjbalance.control.feedback import Guarded, LimitGuard, SwitchingFeedback
 from mjbalance.core.equilibrium import rest_desired_state
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import simulate
 from mjbalance.errors import MjBalanceError, TableError
-from mjbalance.synthesis.burst import BurstSwitch
 from mjbalance.synthesis.optimize import gain_scale, penalized_case_costs
 
 
@@ -77,7 +71,7 @@ class LateConfig:
 
     def __post_init__(self) -> None:
         if self.limit_guard is not None and not isinstance(self.limit_guard, LimitGuard):
-            raise MjBalanceError(f"late limit_guard must be a controllers.LimitGuard or None, got {self.limit_guard!r}")
+            raise MjBalanceError(f"late limit_guard must be a feedback.LimitGuard or None, got {self.limit_guard!r}")
         d = self.start_delays_s
         if isinstance(d, str) or not d or any(not (math.isfinite(x) and 0 <= x < 1) for x in d):
             raise MjBalanceError(f"late start_delays_s must be delays in [0, 1) s, got {d!r}")
@@ -135,13 +129,13 @@ class _Search:
         x = rest_desired_state(self.bm, gains, c.push.direction * c.push.size, c.push.location, self.config.margin_rad)
         return np.zeros(2 * self.bm.n_joints) if x is None else x
 
-    def controller(self, gains: np.ndarray) -> tuple[BurstSwitch | Guarded, np.ndarray]:
+    def controller(self, gains: np.ndarray) -> tuple[SwitchingFeedback | Guarded, np.ndarray]:
         """(the batched controller of every gain set (m, n, 2n) x every delay, the desired state of each case)."""
         c, d = self.cases, len(self.cases.delays_s)
         post = np.repeat(gains, d, axis=0)
         post_x = np.repeat(np.stack([self.desired(k) for k in gains]), d, axis=0)
-        ctl = BurstSwitch(np.broadcast_to(c.zero_gains, post.shape), np.broadcast_to(c.zero_desired, post_x.shape),
-                          np.tile(c.delays_s, len(gains)), post, post_x)  # fmt: skip
+        zero_k, zero_x = np.broadcast_to(c.zero_gains, post.shape), np.broadcast_to(c.zero_desired, post_x.shape)
+        ctl = SwitchingFeedback(zero_k, zero_x, np.tile(c.delays_s, len(gains)), post, post_x)
         if self.config.limit_guard is None:
             return ctl, post_x
         return Guarded(ctl, self.config.limit_guard, self.bm.joint_range_rad), post_x
