@@ -18,21 +18,21 @@ from __future__ import annotations
 
 import functools
 import inspect
-import os
 from collections.abc import Callable
 from typing import Any
 
+from mjbalance.media.render import default_mujoco_gl
+
 # Headless by default: dm_control picks its OpenGL backend at import (GLFW needs a display); the user's choice wins.
-# (``mjbalance.media.render`` itself falls back from EGL to OSMesa when it is imported first.)
-os.environ.setdefault("MUJOCO_GL", "egl")
+default_mujoco_gl()
 
 from dm_control.rl import control  # noqa: E402
-from dm_control.utils import containers
+from dm_control.utils import containers  # noqa: E402
 
-from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES
-from mjbalance.errors import MjBalanceError
+from mjbalance.constants import FOOT_VARIANTS, MODEL_NAMES  # noqa: E402
+from mjbalance.errors import MjBalanceError  # noqa: E402
 
-from .balance import (
+from .balance import (  # noqa: E402
     CONTROL_TIMESTEP_S,
     DEFAULT_STAND_LEAN_RAD,
     DEFAULT_START_RANGE_S,

@@ -8,8 +8,9 @@ keyframe of the contact foot is the same), one ``BalanceTask`` per episode kind:
 - ``constant``: a constant push from a start time on;
 - ``varying``: a time-varying push (``PushProfile``): a random piecewise-linear force.
 
-A push enters through ``xfrc_applied`` with the moment that puts the force at its point (the rule of
-``mjbalance.core.sim``), as the mean force over each control period, so the delivered impulse is exact.
+A push enters through ``xfrc_applied`` with the moment that puts the force at its point
+(``mjbalance.core.pushes.horizontal_push_wrench``, as in ``mjbalance.core.sim``), as the mean force over each control
+period, so the delivered impulse is exact.
 
 Reward. The paper's per-step cost (eq. 3/6/9) is ``L = T (|x - x_ref|^2 + 0.02 |tau|^2)`` with T = 0.01 s, x = (q,
 qdot) at the start of the step, tau the applied (clipped) torque and x_ref upright. The reward of that step is
@@ -19,18 +20,21 @@ qdot) at the start of the step, tau the applied (clipped) torque and x_ref uprig
 so full torque on every joint at zero state error earns 1 - 1/REWARD_COST_SPAN = 0.5, upright at rest with no torque
 earns 1, and r is affine in L wherever it is not clipped: the return of an episode that runs to its time limit is
 ``N - J / L_ref`` with J the paper's summed cost, so maximizing the return minimizes the paper's cost. A fall ends
-the episode with discount 0 (the rules of ``mjbalance.core.sim``: a joint leaves its range, a body geom touches the
-floor,
-or the foot pitches past ``sim.FOOT_TIP_RAD``). Errors are measured from upright for every task; the paper measures
+the episode with discount 0, by the rules of ``mjbalance.core.sim.failure_reasons``: the state diverged, a joint left
+its range, a body geom touched the floor, the foot pitched past ``sim.FOOT_TIP_RAD``, or MuJoCo raised another
+warning. MuJoCo's warnings end the episode as a failure (``diverged`` or ``mujoco_warning:<KIND>``) instead of
+dm_control's ``PhysicsError``: on a bad acceleration MuJoCo resets the data, so the episode must end there, and a
+push-recovery experiment records it as a fall. Errors are measured from upright for every task; the paper measures
 the constant-push cost from the push's equilibrium posture instead, which this reward does not use.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,9 +47,10 @@ from dm_control.suite import base
 
 from mjbalance import constants as C
 from mjbalance import paper
+from mjbalance.contact.readouts import floor_contacts
 from mjbalance.core.models import BalanceModel, load_model
-from mjbalance.core.pushes import Push, PushLike, PushProfile
-from mjbalance.core.sim import FOOT_TIP_RAD
+from mjbalance.core.pushes import Push, PushLike, PushProfile, horizontal_push_wrench
+from mjbalance.core.sim import WARNING_NAMES, failure_reasons
 from mjbalance.errors import MjBalanceError
 
 CONTROL_TIMESTEP_S = C.CONTROL_PERIOD_S
@@ -189,6 +194,15 @@ class Physics(mujoco.Physics):
         self._floor_z = float(m.geom_pos[m.geom(C.FLOOR_GEOM).id][2])
         self._points: dict[str, tuple[int, np.ndarray]] = {}
 
+    @contextlib.contextmanager
+    def check_invalid_state(self) -> Iterator[None]:
+        """No ``PhysicsError``: MuJoCo's warnings are counted in ``data.warning`` and ``failure`` reports them."""
+        yield
+
+    def warning_counts(self) -> dict[str, int]:
+        """MuJoCo's warnings since the last reset (the episode's), by kind (``{}`` for none)."""
+        return {WARNING_NAMES[i]: int(n) for i, n in enumerate(self.data.warning.number) if n}
+
     def copy(self, share_model: bool = False) -> Physics:
         new = super().copy(share_model)
         new._attach(self._bm)
@@ -277,13 +291,14 @@ class Physics(mujoco.Physics):
     def center_of_pressure(self) -> np.ndarray:
         """(3,) world position of the centre of pressure on the floor; the point under the ankle when unloaded.
 
-        Contact foot: the sensor's force-weighted contact point. Pinned foot: the point on the floor where the
-        ground force of ``ground_force`` would have no pitch moment (where the CoP of a flat foot would be).
+        Contact foot: ``mjbalance.contact.readouts.floor_contacts`` (the sole-floor contacts weighted by normal
+        force). Pinned foot: the point on the floor where the ground force of ``ground_force`` would have no pitch
+        moment (where the CoP of a flat foot would be).
         """
         if self._pitch_adr is not None:
-            s = self._foot_sensor
-            if self.data.sensordata[s] > 0:
-                return self.data.sensordata[s + 7 : s + 10].copy()
+            floor = floor_contacts(self.model.ptr, self.data.ptr)
+            if floor.n_contacts > 0:
+                return floor.cop_world_m
             under = self.ankle_position()
             under[2] = self._floor_z
             return under
@@ -325,33 +340,29 @@ class Physics(mujoco.Physics):
     def apply_push(self, force_n: float, location: str) -> None:
         """Put a horizontal force at a point into ``xfrc_applied`` (all other bodies' entries cleared).
 
-        ``xfrc_applied`` acts at the body's CoM, so the moment (r - xipos) x F moves the force to its point (the
-        rule of ``mjbalance.core.sim``). It persists over the following physics steps.
+        ``xfrc_applied`` acts at the body's CoM, so the moment (p - xipos) x F moves the force to its point
+        (``horizontal_push_wrench``). It persists over the following physics steps.
         """
         xfrc = self.data.xfrc_applied
         xfrc[:] = 0.0
         if force_n == 0.0:
             return
         body, _ = self._point(location)
-        r = self.push_point_world(location) - self.data.xipos[body]
-        xfrc[body, 0] = force_n
-        xfrc[body, 4] = r[2] * force_n
-        xfrc[body, 5] = -r[1] * force_n
+        xfrc[body] = horizontal_push_wrench(force_n, self.push_point_world(location), self.data.xipos[body])
 
     def failure(self) -> str | None:
-        """Why the robot has fallen (the reasons and order of ``mjbalance.core.sim``), or None while it stands."""
-        q, qd = self.joint_angles(), self.joint_velocities()
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
-            return "diverged"
-        rng = self._bm.joint_range_rad
-        out = (q < rng[:, 0]) | (q > rng[:, 1])
-        if out.any():
-            return f"joint_limit:{self._bm.joint_names[int(np.argmax(out))]}"
-        if self.body_touches_floor():
-            return "body_touched_floor"
-        if abs(self.foot_pitch()) > FOOT_TIP_RAD:
-            return "foot_tipped"
-        return None
+        """Why the robot has fallen (``mjbalance.core.sim.failure_reasons``, with the warnings since the last reset),
+        or None while it stands."""
+        pitch = None if self._pitch_adr is None else np.array([self.foot_pitch()])
+        (reason,) = failure_reasons(
+            self._bm,
+            self.joint_angles()[None],
+            self.joint_velocities()[None],
+            np.array([self.body_touches_floor()]),
+            pitch,
+            np.asarray(self.data.warning.number)[None],
+        )
+        return reason or None
 
 
 def step_cost(error: np.ndarray, tau: np.ndarray) -> float:

@@ -13,7 +13,7 @@ oracle, the ``online`` one must not), then feeds it the observed joint angles an
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import dm_env
@@ -99,6 +99,7 @@ class Episode:
         observations: the observation dicts, the first one included (steps + 1).
         actions: the actions taken.
         fail_reason: why the robot fell (``mjbalance.core.sim``'s reasons), None if it stood to the time limit.
+        mujoco_warnings: the MuJoCo warnings the episode raised, by kind (``{}`` for none).
     """
 
     rewards: np.ndarray
@@ -106,6 +107,7 @@ class Episode:
     observations: list[dict[str, np.ndarray]]
     actions: np.ndarray
     fail_reason: str | None
+    mujoco_warnings: dict[str, int] = field(default_factory=dict)
 
     @property
     def fell(self) -> bool:
@@ -141,4 +143,5 @@ def run_episode(env: control.Environment, policy: Any, max_steps: int | None = N
         observations=observations,
         actions=np.asarray(actions, dtype=float).reshape(len(actions), -1),
         fail_reason=getattr(task, "fail_reason", None),
+        mujoco_warnings=env.physics.warning_counts() if hasattr(env.physics, "warning_counts") else {},
     )

@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjbalance.core.pushes import Push, PushProfile, parse_push
+from mjbalance.core.pushes import Push, PushProfile, horizontal_push_wrench, parse_push, point_force_wrench
 from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
 
@@ -103,3 +103,61 @@ def test_unknown_push_location_lists_valid_names(model_cache):
         bm.push_point("shin+0.2")
     with pytest.raises(MjBalanceError, match="is not a number of metres"):
         bm.push_point("torso+up")
+
+
+def _old_wrench(f: np.ndarray, point: np.ndarray, com: np.ndarray) -> np.ndarray:
+    """The formula sim, contact.readouts and tasks each wrote before sharing ``horizontal_push_wrench``."""
+    out = np.zeros((len(f), 6))
+    r = point - com
+    out[:, 0] = f
+    out[:, 4] = r[:, 2] * f
+    out[:, 5] = -r[:, 1] * f
+    return out
+
+
+def test_push_wrench_is_bit_identical_to_the_former_formula():
+    rng = np.random.default_rng(7)
+    f = rng.normal(0.0, 100.0, 500)
+    point, com = rng.normal(0.0, 1.0, (500, 3)), rng.normal(0.0, 1.0, (500, 3))
+    new = horizontal_push_wrench(f, point, com)
+    old = _old_wrench(f, point, com)
+    assert new.shape == (500, 6)
+    np.testing.assert_array_equal(new.view(np.uint64), old.view(np.uint64))  # every bit, signs of zeros included
+    one = horizontal_push_wrench(f[3], point[3], com[3])
+    np.testing.assert_array_equal(one.view(np.uint64), old[3].view(np.uint64))
+    # the general form is [F, (p - c) x F]
+    force = rng.normal(0.0, 10.0, (500, 3))
+    np.testing.assert_allclose(point_force_wrench(force, point, com)[:, 3:], np.cross(point - com, force), rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("name", "location"), [("one_link", "head"), ("three_link", "thigh+0.1"), ("four_link", "arm+0.2")]
+)
+def test_push_wrench_acts_as_mj_apply_ft_at_the_point(name, location, model_cache):
+    """The wrench at the CoM gives the generalized force that ``mj_applyFT`` gives for the force at the point, both
+    directly and through ``xfrc_applied`` in ``mj_forward`` (at a bent, moving state)."""
+    bm = model_cache(name, "contact")
+    m = bm.model
+    rng = np.random.default_rng(1)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
+    d.qpos[bm.qpos_adr] = rng.uniform(-0.1, 0.1, bm.n_joints)
+    d.qvel[bm.dof_adr] = rng.uniform(-0.5, 0.5, bm.n_joints)
+    mujoco.mj_forward(m, d)
+    body, local = bm.push_point(location)
+    point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ local
+    force = np.array([37.5, 0.0, 0.0])
+    wrench = horizontal_push_wrench(force[0], point, d.xipos[body])
+    at_point, at_com = np.zeros(m.nv), np.zeros(m.nv)
+    mujoco.mj_applyFT(m, d, force, np.zeros(3), point, body, at_point)
+    mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], d.xipos[body], body, at_com)
+    np.testing.assert_allclose(at_com, at_point, rtol=1e-12, atol=1e-12)
+    assert np.abs(at_point).max() > 1.0
+
+    d2 = mujoco.MjData(m)
+    d2.qpos[:], d2.qvel[:] = d.qpos, d.qvel
+    d.xfrc_applied[body] = wrench
+    d2.qfrc_applied[:] = at_point
+    mujoco.mj_forward(m, d)
+    mujoco.mj_forward(m, d2)
+    np.testing.assert_allclose(d.qacc, d2.qacc, rtol=1e-9, atol=1e-9)

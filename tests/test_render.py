@@ -186,7 +186,7 @@ def test_broken_egl_falls_back_or_says_what_to_install():
     back to another backend that draws, or raises one line naming the packages (run in a fresh process, since the
     backend is chosen once per process)."""
     code = (
-        "from mjbalance import render\n"
+        "from mjbalance.media import render\n"
         "from mjbalance.errors import MjBalanceError\n"
         "try:\n"
         "    name = render.gl_backend()\n"
@@ -244,3 +244,57 @@ def test_video_command(tmp_path, capsys):
     assert "give --push" in capsys.readouterr().err
     assert main(["video", "--model", "one_link", "--push", "impulse:5@nose", "--out", str(out)]) == 2
     assert "valid: head" in capsys.readouterr().err
+
+
+def test_replayed_cop_is_the_contact_list_cop(one_link, recorded):
+    """The CoP a replayed frame shows is ``replay_contacts``'s (the contact list), at every state sample; none for
+    the pinned foot or for a pushed case whose push is not given (it could not be replayed)."""
+    from mjbalance.contact.readouts import replay_contacts
+
+    push, result = recorded
+    cop = render._replayed_cop(one_link, result, 0, push)
+    replay = replay_contacts(one_link, result, [push], 0)
+    assert cop.shape == (len(result.time_s), 3)
+    on = replay.n_contacts > 0
+    assert on.all()
+    np.testing.assert_array_equal(cop[:, [0, 2]], replay.cop_world_m)
+    # and within a millimetre of the CoP the simulator records (the sensor's pos corrected by its moment)
+    assert np.abs(cop[:, 0] - result.cop[0, :, 0]).max() < 1e-3
+    assert render._replayed_cop(one_link, result, 0, None) is None
+    pinned = load_model("one_link", foot="pinned")
+    res_p = simulate(pinned, make_controller("lqr", pinned, push), [push], config=SimConfig(horizon_s=0.1, nthread=1))
+    assert render._replayed_cop(pinned, res_p, 0, push) is None
+
+
+def test_replay_goes_past_a_failure_only_when_the_case_kept_stepping(one_link):
+    """A video's simulation goes on after the fall (``stopped_on_failure`` False): its CoP is replayed to the end,
+    bit for bit the batch's state; a result that stopped the case keeps the CoP of the failure."""
+    from mjbalance.contact.readouts import replay_contacts
+
+    push = Push("impulse", 30.0, 1, "head", start_s=0.05)
+    going = render.simulate_for_video(one_link, "lqr", push, horizon_s=0.6)
+    assert going.failed[0] and not going.stopped_on_failure
+    replay = replay_contacts(one_link, going, [push], 0, past_failure=True)
+    k = len(going.time_s) - 1
+    np.testing.assert_array_equal(replay.qpos[k, one_link.qpos_adr], going.q[0, k])
+    stopped = simulate(one_link, make_controller("lqr", one_link, push), [push], config=SimConfig(horizon_s=0.6))
+    assert stopped.failed[0] and stopped.stopped_on_failure
+
+
+@pytest.mark.parametrize(("user", "expected"), [(None, "egl"), ("osmesa", "osmesa")])
+def test_mujoco_gl_default_is_set_once_for_renderer_and_tasks(user, expected):
+    """``default_mujoco_gl`` is the one place: importing the tasks (before dm_control) sets EGL unless the user chose;
+    the renderer still knows whether the user chose (its OSMesa fallback depends on it)."""
+    code = (
+        "import os\n"
+        "import mjbalance.tasks\n"
+        "import dm_control._render as r\n"
+        "from mjbalance.media import render\n"
+        "print(os.environ['MUJOCO_GL'], r.BACKEND, render.default_mujoco_gl())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    if user:
+        env["MUJOCO_GL"] = user
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [expected, expected, str(user)]

@@ -297,6 +297,45 @@ def test_contact_foot_at_rest_carries_the_weight_under_the_ankle(model):
     np.testing.assert_allclose(env.physics.center_of_mass()[0], 0.0, atol=1e-9)
 
 
+@pytest.mark.parametrize("model", ["two_link", "four_link"])
+def test_cop_is_the_readouts_cop_at_a_lean_under_a_push(model):
+    """Leaning, pushed and driven by random torques: the task's CoP is ``contact.readouts.floor_contacts``'s (on a
+    fresh copy of the state), the net ground moment about it has no pitch part, and it agrees with the
+    ``foot_floor`` sensor's own correction pos_x - torque_y / F_z."""
+    from mjbalance.contact.readouts import floor_contacts
+
+    env = tasks.load(model, "impulse", task_kwargs={"random": 3, "size": 6.0, "direction": 1, "start_s": 0.0,
+                                                    "initial_angle_rad": 0.05})  # fmt: skip
+    env.reset()
+    rng = np.random.RandomState(0)
+    limit = env.physics.balance_model.torque_limit_nm
+    for _ in range(8):
+        env.step(rng.uniform(-0.4, 0.4) * limit)
+    physics = env.physics
+    m, d = physics.model.ptr, physics.data.ptr
+    assert np.abs(d.xfrc_applied).max() > 0 and np.abs(physics.joint_angles()).max() > 1e-3
+    cop = physics.center_of_pressure()
+    fresh = mujoco.MjData(m)
+    fresh.qpos[:], fresh.qvel[:], fresh.ctrl[:] = d.qpos, d.qvel, d.ctrl
+    fresh.xfrc_applied[:], fresh.qacc_warmstart[:] = d.xfrc_applied, d.qacc_warmstart
+    mujoco.mj_forward(m, fresh)
+    np.testing.assert_allclose(cop, floor_contacts(m, fresh).cop_world_m, rtol=0, atol=1e-12)
+    # the pitch moment of every contact force about the CoP vanishes
+    f6, moment, fz = np.zeros(6), np.zeros(3), 0.0
+    sole = m.geom("sole").id
+    for i in range(d.ncon):
+        con = d.contact[i]
+        mujoco.mj_contactForce(m, d, i, f6)
+        w = con.frame.reshape(3, 3).T @ f6[:3] * (-1.0 if con.geom[0] == sole else 1.0)
+        moment += np.cross(con.pos - cop, w)
+        fz += w[2]
+    assert physics.contact_count() >= 2 and fz > 0
+    assert abs(moment[1]) / fz < 1e-5
+    s = physics.balance_model.sensor_slice("foot_floor").start
+    sd = d.sensordata
+    assert cop[0] == pytest.approx(sd[s + 7] - sd[s + 5] / sd[s + 3], abs=1e-4)
+
+
 # --- the same physics as mjbalance.core.sim
 # ----------------------------------------------------------------------------
 

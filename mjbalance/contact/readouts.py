@@ -1,8 +1,9 @@
 """Contact read-outs of the real foot, per control step: where the ground pushes and whether the foot stays put.
 
-Everything here is read from a ``SimResult`` recorded with ``record=True`` (the foot's planar pose and the
-``foot_floor`` contact sensor, whose ``pos`` is the force-weighted contact point, i.e. the centre of pressure), or
-from MuJoCo's own contact list when a case is replayed with a plain ``MjData`` (``replay_contacts``).
+Everything here is read from a ``SimResult`` recorded with ``record=True`` (the foot's planar pose, the torques and
+the ``foot_floor`` contact sensor), or from MuJoCo's own contact list when a case is replayed with a plain ``MjData``
+(``replay_contacts``). The centre of pressure is ``floor_contacts``'s, from the contact list: the one CoP function,
+which the dm_control tasks and the renderer use too.
 
 Conventions (the foot's planar root joints; see ``models``): the foot body's origin is the ankle, at
 ``(root_x, 0, ankle_height + root_z)``; its pitch turns about -y, so a positive pitch lifts the toe. Positions along
@@ -33,7 +34,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.core.models import BalanceModel
-from mjbalance.core.pushes import PushLike
+from mjbalance.core.pushes import PushLike, horizontal_push_wrench
 from mjbalance.core.sim import SimResult, push_schedule
 from mjbalance.errors import MjBalanceError
 
@@ -195,12 +196,14 @@ class ReplayedContacts:
 
 
 def replay_contacts(
-    bm: BalanceModel, result: SimResult, pushes: Sequence[PushLike | None], case: int
+    bm: BalanceModel, result: SimResult, pushes: Sequence[PushLike | None], case: int, past_failure: bool = False
 ) -> ReplayedContacts:
     """Replay one recorded case (its torques and its push) on a plain ``MjData`` and read ``data.contact``.
 
     The replay applies the recorded torques with the simulator's zero-order hold and its push schedule, so the
-    state follows the batch's bit for bit; it stops where the case failed (later samples repeat the last one).
+    state follows the batch's bit for bit; it stops where the case failed (later samples repeat the last one), or
+    with ``past_failure`` goes on to the end (for a result whose failed cases kept stepping,
+    ``SimResult.stopped_on_failure`` False). The read-outs are ``floor_contacts``'s.
     """
     if result.tau is None or result.q is None or result.qd is None:
         raise MjBalanceError("replay needs a result simulated with SimConfig(record=True)")
@@ -213,38 +216,19 @@ def replay_contacts(
     n_steps = result.tau.shape[1]
     substeps = round(C.CONTROL_PERIOD_S / m.opt.timestep)
     force, body, point = push_schedule(bm, [pushes[case]], n_steps)
-    floor, sole = m.geom(C.FLOOR_GEOM).id, bm.sole_geom_id
     count = np.zeros(n_steps + 1, dtype=int)
     pen = np.zeros(n_steps + 1)
     cop = np.full((n_steps + 1, 2), np.nan)
     grf = np.zeros((n_steps + 1, 2))
     qpos = np.zeros((n_steps + 1, m.nq))
     last = n_steps
-    if result.failed[case]:
+    if result.failed[case] and not past_failure:
         last = min(n_steps, round(result.fail_time_s[case] / C.CONTROL_PERIOD_S))
-    f6 = np.zeros(6)
     for k in range(n_steps + 1):
         qpos[k] = d.qpos
-        fn_sum, deepest = 0.0, 0.0
-        weighted = np.zeros(2)
-        for i in range(d.ncon):
-            con = d.contact[i]
-            if {int(con.geom[0]), int(con.geom[1])} != {floor, sole}:
-                continue
-            mujoco.mj_contactForce(m, d, i, f6)
-            if f6[0] <= 0:
-                continue
-            world = con.frame.reshape(3, 3).T @ f6[:3]
-            if int(con.geom[0]) == sole:  # mj_contactForce gives the force on geom2
-                world = -world
-            count[k] += 1
-            deepest = max(deepest, -float(con.dist))
-            fn_sum += f6[0]
-            weighted += f6[0] * con.pos[[0, 2]]
-            grf[k] += world[[0, 2]]
-        pen[k] = deepest
-        if fn_sum > 0:
-            cop[k] = weighted / fn_sum
+        floor = floor_contacts(m, d)
+        count[k], pen[k] = floor.n_contacts, floor.penetration_m
+        cop[k], grf[k] = floor.cop_world_m[[0, 2]], floor.force_n[[0, 2]]
         if k >= last:
             qpos[k + 1 :] = d.qpos
             count[k + 1 :], pen[k + 1 :], cop[k + 1 :], grf[k + 1 :] = count[k], pen[k], cop[k], grf[k]
@@ -255,12 +239,60 @@ def replay_contacts(
         if f:
             b = body[0, k]
             world_pt = d.xpos[b] + d.xmat[b].reshape(3, 3) @ point[0, k]
-            r = world_pt - d.xipos[b]
-            d.xfrc_applied[b, 0] = f
-            d.xfrc_applied[b, 4] = r[2] * f
-            d.xfrc_applied[b, 5] = -r[1] * f
+            d.xfrc_applied[b] = horizontal_push_wrench(f, world_pt, d.xipos[b])
         mujoco.mj_step(m, d, nstep=substeps)
     return ReplayedContacts(n_contacts=count, penetration_m=pen, cop_world_m=cop, force_n=grf, qpos=qpos)
+
+
+@dataclass(frozen=True)
+class FloorContacts:
+    """The sole-floor contacts of one ``MjData`` (after ``mj_forward`` or a step).
+
+    Attributes:
+        n_contacts: contacts between the sole and the floor with a positive normal force.
+        penetration_m: the deepest of them (minus the smallest contact distance), >= 0.
+        cop_world_m: (3,) the centre of pressure: their points weighted by normal force (NaN without contact).
+            Contacts lie in the floor plane, so the normal forces have no moment about it and the friction forces
+            none about its pitch axis.
+        force_n: (3,) world ground force on the sole, N (the sum of ``mj_contactForce``).
+    """
+
+    n_contacts: int
+    penetration_m: float
+    cop_world_m: np.ndarray
+    force_n: np.ndarray
+
+
+def floor_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> FloorContacts:
+    """The centre of pressure and ground force of the sole from MuJoCo's contact list (``data.contact``).
+
+    This is the package's one CoP: the ``foot_floor`` sensor's ``pos`` weights the contact points by the full force
+    norm and is millimetres off it (see ``sensor_cop_x_m``). The sole and the floor are the geoms named
+    ``constants.SOLE_GEOM`` and ``constants.FLOOR_GEOM`` (no contacts for a model without them)."""
+    m = model
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, C.FLOOR_GEOM)
+    sole = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, C.SOLE_GEOM)
+    f6 = np.zeros(6)
+    count, fn_sum, deepest = 0, 0.0, 0.0
+    weighted = np.zeros(3)
+    grf = np.zeros(3)
+    for i in range(data.ncon):
+        con = data.contact[i]
+        if {int(con.geom[0]), int(con.geom[1])} != {floor, sole}:
+            continue
+        mujoco.mj_contactForce(m, data, i, f6)
+        if f6[0] <= 0:
+            continue
+        world = con.frame.reshape(3, 3).T @ f6[:3]
+        if int(con.geom[0]) == sole:  # mj_contactForce gives the force on geom2
+            world = -world
+        count += 1
+        deepest = max(deepest, -float(con.dist))
+        fn_sum += f6[0]
+        weighted += f6[0] * con.pos
+        grf += world
+    cop = weighted / fn_sum if fn_sum > 0 else np.full(3, np.nan)
+    return FloorContacts(n_contacts=count, penetration_m=deepest, cop_world_m=cop, force_n=grf)
 
 
 COP_PENALTY_MARGIN_M = 0.01

@@ -380,3 +380,32 @@ def parse_any_push(text: str) -> Push | PushProfile:
     if kind in PROFILE_KINDS:
         return parse_profile(text)
     return parse_push(text)
+
+
+def point_force_wrench(force_n: np.ndarray, point_m: np.ndarray, com_m: np.ndarray) -> np.ndarray:
+    """The ``xfrc_applied`` row that acts as a force at a point: ``[F, (p - xipos) x F]``.
+
+    ``xfrc_applied`` applies its force at the body's centre of mass (``xipos``) in world coordinates, so a force at
+    another point also needs the moment of that force about the CoM (the same wrench ``mj_applyFT`` builds from a
+    force at a point).
+
+    Args:
+        force_n: (..., 3) world force, N.
+        point_m: (..., 3) world point it acts at, m.
+        com_m: (..., 3) the body's world CoM (``data.xipos[body]``), m.
+    Returns:
+        (..., 6) force then torque (N, N.m); negative zeros are written as 0.0.
+    """
+    force = np.asarray(force_n, dtype=float)
+    r = np.asarray(point_m, dtype=float) - np.asarray(com_m, dtype=float)
+    force, r = np.broadcast_arrays(force, r)
+    # + 0.0 turns the -0.0 that a cross product with zero force components gives into 0.0
+    return np.concatenate([force + 0.0, np.cross(r, force) + 0.0], axis=-1)
+
+
+def horizontal_push_wrench(force_n: np.ndarray | float, point_m: np.ndarray, com_m: np.ndarray) -> np.ndarray:
+    """``point_force_wrench`` of a force along world x (the pushes of this package): (..., 6)."""
+    fx = np.asarray(force_n, dtype=float)
+    force = np.zeros((*fx.shape, 3))
+    force[..., 0] = fx
+    return point_force_wrench(force, point_m, com_m)

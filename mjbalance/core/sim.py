@@ -7,13 +7,17 @@ paper's T) and its torques are held over the physics substeps (zero-order hold; 
 each control period so that the delivered impulse is exact.
 
 Per case the result holds the paper's cost (eq. 3/6/9) summed up to the end or to the failure, and whether, when
-and why the case failed:
+and why the case failed (the first rule broken, in this order; ``failure_reasons`` is the one definition, which the
+dm_control tasks use too):
 
+- ``diverged``: the state went non-finite, or MuJoCo raised a ``BADQPOS``, ``BADQVEL`` or ``BADQACC`` warning (NaN,
+  Inf or a huge value in the state or the acceleration);
 - ``joint_limit:<joint>``: a joint left its range (the paper's state constraints; MuJoCo does not enforce them, so
   a joint stop never holds the robot up);
 - ``body_touched_floor``: a geom other than the foot touched the floor;
 - ``foot_tipped``: the foot's pitch passed ``FOOT_TIP_RAD`` (far above the small tilts the contact checks report);
-- ``mujoco_warning:<KIND>`` / ``diverged``: MuJoCo raised a warning or the state went non-finite;
+- ``mujoco_warning:<KIND>``: MuJoCo raised another warning (``CONTACTFULL``, ``CNSTRFULL``, ...): the state is still
+  valid but the step was not the model's physics;
 - ``not_at_rest`` (only with ``SimConfig.rest_window_s > 0``): nothing else failed, but the RMS speed of some joint
   over the last ``rest_window_s`` of the horizon exceeded ``rest_speed_rad_s``: the robot had not come to rest, so
   it may still be falling, drifting or swinging (a max-push verification must not count such a case as recovered).
@@ -22,6 +26,16 @@ and why the case failed:
   keeps its speed over the whole window.
 
 A failed case stops stepping (and the controller is shown NaN for it from then on); it never stops the others.
+
+Divergence is read from MuJoCo's warning counters, not from the state. On a bad acceleration (or position, or
+velocity) MuJoCo resets that simulation's data to the model's default pose at rest and goes on, so a diverged case
+looks upright and finite afterwards. The counters (``mjWarningStat.number``, the batch's ``warning[..., 1]``; column
+0 is ``lastinfo``, e.g. the DOF index) survive that reset and are read once per control period, so a divergence in
+any substep fails the case at the end of its period, before its reset state is costed or shown to the controller.
+Setting ``mjDSBL_AUTORESET`` instead would keep the NaN state, but it changes the model's options, which the model
+fingerprint covers and the tasks, the renderer and the LQR linearization share; the counters need no change to the
+model and also catch the warnings that do not reset. Every warning a case raises is counted in
+``SimResult.warning_counts`` (per case and kind) and ``SimResult.warnings`` (totals).
 """
 
 from __future__ import annotations
@@ -29,7 +43,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -39,7 +53,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.core.models import BalanceModel
-from mjbalance.core.pushes import PushLike
+from mjbalance.core.pushes import PushLike, horizontal_push_wrench
 from mjbalance.errors import MjBalanceError
 
 FOOT_TIP_RAD = 0.5
@@ -49,6 +63,49 @@ REST_SPEED_RAD_S = 0.1
 rest. A fall that has begun, or a sustained swing, exceeds it."""
 
 _WARNING_NAMES = [mujoco.mjtWarning(i).name.removeprefix("mjWARN_") for i in range(int(mujoco.mjtWarning.mjNWARNING))]
+WARNING_NAMES: tuple[str, ...] = tuple(_WARNING_NAMES)
+"""MuJoCo's warning kinds without the ``mjWARN_`` prefix, in ``mjtWarning`` order (the columns of warning counts)."""
+DIVERGENCE_WARNINGS: tuple[str, ...] = ("BADQPOS", "BADQVEL", "BADQACC")
+"""Warnings after which MuJoCo resets the data: the case ``diverged``."""
+_DIVERGENCE_COLS = np.array([_WARNING_NAMES.index(w) for w in DIVERGENCE_WARNINGS])
+
+
+def failure_reasons(
+    bm: BalanceModel,
+    q: np.ndarray,
+    qd: np.ndarray,
+    body_touch: np.ndarray,
+    foot_pitch: np.ndarray | None,
+    new_warnings: np.ndarray,
+) -> list[str]:
+    """Per case, the first failure rule broken (see the module docstring), or ``""`` while it stands.
+
+    Args:
+        bm: the model (joint ranges and names).
+        q, qd: (cases, n) joint angles (rad) and velocities (rad/s).
+        body_touch: (cases,) whether a geom above the foot touches the floor (the ``body_floor`` sensor).
+        foot_pitch: (cases,) the foot's pitch, rad, or None for the pinned foot.
+        new_warnings: (cases, mjNWARNING) MuJoCo warnings raised since the case began (counts or booleans).
+    """
+    q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+    warned = np.asarray(new_warnings) > 0
+    reasons = [""] * len(q)
+
+    def put(mask: np.ndarray, reason: str | Callable[[int], str]) -> None:
+        for i in np.flatnonzero(mask):
+            if not reasons[i]:
+                reasons[i] = reason if isinstance(reason, str) else reason(int(i))
+
+    finite = np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(qd), axis=1)
+    put(~finite | warned[:, _DIVERGENCE_COLS].any(axis=1), "diverged")
+    rng = bm.joint_range_rad
+    out = (q < rng[:, 0]) | (q > rng[:, 1])
+    put(out.any(axis=1), lambda i: f"joint_limit:{bm.joint_names[int(np.argmax(out[i]))]}")
+    put(np.asarray(body_touch, dtype=bool), "body_touched_floor")
+    if foot_pitch is not None:
+        put(np.abs(np.asarray(foot_pitch, dtype=float)) > FOOT_TIP_RAD, "foot_tipped")
+    put(warned.any(axis=1), lambda i: f"mujoco_warning:{_WARNING_NAMES[int(np.argmax(warned[i]))]}")
+    return reasons
 
 
 class Controller(Protocol):
@@ -155,7 +212,9 @@ class SimResult:
     """Outcome of a batch: per-case cost and failure, and (with ``record``) trajectories at the control rate.
 
     Trajectory arrays have a leading case axis; states are sampled at the start of each control period and once at
-    the end (n_steps + 1 samples), torques and push forces once per period (n_steps).
+    the end (n_steps + 1 samples), torques and push forces once per period (n_steps). ``warnings`` counts MuJoCo's
+    warnings of every case by kind, ``warning_counts`` per case, (n_cases, mjNWARNING) in ``WARNING_NAMES`` order.
+    ``stopped_on_failure``: whether a failed case stopped stepping (then its later samples repeat its last state).
     """
 
     time_s: np.ndarray
@@ -174,6 +233,8 @@ class SimResult:
     final_qpos: np.ndarray | None = None
     final_qvel: np.ndarray | None = None
     warnings: dict[str, int] = field(default_factory=dict)
+    warning_counts: np.ndarray | None = None
+    stopped_on_failure: bool = True
 
     @property
     def n_cases(self) -> int:
@@ -183,6 +244,12 @@ class SimResult:
     def balanced(self) -> np.ndarray:
         """True for the cases that did not fail within the horizon."""
         return ~self.failed
+
+    def case_warnings(self, i: int) -> dict[str, int]:
+        """The MuJoCo warnings case i raised, by kind (``{}`` for none)."""
+        if self.warning_counts is None:
+            return {}
+        return {WARNING_NAMES[j]: int(n) for j, n in enumerate(self.warning_counts[i]) if n}
 
     def case_summary(self, i: int) -> dict:
         """JSON-ready outcome of case i."""
@@ -315,9 +382,9 @@ def simulate(
         sensordata = batch.bind("sensordata")
         if has_push.any():
             xpos, xmat, xipos = batch.bind("xpos"), batch.bind("xmat"), batch.bind("xipos")
-        warnings0 = batch.warning[:, :, 0].copy()
+        counters = batch.warning[:, :, 1]  # mjWarningStat.number (column 0 is lastinfo)
+        warnings0 = counters.copy()
 
-        lo, hi = bm.joint_range_rad[:, 0], bm.joint_range_rad[:, 1]
         tau_max = bm.torque_limit_nm
         pitch_adr = None if bm.root_qpos_adr is None else bm.root_qpos_adr[2]
         foot_sl = bm.sensor_slice(C.FOOT_FLOOR_SENSOR)
@@ -367,25 +434,12 @@ def simulate(
                     foot_rec[:, k] = qpos[:, bm.root_qpos_adr]
             # failure checks at the start of each period (the state the controller sees)
             if len(active):
-                qa = q[active]
-                bad = ~np.all(np.isfinite(qa), axis=1) | ~np.all(np.isfinite(qd[active]), axis=1)
-                if bad.any():
-                    fail(active[bad], "diverged", t)
-                out = (qa < lo) | (qa > hi)
-                if out.any():
-                    ids = np.nonzero(out.any(axis=1))[0]
-                    fail(active[ids], [f"joint_limit:{bm.joint_names[np.argmax(out[i])]}" for i in ids], t)
-                touch = sensordata[active, body_floor_adr] > 0
-                if touch.any():
-                    fail(active[touch], "body_touched_floor", t)
-                if pitch_adr is not None:
-                    tip = np.abs(qpos[active, pitch_adr]) > FOOT_TIP_RAD
-                    if tip.any():
-                        fail(active[tip], "foot_tipped", t)
-                warn = batch.warning[active, :, 0] > warnings0[active]
-                if warn.any():
-                    ids = np.nonzero(warn.any(axis=1))[0]
-                    fail(active[ids], [f"mujoco_warning:{_WARNING_NAMES[np.argmax(warn[i])]}" for i in ids], t)
+                pitch = None if pitch_adr is None else qpos[active, pitch_adr]
+                why = failure_reasons(bm, q[active], qd[active], sensordata[active, body_floor_adr] > 0, pitch,
+                                      counters[active] - warnings0[active])  # fmt: skip
+                ids = [j for j, r in enumerate(why) if r]
+                if ids:
+                    fail(active[ids], [why[j] for j in ids], t)
                 if k >= rest_from:
                     speed2[active] += np.nan_to_num(qd[active], nan=np.inf) ** 2
                     if k == n_steps:
@@ -410,18 +464,14 @@ def simulate(
             cost += np.where(live, np.nan_to_num(step_cost, nan=0.0, posinf=0.0), 0.0)
             if rec:
                 tau_rec[:, k] = tau
-            # pushes: force at the point = force at the CoM + moment (r - xipos) x F
+            # pushes: force at the point = force at the CoM + moment (p - xipos) x F
             if has_push.any():
                 xfrc[:] = 0.0
                 on = np.nonzero(force[:, k])[0]
                 if len(on):
                     b = push_body[on, k]
                     world = xpos[on, b] + np.einsum("cij,cj->ci", xmat[on, b].reshape(-1, 3, 3), push_point[on, k])
-                    r = world - xipos[on, b]
-                    f = force[on, k]
-                    xfrc[on, b, 0] = f
-                    xfrc[on, b, 4] = r[:, 2] * f
-                    xfrc[on, b, 5] = -r[:, 1] * f
+                    xfrc[on, b] = horizontal_push_wrench(force[on, k], world, xipos[on, b])
             if not len(active):
                 continue
             try:
@@ -433,15 +483,16 @@ def simulate(
                 fail(np.asarray(e.ids), [f"mujoco_error:{batch.error(int(i))}" for i in e.ids], t)
                 active = active[~failed[active]]
 
+        raised = (counters - warnings0).astype(int)
         result = SimResult(
             time_s=np.arange(n_steps + 1) * period,
             cost=cost,
             failed=failed,
             fail_time_s=fail_time,
             fail_reason=reasons,
-            warnings={
-                _WARNING_NAMES[i]: int(n) for i, n in enumerate((batch.warning[:, :, 0] - warnings0).sum(axis=0)) if n
-            },
+            warnings={_WARNING_NAMES[i]: int(n) for i, n in enumerate(raised.sum(axis=0)) if n},
+            warning_counts=raised,
+            stopped_on_failure=config.stop_on_failure,
         )
         result.final_qpos, result.final_qvel = qpos.copy(), qvel.copy()
         if rec:

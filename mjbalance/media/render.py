@@ -1,15 +1,17 @@
 """Headless pictures and videos of simulated push recoveries.
 
 Rendering is offscreen OpenGL without a display: EGL by default (a GPU, or Mesa's llvmpipe software rasterizer on a
-CPU), falling back to OSMesa. ``MUJOCO_GL`` is set to ``egl`` here when the user has not set it, so that a process
-which imports this module before mujoco or dm_control renders through EGL everywhere. Whatever was imported first,
+CPU), falling back to OSMesa. ``MUJOCO_GL`` is set to ``egl`` here when the user has not set it
+(``default_mujoco_gl``), so that a process which imports this module before dm_control renders through EGL
+everywhere. Whatever was imported first,
 this module makes its own GL context from the backend that works (``gl_backend``), so it never needs a display.
 
 Each frame shows:
 
 - the push as a red arrow that ends at the point it acts on, its length proportional to the force, drawn only while
   the push acts;
-- the centre of pressure as a green marker on the sole's near face (only while the foot touches the floor);
+- the centre of pressure (``mjbalance.contact.readouts.floor_contacts``) as a green marker on the sole's near face
+  (only while the foot touches the floor);
 - a text overlay: time, push, ankle torque, and the case's verdict (balanced, or when and why it fell);
 - the model's ``track`` camera (a side view that follows the centre of mass) or its fixed ``side`` camera.
 
@@ -22,10 +24,27 @@ from __future__ import annotations
 
 import os
 
-_USER_MUJOCO_GL = os.environ.get("MUJOCO_GL")
-if not _USER_MUJOCO_GL:
-    # must happen before mujoco (or dm_control) is imported for their own renderers to use EGL
-    os.environ["MUJOCO_GL"] = "egl"
+DEFAULT_MUJOCO_GL = "egl"
+"""The headless backend ``MUJOCO_GL`` is set to when the user has not chosen one."""
+_USER_MUJOCO_GL: list[str | None] = []
+
+
+def default_mujoco_gl() -> str | None:
+    """Set ``MUJOCO_GL`` to ``DEFAULT_MUJOCO_GL`` unless the user set it; return the user's value (None if unset).
+
+    The package's one place for this default (the renderer, ``mjbalance.tasks`` and the command line call it). It
+    must run before dm_control is imported, which picks its OpenGL backend then (GLFW, the library's own default,
+    needs a display). The user's value is the one seen at the first call, so that a later call, after this default
+    was set, still knows that the user chose nothing (and the renderer may fall back to OSMesa).
+    """
+    if not _USER_MUJOCO_GL:
+        _USER_MUJOCO_GL.append(os.environ.get("MUJOCO_GL") or None)
+        if _USER_MUJOCO_GL[0] is None:
+            os.environ["MUJOCO_GL"] = DEFAULT_MUJOCO_GL
+    return _USER_MUJOCO_GL[0]
+
+
+default_mujoco_gl()
 
 import copy  # noqa: E402
 import importlib  # noqa: E402
@@ -42,6 +61,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mjbalance import constants as C  # noqa: E402
+from mjbalance.contact.readouts import floor_contacts, replay_contacts  # noqa: E402
 from mjbalance.core.models import BalanceModel  # noqa: E402
 from mjbalance.core.pushes import PushLike  # noqa: E402
 from mjbalance.core.sim import SimResult  # noqa: E402
@@ -182,7 +202,7 @@ def gl_backend() -> str:
 def _gl() -> tuple[str, type]:
     global _BACKEND
     if _BACKEND is None:
-        requested = _USER_MUJOCO_GL
+        requested = default_mujoco_gl()
         if "OpenGL" in sys.modules and os.environ.get("PYOPENGL_PLATFORM") in ("egl", "osmesa"):
             requested = os.environ["PYOPENGL_PLATFORM"]  # PyOpenGL is already bound to this one
         order = backend_order(requested)
@@ -386,9 +406,10 @@ def replay_frames(
 
     Args:
         bm: the model the result was simulated on.
-        result: the batch result; ``q``, ``foot_pose``, ``tau``, ``push_force_n``, ``cop`` are read.
+        result: the batch result; ``q``, ``qd``, ``foot_pose``, ``tau``, ``push_force_n`` are read.
         case: which case of the batch.
-        push: that case's push (for where the arrow points; the force itself comes from the result).
+        push: that case's push (for where the arrow points; the force itself comes from the result). The CoP comes
+            from replaying the case with it (``replay_contacts``), so a pushed case without it shows no CoP.
         title: the push line of the overlay (default: the push's text form).
         until_s: last time drawn (default: the whole result).
     """
@@ -405,6 +426,7 @@ def replay_frames(
     label = title if title is not None else push_label(push)
     ankle = bm.joint_names.index("ankle") if "ankle" in bm.joint_names else None
     points: dict[str, tuple[int, np.ndarray]] = {}
+    cops = _replayed_cop(bm, result, case, push)
     with FrameRenderer(m, config) as renderer:
         end_s = float(result.time_s[-1]) if until_s is None else min(until_s, float(result.time_s[-1]))
         for t in frame_times_s(end_s, config.fps):
@@ -422,12 +444,26 @@ def replay_frames(
                     points[loc] = bm.push_point(loc)
                 body, local = points[loc]
                 point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ local
-            cop = None
-            if result.cop is not None and result.contact_found is not None and result.contact_found[case, k_state] > 0:
-                cop = result.cop[case, k_state]
+            cop = None if cops is None else cops[k_state]
             torque = None if ankle is None or result.tau is None else float(result.tau[case, k_ctrl, ankle])
             overlay = Overlay(t, f"{label}  ({force:+.0f} N now)", torque, verdict)
             yield renderer.render(d, force, point, cop, overlay)
+
+
+def _replayed_cop(bm: BalanceModel, result: SimResult, case: int, push: PushLike | None) -> np.ndarray | None:
+    """(n_steps + 1, 3) world CoP of one recorded case per state sample (NaN off the floor), None where it cannot be
+    replayed: a pinned foot, no recorded torques, or a push the result shows but the caller did not give."""
+    if bm.foot_variant == "pinned" or result.tau is None or result.qd is None or result.q is None:
+        return None
+    if push is None and np.any(np.abs(result.push_force_n[case]) > 0):
+        return None
+    pushes: list[PushLike | None] = [None] * result.n_cases
+    pushes[case] = push
+    replay = replay_contacts(bm, result, pushes, case, past_failure=not result.stopped_on_failure)
+    cop = np.zeros((len(replay.cop_world_m), 3))
+    cop[:, 0], cop[:, 2] = replay.cop_world_m[:, 0], replay.cop_world_m[:, 1]
+    cop[replay.n_contacts == 0] = np.nan
+    return cop
 
 
 # --- a live MjData (dm_control) ------------------------------------------------------------------------------------
@@ -448,17 +484,18 @@ def applied_push(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[float, np.
 
 
 def render_data(
-    renderer: FrameRenderer, data: mujoco.MjData, time_s: float | None = None, push: str = "", verdict: str = ""
+    renderer: FrameRenderer,
+    data: mujoco.MjData,
+    time_s: float | None = None,
+    push: str = "",
+    verdict: str = "",
 ) -> np.ndarray:
-    """One frame of a live simulation: push read from ``xfrc_applied``, CoP from the ``foot_floor`` sensor."""
+    """One frame of a live simulation: push read from ``xfrc_applied``, CoP from the contact list
+    (``floor_contacts``)."""
     m = renderer.model
     force, point = applied_push(m, data)
-    cop = None
-    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, C.FOOT_FLOOR_SENSOR)
-    if sid >= 0:
-        adr = int(m.sensor_adr[sid])
-        if data.sensordata[adr] > 0:
-            cop = data.sensordata[adr + 7 : adr + 10].copy()
+    floor = floor_contacts(m, data)
+    cop = floor.cop_world_m if floor.n_contacts > 0 else None
     aid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "ankle")
     torque = float(data.actuator_force[aid]) if aid >= 0 else None
     t = float(data.time) if time_s is None else time_s
@@ -471,7 +508,7 @@ def episode_frames(
 ) -> tuple[list[np.ndarray], dict]:
     """Run one dm_control episode under ``policy`` (TimeStep -> action), then draw it at ``config.fps``.
 
-    The episode runs first, keeping each control step's ``qpos``, ``xfrc_applied`` and ``ctrl``,
+    The episode runs first, keeping each control step's ``qpos``, ``qvel``, ``xfrc_applied`` and ``ctrl``,
     so that every frame can show the episode's outcome. The push arrow is read back from ``xfrc_applied``: any task
     that pushes through it is drawn. Returns the frames and a summary (steps, final time, fell, fail reason, return).
     """
@@ -484,7 +521,8 @@ def episode_frames(
     steps, ret = 0, 0.0
 
     def keep() -> None:
-        states.append((float(data.time), data.qpos.copy(), data.xfrc_applied.copy(), data.ctrl.copy()))
+        states.append((float(data.time), data.qpos.copy(), data.xfrc_applied.copy(), data.ctrl.copy(),
+                       data.qvel.copy()))  # fmt: skip
 
     keep()
     while not timestep.last():
@@ -503,7 +541,7 @@ def episode_frames(
     with FrameRenderer(model, config) as renderer:
         for t in frame_times_s(end_s, config.fps):
             i = min(int(np.searchsorted(times, t - 1e-9)), len(states) - 1)
-            d.qpos[:] = states[i][1]
+            d.qpos[:], d.qvel[:] = states[i][1], states[i][4]
             # what acts from this state on: the push and torques recorded with the next state
             nxt = states[i + 1] if i + 1 < len(states) else None
             d.xfrc_applied[:] = 0.0 if nxt is None else nxt[2]
