@@ -1,7 +1,6 @@
 """``mjbalance report``: the whole validation in one folder, ``report/README.md`` with its images, videos and JSON.
 
-The report is a set of sections. Each calls the public function of the module that computes it, imported when the
-section runs; a module that is not installed gives a section that says so plainly (never a number of ours):
+The report is a set of sections, each calling the public function of the module that computes it:
 
 =====================  =====================================================================  ====================
 section                what                                                                   computed by
@@ -9,7 +8,8 @@ section                what                                                     
 Table 1                largest pushes at the head: paper / LQR / optimized, pinned and        ``table1.table1``
                        contact foot, right and left, with the physical bound where known      (``maxpush``, ``limits``)
 Contact validity       does +-50 N.m keep the real foot flat, per model                       ``validate.validate``
-LQR, oracle, online    max push of LQR, the table with the push known, and the online EKF     ``compare``
+LQR, oracle, online    the online EKF's recovery rates at 90% of the known-push max           ``rates``
+                       (``--full``: max push of LQR, the table with the push known, online)   (``compare``)
 Figures                the paper's Fig. 3, 4, 6, 7, 8, 10, 12 redrawn                         ``figures``
 Videos                 per model, a recovery near its max impulse and the fall just above     ``render``
 =====================  =====================================================================  ====================
@@ -17,19 +17,25 @@ Videos                 per model, a recovery near its max impulse and the fall j
 ``quick=True`` (for the test suite) runs fewer models, directions and sizes, short horizons and small videos; the
 README says which. Every file the README links to is written before the README itself, and the README links only
 to files that exist.
+
+Independent sections run at once in ``workers`` processes (the videos wait for Table 1, whose max impulses they
+show), and each section's simulations use every CPU (``nthread=0``). Each section has its own progress bar on
+stderr, counting its work units (Table 1 rows, models, figures, comparison rows); its time left is the rate of the
+units done so far, not a guess.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
-import importlib
 import math
+import multiprocessing
 import os
 import platform
 import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,16 +44,30 @@ from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json, atomic_write_text
 
+RATE_DRAWS = 4
+"""Encoder-noise draws per row of the default comparison (``analysis.rates``): a recovery rate out of 4 at the push
+sizes it tests, in minutes on 2 cores, where a max search with the online controller takes most of an hour."""
+QUICK_RATE_DRAWS = 2
+RATE_NOISE_DEG = 0.1
+"""Encoder noise of the default comparison, degrees (the online controller's default)."""
 TARGET_DRAWS = 8
-"""Draws of the push at 90% of the known-push max per comparison row (``CompareConfig.target_draws``). Measured: 16
-draws of every row took 1339 s summed over the rows (two or three processes sharing 2 cores), 69% of
-it three_link's and four_link's constant rows; 8 draws take about half."""
+"""``--full``: draws of the push at 90% of the known-push max per comparison row (``CompareConfig.target_draws``).
+16 draws of every row took 1339 s summed over the rows (two or three processes sharing 2 cores), 69% of it
+three_link's and four_link's constant rows; 8 draws take about half."""
 QUICK_TARGET_DRAWS = 2
+BACKENDS = ("local", "ray")
+"""Where the comparison's rows run: local processes, or Ray tasks."""
 QUICK_MODELS: tuple[str, ...] = ("one_link",)
 """Models of ``--quick``: one_link, whose physical bounds are exact closed forms; the other models' bounds come from
-trajectory optimization (about a minute each unless ``mjbalance.analysis.bounds.shooting`` has them cached), too slow
-for the test
-suite's 2 minutes."""
+trajectory optimization (about a minute each unless cached; Table 1 only reads the cache)."""
+
+Progress = Callable[[int, int], None]
+"""``progress(units done, units in all)`` of one section."""
+
+
+def cpu_count() -> int:
+    """CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 @dataclass(frozen=True)
@@ -56,20 +76,38 @@ class ReportConfig:
 
     Attributes:
         out_dir: the report folder (README.md, images, videos, JSON).
-        quick: fewer models, directions and sizes, shorter horizons and smaller videos.
+        quick: fewer models, directions, sizes and draws, shorter horizons and smaller videos.
+        full: the comparison as max pushes of LQR, oracle and online (``analysis.compare``, most of an hour on
+            2 cores) instead of the online recovery rates (``analysis.rates``).
         showcase_dir: where the videos go (default ``<out_dir>/videos``); the repository's ``videos/`` is made
             with ``--showcase-dir videos``.
-        nthread: MuJoCo threads per batch.
+        nthread: MuJoCo threads per batch (0: one per CPU).
+        workers: processes for sections run at once and for the comparison's rows (0: one per CPU; 1: one
+            section after another in this process).
+        backend: where the comparison's rows run (``BACKENDS``).
         command: the command line recorded in the README.
         sections: the sections to run (default all, in ``SECTIONS`` order).
     """
 
     out_dir: Path = Path("report")
     quick: bool = False
+    full: bool = False
     showcase_dir: Path | None = None
-    nthread: int = 1
+    nthread: int = 0
+    workers: int = 0
+    backend: str = "local"
     command: str = "mjbalance report"
     sections: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.nthread < 0 or self.workers < 0:
+            raise MjBalanceError(f"threads and workers must be >= 0 (0: one per CPU), got {self.nthread}, "
+                                 f"{self.workers}")  # fmt: skip
+        if self.backend not in BACKENDS:
+            raise MjBalanceError(f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
+        unknown = sorted(set(self.sections or ()) - set(_TITLES))
+        if unknown:
+            raise MjBalanceError(f"unknown report section(s) {', '.join(unknown)}; valid: {', '.join(_TITLES)}")
 
     @property
     def models(self) -> tuple[str, ...]:
@@ -85,8 +123,17 @@ class ReportConfig:
 
     @property
     def target_draws(self) -> int:
-        """Encoder-noise draws of the push at 90% of the known-push max per comparison row."""
+        """``full``: encoder-noise draws of the push at 90% of the known-push max per comparison row."""
         return QUICK_TARGET_DRAWS if self.quick else TARGET_DRAWS
+
+    @property
+    def rate_draws(self) -> int:
+        """Encoder-noise draws per row of the default comparison."""
+        return QUICK_RATE_DRAWS if self.quick else RATE_DRAWS
+
+    @property
+    def n_workers(self) -> int:
+        return self.workers or cpu_count()
 
     @property
     def videos_dir(self) -> Path:
@@ -100,7 +147,7 @@ class Section:
     Attributes:
         key: short name (JSON file stem).
         title: heading in the README.
-        status: ``ok``, ``not available`` (a module is missing) or ``error`` (it raised; the message is shown).
+        status: ``ok`` or ``error`` (it raised; the message is shown).
         markdown: the section's body.
         data: its JSON-ready result (written to ``<key>.json``).
         files: files it wrote (the README may link to them).
@@ -114,19 +161,6 @@ class Section:
     data: Any = None
     files: list[Path] = field(default_factory=list)
     wall_s: float = 0.0
-
-
-class ModuleMissing(Exception):
-    """A section's module is not installed (raised by ``_module``)."""
-
-
-def _module(name: str) -> Any:
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as e:
-        if e.name == name:
-            raise ModuleMissing(name) from None
-        raise
 
 
 def _fmt(x: Any, digits: int = 4) -> str:
@@ -150,10 +184,12 @@ def _rel(path: Path, base: Path) -> str:
 
 
 # --- sections ------------------------------------------------------------------------------------------------------
-def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
-    """Table 1 side by side with the paper (``mjbalance.analysis.table1``)."""
-    t1 = _module("mjbalance.analysis.table1")
-    rows = t1.table1(models=cfg.models, feet=cfg.feet, directions=cfg.directions, nthread=cfg.nthread)
+def section_table1(cfg: ReportConfig, ctx: dict, progress: Progress) -> Section:
+    """Table 1 side by side with the paper (``mjbalance.analysis.table1``); progress in rows."""
+    from mjbalance.analysis.table1 import table1
+
+    rows = table1(models=cfg.models, feet=cfg.feet, directions=cfg.directions, nthread=cfg.nthread,
+                  progress=progress)  # fmt: skip
     ctx["table1_rows"] = rows
     by: dict[tuple, dict] = {}
     for r in rows:
@@ -206,11 +242,23 @@ def section_table1(cfg: ReportConfig, ctx: dict) -> Section:
     return Section("table1", "Table 1: maximum pushes, paper vs mjbalance", data=rows, markdown="\n".join(md))
 
 
-def section_contact(cfg: ReportConfig, ctx: dict) -> Section:
-    """The +-50 N.m verdict per model on the real foot (``mjbalance.contact.validate``)."""
-    v = _module("mjbalance.contact.validate")
-    config = v.ValidateConfig(nthread=cfg.nthread) if "nthread" in v.ValidateConfig.__dataclass_fields__ else None
-    result = v.validate(models=cfg.models, **({"config": config} if config is not None else {}))
+def section_contact(cfg: ReportConfig, ctx: dict, progress: Progress) -> Section:
+    """The +-50 N.m verdict per model on the real foot (``mjbalance.contact.validate``); progress in models."""
+    from mjbalance.contact.validate import ValidateConfig, validate
+
+    config = ValidateConfig(nthread=cfg.nthread)
+    result: dict = {}
+    progress(0, len(cfg.models))
+    for i, model in enumerate(cfg.models):  # one model at a time, merged: the same document as all at once
+        one = validate(models=[model], config=config)
+        if not result:
+            result = one
+        else:
+            result["rows"] += one["rows"]
+            result["summary"].update(one["summary"])
+            result["table_checksums"].update(one["table_checksums"])
+            result["wall_s"] = round(result["wall_s"] + one["wall_s"], 2)
+        progress(i + 1, len(cfg.models))
     md = [
         'The paper pins the ankle and bounds its torque by +-50 N.m "to prevent the foot from tilting". Here the '
         "pinned-foot controllers run on a real 0.24 m foot in contact with the floor (`mjbalance validate`).",
@@ -237,11 +285,62 @@ def section_contact(cfg: ReportConfig, ctx: dict) -> Section:
     )
 
 
-def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
-    """LQR vs the table with the push known (oracle) vs the online estimator (``mjbalance.analysis.compare``)."""
-    cmp = _module("mjbalance.analysis.compare")
-    config = cmp.CompareConfig(directions=cfg.directions, target_draws=cfg.target_draws)
-    result = cmp.compare(cfg.models, config)
+def section_compare(cfg: ReportConfig, ctx: dict, progress: Progress) -> Section:
+    """The online controller against the push known: recovery rates (``online_rates``), or with ``cfg.full`` the
+    max pushes of LQR, the oracle and the online controller (``full_comparison``)."""
+    return full_comparison(cfg, progress) if cfg.full else online_rates(cfg, progress)
+
+
+def online_rates(cfg: ReportConfig, progress: Progress) -> Section:
+    """The default comparison: per row, how many of ``cfg.rate_draws`` encoder-noise draws the online controller
+    recovers (``mjbalance.analysis.rates.report_rates``), rows in parallel over ``cfg.n_workers``."""
+    from mjbalance.analysis import rates
+
+    result = rates.report_rates(cfg.models, draws=cfg.rate_draws, noise_deg=RATE_NOISE_DEG, workers=cfg.n_workers,
+                                backend=cfg.backend, progress=progress)  # fmt: skip
+    return _rates_section(result, cfg)
+
+
+def _rates_section(result: dict, cfg: ReportConfig) -> Section:
+    """The rate measurement as the comparison section's table."""
+    s = result["settings"]
+    header = ["model", "push", "dir", "size", "size from", "recovered", "rate", "95% interval"]
+    table = []
+    for r in result["rows"]:
+        ci = "-" if r["ci_low"] is None else f"{r['ci_low']:.2f} - {r['ci_high']:.2f}"
+        held = f"{r['recovered']} / {r['draws']}"
+        table.append([r["model"], f"{r['kind']} ({r['unit']})", f"{r['direction']:+d}", r["size"],
+                      r.get("limit") or r["size_chosen"], held, r["rate"], ci])  # fmt: skip
+    seeds = f"{s['seed_base']}-{s['seed_base'] + s['draws'] - 1}"
+    md = [
+        f"How often the online controller, which estimates the push with the EKF from encoders with "
+        f"{_fmt(s['noise_degs'][0])} degree noise, recovers each push at its judged size "
+        "(`mjbalance.analysis.judged_sizes`: 90% of the known-push max, or less where an ideal detector could not see "
+        f"the push in time), out of {s['draws']} encoder-noise draws ({s['seed_set']} seeds {seeds}); "
+        "recovered means no failure within 6 s and at rest over its last 0.5 s (`mjbalance.analysis.rates`). "
+        f"{s['draws']} draws give a rate, not a tight one: the interval is the 95% Wilson score interval. The max "
+        "pushes of LQR, the known-push table and the online controller: `mjbalance report --full`.",
+        "",
+        _md_table(header, table),
+    ]
+    return Section("compare", _TITLES["compare"], data=result, markdown="\n".join(md))
+
+
+def full_comparison(cfg: ReportConfig, progress: Progress) -> Section:
+    """LQR vs the table with the push known (oracle) vs the online estimator (``mjbalance.analysis.compare``), one
+    model at a time (progress in models)."""
+    from mjbalance.analysis.compare import CompareConfig, compare
+
+    config = CompareConfig(directions=cfg.directions, target_draws=cfg.target_draws)
+    result: dict = {}
+    progress(0, len(cfg.models))
+    for i, model in enumerate(cfg.models):  # rows are per model: merged, the same document as all at once
+        one = compare([model], config)
+        if result:
+            result["rows"] += one["rows"]
+        else:
+            result = one
+        progress(i + 1, len(cfg.models))
     header = ["model", "push", "dir", "LQR", "optimized, push known", "online (EKF)", "online / known", "target met",
               f"held at 90% (of {cfg.target_draws})", "braked on ideal detection"]  # fmt: skip
     table, notes = [], []
@@ -282,12 +381,19 @@ def section_compare(cfg: ReportConfig, ctx: dict) -> Section:
     return Section("compare", _TITLES["compare"], data=result, markdown="\n".join(md))
 
 
-def section_figures(cfg: ReportConfig, ctx: dict) -> Section:
-    """The paper's figures (``mjbalance.media.figures``)."""
+def section_figures(cfg: ReportConfig, ctx: dict, progress: Progress) -> Section:
+    """The paper's figures (``mjbalance.media.figures``); progress in figures."""
     from mjbalance.media import figures
 
     out = cfg.out_dir / "figures"
-    results = figures.make_figures(out, quick=cfg.quick)
+    done: list[str] = []
+    progress(0, len(figures.FIGURES))
+
+    def one_done(name: str) -> None:
+        done.append(name)
+        progress(len(done), len(figures.FIGURES))
+
+    results = figures.make_figures(out, quick=cfg.quick, progress=one_done)
     md = [
         "Redrawn from our simulations on the pinned foot (the paper's), with the shipped push table's gains where "
         "the table has the push (LQR where the model has no table yet, as each title says). A push our model "
@@ -326,13 +432,13 @@ def _video_sizes(model: str, ctx: dict) -> tuple[float, float | None, str, str]:
                 model, "pinned", row_ctrl, "impulse", 1
             ) and r.get("max"):  # fmt: skip
                 return float(r["max"]), r.get("smallest_failed"), controller, "Table 1 above"
-    mp = _module("mjbalance.analysis.maxpush")
+    from mjbalance.analysis.maxpush import max_push
     from mjbalance.core.models import load_model
 
     bm = load_model(model, foot="pinned")
     for controller in ("table", "lqr"):
         try:
-            r = mp.max_push(bm, "impulse", "head", 1, controller)
+            r = max_push(bm, "impulse", "head", 1, controller)
         except MjBalanceError:
             continue
         return float(r.max), r.smallest_failed, controller, "mjbalance.analysis.maxpush"
@@ -387,8 +493,9 @@ def _video_controller(bm: Any, controller: str, push: Any) -> tuple[Any, str]:
     return LinearFeedback(gains=ch.gains, desired_state=ch.desired_state), ch.note
 
 
-def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
-    """Per model, a recovery near its max impulse and the fall just above it (``mjbalance.media.render``)."""
+def section_videos(cfg: ReportConfig, ctx: dict, progress: Progress) -> Section:
+    """Per model, a recovery near its max impulse and the fall just above it (``mjbalance.media.render``); progress
+    in models (and the animated image)."""
     from mjbalance.core.models import load_model
     from mjbalance.core.pushes import Push
     from mjbalance.media import render
@@ -414,10 +521,12 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
     md.append("")
     header = ["model", "controller", "push", "verdict", "video", "frames", "kB", "render frames/s"]
     table = []
-    for model in models:
+    progress(0, len(models) + 1)
+    for m, model in enumerate(models):
+        progress(m, len(models) + 1)
         try:
             best, _, controller, source = _video_sizes(model, ctx)
-        except (MjBalanceError, ModuleMissing) as e:
+        except MjBalanceError as e:
             table.append([model, "-", "-", f"no max impulse: {e}", "-", "-", "-", "-"])
             continue
         bm = load_model(model, foot="pinned")
@@ -441,6 +550,7 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
                           f"[{path.name}]({_rel(path, cfg.out_dir)})", v["frames"], round(v["bytes"] / 1024),
                           v["frames_per_s"]])  # fmt: skip
             files.append(path)
+    progress(len(models), len(models) + 1)
     if rows:
         # the animated image shows the richest strategy recovering: the last model with a recovery video
         first = [r for r in rows if r["kind"] == "recovery"][-1]
@@ -457,6 +567,7 @@ def section_videos(cfg: ReportConfig, ctx: dict) -> Section:
     md.append(_md_table(header, table))
     if rows:
         files.append(_write_video_index(out, rows, md[0], cfg))
+    progress(len(models) + 1, len(models) + 1)
     return Section("videos", "Videos of recoveries and falls", data=rows, markdown="\n".join(md), files=files)
 
 
@@ -475,14 +586,20 @@ def _write_video_index(out: Path, rows: list[dict], intro: str, cfg: ReportConfi
     return atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
 
 
-SECTIONS: tuple[tuple[str, Callable[[ReportConfig, dict], Section]], ...] = (
+SECTIONS: tuple[tuple[str, Callable[[ReportConfig, dict, Progress], Section]], ...] = (
     ("table1", section_table1),
     ("contact", section_contact),
     ("compare", section_compare),
     ("figures", section_figures),
     ("videos", section_videos),
 )
-"""The report's sections in order (the videos use Table 1's max impulses, so they come after it)."""
+"""The report's sections in the README's order."""
+
+START_ORDER = ("table1", "compare", "contact", "figures", "videos")
+"""The order sections start in when run at once: the longest first, so that none is left running alone at the end."""
+
+NEEDS: dict[str, tuple[str, ...]] = {"videos": ("table1",)}
+"""Sections that start only once others are done: the videos show Table 1's max impulses."""
 
 _TITLES = {
     "table1": "Table 1: maximum pushes, paper vs mjbalance",
@@ -493,20 +610,127 @@ _TITLES = {
 }
 
 
-def _run_section(key: str, fn: Callable[[ReportConfig, dict], Section], cfg: ReportConfig, ctx: dict) -> Section:
+def _run_section(
+    key: str, fn: Callable[[ReportConfig, dict, Progress], Section], cfg: ReportConfig, ctx: dict,
+    progress: Progress | None = None,
+) -> Section:  # fmt: skip
     start = time.perf_counter()
     try:
-        sec = fn(cfg, ctx)
-    except ModuleMissing as e:
-        sec = Section(key, _TITLES[key], status="not available",
-                      markdown=f"Not available: `{e}` is not part of this installation, so this section has no "
-                               "results.")  # fmt: skip
+        sec = fn(cfg, ctx, progress or (lambda done, total: None))
     except Exception as e:  # noqa: BLE001 - one failing section must not lose the others; the README says so
         sec = Section(key, _TITLES[key], status="error",
                       markdown=f"This section failed: `{type(e).__name__}: {e}`.",
                       data={"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()})  # fmt: skip
     sec.wall_s = time.perf_counter() - start
     return sec
+
+
+_QUEUE: Any = None
+"""In a worker process, the queue its sections' progress goes to (``_init_worker``)."""
+
+
+def _init_worker(queue: Any) -> None:
+    global _QUEUE
+    _QUEUE = queue
+
+
+def _section_in_worker(key: str, cfg: ReportConfig, ctx: dict) -> tuple[Section, dict]:
+    """Run one section in a worker process, its progress sent to the parent as (key, done, total); the section and
+    what it left in ``ctx`` for later sections."""
+    fn = dict(SECTIONS)[key]
+    _QUEUE.put((key, 0, None))
+    sec = _run_section(key, fn, cfg, ctx, lambda done, total: _QUEUE.put((key, done, total)))
+    return sec, ctx
+
+
+class _Bars:
+    """One tqdm bar per section on stderr: what runs, its units done, and the time left at the rate of the units
+    done since it started (``smoothing=0``: the mean rate, not a guess)."""
+
+    def __init__(self, keys: Sequence[str], enabled: bool) -> None:
+        from tqdm import tqdm
+
+        self.bars = {
+            k: tqdm(
+                desc=f"{k:<8}",
+                total=None,
+                position=i,
+                file=sys.stderr,
+                disable=not enabled,
+                smoothing=0,
+                leave=True,
+                dynamic_ncols=True,
+                bar_format="{desc} {percentage:3.0f}%|{bar:20}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}]{postfix}",
+            )  # fmt: skip
+            for i, k in enumerate(keys)
+        }
+        for b in self.bars.values():
+            b.set_postfix_str("waiting", refresh=True)
+
+    def start(self, key: str) -> None:
+        self.bars[key].reset(total=None)
+        self.bars[key].set_postfix_str("running")
+
+    def update(self, key: str, done: int, total: int | None) -> None:
+        b = self.bars[key]
+        if total is not None and b.total != total:
+            b.total = total
+        b.n = done
+        b.refresh()
+
+    def finish(self, key: str, sec: Section) -> None:
+        b = self.bars[key]
+        if b.total is None:
+            b.total = max(b.n, 1)
+        b.n = b.total if sec.status == "ok" else b.n
+        b.set_postfix_str(f"{sec.status} in {sec.wall_s:.0f} s")
+        b.close()
+
+    def close(self) -> None:
+        for b in self.bars.values():
+            b.close()
+
+
+def _run_sections(chosen: Sequence[str], cfg: ReportConfig, bars: _Bars) -> dict[str, Section]:
+    """Every chosen section, those whose ``NEEDS`` are done at once in ``cfg.n_workers`` + 1 processes (one more
+    than CPUs: the comparison's own process mostly waits for its row workers), or one after another here."""
+    done: dict[str, Section] = {}
+    ctx: dict = {}
+    if cfg.n_workers == 1 or len(chosen) == 1:
+        fns = dict(SECTIONS)
+        for key in chosen:
+            bars.start(key)
+            done[key] = sec = _run_section(key, fns[key], cfg, ctx, lambda d, t, k=key: bars.update(k, d, t))
+            bars.finish(key, sec)
+        return done
+    mp = multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork")
+    queue = mp.SimpleQueue()
+    waiting = sorted(chosen, key=START_ORDER.index)
+    running: dict[Future, str] = {}
+    with ProcessPoolExecutor(max_workers=min(len(chosen), cfg.n_workers + 1), mp_context=mp,
+                             initializer=_init_worker, initargs=(queue,)) as pool:  # fmt: skip
+        while waiting or running:
+            for key in [k for k in waiting if all(n in done or n not in chosen for n in NEEDS.get(k, ()))]:
+                waiting.remove(key)
+                running[pool.submit(_section_in_worker, key, cfg, dict(ctx))] = key
+            finished, _ = wait(running, timeout=0.2, return_when=FIRST_COMPLETED)
+            while not queue.empty():
+                key, n, total = queue.get()
+                if total is None and n == 0:
+                    bars.start(key)
+                else:
+                    bars.update(key, n, total)
+            for fut in finished:
+                key = running.pop(fut)
+                try:
+                    sec, left = fut.result()
+                    ctx.update(left)
+                except Exception as e:  # noqa: BLE001 - a worker that died loses its section only
+                    sec = Section(key, _TITLES[key], status="error", markdown=f"This section failed: `{e!r}`.",
+                                  data={"error": repr(e)})  # fmt: skip
+                done[key] = sec
+                bars.finish(key, sec)
+    return done
 
 
 def versions() -> dict:
@@ -536,31 +760,30 @@ def versions() -> dict:
 
 
 def make_report(cfg: ReportConfig = ReportConfig(), progress: bool = True) -> dict:
-    """Run every section and write ``README.md``, ``report.json`` and one JSON file per section."""
-    from tqdm import tqdm
-
+    """Run every section (``_run_sections``) and write ``README.md``, ``report.json`` and one JSON file per
+    section; ``progress``: a bar per section on stderr."""
     start = time.perf_counter()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ctx: dict = {}
+    chosen = [k for k, _ in SECTIONS if cfg.sections is None or k in cfg.sections]
+    bars = _Bars(chosen, progress)
+    try:
+        done = _run_sections(chosen, cfg, bars)
+    finally:
+        bars.close()
     sections: list[Section] = []
-    chosen = [(k, fn) for k, fn in SECTIONS if cfg.sections is None or k in cfg.sections]
-    unknown = sorted(set(cfg.sections or ()) - {k for k, _ in SECTIONS})
-    if unknown:
-        raise MjBalanceError(f"unknown report section(s) {', '.join(unknown)}; valid: {', '.join(_TITLES)}")
-    bar = tqdm(chosen, desc="report", unit="section", file=sys.stderr, disable=not progress)
-    for key, fn in bar:
-        bar.set_postfix_str(key)
-        sec = _run_section(key, fn, cfg, ctx)
+    for key in chosen:
+        sec = done[key]
         if sec.data is not None:
             path = atomic_write_json(out / f"{key}.json", sec.data)
             sec.files.append(path)
         sections.append(sec)
-    bar.close()
     wall = time.perf_counter() - start
     meta = {
         "command": cfg.command,
         "quick": cfg.quick,
+        "full": cfg.full,
+        "cpus": cpu_count(),
         "models": list(cfg.models),
         "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S"),
         "versions": versions(),
@@ -581,7 +804,7 @@ def _readme(cfg: ReportConfig, sections: list[Section], meta: dict) -> str:
         "Xing & Liu (2011), *Multiple Balance Strategies for Humanoid Standing Control*, checked in MuJoCo.",
         "",
         f"Made by `{meta['command']}` on {meta['created_utc']} UTC in {meta['wall_s']:.0f} s"
-        + (" (**quick**: fewer models, directions and sizes, short horizons)" if cfg.quick else "")
+        + (" (**quick**: fewer models, directions, sizes and draws, short horizons)" if cfg.quick else "")
         + ".",
         "",
         f"mjbalance {v['mjbalance']}, MuJoCo {v['mujoco']}, dm_control {v.get('dm_control')}, numpy {v['numpy']}, "

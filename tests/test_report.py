@@ -58,29 +58,123 @@ def test_versions_and_command_recorded(report):
     assert set(meta["sections"]) == {"table1", "contact", "compare", "figures", "videos"}
 
 
-def test_missing_module_says_not_available(tmp_path, monkeypatch):
-    """A section whose module is absent says so, with no numbers."""
+def test_compare_is_the_rate_measurement(report):
+    """The default comparison is ``rates.report_rates``: every one_link row with its draws, and a row's count of
+    recovered draws is what the draws give when run again one by one."""
+    from mjbalance.analysis.rates import RateRow, run_draw
+    from mjbalance.report import QUICK_RATE_DRAWS, RATE_NOISE_DEG
+
+    doc = json.loads((report / "compare.json").read_text())
+    rows = doc["rows"]
+    assert {(r["kind"], r["direction"]) for r in rows} == {(k, d) for k in ("impulse", "constant") for d in (1, -1)}
+    assert all(r["draws"] == QUICK_RATE_DRAWS and r["noise_deg"] == RATE_NOISE_DEG for r in rows)
+    row = next(r for r in rows if r["kind"] == "impulse" and r["direction"] == 1)
+    again = [run_draw(RateRow("one_link", "impulse", 1), row["size"], seed, RATE_NOISE_DEG) for seed in row["seeds"]]
+    assert row["recovered"] == sum(d["recovered"] for d in again)
+    lines = (report / "README.md").read_text().splitlines()
+    assert any(x.startswith("| one_link | impulse (N.s) | +1 |") and f"| {row['recovered']} / {row['draws']} |" in x
+               for x in lines)  # fmt: skip
+
+
+def _fake_sections(log):
+    """Sections that only report progress (and the videos what Table 1 gave them)."""
     from mjbalance import report as rep
 
-    def absent(cfg, ctx):
-        raise rep.ModuleMissing("mjbalance.analysis.compare")
+    def make(key):
+        def fn(cfg, ctx, progress):
+            for i in range(3):
+                progress(i + 1, 3)
+            data = {"key": key, "ctx": sorted(ctx), "pid": __import__("os").getpid()}
+            if key == "table1":
+                ctx["table1_rows"] = [{"model": "one_link"}]
+                data["rows"] = ctx["table1_rows"]
+            if key == "videos":
+                data["rows_seen"] = ctx.get("table1_rows")
+            return rep.Section(key, rep._TITLES[key], data=data, markdown=f"{key} body")
 
-    sec = rep._run_section("compare", absent, rep.ReportConfig(out_dir=tmp_path, quick=True), {})
-    assert sec.status == "not available"
-    assert "mjbalance.analysis.compare" in sec.markdown and not re.search(r"\d", sec.markdown.replace("mjbalance", ""))
+        return fn
+
+    return tuple((k, make(k)) for k, _ in rep.SECTIONS)
 
 
-def test_compare_counts_the_draws_held_at_90_percent(report):
-    """The comparison's rows carry the success rate at 90% of the known-push max, and it is what the online
-    controller gives for those draws when run again on its own."""
+class _RecordingBars:
+    log: list = []
+
+    def __init__(self, keys, enabled):
+        self.keys = keys
+
+    def start(self, key):
+        self.log.append(("start", key))
+
+    def update(self, key, done, total):
+        self.log.append(("update", key, done, total))
+
+    def finish(self, key, sec):
+        self.log.append(("finish", key, sec.status))
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sections_run_at_once_with_progress(tmp_path, monkeypatch, workers):
+    """With 2 workers the sections run in other processes, each one's progress reaches its bar in order, and the
+    videos start after Table 1 with its rows; with 1 they run here, one after another, to the same README."""
+    from mjbalance import report as rep
+
+    monkeypatch.setattr(rep, "SECTIONS", _fake_sections([]))
+    monkeypatch.setattr(rep, "_Bars", _RecordingBars)
+    _RecordingBars.log = []
+    meta = rep.make_report(rep.ReportConfig(out_dir=tmp_path, workers=workers))
+    log = _RecordingBars.log
+    for key in rep._TITLES:
+        mine = [e for e in log if e[1] == key]
+        assert mine[0] == ("start", key) and mine[-1] == ("finish", key, "ok")
+        assert [e[2:] for e in mine if e[0] == "update"][-3:] == [(1, 3), (2, 3), (3, 3)]
+        assert meta["sections"][key]["status"] == "ok"
+    assert log.index(("finish", "table1", "ok")) < log.index(("start", "videos"))
+    videos = json.loads((tmp_path / "videos.json").read_text())
+    assert videos["rows_seen"] == [{"model": "one_link"}]
+    pids = {json.loads((tmp_path / f"{k}.json").read_text())["pid"] for k in rep._TITLES}
+    assert (pids == {__import__("os").getpid()}) == (workers == 1)
+    text = (tmp_path / "README.md").read_text()
+    assert [line for line in text.splitlines() if line.startswith("## ")] == [f"## {t}" for t in rep._TITLES.values()]
+
+
+def test_a_failing_section_says_so(tmp_path):
+    from mjbalance import report as rep
+
+    def boom(cfg, ctx, progress):
+        raise RuntimeError("no numbers here")
+
+    sec = rep._run_section("compare", boom, rep.ReportConfig(out_dir=tmp_path, quick=True), {})
+    assert sec.status == "error" and "RuntimeError: no numbers here" in sec.markdown
+
+
+def test_config_refuses_unknown_names(tmp_path):
+    from mjbalance import report as rep
+    from mjbalance.errors import MjBalanceError
+
+    with pytest.raises(MjBalanceError, match="unknown report section"):
+        rep.ReportConfig(sections=("tabel1",))
+    with pytest.raises(MjBalanceError, match="valid: local, ray"):
+        rep.ReportConfig(backend="dask")
+
+
+@pytest.mark.slow
+def test_full_compare_counts_the_draws_held_at_90_percent(tmp_path):
+    """``--full``: the comparison's rows carry the success rate at 90% of the known-push max, and it is what the
+    online controller gives for those draws when run again on its own."""
     from mjbalance.analysis.compare import CompareConfig, online_recovered
     from mjbalance.control.table import cached_table
     from mjbalance.core.models import load_model
     from mjbalance.core.pushes import Push
     from mjbalance.report import QUICK_TARGET_DRAWS
 
-    rows = json.loads((report / "compare.json").read_text())["rows"]
-    assert "Held at 90%" in (report / "README.md").read_text()
+    out = tmp_path / "full"
+    assert main(["report", "--quick", "--full", "--sections", "compare", "--out", str(out), "--no-progress"]) == 0
+    rows = json.loads((out / "compare.json").read_text())["rows"]
+    assert "Held at 90%" in (out / "README.md").read_text()
     row = next(r for r in rows if r["model"] == "one_link" and r["kind"] == "impulse")
     assert row["target_draws"] == QUICK_TARGET_DRAWS
     assert row["target_size"] == pytest.approx(0.9 * row["oracle"], rel=1e-6)

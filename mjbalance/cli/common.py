@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+from pathlib import Path
 
 from mjbalance import constants as C
 from mjbalance.core.models import BalanceModel, load_model
@@ -33,6 +35,41 @@ def positive_float(text: str) -> float:
     return value
 
 
+def _writable_folder(folder: Path, what: str) -> None:
+    if not folder.is_dir():
+        why = "is not a folder" if folder.exists() else "does not exist"
+        raise argparse.ArgumentTypeError(f"{what} {str(folder)!r} {why}")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{what} {str(folder)!r} is not writable")
+
+
+def output_file(text: str) -> str:
+    """An output file (argparse type): its folder must exist and be writable and the path must not be a folder.
+
+    Checked when the arguments are parsed, before any work, so that a long run never ends in a failed write.
+    Returns the path as given."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("the output path is empty")
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder, not a file")
+    _writable_folder(path.parent, f"the folder of {text!r},")
+    return text
+
+
+def output_folder(text: str) -> str:
+    """An output folder (argparse type): a writable folder, or a new one whose parent folder exists and is writable
+    (only the last level is created). Returns the path as given."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("the output folder is empty")
+    path = Path(text)
+    if path.exists():
+        _writable_folder(path, "the output folder")
+    else:
+        _writable_folder(path.parent, f"the parent folder of {text!r},")
+    return text
+
+
 def check_threads(n: int) -> int:
     if n < 0:
         raise MjBalanceError(f"--threads must be >= 0 (0: one per CPU), got {n}")
@@ -50,7 +87,12 @@ def add_chain_table_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--foot", default="pinned", help="pinned (default) or contact")
     parser.add_argument("--site", default="head")
     parser.add_argument("--directions", default="+1", help="+1 (default), -1 or both")
-    parser.add_argument("--out", required=True, help="the push table to extend (the model's table; written atomically)")
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=output_file,
+        help="the push table to extend (the model's table; written atomically)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
 
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 
 from mjbalance.cli import add_json_flag
+from mjbalance.cli.common import output_folder
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("figures", help="redraw the paper's Fig. 3, 4, 6, 7, 8, 10 and 12 from simulations (PNG)")
-    p.add_argument("--out", required=True, help="output folder (PNG per figure and figures.json)")
+    p.add_argument("--out", required=True, type=output_folder, help="output folder (PNG per figure and figures.json)")
     p.add_argument("--only", default=None, help="comma-separated figure names, e.g. fig3,fig8 (default: all)")
     p.add_argument("--foot", default="pinned", help="pinned (the paper's, default) or contact")
     p.add_argument("--quick", action="store_true", help="short horizon, low resolution")

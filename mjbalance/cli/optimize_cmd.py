@@ -7,7 +7,7 @@ import sys
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import csv_choices, csv_list, positive_float, positive_sizes
+from mjbalance.cli.common import csv_choices, csv_list, output_file, positive_float, positive_sizes
 from mjbalance.cli.common import directions as parse_directions
 from mjbalance.core.pushes import PUSH_KINDS
 from mjbalance.errors import MjBalanceError
@@ -73,7 +73,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel chains (processes or Ray tasks)")
     p.add_argument("--backend", default="local", help="local (process pool) or ray")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--out", required=True, help="table file to write (resumed if it exists)")
+    p.add_argument("--out", required=True, type=output_file, help="table file to write (resumed if it exists)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_json_flag(p)
     p.set_defaults(run=run)

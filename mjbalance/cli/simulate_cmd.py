@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import add_model_args, check_threads, model_from_args, positive_float
+from mjbalance.cli.common import add_model_args, check_threads, model_from_args, output_file, positive_float
 from mjbalance.control.registry import controller_names, make_controller
 from mjbalance.core.pushes import parse_any_push
 from mjbalance.core.sim import SimConfig, simulate
@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--table", default=None, help="push table JSON (default: the shipped table of the model)")
     p.add_argument("--horizon", type=positive_float, default=3.0, help="simulated time, s (default 3)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default=None, help="write the trajectory to this .npz file")
+    p.add_argument("--out", default=None, type=output_file, help="write the trajectory to this .npz file")
     add_json_flag(p)
     p.set_defaults(run=run)
 
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         **result.case_summary(0),
         "max_abs_angle_rad": dict(zip(bm.joint_names, abs(result.q[0]).max(axis=0).round(6).tolist(), strict=True)),
         "max_abs_torque_nm": dict(zip(bm.joint_names, abs(result.tau[0]).max(axis=0).round(4).tolist(), strict=True)),
-        "mujoco_warnings": result.warnings,
+        "mujoco_warnings": result.case_warnings(0),
     }
     if args.out:
         atomic_write_npz(

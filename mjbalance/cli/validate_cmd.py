@@ -6,7 +6,7 @@ import argparse
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import check_threads, positive_float
+from mjbalance.cli.common import check_threads, output_file, positive_float
 from mjbalance.contact.validate import ALL_CONTROLLERS, CONTROLLERS, ValidateConfig, format_text, validate
 from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json
@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), help=f"default: {' '.join(CONTROLLERS)}")
     p.add_argument("--horizon", type=positive_float, default=ValidateConfig.horizon_s, help="s per push (default 3)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default=None, help="also write the JSON report to this file")
+    p.add_argument("--out", default=None, type=output_file, help="also write the JSON report to this file")
     p.add_argument(
         "--table1",
         action="store_true",

@@ -7,7 +7,7 @@ import importlib
 from typing import TYPE_CHECKING
 
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import add_model_args, model_from_args, positive_float
+from mjbalance.cli.common import add_model_args, model_from_args, output_file, positive_float
 from mjbalance.errors import MjBalanceError
 
 if TYPE_CHECKING:
@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fps", type=positive_float, default=30.0, help="frames per second (default 30)")
     p.add_argument("--size", default="640x480", help="WIDTHxHEIGHT, even numbers (default 640x480)")
     p.add_argument("--camera", default="track", help="track (follows the CoM, default) or side (fixed)")
-    p.add_argument("--out", required=True, help="output file (.mp4, or .gif for an animated image)")
+    p.add_argument("--out", required=True, type=output_file, help="output file (.mp4, or .gif for an animated image)")
     add_json_flag(p)
     p.set_defaults(run=run)
 

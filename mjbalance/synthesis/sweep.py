@@ -301,6 +301,8 @@ def sweep(
         raise MjBalanceError(f"--workers must be >= 1, got {workers}")
     config_kwargs = dict(config_kwargs or {})
     out = Path(out)
+    if not out.parent.is_dir():  # the lock file and the table go there; refused before any work
+        raise MjBalanceError(f"cannot write {out}: the folder {str(out.parent)!r} does not exist")
     table = _open_table(model, out, config_kwargs)
     for foot in sorted({s.foot for s in specs}):
         table.add_fingerprint(_load(model, foot))
