@@ -139,24 +139,45 @@ class PlanarChain:
 
     @cached_property
     def _sym(self) -> dict[str, ca.SX]:
-        """Symbols and the mass matrix, bias and Jacobians (SX)."""
+        """Symbols and the mass matrix, bias and Jacobians (SX).
+
+        M and h are built in absolute link angles th = T q (T: lower-triangular ones), where a planar chain's mass
+        matrix is M_jk = alpha_jk cos(th_k - th_j) + beta_jk sin(th_k - th_j) (+ I_j on the diagonal) with constant
+        alpha, beta from the link geometry, and gravity's potential is sum_j g (A_jx sin th_j + A_jz cos th_j):
+        a few operations per entry, so the NLP's exact derivatives stay cheap. Then M = T' M_abs T, h = T' h_abs.
+        """
         n = self.n
         q, qd = ca.SX.sym("q", n), ca.SX.sym("qd", n)
         _, coms, angles = self._frames(q)
         g = self.gravity_m_s2
-        mass = ca.SX.zeros(n, n)
-        pot = 0.0
         jc, jw = [], []
         for i in range(n):
-            c = ca.vertcat(*coms[i])
-            j = ca.jacobian(c, q)
-            w = ca.jacobian(angles[i], q)  # rotation rate about -y; about +y it is -w
-            mass += self.mass_kg[i] * (j.T @ j) + self.inertia_yy[i] * (w.T @ w)
-            pot += self.mass_kg[i] * g * coms[i][1]
-            jc.append(j)
-            jw.append(w)
-        kin = 0.5 * qd.T @ mass @ qd
-        bias = ca.jacobian(mass @ qd, q) @ qd - ca.gradient(kin, q) + ca.gradient(pot, q)
+            jc.append(ca.jacobian(ca.vertcat(*coms[i]), q))
+            jw.append(ca.jacobian(angles[i], q))  # rotation rate about -y; about +y it is -w
+        # a[i][j]: the vector (body frame of link j) that link j adds to the CoM of link i
+        a = np.zeros((n, n, 2))
+        for i in range(n):
+            for j in range(i):
+                a[i, j] = self.link_pos[j + 1]
+            a[i, i] = self.link_ipos[i]
+        m = self.mass_kg
+        alpha = np.einsum("i,ijx,ikx->jk", m, a, a)
+        beta = np.einsum("i,ij,ik->jk", m, a[:, :, 1], a[:, :, 0]) - np.einsum("i,ij,ik->jk", m, a[:, :, 0], a[:, :, 1])
+        big_a = np.einsum("i,ijx->jx", m, a)
+        th, om = ca.SX.sym("th", n), ca.SX.sym("om", n)
+        m_abs = ca.SX.zeros(n, n)
+        for j in range(n):
+            for k in range(n):
+                d = th[k] - th[j]
+                m_abs[j, k] = alpha[j, k] * ca.cos(d) + beta[j, k] * ca.sin(d) + (self.inertia_yy[j] if j == k else 0.0)
+        pot = sum(g * (big_a[j, 0] * ca.sin(th[j]) + big_a[j, 1] * ca.cos(th[j])) for j in range(n))
+        kin = 0.5 * om.T @ m_abs @ om
+        h_abs = ca.jacobian(m_abs @ om, th) @ om - ca.gradient(kin, th) + ca.gradient(pot, th)
+        t = np.tril(np.ones((n, n)))
+        absolute = ca.Function("abs", [th, om], [m_abs, h_abs])
+        m_th, h_th = absolute(t @ q, t @ qd)
+        mass = t.T @ m_th @ t
+        bias = t.T @ h_th
         return {"q": q, "qd": qd, "M": mass, "h": bias, "jc": jc, "jw": jw, "coms": coms, "angles": angles}
 
     def push_generalized(self, q: ca.SX, site: str, force: ca.SX, q_stale: ca.SX) -> ca.SX:
@@ -198,32 +219,63 @@ class PlanarChain:
         """qdd of the chain under torques and a push (as symbols or numbers)."""
         return self.qacc_function(q, qd, tau, self.push_generalized(q, site, force, q_stale))
 
-    def period_function(self, site: str, wrench: bool = False) -> ca.Function:
-        """One control period: (x, tau, force, q_stale) -> (x_next, q_sub (n, substeps), q_stale_next[, wrench_sub]).
+    def period_function(self, site: str) -> ca.Function:
+        """One control period, forward: (x, tau, force, q_stale) -> (x_next, q_sub, q_stale_next, qdd_sub).
 
-        The torque and the push force are held; the push moment uses q_stale; q_sub holds q after each substep (its
-        last column is x_next's q); q_stale_next is q at the start of the last substep. With ``wrench`` also the
-        ground wrench (3, substeps) at the start of every substep (``ground_wrench``, for the contact foot).
+        The torque and the push force are held; the push moment uses q_stale; q_sub (n, substeps) holds q after each
+        substep (its last column is x_next's q); q_stale_next is q at the start of the last substep; qdd_sub
+        (n, substeps) the acceleration of every substep.
         """
         n, hstep = self.n, self.timestep_s
         x, tau = ca.SX.sym("x", 2 * n), ca.SX.sym("tau", n)
         force, q_stale = ca.SX.sym("f"), ca.SX.sym("qs", n)
         q, qd = x[:n], x[n:]
-        qs, wrenches, stale_next = [], [], q
+        qs, qdds, stale_next = [], [], q
         for _ in range(self.substeps):
             qdd = self.qacc(q, qd, tau, site, force, q_stale)
-            if wrench:
-                wrenches.append(self.ground_wrench(q, qd, qdd, site, force, q_stale))
+            qdds.append(qdd)
             stale_next = q
             qd = qd + hstep * qdd
             q = q + hstep * qd
             qs.append(q)
-        outs = [ca.vertcat(q, qd), ca.horzcat(*qs), stale_next]
-        names = ["x_next", "q_sub", "q_stale_next"]
+        return ca.Function(
+            "period",
+            [x, tau, force, q_stale],
+            [ca.vertcat(q, qd), ca.horzcat(*qs), stale_next, ca.horzcat(*qdds)],
+            ["x", "tau", "f", "q_stale"],
+            ["x_next", "q_sub", "q_stale_next", "qdd_sub"],
+        )
+
+    def period_residual_function(self, site: str, wrench: bool = False) -> ca.Function:
+        """One control period in implicit form, for the NLP: the substep accelerations are inputs and the equations
+        of motion residuals: (x, tau, qdd_sub, force, q_stale) -> (x_next, q_sub, q_stale_next, residual[, wrench]).
+
+        residual (n, substeps) = M qdd + h - tau - push (N m) at each substep's start state; where it is zero the
+        outputs equal ``period_function``'s. Inverse dynamics keeps every expression small (no symbolic solve), so
+        the NLP's exact Hessian is cheap. With ``wrench`` also the ground wrench (3, substeps) of every substep.
+        """
+        n, hstep, k = self.n, self.timestep_s, self.substeps
+        x, tau, acc = ca.SX.sym("x", 2 * n), ca.SX.sym("tau", n), ca.SX.sym("a", n, k)
+        force, q_stale = ca.SX.sym("f"), ca.SX.sym("qs", n)
+        s = self._sym
+        eom = ca.Function("eom", [s["q"], s["qd"], ca.SX.sym("dummy", 0)], [s["M"], s["h"]])
+        q, qd = x[:n], x[n:]
+        qs, res, wrenches, stale_next = [], [], [], q
+        for j in range(k):
+            mass, bias = eom(q, qd, ca.SX.zeros(0))
+            res.append(mass @ acc[:, j] + bias - tau - self.push_generalized(q, site, force, q_stale))
+            if wrench:
+                wrenches.append(self.ground_wrench(q, qd, acc[:, j], site, force, q_stale))
+            stale_next = q
+            qd = qd + hstep * acc[:, j]
+            q = q + hstep * qd
+            qs.append(q)
+        outs = [ca.vertcat(q, qd), ca.horzcat(*qs), stale_next, ca.horzcat(*res)]
+        names = ["x_next", "q_sub", "q_stale_next", "residual"]
         if wrench:
             outs.append(ca.horzcat(*wrenches))
             names.append("wrench_sub")
-        return ca.Function("period", [x, tau, force, q_stale], outs, ["x", "tau", "f", "q_stale"], names)
+        return ca.Function("period_id", [x, tau, acc, force, q_stale], outs, ["x", "tau", "qdd", "f", "q_stale"], names)
 
     def hold_torques(self, q: ca.SX, site: str, force: ca.SX) -> ca.SX:
         """Torques (N m) that hold posture q at rest under a constant push ``force`` at ``site`` (moment at q)."""

@@ -1,0 +1,378 @@
+"""The largest recoverable push as a sparse multiple-shooting NLP with exact derivatives (CasADi), solved by IPOPT.
+
+Decision variables: the state x_k = (q, qd) at every control period k = 0..N (0.01 s apart), the torque of every
+period (scaled by the limit), the stale posture the simulator's push moment uses in every period (``chain``), and
+the push size s (N.s for an impulse, N for a constant push). Constraints: x_0 upright at rest; x_{k+1} = the
+chain's period step (five 2 ms substeps, exactly ``core.sim``'s physics and push); |tau| <= (1 - torque_reserve)
+tau_max; every joint inside its range shrunk by ``range_reserve_rad`` at every substep; at the horizon zero velocity
+in a posture whose static holding torques (under the push, for a constant one) are within the torque bound. With the
+contact foot (the foot held still as the base) also the ground wrench's centre of pressure on the sole with
+``cop_margin_m`` to spare and the ground force inside the friction cone of ``mu - friction_margin``, at every substep
+and in the final posture. Objective: maximize s, with a tiny torque regularizer.
+
+A solution is a recovery *found*: a lower estimate of what physics allows (exact only at the global optimum),
+independent of any controller (the starts are the zero trajectory and the LQR's rollout, never a tuned
+controller). ``certificate`` replays one in MuJoCo.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from mjbalance import constants as C
+from mjbalance.analysis.bounds.chain import PlanarChain, build_chain
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.models import BalanceModel, load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import push_schedule
+from mjbalance.errors import MjBalanceError
+
+KINDS: tuple[str, ...] = ("impulse", "constant")
+UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
+STARTS: tuple[str, ...] = ("zero", "lqr")
+SYM = ca.SX
+
+
+@dataclass(frozen=True)
+class BoundNlpConfig:
+    """What the NLP asks and how IPOPT solves it.
+
+    Attributes:
+        horizon_s: time the robot has to come to rest (s).
+        torque_reserve: fraction of every torque limit left unused (0: full limits).
+        range_reserve_rad: margin kept inside every joint range (rad).
+        torque_weight: regularizer weight on the sum over periods of (tau / tau_max)^2 (push units per unit).
+        cop_margin_m: contact foot: how far inside the sole the centre of pressure must stay (m).
+        friction_margin: contact foot: the friction cone used is mu - friction_margin.
+        starts: initial guesses, each solved: ``zero`` (upright, no torque, no push) and/or ``lqr`` (the LQR's
+            rollout under a push it survives).
+        max_iter, tol: IPOPT's iteration limit and tolerance.
+        feasibility_tol: largest constraint violation a solution may keep (scaled units: rad, rad/s, torque
+            fractions).
+    """
+
+    horizon_s: float = 3.0
+    torque_reserve: float = 0.0
+    range_reserve_rad: float = 0.0
+    torque_weight: float = 1e-6
+    cop_margin_m: float = 0.005
+    friction_margin: float = 0.05
+    starts: tuple[str, ...] = ("zero",)
+    max_iter: int = 3000
+    tol: float = 1e-8
+    feasibility_tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.horizon_s) and self.horizon_s > 0):
+            raise MjBalanceError(f"horizon must be a finite number of seconds > 0, got {self.horizon_s!r}")
+        if round(self.horizon_s / C.CONTROL_PERIOD_S) < 20:
+            raise MjBalanceError(f"horizon must be at least 0.2 s (20 control periods), got {self.horizon_s!r}")
+        if not 0 <= self.torque_reserve < 1:
+            raise MjBalanceError(f"torque reserve must be a fraction in [0, 1), got {self.torque_reserve!r}")
+        for name in ("range_reserve_rad", "torque_weight", "cop_margin_m", "friction_margin"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise MjBalanceError(f"{name} must be a finite number >= 0, got {value!r}")
+        bad = [s for s in self.starts if s not in STARTS]
+        if bad or not self.starts:
+            raise MjBalanceError(f"unknown NLP start(s) {bad or self.starts!r}; valid: {', '.join(STARTS)}")
+
+    @property
+    def n_periods(self) -> int:
+        return round(self.horizon_s / C.CONTROL_PERIOD_S)
+
+
+@dataclass(frozen=True)
+class BoundNlpResult:
+    """One solved bound NLP.
+
+    Attributes:
+        size: the largest push found recoverable (N.s or N), the best over the starts.
+        success: IPOPT converged and the constraints hold within ``feasibility_tol``.
+        status: IPOPT's return status; start: the start that gave the result.
+        iterations, solve_s: IPOPT iterations and wall time of that solve (s); total_s over all starts.
+        times_s (N+1,), states (N+1, 2n), torques (N, n), push_force_n (N,): the trajectory (per control period).
+        violation: largest constraint violation of the solution.
+    """
+
+    model: str
+    foot: str
+    kind: str
+    site: str
+    direction: int
+    size: float
+    unit: str
+    success: bool
+    status: str
+    start: str
+    iterations: int
+    solve_s: float
+    total_s: float
+    violation: float
+    times_s: np.ndarray
+    states: np.ndarray
+    torques: np.ndarray
+    push_force_n: np.ndarray
+    config: BoundNlpConfig
+    per_start: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready numbers (no trajectory)."""
+        out = {k: getattr(self, k) for k in ("model", "foot", "kind", "site", "direction", "size", "unit", "success",
+                                             "status", "start", "iterations", "solve_s", "total_s", "violation")}  # fmt: skip
+        out["config"] = asdict(self.config)
+        out["per_start"] = self.per_start
+        return out
+
+
+class BoundNlp:
+    """The NLP of one model, push kind, site and direction (built once, solved from several starts)."""
+
+    def __init__(self, bm: BalanceModel, kind: str, site: str = "head", direction: int = 1,
+                 config: BoundNlpConfig = BoundNlpConfig()) -> None:  # fmt: skip
+        if kind not in KINDS:
+            raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(KINDS)}")
+        if direction not in (1, -1):
+            raise MjBalanceError(f"push direction must be +1 or -1, got {direction!r}")
+        if bm.foot_variant not in ("pinned", "contact"):
+            raise MjBalanceError(f"the bound NLP needs the pinned or contact foot, got {bm.foot_variant!r}")
+        self.bm, self.kind, self.site, self.direction, self.config = bm, kind, site, direction, config
+        self.chain: PlanarChain = build_chain(bm)
+        self.chain.site_link(site)  # raises for an unknown site or one off the chain
+        self.contact = bm.foot_variant == "contact"
+        n, N = self.chain.n, config.n_periods
+        self.n, self.N = n, N
+        # the force per unit push size in every period, exactly as the simulator schedules it
+        unit, _, _ = push_schedule(bm, [Push(kind, 1.0, direction, site)], N)
+        self.unit_force = unit[0]
+        self._build()
+
+    # --- construction ---------------------------------------------------------------------------------------------
+    def _build(self) -> None:
+        ch, cfg, n, N = self.chain, self.config, self.n, self.N
+        tau_max = ch.torque_limit_nm
+        s = SYM.sym("s")
+        X = SYM.sym("X", 2 * n, N + 1)
+        U = SYM.sym("U", n, N)  # torque / tau_max
+        QS = SYM.sym("QS", n, N)  # the posture the push moment of each period uses
+        k_sub = ch.substeps
+        A = SYM.sym("A", n, k_sub * N)  # the acceleration of every substep (rad/s^2)
+        w = ca.vertcat(s, ca.vec(X), ca.vec(U), ca.vec(QS), ca.vec(A))
+        force = s * ca.DM(self.unit_force).T
+        tau = ca.DM(np.diag(tau_max)) @ U
+        period = ch.period_residual_function(self.site, wrench=self.contact)
+        outs = period.map(N)(X[:, :N], tau, A, force, QS)
+        x_next, q_sub, stale_next = outs[0], outs[1], outs[2]
+        lo = ch.joint_range_rad[:, 0] + cfg.range_reserve_rad
+        hi = ch.joint_range_rad[:, 1] - cfg.range_reserve_rad
+        if np.any(lo >= 0) or np.any(hi <= 0):
+            raise MjBalanceError(f"range reserve {cfg.range_reserve_rad} rad leaves upright outside a joint range")
+        tmax = 1.0 - cfg.torque_reserve
+        g, lbg, ubg = [], [], []
+
+        def add(expr: ca.SX, lb: np.ndarray | float, ub: np.ndarray | float) -> None:
+            e = ca.vec(expr)
+            g.append(e)
+            lbg.append(np.broadcast_to(lb, e.shape[0]).astype(float) if np.ndim(lb) == 0 else np.asarray(lb, float))
+            ubg.append(np.broadcast_to(ub, e.shape[0]).astype(float) if np.ndim(ub) == 0 else np.asarray(ub, float))
+
+        add(X[:, 1:] - x_next, 0.0, 0.0)  # dynamics (multiple shooting)
+        add(QS[:, 1:] - stale_next[:, : N - 1], 0.0, 0.0)  # the push moment's posture
+        add(ca.DM(np.diag(1 / tau_max)) @ outs[3], 0.0, 0.0)  # equations of motion at every substep (scaled)
+        sub_inner = q_sub[:, [j for j in range(k_sub * N) if j % k_sub != k_sub - 1]]  # nodes are bounded in w
+        add(sub_inner, np.tile(lo, sub_inner.shape[1]), np.tile(hi, sub_inner.shape[1]))
+        q_end = X[:n, N]
+        f_end = force[N - 1] if self.kind == "constant" else 0.0
+        hold = ch.hold_torques(q_end, self.site, f_end) / tau_max
+        add(hold, -tmax, tmax)
+        if self.contact:
+            wsub = outs[4]
+            add(self._foot_rows(wsub), 0.0, np.inf)
+            static = ch.ground_wrench(q_end, np.zeros(n), np.zeros(n), self.site, f_end, q_end)
+            add(self._foot_rows(static), 0.0, np.inf)
+        objective = -s + cfg.torque_weight * ca.sumsqr(U)
+        self._g_sizes = [e.shape[0] for e in g]
+        self.nlp = {"x": w, "f": objective, "g": ca.vertcat(*g)}
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        # variable bounds
+        inf = np.inf
+        xlb = np.tile(np.concatenate([lo, np.full(n, -inf)]), (N + 1, 1)).T
+        xub = np.tile(np.concatenate([hi, np.full(n, inf)]), (N + 1, 1)).T
+        xlb[:, 0] = xub[:, 0] = 0.0  # upright at rest
+        xlb[n:, N] = xub[n:, N] = 0.0  # at rest at the horizon
+        qslb, qsub_ = np.full((n, N), -inf), np.full((n, N), inf)
+        qslb[:, 0] = qsub_[:, 0] = 0.0  # the first period's moment uses the initial posture
+        na = n * k_sub * N
+        self.lbx = np.concatenate([[0.0], xlb.ravel("F"), np.full(n * N, -tmax), qslb.ravel("F"), np.full(na, -inf)])
+        self.ubx = np.concatenate([[inf], xub.ravel("F"), np.full(n * N, tmax), qsub_.ravel("F"), np.full(na, inf)])
+        opts = {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.linear_solver": "mumps",
+            "ipopt.hessian_approximation": "exact",
+            "ipopt.max_iter": cfg.max_iter,
+            "ipopt.tol": cfg.tol,
+            "ipopt.mu_strategy": "adaptive",
+        }
+        self.solver = ca.nlpsol("bound", "ipopt", self.nlp, opts)
+        self._period = ch.period_function(self.site)
+
+    def _foot_rows(self, wrench: ca.SX) -> ca.SX:
+        """CoP on the sole and force in the friction cone as rows >= 0, scaled by the body weight (3, m) -> (4, m)."""
+        bm, cfg = self.bm, self.config
+        weight = bm.total_mass_kg * self.chain.gravity_m_s2
+        fx, fz, my = wrench[0, :], wrench[1, :], wrench[2, :]
+        h_a = float(bm.ankle_pos[2])
+        moment = my + h_a * fx  # the CoP (ahead of the ankle) is -moment / fz
+        toe, heel = bm.foot.toe_m - cfg.cop_margin_m, bm.foot.heel_m - cfg.cop_margin_m
+        mu = bm.foot.friction - cfg.friction_margin
+        if toe <= 0 or heel <= 0 or mu <= 0:
+            raise MjBalanceError("the CoP or friction margin leaves no support: reduce cop_margin_m/friction_margin")
+        return ca.vertcat(-moment + heel * fz, toe * fz + moment, mu * fz - fx, mu * fz + fx) / weight
+
+    def _pack(self, size: float, states: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        """A start vector from a trajectory (states (N+1, 2n), torques N m (N, n))."""
+        qs = np.zeros((self.n, self.N))
+        acc = np.zeros((self.n, self.chain.substeps * self.N))
+        q_stale = np.zeros(self.n)
+        k_sub = self.chain.substeps
+        for k in range(self.N):  # the stale postures and accelerations the trajectory implies
+            qs[:, k] = q_stale
+            _, _, st, qdd = self._period(states[k], torques[k], size * self.unit_force[k], q_stale)
+            q_stale = np.array(st).ravel()
+            acc[:, k * k_sub : (k + 1) * k_sub] = np.array(qdd)
+        u = torques / self.chain.torque_limit_nm
+        return np.concatenate([[size], states.T.ravel("F"), u.T.ravel("F"), qs.ravel("F"), acc.ravel("F")])
+
+    def _unpack(self, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        n, N = self.n, self.N
+        s = float(w[0])
+        i = 1
+        X = w[i : i + 2 * n * (N + 1)].reshape((2 * n, N + 1), order="F")
+        i += 2 * n * (N + 1)
+        U = w[i : i + n * N].reshape((n, N), order="F")
+        return s, X.T.copy(), (U.T * self.chain.torque_limit_nm).copy()
+
+    # --- starts --------------------------------------------------------------------------------------------------
+    def rollout(self, gains: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+        """States (N+1, 2n) and torques (N, n) of tau = clip(-K x) on the chain under a push of ``size``."""
+        x = np.zeros(2 * self.n)
+        q_stale = np.zeros(self.n)
+        lim = self.chain.torque_limit_nm * (1 - self.config.torque_reserve)
+        xs, us = [x], []
+        for k in range(self.N):
+            u = np.clip(-gains @ x, -lim, lim)
+            xn, _, st, _ = self._period(x, u, size * self.unit_force[k], q_stale)
+            x, q_stale = np.array(xn).ravel(), np.array(st).ravel()
+            xs.append(x)
+            us.append(u)
+        return np.array(xs), np.array(us)
+
+    def lqr_start(self) -> np.ndarray:
+        """The LQR's rollout under the largest push (of a doubling series) it keeps inside the joint ranges."""
+        gains = solve_lqr(load_model(self.bm.name, foot="pinned")).gains
+        lo, hi = self.chain.joint_range_rad.T
+        best = (0.0, *self.rollout(gains, 0.0))
+        size = 1.0
+        while size < 1e4:
+            xs, us = self.rollout(gains, size)
+            q = xs[:, : self.n]
+            if not (np.all(np.isfinite(xs)) and np.all(q >= lo) and np.all(q <= hi)):
+                break
+            best = (size, xs, us)
+            size *= 1.5
+        return self._pack(*best)
+
+    def zero_start(self) -> np.ndarray:
+        return np.zeros(self.lbx.shape)
+
+    # --- solve ---------------------------------------------------------------------------------------------------
+    def solve_from(self, w0: np.ndarray) -> dict[str, Any]:
+        """One IPOPT solve from ``w0``: the size, trajectory and stats."""
+        t0 = time.perf_counter()
+        sol = self.solver(x0=w0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        seconds = time.perf_counter() - t0
+        stats = self.solver.stats()
+        w = np.array(sol["x"]).ravel()
+        gval = np.array(sol["g"]).ravel()
+        viol = max(
+            float(np.max(np.maximum(self.lbg - gval, 0), initial=0)),
+            float(np.max(np.maximum(gval - self.ubg, 0), initial=0)),
+            float(np.max(np.maximum(self.lbx - w, 0), initial=0)),
+            float(np.max(np.maximum(w - self.ubx, 0), initial=0)),
+        )
+        size, states, torques = self._unpack(w)
+        return {
+            "size": size,
+            "states": states,
+            "torques": torques,
+            "status": str(stats["return_status"]),
+            "converged": bool(stats["success"]),
+            "iterations": int(stats["iter_count"]),
+            "solve_s": seconds,
+            "violation": viol,
+            "w": w,
+        }
+
+    def solve(self) -> BoundNlpResult:
+        """Solve from every configured start; the result is the largest feasible size."""
+        runs: dict[str, dict[str, Any]] = {}
+        for start in self.config.starts:
+            w0 = self.zero_start() if start == "zero" else self.lqr_start()
+            runs[start] = self.solve_from(w0)
+        tol = self.config.feasibility_tol
+        ok = {k: r for k, r in runs.items() if r["violation"] <= tol}
+        pool = ok or runs
+        best_key = max(pool, key=lambda k: pool[k]["size"])
+        best = runs[best_key]
+        return BoundNlpResult(
+            model=self.bm.name,
+            foot=self.bm.foot_variant,
+            kind=self.kind,
+            site=self.site,
+            direction=self.direction,
+            size=best["size"],
+            unit=UNITS[self.kind],
+            success=bool(best["converged"] and best["violation"] <= tol),
+            status=best["status"],
+            start=best_key,
+            iterations=best["iterations"],
+            solve_s=best["solve_s"],
+            total_s=sum(r["solve_s"] for r in runs.values()),
+            violation=best["violation"],
+            times_s=np.arange(self.N + 1) * C.CONTROL_PERIOD_S,
+            states=best["states"],
+            torques=best["torques"],
+            push_force_n=best["size"] * self.unit_force,
+            config=self.config,
+            per_start={
+                k: {kk: r[kk] for kk in ("size", "status", "iterations", "solve_s", "violation")}
+                for k, r in runs.items()
+            },  # fmt: skip
+        )
+
+
+def solve_bound(bm: BalanceModel, kind: str, site: str = "head", direction: int = 1,
+                config: BoundNlpConfig = BoundNlpConfig()) -> BoundNlpResult:  # fmt: skip
+    """The largest push of ``kind`` at ``site`` toward ``direction`` (+1: +x) that the NLP finds recoverable."""
+    return BoundNlp(bm, kind, site, direction, config).solve()
+
+
+def bench_bound_solve(model_name: str, kind: str = "impulse", foot: str = "pinned") -> dict[str, float]:
+    """Time one solve (zero start, full limits, head push toward +x; IPOPT and MUMPS run on one core unless the
+    BLAS is told otherwise, so set ``OMP_NUM_THREADS=1``): seconds (solve only), build seconds, iterations, size."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    t0 = time.perf_counter()
+    nlp = BoundNlp(load_model(model_name, foot=foot), kind, "head", 1, replace(BoundNlpConfig(), starts=("zero",)))
+    build = time.perf_counter() - t0
+    run = nlp.solve_from(nlp.zero_start())
+    return {"seconds": run["solve_s"], "build_s": build, "iterations": run["iterations"], "size": run["size"],
+            "status": run["status"]}  # fmt: skip
