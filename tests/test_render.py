@@ -298,3 +298,11 @@ def test_mujoco_gl_default_is_set_once_for_renderer_and_tasks(user, expected):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == [expected, expected, str(user)]
+
+
+def test_command_line_sets_the_mujoco_gl_default():
+    code = "import os\nfrom mjbalance.cli import main\nmain(['models'])\nprint(os.environ['MUJOCO_GL'])\n"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "egl"

@@ -62,6 +62,9 @@ def add_json_flag(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from mjbalance.media.render import default_mujoco_gl
+
+    default_mujoco_gl()  # headless by default, before a subcommand imports dm_control (the tasks) or renders
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
