@@ -108,3 +108,11 @@ def test_table1_only_reads_bounds(tmp_path, monkeypatch):
     one = [r for r in rows if r["model"] == "one_link"]
     assert one and all(math.isclose(r["bound"], bm.torque_limit_nm[0] / bm.site_height_m("head")) for r in one)
     assert seen[-1] == (4, 4) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+
+
+def test_workers_give_the_same_rows():
+    """Models and feet in worker processes: the same rows, in the same order, as all in this process."""
+    from mjbalance.analysis.table1 import table1
+
+    args = (["one_link"], ["pinned", "contact"], ["impulse"], [1])
+    assert table1(*args, workers=2, bounds=False) == table1(*args, workers=1, bounds=False)

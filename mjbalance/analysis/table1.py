@@ -11,7 +11,8 @@ Bounds are only read: exact for one_link, from the shipped cache of certificates
 trajectory optimization for it instead, minutes per bound).
 
 All rows of one model and foot are searched together (``maxpush.max_pushes``): each round of their bisections is one
-``mujoco.batch`` call on ``nthread`` threads (0: one per CPU), with the same answers as one row at a time.
+``mujoco.batch`` call on ``nthread`` threads (0: one per CPU), with the same answers as one row at a time. With
+``workers`` > 1, models and feet run in that many processes at once.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def table1(
     compute_bounds: bool = False,
     bound_cache: Path | None = None,
     progress: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> list[dict]:
     """Rows: model, foot, controller (lqr|optimized), kind, site, direction, max, unit, paper (+ bound, fraction).
 
@@ -50,48 +52,84 @@ def table1(
         bounds: add each row's physical bound; read from the cache only unless ``compute_bounds``.
         bound_cache: another bounds cache file (tests).
         progress: ``progress(rows done, rows in all)``, called as rows finish.
+        workers: processes, each searching one model and foot at a time (1: all here, one after another); the
+            rows and their order are the same either way.
     """
+    if workers < 1:
+        raise MjBalanceError(f"workers must be >= 1, got {workers}")
     groups = [(model, foot) for model in models for foot in feet]
     per_group = len(kinds) * len(directions) * len(CONTROLLERS)
     total = len(groups) * per_group
-    rows = []
-    for g, (model, foot) in enumerate(groups):
-        table = None if table_dir is None else Path(table_dir) / f"{model}.json"
-        bm = load_model(model, foot=foot)
-        keys = [(kind, d, controller) for kind in kinds for d in directions for controller in CONTROLLERS]
-        queries = [MaxPushQuery(kind, site, d, "lqr" if controller == "lqr" else "table", table)
-                   for kind, d, controller in keys]  # fmt: skip
-        done_before = g * per_group
+    args = (tuple(kinds), tuple(directions), site, table_dir, nthread, bounds, compute_bounds, bound_cache)
+    out: list[list[dict] | None] = [None] * len(groups)
+    if workers == 1 or len(groups) == 1:
+        for g, (model, foot) in enumerate(groups):
 
-        def on_round(done: int, sims: int, base: int = done_before) -> None:
+            def on_round(done: int, sims: int, base: int = g * per_group) -> None:
+                if progress is not None:
+                    progress(base + done, total)
+
+            out[g] = _group_rows(model, foot, *args, on_round=on_round)
             if progress is not None:
-                progress(base + done, total)
+                progress((g + 1) * per_group, total)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        found = max_pushes(bm, queries, nthread=nthread, on_round=on_round)
-        bound_of = {}
-        for kind in kinds:
-            for d in directions:
-                bound_of[kind, d] = _bound(bm, kind, site, d, compute_bounds, bound_cache) if bounds else None
-        for (kind, d, controller), r in zip(keys, found, strict=True):
-            row = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
-                   "direction": d}  # fmt: skip
-            if isinstance(r, MjBalanceError):
-                row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None, error=str(r))
-            else:
-                row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None,
-                           final_deviation_rad=r.final_deviation_rad,
-                           final_speed_rad_s=r.final_speed_rad_s)  # fmt: skip
-            row["paper"] = paper.table1_value(model, controller, kind, d)
-            bound = bound_of[kind, d]
-            if bound is not None and bound.bound is not None:
-                row["bound"] = float(bound.bound)
-                row["bound_method"] = bound.method
-                row["fraction_of_bound"] = (
-                    row["max"] / float(bound.bound) if row["max"] is not None and bound.bound > 0 else None
-                )
-            rows.append(row)
-        if progress is not None:
-            progress(done_before + per_group, total)
+        # the largest models first, so that no large one is left running alone at the end
+        order = sorted(range(len(groups)), key=lambda g: (-C.MODEL_NAMES.index(groups[g][0]), groups[g][1]))
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_group_rows, *groups[g], *args): g for g in order}
+            for n, fut in enumerate(as_completed(futures)):
+                out[futures[fut]] = fut.result()
+                if progress is not None:
+                    progress((n + 1) * per_group, total)
+    return [row for rows in out for row in rows or ()]
+
+
+def _group_rows(
+    model: str,
+    foot: str,
+    kinds: Sequence[str],
+    directions: Sequence[int],
+    site: str,
+    table_dir: str | Path | None,
+    nthread: int,
+    bounds: bool,
+    compute_bounds: bool,
+    bound_cache: Path | None,
+    on_round: Callable[[int, int], None] | None = None,
+) -> list[dict]:
+    """The rows of one model and foot, every search in the same batches (``maxpush.max_pushes``)."""
+    table = None if table_dir is None else Path(table_dir) / f"{model}.json"
+    bm = load_model(model, foot=foot)
+    keys = [(kind, d, controller) for kind in kinds for d in directions for controller in CONTROLLERS]
+    queries = [MaxPushQuery(kind, site, d, "lqr" if controller == "lqr" else "table", table)
+               for kind, d, controller in keys]  # fmt: skip
+    found = max_pushes(bm, queries, nthread=nthread, on_round=on_round)
+    bound_of = {}
+    for kind in kinds:
+        for d in directions:
+            bound_of[kind, d] = _bound(bm, kind, site, d, compute_bounds, bound_cache) if bounds else None
+    rows = []
+    for (kind, d, controller), r in zip(keys, found, strict=True):
+        row = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
+               "direction": d}  # fmt: skip
+        if isinstance(r, MjBalanceError):
+            row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None, error=str(r))
+        else:
+            row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None,
+                       final_deviation_rad=r.final_deviation_rad,
+                       final_speed_rad_s=r.final_speed_rad_s)  # fmt: skip
+        row["paper"] = paper.table1_value(model, controller, kind, d)
+        bound = bound_of[kind, d]
+        if bound is not None and bound.bound is not None:
+            row["bound"] = float(bound.bound)
+            row["bound_method"] = bound.method
+            row["fraction_of_bound"] = (
+                row["max"] / float(bound.bound) if row["max"] is not None and bound.bound > 0 else None
+            )
+        rows.append(row)
     return rows
 
 

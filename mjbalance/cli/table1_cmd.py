@@ -27,6 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="run the trajectory optimization for bounds not in the cache (minutes each; default: leave them out)",
     )
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes, one model and foot each at a time (default 1: threads only)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--markdown", action="store_true", help="print the README's headline table (Markdown)")
     add_json_flag(p)
@@ -49,6 +52,7 @@ def run(args: argparse.Namespace) -> tuple[list, str]:
         bounds=not args.no_bounds,
         compute_bounds=args.compute_bounds,
         progress=None if args.no_progress else _bar(),
+        workers=args.workers,
     )
     return rows, markdown(rows) if args.markdown else render(rows)
 
