@@ -52,10 +52,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         f" (target >= 0.95), speed-up over naive {result['speedup_over_naive']:.2f} (target >= 3)"
     )
     if args.optimize:
-        try:
-            from mjbalance.bench.optimize import bench_optimize
-        except ModuleNotFoundError as e:
-            raise MjBalanceError("the optimizer benchmark is not available in this build") from e
+        from mjbalance.bench.optimize import bench_optimize
+
         result["optimize"] = bench_optimize()
         text += "\noptimize: " + ", ".join(f"{k}: {v}" for k, v in result["optimize"].items())
     if args.online:
