@@ -161,9 +161,10 @@ def replay(nlp: BoundNlp, result: BoundNlpResult, config: CertificateConfig = Ce
 
 
 def certify(bm: BalanceModel, kind: str, site: str = "head", direction: int = 1,
-            nlp_config: BoundNlpConfig = BoundNlpConfig(), config: CertificateConfig = CertificateConfig()
+            nlp_config: BoundNlpConfig | None = None, config: CertificateConfig = CertificateConfig()
             ) -> Certificate:  # fmt: skip
     """Solve the full-limit bound and the reserve one, and replay the reserve trajectory in MuJoCo."""
+    nlp_config = nlp_config or BoundNlpConfig()
     full = BoundNlp(bm, kind, site, direction, replace(nlp_config, torque_reserve=0.0, range_reserve_rad=0.0)).solve()
     reserve_cfg = replace(nlp_config, torque_reserve=config.torque_reserve, range_reserve_rad=config.range_reserve_rad)
     nlp = BoundNlp(bm, kind, site, direction, reserve_cfg)

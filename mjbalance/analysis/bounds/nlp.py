@@ -38,6 +38,7 @@ KINDS: tuple[str, ...] = ("impulse", "constant")
 UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
 STARTS: tuple[str, ...] = ("zero", "lqr")
 SYM = ca.SX
+_SOLVERS: dict[tuple, tuple[ca.Function, list[int]]] = {}
 
 
 @dataclass(frozen=True)
@@ -125,8 +126,9 @@ class BoundNlpResult:
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready numbers (no trajectory)."""
-        out = {k: getattr(self, k) for k in ("model", "foot", "kind", "site", "direction", "size", "unit", "success",
-                                             "status", "start", "iterations", "solve_s", "total_s", "violation")}  # fmt: skip
+        keys = ("model", "foot", "kind", "site", "direction", "size", "unit", "success", "status", "start",
+                "iterations", "solve_s", "total_s", "violation")  # fmt: skip
+        out = {k: getattr(self, k) for k in keys}
         out["config"] = asdict(self.config)
         out["per_start"] = self.per_start
         return out
@@ -156,52 +158,32 @@ class BoundNlp:
 
     # --- construction ---------------------------------------------------------------------------------------------
     def _build(self) -> None:
+        """The solver (cached per model, site, horizon and margins: kind, direction and reserves only change the
+        parameter and the bounds) and this problem's bounds."""
         ch, cfg, n, N = self.chain, self.config, self.n, self.N
-        tau_max = ch.torque_limit_nm
-        s = SYM.sym("s")
-        X = SYM.sym("X", 2 * n, N + 1)
-        U = SYM.sym("U", n, N)  # torque / tau_max
-        QS = SYM.sym("QS", n, N)  # the posture the push moment of each period uses
-        k_sub = ch.substeps
-        A = SYM.sym("A", n, k_sub * N)  # the acceleration of every substep (rad/s^2)
-        w = ca.vertcat(s, ca.vec(X), ca.vec(U), ca.vec(QS), ca.vec(A))
-        force = s * ca.DM(self.unit_force).T
-        tau = ca.DM(np.diag(tau_max)) @ U
-        period = ch.period_residual_function(self.site, wrench=self.contact)
-        outs = period.map(N)(X[:, :N], tau, A, force, QS)
-        x_next, q_sub, stale_next = outs[0], outs[1], outs[2]
+        key = (id(self.bm.model), self.bm.fingerprint, self.site, N, cfg.cop_margin_m, cfg.friction_margin,
+               cfg.torque_weight, cfg.max_iter, cfg.tol)  # fmt: skip
+        if key not in _SOLVERS:
+            if len(_SOLVERS) > 8:
+                _SOLVERS.clear()
+            _SOLVERS[key] = self._structure()
+        self.solver, self._g_sizes = _SOLVERS[key]
+        self._period = ch.period_function(self.site)
         lo = ch.joint_range_rad[:, 0] + cfg.range_reserve_rad
         hi = ch.joint_range_rad[:, 1] - cfg.range_reserve_rad
         if np.any(lo >= 0) or np.any(hi <= 0):
             raise MjBalanceError(f"range reserve {cfg.range_reserve_rad} rad leaves upright outside a joint range")
         tmax = 1.0 - cfg.torque_reserve
-        g, lbg, ubg = [], [], []
-
-        def add(expr: ca.SX, lb: np.ndarray | float, ub: np.ndarray | float) -> None:
-            e = ca.vec(expr)
-            g.append(e)
-            lbg.append(np.broadcast_to(lb, e.shape[0]).astype(float) if np.ndim(lb) == 0 else np.asarray(lb, float))
-            ubg.append(np.broadcast_to(ub, e.shape[0]).astype(float) if np.ndim(ub) == 0 else np.asarray(ub, float))
-
-        add(X[:, 1:] - x_next, 0.0, 0.0)  # dynamics (multiple shooting)
-        add(QS[:, 1:] - stale_next[:, : N - 1], 0.0, 0.0)  # the push moment's posture
-        add(ca.DM(np.diag(1 / tau_max)) @ outs[3], 0.0, 0.0)  # equations of motion at every substep (scaled)
-        sub_inner = q_sub[:, [j for j in range(k_sub * N) if j % k_sub != k_sub - 1]]  # nodes are bounded in w
-        add(sub_inner, np.tile(lo, sub_inner.shape[1]), np.tile(hi, sub_inner.shape[1]))
-        q_end = X[:n, N]
-        f_end = force[N - 1] if self.kind == "constant" else 0.0
-        hold = ch.hold_torques(q_end, self.site, f_end) / tau_max
-        add(hold, -tmax, tmax)
+        k_sub = ch.substeps
+        sizes = self._g_sizes
+        n_inner = sizes[3] // n
+        lbg = [np.zeros(sizes[0]), np.zeros(sizes[1]), np.zeros(sizes[2]), np.tile(lo, n_inner), np.full(n, -tmax)]
+        ubg = [np.zeros(sizes[0]), np.zeros(sizes[1]), np.zeros(sizes[2]), np.tile(hi, n_inner), np.full(n, tmax)]
         if self.contact:
-            wsub = outs[4]
-            add(self._foot_rows(wsub), 0.0, np.inf)
-            static = ch.ground_wrench(q_end, np.zeros(n), np.zeros(n), self.site, f_end, q_end)
-            add(self._foot_rows(static), 0.0, np.inf)
-        objective = -s + cfg.torque_weight * ca.sumsqr(U)
-        self._g_sizes = [e.shape[0] for e in g]
-        self.nlp = {"x": w, "f": objective, "g": ca.vertcat(*g)}
+            rows = sizes[5] + sizes[6]
+            lbg.append(np.zeros(rows))
+            ubg.append(np.full(rows, np.inf))
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
-        # variable bounds
         inf = np.inf
         xlb = np.tile(np.concatenate([lo, np.full(n, -inf)]), (N + 1, 1)).T
         xub = np.tile(np.concatenate([hi, np.full(n, inf)]), (N + 1, 1)).T
@@ -212,6 +194,40 @@ class BoundNlp:
         na = n * k_sub * N
         self.lbx = np.concatenate([[0.0], xlb.ravel("F"), np.full(n * N, -tmax), qslb.ravel("F"), np.full(na, -inf)])
         self.ubx = np.concatenate([[inf], xub.ravel("F"), np.full(n * N, tmax), qsub_.ravel("F"), np.full(na, inf)])
+
+    def _structure(self) -> tuple[ca.Function, list[int]]:
+        """The NLP's expressions and its IPOPT solver; the push profile per unit size is the parameter p (N,)."""
+        ch, cfg, n, N = self.chain, self.config, self.n, self.N
+        tau_max = ch.torque_limit_nm
+        s = SYM.sym("s")
+        X = SYM.sym("X", 2 * n, N + 1)
+        U = SYM.sym("U", n, N)  # torque / tau_max
+        QS = SYM.sym("QS", n, N)  # the posture the push moment of each period uses
+        k_sub = ch.substeps
+        A = SYM.sym("A", n, k_sub * N)  # the acceleration of every substep (rad/s^2)
+        P = SYM.sym("p", N)  # the push force per unit size in every period (N per N.s or N)
+        w = ca.vertcat(s, ca.vec(X), ca.vec(U), ca.vec(QS), ca.vec(A))
+        force = s * P.T
+        tau = ca.DM(np.diag(tau_max)) @ U
+        period = ch.period_residual_function(self.site, wrench=self.contact)
+        outs = period.map(N)(X[:, :N], tau, A, force, QS)
+        x_next, q_sub, stale_next = outs[0], outs[1], outs[2]
+        g = [
+            X[:, 1:] - x_next,  # dynamics (multiple shooting)
+            QS[:, 1:] - stale_next[:, : N - 1],  # the push moment's posture
+            ca.DM(np.diag(1 / tau_max)) @ outs[3],  # equations of motion at every substep (torque fractions)
+            q_sub[:, [j for j in range(k_sub * N) if j % k_sub != k_sub - 1]],  # ranges between nodes
+        ]
+        q_end = X[:n, N]
+        f_end = force[N - 1]  # zero for an impulse, the push for a constant one
+        g.append(ch.hold_torques(q_end, self.site, f_end) / tau_max)
+        if self.contact:
+            g.append(self._foot_rows(outs[4]))
+            static = ch.ground_wrench(q_end, np.zeros(n), np.zeros(n), self.site, f_end, q_end)
+            g.append(self._foot_rows(static))
+        g = [ca.vec(e) for e in g]
+        objective = -s + cfg.torque_weight * ca.sumsqr(U)
+        nlp = {"x": w, "p": P, "f": objective, "g": ca.vertcat(*g)}
         opts = {
             "print_time": False,
             "ipopt.print_level": 0,
@@ -222,8 +238,7 @@ class BoundNlp:
             "ipopt.tol": cfg.tol,
             "ipopt.mu_strategy": "adaptive",
         }
-        self.solver = ca.nlpsol("bound", "ipopt", self.nlp, opts)
-        self._period = ch.period_function(self.site)
+        return ca.nlpsol("bound", "ipopt", nlp, opts), [e.shape[0] for e in g]
 
     def _foot_rows(self, wrench: ca.SX) -> ca.SX:
         """CoP on the sole and force in the friction cone as rows >= 0, scaled by the body weight (3, m) -> (4, m)."""
@@ -298,7 +313,7 @@ class BoundNlp:
     def solve_from(self, w0: np.ndarray) -> dict[str, Any]:
         """One IPOPT solve from ``w0``: the size, trajectory and stats."""
         t0 = time.perf_counter()
-        sol = self.solver(x0=w0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        sol = self.solver(x0=w0, p=self.unit_force, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         seconds = time.perf_counter() - t0
         stats = self.solver.stats()
         w = np.array(sol["x"]).ravel()
