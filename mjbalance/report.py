@@ -323,7 +323,11 @@ def _rates_section(result: dict, cfg: ReportConfig) -> Section:
         "",
         _md_table(header, table),
     ]
-    return Section("compare", _TITLES["compare"], data=result, markdown="\n".join(md))
+    return Section("compare", RATES_TITLE, data=result, markdown="\n".join(md))
+
+
+RATES_TITLE = "Online (push estimated): recovery rates at the judged sizes"
+"""The comparison's heading without ``--full``."""
 
 
 def full_comparison(cfg: ReportConfig, progress: Progress) -> Section:
