@@ -312,9 +312,9 @@ class BoundNlp:
     # --- solve ---------------------------------------------------------------------------------------------------
     def solve_from(self, w0: np.ndarray) -> dict[str, Any]:
         """One IPOPT solve from ``w0``: the size, trajectory and stats."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sol = self.solver(x0=w0, p=self.unit_force, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         stats = self.solver.stats()
         w = np.array(sol["x"]).ravel()
         gval = np.array(sol["g"]).ravel()
@@ -333,6 +333,7 @@ class BoundNlp:
             "converged": bool(stats["success"]),
             "iterations": int(stats["iter_count"]),
             "solve_s": seconds,
+            "cpu_s": cpu,
             "violation": viol,
             "w": w,
         }
@@ -369,7 +370,7 @@ class BoundNlp:
             push_force_n=best["size"] * self.unit_force,
             config=self.config,
             per_start={
-                k: {kk: r[kk] for kk in ("size", "status", "iterations", "solve_s", "violation")}
+                k: {kk: r[kk] for kk in ("size", "status", "iterations", "solve_s", "cpu_s", "violation")}
                 for k, r in runs.items()
             },  # fmt: skip
         )
@@ -383,11 +384,12 @@ def solve_bound(bm: BalanceModel, kind: str, site: str = "head", direction: int 
 
 def bench_bound_solve(model_name: str, kind: str = "impulse", foot: str = "pinned") -> dict[str, float]:
     """Time one solve (zero start, full limits, head push toward +x; IPOPT and MUMPS run on one core unless the
-    BLAS is told otherwise, so set ``OMP_NUM_THREADS=1``): seconds (solve only), build seconds, iterations, size."""
+    BLAS is told otherwise, so set ``OMP_NUM_THREADS=1``): seconds (wall, solve only), cpu_seconds (this process's
+    CPU time, the honest figure on a shared machine), build seconds, iterations, size."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     t0 = time.perf_counter()
     nlp = BoundNlp(load_model(model_name, foot=foot), kind, "head", 1, replace(BoundNlpConfig(), starts=("zero",)))
     build = time.perf_counter() - t0
     run = nlp.solve_from(nlp.zero_start())
-    return {"seconds": run["solve_s"], "build_s": build, "iterations": run["iterations"], "size": run["size"],
-            "status": run["status"]}  # fmt: skip
+    keys = ("iterations", "size", "status")
+    return {"seconds": run["solve_s"], "cpu_seconds": run["cpu_s"], "build_s": build, **{k: run[k] for k in keys}}
