@@ -81,6 +81,23 @@ def test_period_step_matches_five_mj_steps(name: str) -> None:
         x, q_stale = np.array(x_next).ravel(), np.array(stale_next).ravel()
 
 
+@pytest.mark.parametrize("name", ["two_link", "four_link"])
+def test_hold_torques_hold_in_mujoco(name: str) -> None:
+    """The final posture's holding torques under a constant push give zero acceleration in mj_forward."""
+    bm = load_model(name, foot="pinned")
+    m, d = bm.model, mujoco.MjData(bm.model)
+    chain = build_chain(bm)
+    q = np.random.default_rng(5).uniform(-0.1, 0.1, chain.n)
+    hold = np.array(chain.hold_torques(q, "head", 40.0)).ravel()
+    assert np.all(np.abs(hold) < chain.torque_limit_nm)  # MuJoCo would clamp the control otherwise
+    d.qpos[:], d.ctrl[:] = q, hold
+    mujoco.mj_forward(m, d)
+    body, wrench = _xfrc(bm, d, "head", 40.0)
+    d.xfrc_applied[body] = wrench
+    mujoco.mj_forward(m, d)
+    assert np.abs(d.qacc).max() < 1e-9
+
+
 def _variant(bm, **changes):
     """A copy of ``bm`` with model fields changed (a damped joint, another integrator...)."""
     model = copy.copy(bm.model)

@@ -65,7 +65,7 @@ class BoundNlpConfig:
     torque_weight: float = 1e-6
     cop_margin_m: float = 0.005
     friction_margin: float = 0.05
-    starts: tuple[str, ...] = ("zero",)
+    starts: tuple[str, ...] = ("zero", "lqr")
     max_iter: int = 3000
     tol: float = 1e-8
     feasibility_tol: float = 1e-6
