@@ -45,10 +45,13 @@ class SwitchingFeedback(LinearFeedback):
         self.switch_s = np.broadcast_to(np.asarray(self.switch_s, float), (n_cases,))
 
     def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        x = np.concatenate([q, qd], axis=1)
         after = time_s >= self.switch_s - 1e-9
-        k = np.where(after[:, None, None], self.gains_after, self.gains)
-        xd = np.where(after[:, None], self.desired_after, self.desired_state)
-        return -np.einsum("cij,cj->ci", k, np.concatenate([q, qd], axis=1) - xd)
+        # both laws on every case, then picked: einsum over a broadcast (stride-0) gain array rounds differently from
+        # one over a copy, and this keeps each law's torques those of its own LinearFeedback to the bit
+        tau_before = -np.einsum("cij,cj->ci", self.gains, x - self.desired_state)
+        tau_after = -np.einsum("cij,cj->ci", self.gains_after, x - self.desired_after)
+        return np.where(after[:, None], tau_after, tau_before)
 
     @property
     def cost_reference(self) -> np.ndarray:
