@@ -39,23 +39,26 @@ class SwitchingFeedback(LinearFeedback):
         super().reset(n_cases)
         n = self.gains.shape[-2]
         after = self.gains if self.gains_after is None else self.gains_after
-        self.gains_after = check_gains(after, n, n_cases)
+        self._gains_after = check_gains(after, n, n_cases)
         after = self.desired_state if self.desired_after is None else self.desired_after
-        self.desired_after = check_state(after, n, n_cases, "desired state after the switch")
-        self.switch_s = np.broadcast_to(np.asarray(self.switch_s, float), (n_cases,))
+        self._desired_after = check_state(after, n, n_cases, "desired state after the switch")
+        self._switch_s = np.broadcast_to(np.asarray(self.switch_s, float), (n_cases,))
 
     def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         x = np.concatenate([q, qd], axis=1)
-        after = time_s >= self.switch_s - 1e-9
+        after = time_s >= self._switch_s - 1e-9
         # both laws on every case, then picked: einsum over a broadcast (stride-0) gain array rounds differently from
         # one over a copy, and this keeps each law's torques those of its own LinearFeedback to the bit
         tau_before = -np.einsum("cij,cj->ci", self.gains, x - self.desired_state)
-        tau_after = -np.einsum("cij,cj->ci", self.gains_after, x - self.desired_after)
+        tau_after = -np.einsum("cij,cj->ci", self._gains_after, x - self._desired_after)
         return np.where(after[:, None], tau_after, tau_before)
 
     @property
     def cost_reference(self) -> np.ndarray:
-        return self.desired_state if self.desired_after is None else self.desired_after
+        """The state (2n,) or (cases, 2n) the cost is measured from: the desired state after the switch."""
+        if hasattr(self, "_desired_after"):
+            return self._desired_after
+        return np.asarray(self.desired_state if self.desired_after is None else self.desired_after, float)
 
 
 @dataclass(frozen=True)

@@ -624,7 +624,8 @@ class OnlineController(EstimatingController):
         if at is None:
             return []
         near, floor_near = at
-        _, ceiling_near = self.table.at_nearest_site(self.bm, "late", ceiling, site, direction)
+        at_ceiling = self.table.at_nearest_site(self.bm, "late", ceiling, site, direction)
+        ceiling_near = math.inf if at_ceiling is None else at_ceiling[1]
         es = self.table.late_entries(self.foot, near, direction)
         return self._spread_gains([e for e in es if e["size"] <= ceiling_near], floor_near)
 

@@ -23,7 +23,7 @@ import numpy as np
 from mjbalance.control.feedback import Guarded, LimitGuard, SwitchingFeedback
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
-from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.core.sim import Controller, LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
 
 
@@ -84,7 +84,7 @@ def predict(
         switch = np.tile([np.inf if h.switch_to is None else float(h.switch_s or 0.0) for h in hypotheses], n_c)
         k_after = np.tile(np.stack([(h.switch_to or candidates[0]).gains for h in hypotheses]), (n_c, 1, 1))
         xd_after = np.tile(np.stack([(h.switch_to or candidates[0]).desired_state for h in hypotheses]), (n_c, 1))
-        controller = SwitchingFeedback(gains, xd, switch, k_after, xd_after)
+        controller: Controller = SwitchingFeedback(gains, xd, switch, k_after, xd_after)
     else:
         controller = LinearFeedback(gains=gains, desired_state=xd)
     if limit_guard is not None:
