@@ -57,6 +57,7 @@ class BoundNlpConfig:
         max_iter, tol: IPOPT's iteration limit and tolerance.
         feasibility_tol: largest constraint violation a solution may keep (scaled units: rad, rad/s, torque
             fractions).
+        ipopt_options: extra IPOPT options as (name, value) pairs (e.g. ``("mu_strategy", "monotone")``).
     """
 
     horizon_s: float = 3.0
@@ -69,6 +70,7 @@ class BoundNlpConfig:
     max_iter: int = 3000
     tol: float = 1e-8
     feasibility_tol: float = 1e-6
+    ipopt_options: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.horizon_s) and self.horizon_s > 0):
@@ -162,7 +164,7 @@ class BoundNlp:
         parameter and the bounds) and this problem's bounds."""
         ch, cfg, n, N = self.chain, self.config, self.n, self.N
         key = (id(self.bm.model), self.bm.fingerprint, self.site, N, cfg.cop_margin_m, cfg.friction_margin,
-               cfg.torque_weight, cfg.max_iter, cfg.tol)  # fmt: skip
+               cfg.torque_weight, cfg.max_iter, cfg.tol, cfg.ipopt_options)  # fmt: skip
         if key not in _SOLVERS:
             if len(_SOLVERS) > 8:
                 _SOLVERS.clear()
@@ -183,6 +185,8 @@ class BoundNlp:
             rows = sizes[5] + sizes[6]
             lbg.append(np.zeros(rows))
             ubg.append(np.full(rows, np.inf))
+        lbg.append(np.zeros(sizes[-1]))  # the push size's copies are equal
+        ubg.append(np.zeros(sizes[-1]))
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         inf = np.inf
         xlb = np.tile(np.concatenate([lo, np.full(n, -inf)]), (N + 1, 1)).T
@@ -192,22 +196,26 @@ class BoundNlp:
         qslb, qsub_ = np.full((n, N), -inf), np.full((n, N), inf)
         qslb[:, 0] = qsub_[:, 0] = 0.0  # the first period's moment uses the initial posture
         na = n * k_sub * N
-        self.lbx = np.concatenate([[0.0], xlb.ravel("F"), np.full(n * N, -tmax), qslb.ravel("F"), np.full(na, -inf)])
-        self.ubx = np.concatenate([[inf], xub.ravel("F"), np.full(n * N, tmax), qsub_.ravel("F"), np.full(na, inf)])
+        self.lbx = np.concatenate(
+            [np.zeros(N), xlb.ravel("F"), np.full(n * N, -tmax), qslb.ravel("F"), np.full(na, -inf)]
+        )
+        self.ubx = np.concatenate(
+            [np.full(N, inf), xub.ravel("F"), np.full(n * N, tmax), qsub_.ravel("F"), np.full(na, inf)]
+        )
 
     def _structure(self) -> tuple[ca.Function, list[int]]:
         """The NLP's expressions and its IPOPT solver; the push profile per unit size is the parameter p (N,)."""
         ch, cfg, n, N = self.chain, self.config, self.n, self.N
         tau_max = ch.torque_limit_nm
-        s = SYM.sym("s")
+        S = SYM.sym("s", N)  # the push size, one copy per period chained by equalities: keeps the KKT banded
         X = SYM.sym("X", 2 * n, N + 1)
         U = SYM.sym("U", n, N)  # torque / tau_max
         QS = SYM.sym("QS", n, N)  # the posture the push moment of each period uses
         k_sub = ch.substeps
         A = SYM.sym("A", n, k_sub * N)  # the acceleration of every substep (rad/s^2)
         P = SYM.sym("p", N)  # the push force per unit size in every period (N per N.s or N)
-        w = ca.vertcat(s, ca.vec(X), ca.vec(U), ca.vec(QS), ca.vec(A))
-        force = s * P.T
+        w = ca.vertcat(S, ca.vec(X), ca.vec(U), ca.vec(QS), ca.vec(A))
+        force = (S * P).T
         tau = ca.DM(np.diag(tau_max)) @ U
         period = ch.period_residual_function(self.site, wrench=self.contact)
         outs = period.map(N)(X[:, :N], tau, A, force, QS)
@@ -226,7 +234,8 @@ class BoundNlp:
             static = ch.ground_wrench(q_end, np.zeros(n), np.zeros(n), self.site, f_end, q_end)
             g.append(self._foot_rows(static))
         g = [ca.vec(e) for e in g]
-        objective = -s + cfg.torque_weight * ca.sumsqr(U)
+        g.append(S[1:] - S[:-1])
+        objective = -S[0] + cfg.torque_weight * ca.sumsqr(U)
         nlp = {"x": w, "p": P, "f": objective, "g": ca.vertcat(*g)}
         opts = {
             "print_time": False,
@@ -237,6 +246,7 @@ class BoundNlp:
             "ipopt.max_iter": cfg.max_iter,
             "ipopt.tol": cfg.tol,
             "ipopt.mu_strategy": "adaptive",
+            **{"ipopt." + k: v for k, v in cfg.ipopt_options},
         }
         return ca.nlpsol("bound", "ipopt", nlp, opts), [e.shape[0] for e in g]
 
@@ -265,12 +275,14 @@ class BoundNlp:
             q_stale = np.array(st).ravel()
             acc[:, k * k_sub : (k + 1) * k_sub] = np.array(qdd)
         u = torques / self.chain.torque_limit_nm
-        return np.concatenate([[size], states.T.ravel("F"), u.T.ravel("F"), qs.ravel("F"), acc.ravel("F")])
+        return np.concatenate(
+            [np.full(self.N, size), states.T.ravel("F"), u.T.ravel("F"), qs.ravel("F"), acc.ravel("F")]
+        )
 
     def _unpack(self, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         n, N = self.n, self.N
         s = float(w[0])
-        i = 1
+        i = N
         X = w[i : i + 2 * n * (N + 1)].reshape((2 * n, N + 1), order="F")
         i += 2 * n * (N + 1)
         U = w[i : i + n * N].reshape((n, N), order="F")
