@@ -105,6 +105,24 @@ def test_prose_words_leaves_out_code_tables_and_comments() -> None:
     assert prose_words(text) == 5  # one two ten 10.5 N.m
 
 
+def test_markdown_cells() -> None:
+    """The paper's figure on pinned rows only; a bound labelled by its method (an unknown one by its name)."""
+    from mjbalance.analysis.table1 import markdown
+
+    def row(foot: str, controller: str, **extra) -> dict:
+        return {"model": "two_link", "foot": foot, "controller": controller, "kind": "constant", "site": "head",
+                "direction": -1, "max": 36.254, "unit": "N", "paper": 35.0 if controller == "lqr" else 40.0,
+                **extra}  # fmt: skip
+
+    text = markdown([row("pinned", "lqr"), row("pinned", "optimized", bound=45.06, bound_method="trajopt"),
+                     row("contact", "lqr"), row("contact", "optimized", bound=41.6, bound_method="nlp")])  # fmt: skip
+    lines = text.splitlines()
+    assert lines[0] == "Largest push at the head to the left (-x):"
+    assert lines[2] == "| model | foot | constant (N): paper | LQR | optimized | bound |"
+    assert lines[4] == "| two_link | pinned | 40 (LQR 35) | 36.25 | 36.25 | 45.06 (found) |"
+    assert lines[5] == "| two_link | contact | - | 36.25 | 36.25 | 41.6 (nlp) |"
+
+
 def test_prose_is_short() -> None:
     assert prose_words(_readme()) <= MAX_PROSE_WORDS
 
