@@ -306,6 +306,7 @@ def measure_rates(
     output: str | Path | None = None,
     judged_path: str | Path | None = JUDGED_SIZES_PATH,
     ray_address: str | None = None,
+    run: bool = True,
 ) -> dict:
     """Run ``config.draws`` draws of every row at every noise level and summarize each (module docstring).
 
@@ -319,6 +320,7 @@ def measure_rates(
         output: a JSON file that receives every finished draw (atomically); draws already in it are not run again.
         judged_path: the judged-sizes file (None: compute every size now).
         ray_address: a running Ray cluster (None: start one with ``workers`` CPUs).
+        run: False runs no draw and summarizes those ``output`` holds (a partial measurement's table).
 
     Returns a JSON-ready dict: the settings, the commit, ``rows`` (one per row and noise level: ``size``, ``unit``,
     ``draws``, ``recovered``, ``rate``, ``ci_low``, ``ci_high``, ``noise_deg``, ``seeds``, ``size_chosen``,
@@ -350,10 +352,14 @@ def measure_rates(
     extra_sizes: list[dict] = []
     started = git_commit()
     wall_before = 0.0
+    before: dict = {}
     if output is not None and Path(output).exists():
-        records, extra, extra_sizes, wall_before = _resume(Path(output), settings, chosen)
+        records, extra, extra_sizes, wall_before, before = _resume(Path(output), settings, chosen)
+    if not run and before:  # a summary: the run that made the file
+        started = {k: before.get(k) for k in ("commit", "dirty", "source_sha256")}
+        workers, backend = before.get("workers", workers), before.get("backend", backend)
     todo = [(row, float(noise), seed) for noise in config.noise_degs for row in rows for seed in config.seeds
-            if (row.key, float(noise), seed) not in records]  # fmt: skip
+            if run and (row.key, float(noise), seed) not in records]  # fmt: skip
     total = len(rows) * len(config.noise_degs) * config.draws
     t0 = time.perf_counter()
 
@@ -362,8 +368,8 @@ def measure_rates(
             "schema": SCHEMA,
             "settings": settings,
             **started,
-            "wall_s": round(wall_before + time.perf_counter() - t0, 1),
-            "cpu_s": round(sum(d.get("cpu_s", 0.0) for d in records.values()), 1),
+            "wall_s": round(wall_before + (time.perf_counter() - t0 if run else 0.0), 1),
+            "cpu_s": round(sum(d.get("cpu_s", 0.0) for d in [*records.values(), *extra]), 1),
             "workers": workers,
             "backend": backend,
             "rows": _summary(rows, config, chosen, records),
@@ -391,14 +397,14 @@ def measure_rates(
     else:
         _run_local(args, workers, handle)
     out = result()
-    if output is not None:
+    if output is not None and run:
         atomic_write_json(output, out)
     return out
 
 
-def _resume(path: Path, settings: dict, chosen: dict) -> tuple[dict, list[dict], list[dict], float]:
+def _resume(path: Path, settings: dict, chosen: dict) -> tuple[dict, list[dict], list[dict], float, dict]:
     """The draws already in ``path``: (this measurement's by key, other rows' records, other rows' sizes, the wall
-    time they took); refuses a file of another measurement or one that measured a row at another size."""
+    time they took, the file itself); refuses a file of another measurement or of a row at another size."""
     import json
 
     try:
@@ -423,7 +429,7 @@ def _resume(path: Path, settings: dict, chosen: dict) -> tuple[dict, list[dict],
         elif key in old_sizes:
             extra.append(rec)
     extra_sizes = [s for key, s in old_sizes.items() if key not in chosen]
-    return records, extra, extra_sizes, float(doc.get("wall_s", 0.0))
+    return records, extra, extra_sizes, float(doc.get("wall_s", 0.0)), doc
 
 
 def _run_local(args: list[tuple], workers: int, handle: Callable[[dict], None]) -> None:

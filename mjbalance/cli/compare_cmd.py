@@ -138,6 +138,7 @@ def _add_rates_arguments(p: argparse.ArgumentParser) -> None:
         help="one push size for every row (N.s or N) instead of the judged sizes",
     )
     g.add_argument("--rate-output", default=None, help="JSON file receiving every draw; a killed run continues from it")
+    g.add_argument("--rate-summary", action="store_true", help="run no draw: summarize those --rate-output holds")
     g.add_argument("--judged", default=None, help="judged sizes file (default: the shipped one)")
     g.add_argument(
         "--write-judged",
@@ -199,6 +200,7 @@ def _run_rates(args: argparse.Namespace) -> tuple[dict, str]:
         output=args.rate_output,
         judged_path=path,
         ray_address=args.ray_address,
+        run=not args.rate_summary,
     )
     return result, R.format_rates(result)
 
