@@ -233,7 +233,7 @@ def section_table1(cfg: ReportConfig, ctx: dict, progress: Progress) -> Section:
         md += [
             "",
             "bound: the largest push any controller could recover with the same torque and joint limits "
-            "(`mjbalance.analysis.bounds.shooting`: exact for one_link, trajectory optimization above; on the contact"
+            "(`mjbalance.analysis.bounds`: exact for one_link, the bound NLP's optimum above; on the contact"
             " foot with the "
             "CoP kept on the sole and the friction cone).",
         ]

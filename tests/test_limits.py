@@ -1,9 +1,10 @@
 """Viability bounds held to independent computations: the one-link pendulum integrated here from MuJoCo's own mass
-matrix and gravity forces, the closed forms, the project's simulator, and the trajectory optimization against the
-exact bound."""
+matrix and gravity forces, the closed forms and the project's simulator; the NLP bounds' cache (keys, refresh, the
+command line). The shipped NLP bounds themselves are checked in ``test_bounds_shipped``."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -13,10 +14,9 @@ import pytest
 import scipy.integrate
 
 from mjbalance import constants as C
-from mjbalance.analysis.bounds import cache, exact, shooting
+from mjbalance.analysis.bounds import cache, exact
 from mjbalance.analysis.bounds.cache import viability_bound
 from mjbalance.analysis.bounds.exact import Bound
-from mjbalance.analysis.bounds.shooting import TrajoptConfig
 from mjbalance.cli import main as cli_main
 from mjbalance.core.models import BalanceModel, build_spec, load_model
 from mjbalance.core.pushes import Push
@@ -178,84 +178,6 @@ def test_heel_limits_the_backward_impulse() -> None:
     assert g > 0
 
 
-def test_foot_sensor_cop_matches_the_contact_model() -> None:
-    """The CoP the trajectory optimization constrains (a force/torque sensor on the welded foot) is the CoP of the
-    real contact: torques held for 50 ms on the robot standing on its foot, then the same state and torques on the
-    pinned model give the floor contact sensor's force and centre of pressure (to the soft contact's compliance)."""
-    for name in ("one_link", "two_link", "four_link"):
-        contact = load_model(name, "contact")
-        m = contact.model
-        tau = np.linspace(-30, 40, contact.n_joints) if contact.n_joints > 1 else np.array([30.0])
-        dc = mujoco.MjData(m)
-        mujoco.mj_resetDataKeyframe(m, dc, m.key(C.STAND_KEY).id)
-        dc.ctrl[contact.actuator_ids] = tau
-        for _ in range(25):
-            mujoco.mj_step(m, dc)
-        mujoco.mj_forward(m, dc)
-        sl = contact.sensor_slice(C.FOOT_FLOOR_SENSOR)
-        grf, cop = dc.sensordata[sl][1:4], dc.sensordata[sl][7] - dc.xanchor[m.joint("ankle").id][0]
-        traj = shooting._trajopt_model(contact, "head")
-        d = mujoco.MjData(traj)
-        d.qpos[:] = dc.qpos[contact.qpos_adr]
-        d.qvel[:] = dc.qvel[contact.dof_adr]
-        d.ctrl[contact.actuator_ids] = tau
-        mujoco.mj_forward(traj, d)
-        adr = traj.sensor("limits_grf").adr[0]
-        fx, fz, my = d.sensordata[adr], d.sensordata[adr + 2], d.sensordata[adr + 4]
-        assert abs(cop) > 0.05  # a CoP well off the ankle, so the comparison means something
-        assert -my / fz == pytest.approx(cop, abs=6e-3)
-        assert fz == pytest.approx(grf[2], rel=2e-2)
-        assert fx == pytest.approx(grf[0], abs=0.01 * fz)
-
-
-def test_ground_wrench_removes_the_push() -> None:
-    """The push is an actuator in the optimization's model; the foot sensor would count it as carried by the ground.
-    The corrected wrench equals the sensor's reading with the same push applied as ``xfrc_applied`` instead."""
-    bm = load_model("two_link", "human")
-    m = shooting._trajopt_model(bm, "head")
-    prob = shooting._Problem(bm, m, "impulse", -1, True, TrajoptConfig(), 0.05, 0.2, 1.0, 490.0)
-    force = -80.0
-    sid = m.site("limits_push").id
-    d1, d2 = mujoco.MjData(m), mujoco.MjData(m)
-    for d in (d1, d2):
-        d.qpos[:] = [0.2, -0.4]
-        d.ctrl[bm.actuator_ids] = [-50.0, 30.0]
-    d1.ctrl[m.actuator("limits_push").id] = force
-    mujoco.mj_forward(m, d1)
-    mujoco.mj_kinematics(m, d2)
-    mujoco.mj_comPos(m, d2)
-    body = m.site_bodyid[sid]
-    r = d2.site_xpos[sid] - d2.xipos[body]
-    d2.xfrc_applied[body, 0] = force
-    d2.xfrc_applied[body, 3:] = np.cross(r, [force, 0.0, 0.0])
-    mujoco.mj_forward(m, d2)
-    np.testing.assert_allclose(d1.qacc, d2.qacc, rtol=1e-9)
-    adr = prob.sens
-    corrected = prob.ground_wrench(d1.sensordata[adr : adr + 6], d1.site_xpos, np.asarray(force))
-    np.testing.assert_allclose(corrected, d2.sensordata[adr : adr + 6], atol=1e-8)
-
-
-def test_trajopt_recovers_the_exact_one_link_bound(one_pinned: BalanceModel) -> None:
-    """Direct shooting, one start, 1.2 s horizon (the exact lean stops by 0.94 s at 99.5% of the bound), on one_link:
-    within 1% of the exact bound."""
-    exact = viability_bound(one_pinned, "impulse", "head").bound
-    config = TrajoptConfig(horizon_s=1.2, n_starts=1)
-    b = viability_bound(one_pinned, "impulse", "head", method="trajopt", config=config, use_cache=False)
-    assert b.method == "trajopt"
-    assert b.bound == pytest.approx(exact, rel=0.01)
-    assert b.details["verification"]["pinned"]["balanced"]
-
-
-@pytest.mark.slow
-def test_trajopt_recovers_the_exact_bound_with_a_foot() -> None:
-    """The CoP constraint in the optimization gives the exact heel-limited bound of the human foot within 1%."""
-    bm = load_model("one_link", "human")
-    exact = viability_bound(bm, "impulse", "head", -1).bound
-    config = TrajoptConfig(horizon_s=1.2, n_starts=1)
-    b = viability_bound(bm, "impulse", "head", -1, method="trajopt", config=config, use_cache=False)
-    assert b.bound == pytest.approx(exact, rel=0.01)
-
-
 @pytest.mark.parametrize(
     ("foot", "direction"), [("pinned", 1), ("human", 1), ("human", -1)], ids=["pinned", "human+", "human-"]
 )
@@ -282,59 +204,6 @@ def test_table_controller_stays_below_the_bound(one_pinned: BalanceModel) -> Non
         assert 0.5 * bound < reached <= bound
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("kind", exact.KINDS)
-def test_lqr_stays_below_the_two_link_trajopt_bound(kind: str) -> None:
-    """The trajectory optimization must find at least what the LQR recovers (else the optimizer missed it)."""
-    from mjbalance.analysis.maxpush import max_push
-
-    bm = load_model("two_link", "pinned")
-    b = viability_bound(bm, kind, "head", allow_compute=True)  # the shipped cache, or minutes of optimization
-    assert b.method == "trajopt"
-    assert max_push(bm, kind, "head", 1, controller="lqr").max <= b.bound
-
-
-def test_cache_is_keyed_by_version_and_fingerprint(tmp_path, monkeypatch) -> None:
-    calls = []
-
-    def fake(bm, kind, site, direction, config):
-        calls.append(bm.fingerprint)
-        return Bound(1.0 + len(calls), "N", "trajopt", bm.name, bm.foot_variant, kind, site, direction, "trajopt")
-
-    monkeypatch.setattr(cache, "trajopt_bound", fake)
-    path = tmp_path / "cache.json"
-    bm = load_model("two_link", "pinned")
-    with pytest.raises(MjBalanceError, match="no cached constant bound"):
-        viability_bound(bm, "constant", "head", cache_path=path)
-    first = viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True)
-    assert viability_bound(bm, "constant", "head", cache_path=path) == first and len(calls) == 1
-    doc = json.loads(path.read_text())
-    doc["mujoco_version"] = "0.0.0"
-    path.write_text(json.dumps(doc))
-    with pytest.raises(MjBalanceError):  # another MuJoCo version's entries are not used
-        viability_bound(bm, "constant", "head", cache_path=path)
-    assert viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True).bound != first.bound
-    other = _with_torque_limit(bm, 60.0)
-    viability_bound(other, "constant", "head", cache_path=path, allow_compute=True)
-    assert len(calls) == 3 and calls[-1] == other.fingerprint != bm.fingerprint
-
-
-def test_refresh_recomputes_and_keeps_the_larger_certificate(tmp_path, monkeypatch) -> None:
-    values = iter([20.0, 15.0, 25.0])
-
-    def fake(bm, kind, site, direction, config):
-        return Bound(next(values), "N", "trajopt", bm.name, bm.foot_variant, kind, site, direction, "trajopt")
-
-    monkeypatch.setattr(cache, "trajopt_bound", fake)
-    path = tmp_path / "cache.json"
-    bm = load_model("two_link", "pinned")
-    assert viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True).bound == 20.0
-    assert viability_bound(bm, "constant", "head", cache_path=path, refresh=True).bound == 20.0  # 15 computed
-    assert viability_bound(bm, "constant", "head", cache_path=path).bound == 20.0
-    assert viability_bound(bm, "constant", "head", cache_path=path, refresh=True).bound == 25.0
-    assert viability_bound(bm, "constant", "head", cache_path=path).bound == 25.0
-
-
 def test_bad_input_raises(one_pinned: BalanceModel) -> None:
     with pytest.raises(MjBalanceError, match="valid: impulse, constant"):
         viability_bound(one_pinned, "kick", "head")
@@ -344,70 +213,86 @@ def test_bad_input_raises(one_pinned: BalanceModel) -> None:
         viability_bound(one_pinned, "impulse", "head", 2)
 
 
-def test_cli_json(capsys) -> None:
+def _fake_row(values):
+    """A stand-in for ``rows.compute_row`` returning the next of ``values`` as the bound (no NLP)."""
+    calls = []
+
+    def fake(row, nlp_config, cert_config, bounds_dir):
+        calls.append((row, nlp_config.horizon_s, bounds_dir))
+        return Bound(next(values), "N", "nlp", row.model, row.foot, row.kind, row.site, row.direction, "nlp_optimum",
+                     {"certified": 1.0, "replayed": True}).to_json()  # fmt: skip
+
+    return fake, calls
+
+
+def test_cache_is_keyed_by_version_fingerprint_and_settings(tmp_path, monkeypatch) -> None:
+    fake, calls = _fake_row(iter([2.0, 3.0, 4.0, 5.0]))
+    monkeypatch.setattr(cache, "compute_row", fake)
+    path = tmp_path / "cache.json"
+    bm = load_model("two_link", "pinned")
+    with pytest.raises(MjBalanceError, match="no cached constant bound for two_link .* mjbalance limits --model"):
+        viability_bound(bm, "constant", "head", cache_path=path)
+    first = viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True)
+    assert first.bound == 2.0 and calls[0][2] == tmp_path / "bounds"  # certificates beside the cache
+    assert viability_bound(bm, "constant", "head", cache_path=path) == first and len(calls) == 1
+    doc = json.loads(path.read_text())
+    doc["mujoco_version"] = "0.0.0"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(MjBalanceError):  # another MuJoCo version's entries are not used
+        viability_bound(bm, "constant", "head", cache_path=path)
+    assert viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True).bound == 3.0
+    other = _with_torque_limit(bm, 60.0)
+    assert other.fingerprint != bm.fingerprint
+    assert viability_bound(other, "constant", "head", cache_path=path, allow_compute=True).bound == 4.0
+    longer = dataclasses.replace(cache.ROW_NLP, horizon_s=4.5)
+    assert viability_bound(bm, "constant", "head", nlp_config=longer, cache_path=path, allow_compute=True).bound == 5.0
+    assert calls[-1][1] == 4.5 and len(calls) == 4
+    assert viability_bound(bm, "constant", "head", cache_path=path).bound == 3.0  # the 3 s entry is still there
+
+
+def test_refresh_recomputes_and_replaces(tmp_path, monkeypatch) -> None:
+    fake, calls = _fake_row(iter([20.0, 15.0]))
+    monkeypatch.setattr(cache, "compute_row", fake)
+    path = tmp_path / "cache.json"
+    bm = load_model("two_link", "pinned")
+    assert viability_bound(bm, "constant", "head", cache_path=path, allow_compute=True).bound == 20.0
+    assert viability_bound(bm, "constant", "head", cache_path=path, refresh=True).bound == 15.0
+    assert viability_bound(bm, "constant", "head", cache_path=path).bound == 15.0 and len(calls) == 2
+
+
+def test_compute_rows_resumes_and_stores_each_row(tmp_path, monkeypatch) -> None:
+    """Rows already cached are not computed again; a row that fails is left out and the others are stored."""
+    from mjbalance.analysis.bounds.rows import RowKey
+
+    seen = []
+
+    def fake(row, nlp_config, bounds_dir):
+        seen.append(row)
+        if row.direction < 0 and row.kind == "constant":
+            raise RuntimeError("solver crashed")
+        return Bound(1.0, "N", "nlp", row.model, row.foot, row.kind, row.site, row.direction, "nlp_optimum").to_json()
+
+    monkeypatch.setattr(cache, "_compute_one", fake)
+    path = tmp_path / "cache.json"
+    rows = [RowKey("two_link", "pinned", k, "head", d) for k in ("impulse", "constant") for d in (1, -1)]
+    errors = []
+    out = cache.compute_rows(rows, workers=1, cache_path=path, progress=lambda r, e, err: errors.append(err))
+    assert len(seen) == 4 and len(out) == 3 and rows[3] not in out
+    assert sum(e is not None for e in errors) == 1 and "solver crashed" in [e for e in errors if e][0]
+    assert len(cache.read_entries(path)) == 3
+    seen.clear()
+    again = cache.compute_rows(rows, workers=1, cache_path=path)
+    assert seen == [rows[3]] and len(again) == 3  # resumed: only the missing row ran
+
+
+def test_cli_json_and_bad_input(capsys) -> None:
     assert cli_main(["limits", "--model", "one_link", "--kind", "constant", "--site", "head", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["bound"] == pytest.approx(38.0518, abs=1e-3)
-    assert out["unit"] == "N" and out["method"] == "exact"
-    assert cli_main(["limits", "--model", "one_link", "--kind", "kick"]) == 2
-    assert cli_main(["limits", "--model", "one_link", "--kind", "impulse", "--knot-lqr"]) == 2
-    capsys.readouterr()
-    # the shipped knot-LQR certificate of two_link (cached), which the default bound also counts
-    assert cli_main(["limits", "--model", "two_link", "--kind", "impulse", "--knot-lqr", "--details", "--json"]) == 0
-    knot = json.loads(capsys.readouterr().out)
-    assert cli_main(["limits", "--model", "two_link", "--kind", "impulse", "--json"]) == 0
-    default = json.loads(capsys.readouterr().out)
-    assert not knot["details"]["config"].get("controller_start", False)
-    counted = [c["bound"] for c in default["details"]["certificates"] if c["start"] == "knot_lqr"]
-    assert counted == [pytest.approx(knot["bound"])] and default["bound"] >= knot["bound"] > 0
-
-
-@pytest.mark.slow
-def test_controller_start_recovers_the_exact_one_link_bound(one_pinned: BalanceModel) -> None:
-    """The default multi-link method (feed-forward on top of the best verified controller, here one_link's table at
-    13.1 N.s) climbs to the exact impulse bound within 1%, and never ends below the controller it started from."""
-    exact = viability_bound(one_pinned, "impulse", "head").bound
-    b = shooting.trajopt_bound(one_pinned, "impulse", "head", 1, shooting.CONTROLLER_CONFIG)
-    start = b.details["controller"]
-    assert start["controller"] == "table" and start["push"] < 0.99 * exact  # the climb is the optimizer's
-    assert b.bound == pytest.approx(exact, rel=0.01) and b.bound >= start["push"]
-    assert b.details["verification"]["pinned"]["balanced"]
-
-
-def test_bounds_cached_before_later_settings_keep_their_keys(monkeypatch) -> None:
-    """The knot-LQR bounds in the shipped cache are found under the settings they were made with (settings added
-    later enter the key only when changed), and the default bound counts them as certificates."""
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("recomputed a cached bound")
-
-    monkeypatch.setattr(cache, "trajopt_bound", refuse)
-    bm = load_model("two_link", "pinned")
-    knot = viability_bound(bm, "impulse", "head", 1, config=TrajoptConfig())
-    assert knot.method == "trajopt" and knot.bound > 0
-    assert TrajoptConfig(max_rounds=6).key() != TrajoptConfig().key() != shooting.CONTROLLER_CONFIG.key()
-    best = viability_bound(bm, "impulse", "head", 1)
-    starts = {c["start"]: c for c in best.details["certificates"]}
-    assert set(starts) == {"controller", "knot_lqr"}
-    assert starts["knot_lqr"]["replay_balanced"] == knot.details["verification"]["pinned"]["balanced"]
-    counted = [c["bound"] for c in starts.values() if c.get("replay_balanced", True)]
-    assert best.bound == max(counted)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    ("model", "foot", "kind", "direction"),
-    [("two_link", "pinned", "impulse", 1), ("three_link", "pinned", "impulse", -1),
-     ("four_link", "pinned", "constant", 1), ("three_link", "contact", "impulse", 1)],
-)  # fmt: skip
-def test_no_verified_controller_exceeds_a_shipped_multi_link_bound(model, foot, kind, direction) -> None:
-    """The push table's and the LQR's max pushes, found again here by bisection in the simulator, stay at or below
-    the shipped bound, and the bound's certificate replays balanced on the same foot."""
-    from mjbalance.analysis.maxpush import max_push
-
-    bm = load_model(model, foot)
-    b = viability_bound(bm, kind, "head", direction)
-    assert b.method == "trajopt" and b.bound > 0
-    for controller in ("lqr", "table"):
-        assert max_push(bm, kind, "head", direction, controller=controller).max <= b.bound * (1 + 1e-9)
-    assert b.details["verification"][foot]["balanced"]
+    assert out["unit"] == "N" and out["method"] == "exact" and out["replayed"] is None
+    for bad in (["--kind", "kick"], ["--kind", "impulse", "--site", "elbow"], ["--kind", "impulse", "--horizon", "-1"],
+                ["--kind", "impulse", "--site", "knee"], ["--kind", "impulse", "--method", "shooting"]):  # fmt: skip
+        assert cli_main(["limits", "--model", "one_link", *bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err
+    assert cli_main(["limits", "--model", "one_link"]) == 2

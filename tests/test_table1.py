@@ -95,7 +95,7 @@ def test_table1_only_reads_bounds(tmp_path, monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("table1 ran a trajectory optimization")
 
-    monkeypatch.setattr(cache, "trajopt_bound", forbidden)
+    monkeypatch.setattr(cache, "compute_row", forbidden)
     empty = tmp_path / "limits_cache.json"
     seen = []
     rows = table1(["one_link", "two_link"], ["pinned"], ["constant"], [1], bound_cache=empty,

@@ -22,7 +22,7 @@ encoder noise. Every real estimator, which must also find those, is slower.
 
 For one_link (one degree of freedom) ``limits.late_brake_recovered`` is exact: with no ankle torque before a start
 time and the hardest brake after, the lean is the slowest any such controller can get (the comparison argument of
-``mjbalance.analysis.bounds.shooting``). From it:
+``mjbalance.analysis.bounds.exact``). From it:
 
 - ``braking_deadline_s``: the latest brake start that still recovers a push. Small-angle closed form for a
   constant push on the pinned foot (tested): the lean obeys I theta'' = m g c theta + F h, so the free lean is

@@ -8,7 +8,7 @@ found again by simulating pushes with the looked-up gains, not read back from th
 Unless ``bounds=False``, each row also carries the physical bound (``analysis.bounds``) and the fraction of it reached.
 Bounds are only read: exact for one_link, from the shipped cache of certificates above
 (``bounds.cache.viability_bound``); a bound that is not cached is left out (``compute_bounds=True`` runs the
-trajectory optimization for it instead, minutes per bound).
+bound NLP for it instead, minutes per bound).
 
 All rows of one model and foot are searched together (``maxpush.max_pushes``): each round of their bisections is one
 ``mujoco.batch`` call on ``nthread`` threads (0: one per CPU), with the same answers as one row at a time. With
@@ -171,9 +171,9 @@ def render(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-BOUND_LABELS: dict[str, str] = {"exact": "exact", "trajopt": "found"}
+BOUND_LABELS: dict[str, str] = {"exact": "exact", "trajopt": "found", "nlp": "found"}
 """How ``markdown`` labels a bound by its method: ``exact``, a closed form that no controller can beat; ``found``, the
-largest push for which trajectory optimization found a recovery (``bounds.shooting``), so physics allows at least
+largest push for which the bound NLP found a recovery (``bounds.nlp``), so physics allows at least
 that much. Any other method is shown by its own name."""
 
 

@@ -27,6 +27,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="only time table1, report --quick and report (minutes; on an otherwise idle machine)",
     )
     p.add_argument("--no-full", action="store_true", help="with --report: leave out the full report")
+    p.add_argument(
+        "--bounds",
+        action="store_true",
+        help="only time one bound NLP solve per model (one start, one core)",
+    )
     add_json_flag(p)
     p.set_defaults(run=run)
 
@@ -34,6 +39,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.cases < 1 or args.threads < 1:
         raise MjBalanceError(f"--cases and --threads must be >= 1, got {args.cases} and {args.threads}")
+    if args.bounds:
+        from mjbalance.bench.bounds import bench_bounds
+
+        doc = bench_bounds()
+        text = ", ".join(
+            f"{m}: {r['seconds']:.1f} s (CPU {r['cpu_seconds']:.1f} s, {r['iterations']} iterations, "
+            f"build {r['build_s']:.1f} s)"
+            for m, r in doc["models"].items()
+        )
+        return doc, text
     if args.report:
         from mjbalance.bench.report import bench_report
 

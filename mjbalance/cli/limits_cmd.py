@@ -1,64 +1,92 @@
-"""``mjbalance limits``: the largest push any controller could recover (viability bound) for one model and push."""
+"""``mjbalance limits``: the physical bound of one row (exact for one_link, the bound NLP's optimum otherwise), or
+every shipped row (``--all``)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from dataclasses import replace
 
-from mjbalance.analysis.bounds.cache import viability_bound
+from mjbalance import constants as C
+from mjbalance.analysis.bounds.cache import METHODS, compute_rows, viability_bound
 from mjbalance.analysis.bounds.exact import KINDS
-from mjbalance.analysis.bounds.shooting import OTHER_CERTIFICATES
+from mjbalance.analysis.bounds.rows import ROW_NLP, RowKey, shipped_rows
 from mjbalance.cli import add_json_flag
-from mjbalance.cli.common import add_model_args, direction, model_from_args
+from mjbalance.cli.common import direction, model_from_args
 from mjbalance.errors import MjBalanceError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("limits", help="physical bound: the largest push any controller could recover")
-    add_model_args(p, default_foot="pinned")
-    p.add_argument("--kind", required=True, help="impulse (0.1 s, N.s) or constant (N)")
+    p = sub.add_parser("limits", help="physical bound: the largest push physics lets the body recover")
+    p.add_argument("--model", default=None, help=f"one of {', '.join(C.MODEL_NAMES)} (required without --all)")
+    p.add_argument("--foot", default="pinned", help="pinned (default) or contact")
+    p.add_argument("--foot-length", type=float, default=None, help="sole length, m (default 0.24)")
+    p.add_argument("--heel-length", type=float, default=None, help="ankle to heel, m (default: half the sole)")
+    p.add_argument("--kind", default=None, help="impulse (0.1 s, N.s) or constant (N) (required without --all)")
     p.add_argument("--site", default="head", help="push site (head, chest, hip, knee) or BODY+HEIGHT")
     p.add_argument("--direction", type=direction, default=1, help="+ (toward +x, default) or -")
-    p.add_argument("--method", default="auto", help="auto (exact for one_link, trajopt otherwise), exact, trajopt")
-    p.add_argument("--no-cache", action="store_true", help="recompute a trajectory-optimization bound (minutes)")
-    p.add_argument(
-        "--refresh",
-        action="store_true",
-        help="compute a cached trajectory-optimization bound again (after the tables changed); keeps the larger",
-    )
-    p.add_argument(
-        "--knot-lqr",
-        action="store_true",
-        help="compute (or read) the knot-LQR certificate (several starts, 2 s; limits.OTHER_CERTIFICATES) instead of "
-        "the default bound; the default bound then counts it if its optimum replays balanced",
-    )
-    p.add_argument("--details", action="store_true", help="include the convergence details (and torques) in --json")
+    p.add_argument("--method", default="auto", help="auto (exact for one_link, nlp otherwise), exact, nlp")
+    p.add_argument("--horizon", type=float, default=ROW_NLP.horizon_s, help="NLP horizon, s (default 3)")
+    p.add_argument("--no-cache", action="store_true", help="compute the bound without reading or writing the cache")
+    p.add_argument("--refresh", action="store_true", help="compute the bound again and replace the cached one")
+    p.add_argument("--all", action="store_true", help="every shipped row (two_link to four_link, head and chest)")
+    p.add_argument("--workers", type=int, default=2, help="--all: processes (default 2)")
+    p.add_argument("--details", action="store_true", help="include the per-start solves in --json")
     add_json_flag(p)
     p.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> tuple[dict, str]:
+def _summary(b: dict, details: bool) -> dict:
+    d = b.get("details", {})
+    out = {k: b[k] for k in ("model", "foot", "kind", "site", "direction", "bound", "unit", "method", "limited_by")}
+    if b["method"] == "exact":
+        out.update(certified=None, reserve=None, replayed=None, start=None, horizon_s=None, solve_s=None)
+    else:
+        out.update({k: d.get(k) for k in ("certified", "reserve", "replayed", "start", "horizon_s", "solve_s",
+                                          "bound_zero_lqr", "iterations", "certificate")})  # fmt: skip
+    if details:
+        out["details"] = d
+    return out
+
+
+def _text(o: dict) -> str:
+    sign = "+" if o["direction"] > 0 else "-"
+    text = (f"{o['model']} ({o['foot']}) {o['kind']} push at {o['site']} toward {sign}x: bound {o['bound']:.4g} "
+            f"{o['unit']} [{o['method']}]")  # fmt: skip
+    if o["method"] != "exact":
+        text += (f", certified {o['certified']:.4g} with a {o['reserve']['torque_fraction']:.0%} torque / "
+                 f"{o['reserve']['range_rad']:g} rad reserve, replayed {'yes' if o['replayed'] else 'NO'}; start "
+                 f"{o['start']}, horizon {o['horizon_s']:g} s")  # fmt: skip
+    return text
+
+
+def run(args: argparse.Namespace) -> tuple[dict | list, str]:
+    if args.method not in METHODS:
+        raise MjBalanceError(f"unknown method {args.method!r}; valid: {', '.join(METHODS)}")
+    nlp_config = replace(ROW_NLP, horizon_s=args.horizon)  # validates the horizon
+    if args.all:
+        if args.workers < 1:
+            raise MjBalanceError(f"--workers must be >= 1, got {args.workers}")
+        rows = shipped_rows()
+
+        def progress(r: RowKey, entry: dict | None, err: str | None) -> None:
+            what = f"bound {entry['bound']:.4g}" if entry else f"FAILED: {err}"
+            print(f"limits: {r.name}: {what}", file=sys.stderr, flush=True)
+
+        done = compute_rows(rows, workers=args.workers, refresh=args.refresh, nlp_config=nlp_config,
+                            progress=progress)  # fmt: skip
+        out = [_summary(e, args.details) for e in done.values()]
+        missing = [r.name for r in rows if r not in done]
+        text = "\n".join(_text(o) for o in out) + (f"\nmissing: {', '.join(missing)}" if missing else "")
+        return out, text
+    if args.model is None or args.kind is None:
+        raise MjBalanceError("limits needs --model and --kind (or --all)")
     if args.kind not in KINDS:
         raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(KINDS)}")
     bm = model_from_args(args)
-    if args.knot_lqr and bm.n_joints == 1:
-        raise MjBalanceError("--knot-lqr is for two_link to four_link (one_link's bound is exact)")
-    b = viability_bound(
-        bm,
-        args.kind,
-        args.site,
-        args.direction,
-        method="trajopt" if args.knot_lqr else args.method,
-        config=OTHER_CERTIFICATES[0] if args.knot_lqr else None,
-        use_cache=not args.no_cache,
-        allow_compute=True,
-        refresh=args.refresh,
-    )
-    out = b.to_json()
-    if not args.details:
-        out["details"] = {k: v for k, v in out["details"].items() if k not in ("feedforward_nm", "starts", "config")}
-    sign = "+" if b.direction > 0 else "-"
-    text = (
-        f"{b.model} ({b.foot}) {b.kind} push at {b.site} toward {sign}x: bound {b.bound:.4g} {b.unit} "
-        f"[{b.method}, limited by {b.limited_by}]"
-    )
-    return out, text
+    if bm.foot_variant not in ("pinned", "contact"):
+        raise MjBalanceError(f"bounds are for the pinned or contact foot, got {args.foot!r}")
+    b = viability_bound(bm, args.kind, args.site, args.direction, method=args.method, nlp_config=nlp_config,
+                        use_cache=not args.no_cache, allow_compute=True, refresh=args.refresh)  # fmt: skip
+    out = _summary(b.to_json(), args.details)
+    return out, _text(out)
