@@ -210,10 +210,11 @@ def test_bench_bound_solve_reports_time_and_iterations() -> None:
 
 @pytest.mark.slow
 def test_two_link_bound_and_certificate() -> None:
-    """Measured 18 Dec 2026: head +x impulse 20.58 N.s (19.55 with a 5 % torque / 0.02 rad reserve, replayed)."""
+    """Measured 18 Dec 2026: head +x impulse 20.58 N.s (19.78 with a 5 % torque / 0.02 rad reserve, replayed)."""
     bm = load_model("two_link", foot="pinned")
     cert = certify(bm, "impulse", "head", 1)
     assert cert.bound == pytest.approx(20.58, rel=0.01)
+    assert cert.certified == pytest.approx(19.78, rel=0.01)
     assert cert.replayed, cert.fail_reason
 
 

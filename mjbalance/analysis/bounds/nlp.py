@@ -13,6 +13,17 @@ and in the final posture. Objective: maximize s, with a tiny torque regularizer.
 A solution is a recovery *found*: a lower estimate of what physics allows (exact only at the global optimum),
 independent of any controller (the starts are the zero trajectory and the LQR's rollout, never a tuned
 controller). ``certificate`` replays one in MuJoCo.
+
+Formulation notes. Each substep's acceleration is a variable with the inverse-dynamics equation M qdd + h = tau +
+push as a constraint (no symbolic solve of M, so the exact Hessian stays small); the push size is copied per period
+and chained by equalities so the KKT matrix stays banded (one size variable in every period made MUMPS fill in);
+one solver is built per model, site, horizon and margins (kind and direction enter as the parameter p, reserves as
+bounds). Measured 18 Dec 2026 on a shared, heavily loaded 2-CPU machine (CPU seconds of the IPOPT solve, one core):
+one_link 0.3 s, two_link 2.0-2.3 s (31-49 iterations), three_link 131 s (681 iterations; slow convergence, see the
+report), building the solver 1 s (one_link) to 10 s of CPU (two_link). Pinned head bounds (full limits / 5 % torque
+and 0.02 rad reserve, replayed under TVLQR): two_link impulse +x 20.58 / 19.78 N.s, -x 15.93 / 15.15 N.s, constant
++x 83.69 / 78.58 N, -x 45.88 / 43.57 N; one_link equals the exact bound within 0.05 % (pinned and a CoP-limited
+contact foot).
 """
 
 from __future__ import annotations
