@@ -59,7 +59,8 @@ class BoundNlpConfig:
     Attributes:
         horizon_s: time the robot has to come to rest (s).
         torque_reserve: fraction of every torque limit left unused (0: full limits).
-        range_reserve_rad: margin kept inside every joint range (rad).
+        range_reserve_rad: margin kept inside every joint range (rad), capped per joint at half the distance from
+            upright to the bound.
         torque_weight: regularizer weight on the sum over periods of (tau / tau_max)^2 (push units per unit).
         cop_margin_m: contact foot: how far inside the sole the centre of pressure must stay (m).
         friction_margin: contact foot: the friction cone used is mu - friction_margin.
@@ -182,10 +183,11 @@ class BoundNlp:
             _SOLVERS[key] = self._structure()
         self.solver, self._g_sizes = _SOLVERS[key]
         self._period = ch.period_function(self.site)
-        lo = ch.joint_range_rad[:, 0] + cfg.range_reserve_rad
-        hi = ch.joint_range_rad[:, 1] - cfg.range_reserve_rad
-        if np.any(lo >= 0) or np.any(hi <= 0):
-            raise MjBalanceError(f"range reserve {cfg.range_reserve_rad} rad leaves upright outside a joint range")
+        # the reserve, capped per joint at half the distance from upright to the bound (the knee of three_link and
+        # four_link stands 0.01 rad from its range at upright; the start must stay inside)
+        r_lo = np.minimum(cfg.range_reserve_rad, -0.5 * ch.joint_range_rad[:, 0])
+        r_hi = np.minimum(cfg.range_reserve_rad, 0.5 * ch.joint_range_rad[:, 1])
+        lo, hi = ch.joint_range_rad[:, 0] + r_lo, ch.joint_range_rad[:, 1] - r_hi
         tmax = 1.0 - cfg.torque_reserve
         k_sub = ch.substeps
         sizes = self._g_sizes
