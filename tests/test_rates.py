@@ -223,3 +223,14 @@ def test_late_reaction_with_no_delay_holds_what_the_oracle_holds():
     ok = J.late_reaction_recovered(bm, cached_table("three_link"), "impulse", "head", -1, np.array([12.0, 19.8]),
                                    np.array([0.0, 0.0]))  # fmt: skip
     assert ok.tolist() == [True, False]
+
+
+@pytest.mark.slow
+def test_a_shipped_judged_row_is_reproduced(tmp_path):
+    """one_link's +x head impulse at 0.1 degree, computed again and merged into a copy of the shipped file, leaves
+    the file's rows as they were (the oracle's max and the exact-brake detection limit, to the digit)."""
+    path = tmp_path / "j.json"
+    path.write_text(J.JUDGED_SIZES_PATH.read_text())
+    row = J.compute_judged_row("one_link", "impulse", 1, [0.1])
+    J.write_judged_sizes([row], path, merge=True)
+    assert J.load_judged_sizes(path)["rows"] == J.load_judged_sizes()["rows"]

@@ -251,10 +251,25 @@ def table_checksums(models: Sequence[str]) -> dict[str, str]:
     return {m: cached_table(m).doc["checksum"] for m in models}
 
 
-def write_judged_sizes(rows: Sequence[dict], path: str | Path = JUDGED_SIZES_PATH, command: str = "") -> Path:
-    """Write the judged-sizes file (atomically) with the MuJoCo version and the tables' checksums."""
+def write_judged_sizes(
+    rows: Sequence[dict], path: str | Path = JUDGED_SIZES_PATH, command: str = "", merge: bool = False
+) -> Path:
+    """Write the judged-sizes file (atomically) with the MuJoCo version and the tables' checksums; with ``merge``
+    the rows (and noise levels) of a valid file already at ``path`` that ``rows`` does not replace are kept."""
     import mujoco
 
+    merged: dict[str, dict] = {}
+    if merge and Path(path).exists():
+        try:
+            merged = dict(load_judged_sizes(path)["rows"])
+        except MjBalanceError:
+            merged = {}
+    for r in rows:
+        old = merged.get(r["key"])
+        if old is not None and old["oracle_max"] == r["oracle_max"]:
+            r = {**r, "by_noise": {**old["by_noise"], **r["by_noise"]}}
+        merged[r["key"]] = r
+    rows = [merged[k] for k in sorted(merged, key=_row_order)]
     models = sorted({r["model"] for r in rows})
     doc = {
         "schema": SCHEMA,
@@ -269,6 +284,12 @@ def write_judged_sizes(rows: Sequence[dict], path: str | Path = JUDGED_SIZES_PAT
         "rows": {r["key"]: r for r in rows},
     }
     return atomic_write_json(path, doc)
+
+
+def _row_order(key: str) -> tuple:
+    model, foot, site, kind, direction = key.split("|")
+    order = {m: i for i, m in enumerate(C.MODEL_NAMES)}
+    return (order.get(model, 99), foot, site, PUSH_KINDS.index(kind) if kind in PUSH_KINDS else 9, -int(direction))
 
 
 def load_judged_sizes(path: str | Path = JUDGED_SIZES_PATH, check: bool = True) -> dict:
