@@ -20,6 +20,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--push", default=None, help="e.g. impulse:15@head, constant:40@chest (not with --task)")
     p.add_argument("--controller", default="lqr", help="lqr, table or online (where available); default lqr")
     p.add_argument("--table", default=None, help="push table JSON (default: the shipped table of the model)")
+    p.add_argument(
+        "--bound",
+        default=None,
+        help="show a shipped bound's optimal recovery instead: KIND@SITE[:+|-], e.g. impulse@head:- (the certificate "
+        "tracked by its time-varying LQR)",
+    )
     p.add_argument("--task", default=None, help="render a dm_control task episode of mjbalance.tasks instead")
     p.add_argument("--seed", type=int, default=0, help="episode seed for --task (default 0)")
     p.add_argument("--horizon", type=positive_float, default=3.0, help="simulated time, s (default 3)")
@@ -46,8 +52,19 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
             f"{verdict} after {out['time_s']:.2f} s -> {out['video']['path']} ({out['video']['frames']} frames)"
         )
         return out, text
+    if args.bound:
+        if args.push or args.task:
+            raise MjBalanceError("--bound excludes --push and --task: the bound sets the push")
+        out = _bound_video(args, config)
+        v = out["video"]
+        text = (
+            f"{out['model']} ({out['foot']}) bound {out['bound']:.4g} {out['unit']}: certificate {out['push']} "
+            f"tracked: {'balanced' if out['balanced'] else 'FELL (' + str(out['fail_reason']) + ')'}\n"
+            f"wrote {v['path']}: {v['frames']} frames"
+        )
+        return out, text
     if not args.push:
-        raise MjBalanceError("give --push (e.g. impulse:15@head) or --task")
+        raise MjBalanceError("give --push (e.g. impulse:15@head), --bound or --task")
     from mjbalance.core.pushes import parse_push
 
     bm = model_from_args(args)
@@ -63,6 +80,18 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         f"{v['bytes'] / 1024:.0f} kB, {v['wall_s']:.1f} s ({v['frames_per_s']} frames/s, {v['backend']})"
     )
     return out, text
+
+
+def _bound_video(args: argparse.Namespace, config: VideoConfig) -> dict:
+    """The certificate of a shipped bound, ``KIND@SITE[:+|-]``, rendered."""
+    from mjbalance.media import render
+
+    spec, _, sign = args.bound.partition(":")
+    kind, _, site = spec.partition("@")
+    if sign not in ("", "+", "-") or not kind:
+        raise MjBalanceError(f"--bound wants KIND@SITE[:+|-] (e.g. impulse@head:-), got {args.bound!r}")
+    bm = model_from_args(args)
+    return render.render_bound(bm, kind, site or "head", -1 if sign == "-" else 1, args.out, config)
 
 
 def _task_video(args: argparse.Namespace, config: VideoConfig) -> dict:

@@ -669,3 +669,33 @@ def render_case(
         **result.case_summary(0),
         "video": info,
     }
+
+
+def render_bound(
+    bm: BalanceModel,
+    kind: str,
+    site: str,
+    direction: int,
+    out: str | os.PathLike,
+    config: VideoConfig = VideoConfig(),
+    cache_path: str | os.PathLike | None = None,
+) -> dict:
+    """The optimal recovery of a shipped bound: its certificate (the reserve NLP trajectory, ``certified`` size)
+    tracked by its time-varying LQR in the simulator, as a video. Raises where the bound has no certificate."""
+    from pathlib import Path
+
+    from mjbalance.analysis.bounds.cache import certificate_path, viability_bound
+    from mjbalance.analysis.bounds.certificate import load_certificate
+    from mjbalance.analysis.bounds.rows import ROW_CERT, certificate_controller
+
+    cache = None if cache_path is None else Path(cache_path)
+    bound = viability_bound(bm, kind, site, direction, cache_path=cache)
+    path = certificate_path(bound, cache)
+    if path is None or not path.is_file():
+        raise MjBalanceError(f"the {bound.method} bound of {bm.name} ({bm.foot_variant}) {kind} at {site} has no "
+                             "certificate trajectory to show")  # fmt: skip
+    cert = load_certificate(path)
+    ctrl, push = certificate_controller(cert, bm)
+    horizon_s = float(cert.times_s[-1]) + ROW_CERT.settle_s
+    info = render_case(bm, ctrl, push, out, horizon_s, config, controller_label="bound certificate (TVLQR)")
+    return {**info, "bound": bound.bound, "certified": cert.certified, "unit": bound.unit, "certificate": str(path)}

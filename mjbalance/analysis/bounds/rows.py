@@ -74,8 +74,13 @@ class RowKey:
 
 
 def config_key(nlp_config: BoundNlpConfig = ROW_NLP, cert_config: CertificateConfig = ROW_CERT) -> str:
-    """A short hash of everything that decides a row's numbers besides the model and MuJoCo."""
-    doc = {"method": METHOD, "version": METHOD_VERSION, "nlp": asdict(nlp_config), "cert": asdict(cert_config)}
+    """A short hash of everything that decides a row's numbers besides the model and MuJoCo. Settings left empty
+    (an empty tuple of extra solver options) are left out, so that adding such a setting keeps the keys."""
+
+    def settings(cfg: Any) -> dict[str, Any]:
+        return {k: v for k, v in asdict(cfg).items() if v != ()}
+
+    doc = {"method": METHOD, "version": METHOD_VERSION, "nlp": settings(nlp_config), "cert": settings(cert_config)}
     return hashlib.sha1(json.dumps(doc, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 
