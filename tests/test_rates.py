@@ -121,7 +121,7 @@ def test_parallel_backends_match_one_process(backend):
         pytest.importorskip("ray")
     rows = [ONE, R.RateRow("one_link", "constant", -1)]
     cfg = R.RateConfig(draws=2, controller="table", horizon_s=1.0)
-    sizes = {ONE.key: 14.0, rows[1].key: 30.0}
+    sizes = {ONE.key: 12.0, rows[1].key: 30.0}
     one = R.measure_rates(rows, cfg, sizes=sizes, judged_path=None)
     par = R.measure_rates(rows, cfg, sizes=sizes, workers=2, backend=backend, judged_path=None)
     strip = [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in one["records"]]
