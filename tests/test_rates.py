@@ -234,3 +234,23 @@ def test_a_shipped_judged_row_is_reproduced(tmp_path):
     row = J.compute_judged_row("one_link", "impulse", 1, [0.1])
     J.write_judged_sizes([row], path, merge=True)
     assert J.load_judged_sizes(path)["rows"] == J.load_judged_sizes()["rows"]
+
+
+def test_report_rates_measures_every_pinned_head_row(monkeypatch):
+    """The report's section: both kinds and directions of every model asked, held-out draws at one noise."""
+    seen = {}
+
+    def fake(rows, config, **kw):
+        seen.update(rows=rows, config=config, **kw)
+        return {}
+
+    monkeypatch.setattr(R, "measure_rates", fake)
+    R.report_rates(["one_link", "four_link"], draws=2, noise_deg=0.015, workers=1)
+    assert [r.key for r in seen["rows"]] == [
+        f"{m}|pinned|head|{k}|{d}"
+        for m in ("one_link", "four_link")
+        for k in ("impulse", "constant")
+        for d in ("+1", "-1")
+    ]
+    assert (seen["config"].draws, seen["config"].noise_degs, seen["config"].seed_base) == (2, (0.015,), 1000)
+    assert seen["workers"] == 1 and seen["backend"] == "local"
