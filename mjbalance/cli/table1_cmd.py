@@ -19,9 +19,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--directions", default="+1,-1", help="+1 (the paper's), -1, or both (default)")
     p.add_argument("--table-dir", default=None, help="folder of <model>.json tables (default: the shipped ones)")
     p.add_argument("--threads", type=int, default=0, help="MuJoCo threads per batch (default 0: one per CPU)")
-    p.add_argument(
-        "--no-bounds", action="store_true", help="leave out the physical bounds (mjbalance.analysis.bounds)"
-    )
+    p.add_argument("--no-bounds", action="store_true", help="leave out the physical bounds (mjbalance.analysis.bounds)")
     p.add_argument(
         "--compute-bounds",
         action="store_true",
