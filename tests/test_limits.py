@@ -296,3 +296,14 @@ def test_cli_json_and_bad_input(capsys) -> None:
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err
     assert cli_main(["limits", "--model", "one_link"]) == 2
+
+
+def test_bench_bounds_one_link_is_the_exact_bound() -> None:
+    """``bench --bounds``' solve, in its own one-core process, finds one_link's exact impulse bound."""
+    from mjbalance.bench.bounds import bench_bounds
+
+    out = bench_bounds(models=("one_link",))
+    row = out["models"]["one_link"]
+    assert row["iterations"] > 0 and row["cpu_seconds"] > 0 and row["status"] == "Solve_Succeeded"
+    exact_bound = exact.exact_one_link(load_model("one_link", "pinned"), "impulse", "head", 1).bound
+    assert row["size"] == pytest.approx(exact_bound, rel=5e-3)
