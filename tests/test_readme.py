@@ -182,11 +182,15 @@ def test_table1_paper_and_bound_columns_are_the_sources(model_cache) -> None:
 @pytest.mark.slow
 def test_table1_is_what_table1_markdown_prints() -> None:
     """No number typed twice: the README's Table 1 is ``markdown(table1())``, every max found again by simulation."""
+    import difflib
+
     from mjbalance.analysis.table1 import markdown
 
-    assert block(_readme(), "table1") == markdown(_table1_rows()).strip("\n"), (
+    shown, computed = block(_readme(), "table1"), markdown(_table1_rows()).strip("\n")
+    diff = difflib.unified_diff(shown.splitlines(), computed.splitlines(), "README.md", "table1", lineterm="")
+    assert shown == computed, (
         "README.md's Table 1 is stale: write it again with `.venv/bin/python tests/test_readme.py` "
-        "(or paste `mjbalance table1 --markdown` between the table1 markers)"
+        "(or paste `mjbalance table1 --markdown` between the table1 markers)\n" + "\n".join(diff)
     )
 
 
