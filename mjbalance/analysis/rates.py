@@ -389,7 +389,9 @@ def measure_rates(
         progress(len(records), total)
     args = [(asdict(row), chosen[(row.key, noise)]["size"], seed, noise, config.controller, config.horizon_s)
             for row, noise, seed in todo]  # fmt: skip
-    if backend == "ray":
+    if not args:
+        pass
+    elif backend == "ray":
         _run_ray(args, workers, ray_address, handle)
     elif workers == 1 or len(args) <= 1:
         for a in args:
