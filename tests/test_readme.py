@@ -115,12 +115,12 @@ def test_markdown_cells() -> None:
                 **extra}  # fmt: skip
 
     text = markdown([row("pinned", "lqr"), row("pinned", "optimized", bound=45.06, bound_method="trajopt"),
-                     row("contact", "lqr"), row("contact", "optimized", bound=41.6, bound_method="nlp")])  # fmt: skip
+                     row("contact", "lqr"), row("contact", "optimized", bound=41.6, bound_method="grid")])  # fmt: skip
     lines = text.splitlines()
     assert lines[0] == "Largest push at the head to the left (-x):"
     assert lines[2] == "| model | foot | constant (N): paper | LQR | optimized | bound |"
     assert lines[4] == "| two_link | pinned | 40 (LQR 35) | 36.25 | 36.25 | 45.06 (found) |"
-    assert lines[5] == "| two_link | contact | - | 36.25 | 36.25 | 41.6 (nlp) |"
+    assert lines[5] == "| two_link | contact | - | 36.25 | 36.25 | 41.6 (grid) |"
 
 
 def test_prose_is_short() -> None:
