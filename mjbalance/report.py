@@ -677,7 +677,9 @@ class _Bars:
 
     def update(self, key: str, done: int, total: int | None) -> None:
         b = self.bars[key]
-        if total is not None and b.total != total:
+        if total is not None and b.total is None:
+            b.reset(total=total)  # the clock starts with the first unit count, after the section's set-up
+        elif total is not None and b.total != total:
             b.total = total
         b.n = done
         b.refresh()

@@ -181,3 +181,22 @@ def test_full_compare_counts_the_draws_held_at_90_percent(tmp_path):
     pushes = [Push("impulse", row["target_size"], row["direction"], "head")] * QUICK_TARGET_DRAWS
     again = online_recovered(load_model("one_link", "pinned"), pushes, cached_table("one_link"), CompareConfig())
     assert row["target_held"] == int(again.sum())
+
+
+def test_bar_clock_starts_with_the_first_unit_count():
+    """A section's time left is the rate of its units since it first counted them: the set-up before that (e.g.
+    loading sizes) is not spread over the units."""
+    import time
+
+    from mjbalance.report import Section, _Bars
+
+    bars = _Bars(["table1"], enabled=True)
+    bars.start("table1")
+    time.sleep(1.0)  # set-up, no units yet
+    bars.update("table1", 0, 4)
+    bars.update("table1", 1, 4)
+    d = bars.bars["table1"].format_dict
+    assert (d["n"], d["total"]) == (1, 4) and d["elapsed"] < 1.0
+    bars.finish("table1", Section("table1", "t"))
+    assert bars.bars["table1"].n == 4
+    bars.close()
