@@ -11,6 +11,7 @@ import pytest
 from mjbalance.analysis.bounds import cache
 from mjbalance.analysis.bounds.rows import (
     METHOD,
+    RESERVE_LADDER,
     ROW_CERT,
     ROW_NLP,
     best_controller_size,
@@ -56,7 +57,8 @@ def test_entry_is_consistent(row, entry) -> None:
     assert entry["method"] == METHOD and entry["unit"] == ("N.s" if row.kind == "impulse" else "N")
     assert d["replayed"], d["fail_reason"]
     assert d["horizon_s"] == ROW_NLP.horizon_s
-    assert d["reserve"] == {"torque_fraction": ROW_CERT.torque_reserve, "range_rad": ROW_CERT.range_reserve_rad}
+    ladder = [{"torque_fraction": c.torque_reserve, "range_rad": c.range_reserve_rad} for c in RESERVE_LADDER]
+    assert d["reserve"] in ladder
     # the bound is the best feasible optimum over the starts, and the zero/LQR figure is one of them
     sizes = {k: s["size"] for k, s in d["per_start"].items() if s["converged"] and s["violation"] <= 1e-6}
     assert entry["bound"] == pytest.approx(max(sizes.values()), rel=1e-6)

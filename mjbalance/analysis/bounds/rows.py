@@ -52,6 +52,9 @@ ROW_NLP = BoundNlpConfig()
 """The shipped rows' NLP: 3 s horizon, zero and LQR starts, full limits."""
 ROW_CERT = CertificateConfig()
 """The shipped rows' reserve (5 % of torque, 0.02 rad of range) and replay (2 s more, at rest over the last 1 s)."""
+RESERVE_LADDER: tuple[CertificateConfig, ...] = (ROW_CERT, replace(ROW_CERT, torque_reserve=0.10,
+                                                                    range_reserve_rad=0.05))  # fmt: skip
+"""The reserves tried in turn until the replay keeps balance (the tracker needs more room on some rows)."""
 BOUNDS_DIR = C.DATA_DIR / "bounds"
 """Where the certificates (one npz per row) ship."""
 MULTI_LINK = tuple(m for m in C.MODEL_NAMES if m != "one_link")
@@ -138,11 +141,69 @@ def _run_summary(run: dict[str, Any]) -> dict[str, Any]:
     return {k: run[k] for k in ("size", "status", "converged", "iterations", "solve_s", "cpu_s", "violation")}
 
 
+def _certify(bm: BalanceModel, key: RowKey, start: str, nlp_config: BoundNlpConfig, cert_config: CertificateConfig,
+             bound: float) -> tuple[Certificate, Any, CertificateConfig, list[dict[str, Any]]]:  # fmt: skip
+    """The reserve solve from ``start`` and its replay, with ``cert_config``'s reserve and then, while the replay
+    fails, each larger one of ``RESERVE_LADDER``: (certificate, reserve result, reserve used, every attempt)."""
+    ladder = [cert_config] + [c for c in RESERVE_LADDER[1:] if c.torque_reserve > cert_config.torque_reserve]
+    attempts: list[dict[str, Any]] = []
+    for cfg in ladder:
+        reserve_cfg = replace(nlp_config, torque_reserve=cfg.torque_reserve, range_reserve_rad=cfg.range_reserve_rad,
+                              starts=(start,))  # fmt: skip
+        rnlp = BoundNlp(bm, key.kind, key.site, key.direction, reserve_cfg)
+        rres = rnlp.solve()
+        replayed, reason = replay(rnlp, rres, cfg) if rres.success else (False, f"nlp:{rres.status}")
+        attempts.append({"torque_fraction": cfg.torque_reserve, "range_rad": cfg.range_reserve_rad,
+                         "certified": float(rres.size), "replayed": bool(replayed), "fail_reason": reason})  # fmt: skip
+        if replayed:
+            break
+    cert = Certificate(
+        model=key.model, foot=key.foot, kind=key.kind, site=key.site, direction=key.direction, unit=rres.unit,
+        bound=bound, certified=float(rres.size), replayed=bool(replayed), fail_reason=reason,
+        times_s=rres.times_s, states=rres.states, torques=rres.torques,
+        details={"certified": rres.summary(), "certificate_config": asdict(cfg)},
+    )  # fmt: skip
+    return cert, rres, cfg, attempts
+
+
+def recertify(entry: dict[str, Any], bounds_dir: Path | None = BOUNDS_DIR,
+              nlp_config: BoundNlpConfig = ROW_NLP) -> dict[str, Any]:  # fmt: skip
+    """A cached entry whose certificate did not replay, certified again with the larger reserves of
+    ``RESERVE_LADDER`` (the full-limit solves are kept): the updated entry."""
+    d = entry["details"]
+    if d["replayed"]:
+        return entry
+    key = RowKey(entry["model"], entry["foot"], entry["kind"], entry["site"], int(entry["direction"]))
+    bm = load_model(key.model, foot=key.foot)
+    start = d["start"] if d["start"] != "controller" else max(
+        (k for k in d["per_start"] if k != "controller"), key=lambda k: d["per_start"][k]["size"])  # fmt: skip
+    tried = d.get("certificate_attempts") or [{"torque_fraction": d["reserve"]["torque_fraction"],
+        "range_rad": d["reserve"]["range_rad"], "certified": d["certified"], "replayed": False,
+        "fail_reason": d["fail_reason"]}]  # fmt: skip
+    larger = [c for c in RESERVE_LADDER if c.torque_reserve > d["reserve"]["torque_fraction"]]
+    if not larger:
+        return entry
+    cert, rres, used, attempts = _certify(bm, key, start, nlp_config, larger[0], float(entry["bound"]))
+    details = {
+        **d,
+        "certified": float(rres.size),
+        "certified_success": bool(rres.success),
+        "reserve": {"torque_fraction": used.torque_reserve, "range_rad": used.range_reserve_rad},
+        "replayed": cert.replayed,
+        "fail_reason": cert.fail_reason,
+        "certificate_attempts": tried + attempts,
+        "certified_solve": {k: getattr(rres, k) for k in ("status", "iterations", "solve_s", "violation")},
+    }
+    if bounds_dir is not None:
+        details["certificate"] = save_certificate(Path(bounds_dir) / f"{key.name}.npz", cert).name
+    return {**entry, "details": details}
+
+
 def compute_row(key: RowKey, nlp_config: BoundNlpConfig = ROW_NLP, cert_config: CertificateConfig = ROW_CERT,
                 bounds_dir: Path | None = BOUNDS_DIR, table_path: Path | None = None,
                 controller: bool = True) -> dict[str, Any]:  # fmt: skip
     """The row's cache entry (``Bound`` fields, JSON-ready); writes its certificate npz into ``bounds_dir`` (None:
-    keep it in memory only, under ``details["certificate_arrays"]``)."""
+    not written)."""
     t0 = time.perf_counter()
     bm = load_model(key.model, foot=key.foot)
     full_cfg = replace(nlp_config, torque_reserve=0.0, range_reserve_rad=0.0)
@@ -169,26 +230,14 @@ def compute_row(key: RowKey, nlp_config: BoundNlpConfig = ROW_NLP, cert_config: 
     if "controller" in ok and ok["controller"]["size"] > bound_zero_lqr * (1 + 1e-6):
         best_start = "controller"
     best = ok[best_start]
-    reserve_cfg = replace(nlp_config, torque_reserve=cert_config.torque_reserve,
-                          range_reserve_rad=cert_config.range_reserve_rad, starts=(base_start,))  # fmt: skip
-    rnlp = BoundNlp(bm, key.kind, key.site, key.direction, reserve_cfg)
-    rres = rnlp.solve()
-    if rres.success:
-        replayed, reason = replay(rnlp, rres, cert_config)
-    else:
-        replayed, reason = False, f"nlp:{rres.status}"
-    cert = Certificate(
-        model=key.model, foot=key.foot, kind=key.kind, site=key.site, direction=key.direction, unit=rres.unit,
-        bound=float(best["size"]), certified=float(rres.size), replayed=bool(replayed), fail_reason=reason,
-        times_s=rres.times_s, states=rres.states, torques=rres.torques,
-        details={"certified": rres.summary(), "certificate_config": asdict(cert_config)},
-    )  # fmt: skip
+    cert, rres, used, attempts = _certify(bm, key, base_start, nlp_config, cert_config, float(best["size"]))
     details: dict[str, Any] = {
         "certified": float(rres.size),
         "certified_success": bool(rres.success),
-        "reserve": {"torque_fraction": cert_config.torque_reserve, "range_rad": cert_config.range_reserve_rad},
-        "replayed": bool(replayed),
-        "fail_reason": reason,
+        "reserve": {"torque_fraction": used.torque_reserve, "range_rad": used.range_reserve_rad},
+        "replayed": cert.replayed,
+        "fail_reason": cert.fail_reason,
+        "certificate_attempts": attempts,
         "start": best_start,
         "bound_zero_lqr": float(bound_zero_lqr),
         "horizon_s": full_cfg.horizon_s,
@@ -268,6 +317,20 @@ def replay_certificate(cert: Certificate | str | Path, bm: BalanceModel | None =
     return replay(nlp, traj, config)  # type: ignore[arg-type]
 
 
-__all__ = ["BOUNDS_DIR", "METHOD", "MULTI_LINK", "ROW_CERT", "ROW_NLP", "RowKey", "best_controller_size",
-           "certificate_controller", "compute_row", "config_key", "controller_start", "replay_certificate",
-           "shipped_rows"]  # fmt: skip
+__all__ = [
+    "BOUNDS_DIR",
+    "METHOD",
+    "MULTI_LINK",
+    "RESERVE_LADDER",
+    "ROW_CERT",
+    "ROW_NLP",
+    "RowKey",
+    "best_controller_size",
+    "certificate_controller",
+    "compute_row",
+    "config_key",
+    "controller_start",
+    "recertify",
+    "replay_certificate",
+    "shipped_rows",
+]
