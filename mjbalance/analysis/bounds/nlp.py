@@ -22,7 +22,9 @@ bounds). Measured 18 Dec 2026 on a shared, heavily loaded 2-CPU machine (CPU sec
 one_link 0.3 s, two_link 2.0-2.3 s (31-49 iterations), three_link 131 s (681 iterations; slow convergence, see the
 report), building the solver 1 s (one_link) to 10 s of CPU (two_link). Pinned head bounds (full limits / 5 % torque
 and 0.02 rad reserve, replayed under TVLQR): two_link impulse +x 20.58 / 19.78 N.s, -x 15.93 / 15.15 N.s, constant
-+x 83.69 / 78.58 N, -x 45.88 / 43.57 N; one_link equals the exact bound within 0.05 % (pinned and a CoP-limited
++x 83.69 / 78.58 N, -x 45.88 / 43.57 N; horizon 3 / 4.5 / 6 s: 20.57962 / 20.57959 / 20.57959 N.s. Contact foot
+(5 mm CoP margin, mu - 0.05), two_link head +x: impulse 17.96 / 17.62 N.s (replayed), constant 63.48 / 61.40 N (its
+replay left the hip range: not certified). one_link equals the exact bound within 0.05 % (pinned and a CoP-limited
 contact foot).
 """
 
