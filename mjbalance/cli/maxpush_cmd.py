@@ -10,7 +10,7 @@ from mjbalance.errors import MjBalanceError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("maxpush", help="largest push a controller keeps balanced (1% resolution)")
+    p = sub.add_parser("maxpush", help="largest push a controller keeps balanced (1%% resolution)")
     add_model_args(p)
     p.add_argument("--kind", required=True, help="impulse or constant")
     p.add_argument("--site", default="head", help="push site (default head)")
