@@ -125,17 +125,9 @@ done
 # not balanced; these sizes, just below the bound, put the chest frontier back within 2% of it
 .venv/bin/mjbalance optimize --model one_link --foot pinned --kind constant --sites chest --directions +1,-1 \
   --sizes 46.8,47.2,47.5 --maxiter 30 --ftol 1e-8 --workers 1 --no-progress --out mjbalance/data/tables/one_link.json
-# 12. burst entries (mjbalance.synthesis.burst): gains for the first instants of a push whose kind is not known yet, for the
-#     online controller; pinned foot, head, +x, where the detection delay cost the online controller most
-#     (three_link, four_link small impulses). Each entry optimized independently from the impulse and constant
-#     entries' gains (30 SLSQP iterations, true state plus two noisy-estimate copies), 5 N apart.
-.venv/bin/mjbalance burst --model three_link --foot pinned --site head --directions +1 --no-progress \
-  --out mjbalance/data/tables/three_link.json
-#     four_link is not given them: its chain (5-35 N balanced) lowered the online controller's +x maxima (compare:
-#     impulse 8.27 N.s, constant 30.1 N with them; 9 and 12 N.s impulses held 6 of 8 noise draws with them, 8 of 8
-#     without), see mjbalance/data/tables/README.md
-#     Since the online controller's joint-limit guard it uses burst entries only when asked
-#     (OnlineConfig.burst_entries, compare --burst-entries): with the guard they measured worse (tables README).
+# 12. (three_link's `bursts` section: burst entries made by an optimizer that mjbalance no longer ships; the section
+#     stays in the file because the checksum that contact_validity.json pins covers it, and the loader ignores it.
+#     A rebuild from scratch leaves it out.)
 # 13. pushes to the left (-x) at the head with the knee held stiff (three_link, four_link): one more start, the LQR
 #     with the knee's angle weighted 1e7 times the paper's (optimize.stiff_lqr_gains), and the chain starting at that
 #     LQR's max. The paper's LQR lets a -x push bend the knee past its stop at once (0.01 rad away at upright), so
