@@ -75,10 +75,10 @@ def run(args: argparse.Namespace) -> tuple[dict | list, str]:
 
         done = compute_rows(rows, workers=args.workers, refresh=args.refresh, nlp_config=nlp_config,
                             progress=progress)  # fmt: skip
-        out = [_summary(e, args.details) for e in done.values()]
+        summaries = [_summary(e, args.details) for e in done.values()]
         missing = [r.name for r in rows if r not in done]
-        text = "\n".join(_text(o) for o in out) + (f"\nmissing: {', '.join(missing)}" if missing else "")
-        return out, text
+        text = "\n".join(_text(o) for o in summaries) + (f"\nmissing: {', '.join(missing)}" if missing else "")
+        return summaries, text
     if args.model is None or args.kind is None:
         raise MjBalanceError("limits needs --model and --kind (or --all)")
     if args.kind not in KINDS:

@@ -132,6 +132,7 @@ def controller_start(nlp: BoundNlp, table_path: Path | None = None) -> tuple[flo
     push = Push(nlp.kind, size, nlp.direction, nlp.site)
     ctrl = table_controller(bm, push, table_path)
     res = simulate(bm, ctrl, [push], config=SimConfig(horizon_s=nlp.N * C.CONTROL_PERIOD_S, nthread=1))
+    assert res.q is not None and res.qd is not None and res.tau is not None  # recorded (SimConfig default)
     states = np.concatenate([res.q[0], res.qd[0]], axis=1)[: nlp.N + 1]
     torques = np.clip(res.tau[0][: nlp.N], -nlp.chain.torque_limit_nm, nlp.chain.torque_limit_nm)
     return size, states, torques
@@ -220,10 +221,10 @@ def compute_row(key: RowKey, nlp_config: BoundNlpConfig = ROW_NLP, cert_config: 
     bound_zero_lqr = ok[base_start]["size"]
     per_start = {k: _run_summary(r) for k, r in runs.items()}
     if controller:
-        start = controller_start(nlp, table_path)
-        if start is not None:
-            run = nlp.solve_from(nlp._pack(*start))
-            per_start["controller"] = {**_run_summary(run), "start_size": start[0]}
+        rollout = controller_start(nlp, table_path)
+        if rollout is not None:
+            run = nlp.solve_from(nlp._pack(*rollout))
+            per_start["controller"] = {**_run_summary(run), "start_size": rollout[0]}
             if run["converged"] and run["violation"] <= tol:
                 ok["controller"] = run
     best_start = base_start  # the controller start counts only where it finds more (not a tie to rounding)
