@@ -48,9 +48,12 @@ METHOD = "nlp"
 """The ``Bound.method`` of an NLP row."""
 METHOD_VERSION = 1
 """Bumped when the row's recipe changes (it enters the cache key)."""
-ROW_NLP = BoundNlpConfig()
-"""The shipped rows' NLP: 3 s horizon, zero and LQR starts, full limits."""
-ROW_CERT = CertificateConfig()
+ROW_NLP = BoundNlpConfig(horizon_s=3.0, torque_weight=1e-6, cop_margin_m=0.005, friction_margin=0.05,
+                         starts=("zero", "lqr"), max_iter=3000, tol=1e-8, feasibility_tol=1e-6)  # fmt: skip
+"""The shipped rows' NLP: 3 s horizon, zero and LQR starts, full limits (spelled out: the shipped rows keep these
+settings, and their cache keys, whatever the defaults become)."""
+ROW_CERT = CertificateConfig(torque_reserve=0.05, range_reserve_rad=0.02, settle_s=2.0, rest_window_s=1.0,
+                             state_weight=1.0)  # fmt: skip
 """The shipped rows' reserve (5 % of torque, 0.02 rad of range) and replay (2 s more, at rest over the last 1 s)."""
 RESERVE_LADDER: tuple[CertificateConfig, ...] = (ROW_CERT, replace(ROW_CERT, torque_reserve=0.10,
                                                                     range_reserve_rad=0.05))  # fmt: skip
