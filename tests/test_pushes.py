@@ -161,3 +161,19 @@ def test_push_wrench_acts_as_mj_apply_ft_at_the_point(name, location, model_cach
     mujoco.mj_forward(m, d)
     mujoco.mj_forward(m, d2)
     np.testing.assert_allclose(d.qacc, d2.qacc, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "push",
+    [
+        Push("impulse", 12.34, 1, "head"),
+        Push("impulse", 7.0, -1, "head", start_s=0.013, duration_s=0.087),
+        Push("constant", 41.5, -1, "head", start_s=0.505),
+        Push("constant", 3.3, 1, "head"),
+    ],
+)
+def test_vectorized_schedule_is_the_per_period_mean_to_the_bit(push: Push) -> None:
+    """``Push.mean_forces_n`` (what ``sim.push_schedule`` uses) equals ``mean_force_n`` period by period exactly."""
+    n, period = 700, 0.01
+    loop = np.array([push.mean_force_n(k * period, k * period + period) for k in range(n)])
+    assert np.array_equal(push.mean_forces_n(n, period), loop)

@@ -117,6 +117,14 @@ class Push:
     def locations(self) -> tuple[str, ...]:
         return (self.location,)
 
+    def mean_forces_n(self, n_steps: int, period_s: float) -> np.ndarray:
+        """``mean_force_n`` over each of ``n_steps`` periods from t = 0, vectorized (the same operations, so the
+        same bits)."""
+        t0 = np.arange(n_steps) * period_s
+        t1 = t0 + period_s
+        overlap = np.maximum(0.0, np.minimum(t1, self.end_s) - np.maximum(t0, self.start_s))
+        return self.force_n * overlap / (t1 - t0)
+
     def scaled(self, size: float) -> Push:
         """The same push with another size."""
         return Push(self.kind, size, self.direction, self.location, self.start_s, self.duration_s)

@@ -53,7 +53,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.core.models import BalanceModel
-from mjbalance.core.pushes import PushLike, horizontal_push_wrench
+from mjbalance.core.pushes import Push, PushLike, horizontal_push_wrench
 from mjbalance.errors import MjBalanceError
 
 FOOT_TIP_RAD = 0.5
@@ -323,6 +323,10 @@ def push_schedule(
         for loc in push.locations():
             if loc not in points:
                 points[loc] = bm.push_point(loc)
+        if isinstance(push, Push):  # one location, a closed-form profile
+            force[c] = push.mean_forces_n(n_steps, period_s)
+            body[c], point[c] = points[push.location]
+            continue
         for k in range(n_steps):
             t0 = k * period_s
             force[c, k] = push.mean_force_n(t0, t0 + period_s)
