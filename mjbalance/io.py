@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -43,7 +44,7 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=1, default=_jsonable) + "\n")
 
 
-def atomic_write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
+def atomic_write_npz(path: str | os.PathLike, **arrays: npt.ArrayLike) -> Path:
     import io
 
     buf = io.BytesIO()

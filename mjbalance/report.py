@@ -27,6 +27,7 @@ units done so far, not a guess.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import math
 import multiprocessing
 import os
@@ -706,7 +707,7 @@ def _run_sections(chosen: Sequence[str], cfg: ReportConfig, bars: _Bars) -> dict
         fns = dict(SECTIONS)
         for key in chosen:
             bars.start(key)
-            done[key] = sec = _run_section(key, fns[key], cfg, ctx, lambda d, t, k=key: bars.update(k, d, t))
+            done[key] = sec = _run_section(key, fns[key], cfg, ctx, functools.partial(bars.update, key))
             bars.finish(key, sec)
         return done
     mp = multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork")

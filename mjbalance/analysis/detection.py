@@ -90,6 +90,7 @@ def encoder_signal(
     zero = LinearFeedback(gains=np.zeros((1, n, 2 * n)), desired_state=np.zeros((1, 2 * n)))
     cfg = SimConfig(horizon_s=horizon_s, nthread=1, record=True, stop_on_failure=to_failure)
     r = simulate(bm, zero, [push], config=cfg)
+    assert r.q is not None  # record=True
     q = r.q[0][1:]
     if to_failure and r.failed[0]:
         q = q[: max(1, int(math.floor(r.fail_time_s[0] / C.CONTROL_PERIOD_S + 1e-9)))]

@@ -30,7 +30,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -50,6 +50,9 @@ from mjbalance.core.recovery import (
 )
 from mjbalance.core.sim import LinearFeedback, simulate
 from mjbalance.errors import MjBalanceError, TableError
+
+if TYPE_CHECKING:
+    from mjbalance.control.table import PushTable
 
 
 @dataclass(frozen=True)
@@ -94,7 +97,7 @@ def max_push(
     site: str = "head",
     direction: int = 1,
     controller: str = "lqr",
-    table: str | Path | None = None,
+    table: PushTable | str | Path | None = None,
     resolution: float = RESOLUTION,
     horizon_s: float = VERIFY_HORIZON_S,
     nthread: int = 1,
@@ -207,12 +210,13 @@ def _final_states(bm: BalanceModel, cases: Sequence[tuple[SearchRow, float]], ho
     """Per (row, size), (largest |q - q_d|, largest |qdot|) at the horizon of that case, all in one batch."""
     chosen = [(i, row, size, row.gains_for(float(size))) for i, (row, size) in enumerate(cases)]
     out: list[tuple[float | None, float | None]] = [(None, None)] * len(cases)
-    run = [c for c in chosen if c[3] is not None]
+    run = [(i, row, size, g) for i, row, size, g in chosen if g is not None]
     if not run:
         return out
     ctrl = LinearFeedback(gains=np.stack([g[0] for *_, g in run]), desired_state=np.stack([g[1] for *_, g in run]))
     pushes = [Push(row.kind, float(size), row.direction, row.site) for _, row, size, _ in run]
     res = simulate(bm, ctrl, pushes, config=verify_config(horizon_s, nthread))
+    assert res.final_qpos is not None and res.final_qvel is not None  # simulate always sets the final state
     n = bm.n_joints
     for c, (i, _, _, g) in enumerate(run):
         q, qd = res.final_qpos[c][bm.qpos_adr], res.final_qvel[c][bm.dof_adr]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from mjbalance import constants as C
 from mjbalance import paper
@@ -79,7 +80,7 @@ def table1(
         # the largest models first, so that no large one is left running alone at the end
         order = sorted(range(len(groups)), key=lambda g: (-C.MODEL_NAMES.index(groups[g][0]), groups[g][1]))
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_group_rows, *groups[g], *args): g for g in order}
+            futures = {pool.submit(_group_rows, *(groups[g] + args)): g for g in order}
             for n, fut in enumerate(as_completed(futures)):
                 out[futures[fut]] = fut.result()
                 if progress is not None:
@@ -113,8 +114,8 @@ def _group_rows(
             bound_of[kind, d] = _bound(bm, kind, site, d, compute_bounds, bound_cache) if bounds else None
     rows = []
     for (kind, d, controller), r in zip(keys, found, strict=True):
-        row = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
-               "direction": d}  # fmt: skip
+        row: dict[str, Any] = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
+                               "direction": d}  # fmt: skip
         if isinstance(r, MjBalanceError):
             row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None, error=str(r))
         else:
@@ -144,7 +145,7 @@ def _bound(bm, kind: str, site: str, direction: int, compute: bool, cache_path: 
 
 def render(rows: list[dict]) -> str:
     """A text table: one line per model, foot, kind and direction; LQR and optimized side by side with the paper."""
-    by = {}
+    by: dict[tuple[str, str, str, int], dict[str, dict]] = {}
     for r in rows:
         by.setdefault((r["model"], r["foot"], r["kind"], r["direction"]), {})[r["controller"]] = r
     has_bound = any("bound" in r for r in rows)

@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     result = simulate(
         bm, controller, [push], config=SimConfig(horizon_s=args.horizon, nthread=check_threads(args.threads))
     )
+    assert result.q is not None and result.tau is not None  # SimConfig records by default
     out = {
         "model": bm.name,
         "foot": bm.foot_variant,
@@ -49,6 +50,9 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         "mujoco_warnings": result.case_warnings(0),
     }
     if args.out:
+        # recorded together with q
+        assert result.qd is not None and result.push_force_n is not None and result.foot_pose is not None
+        assert result.cop is not None and result.ground_force_n is not None
         atomic_write_npz(
             args.out,
             time_s=result.time_s,

@@ -45,6 +45,8 @@ FD_EPS = 1e-6
 class _MujocoEKF(ExtendedKalmanFilter):
     """filterpy's EKF with the nonlinear prediction done by a MuJoCo rollout (``predict_x``)."""
 
+    x: np.ndarray  # filterpy's state estimate (dim_x, 1); declared because filterpy is untyped
+
     def __init__(self, dim_x: int, dim_z: int, fx) -> None:
         super().__init__(dim_x, dim_z)
         self._fx = fx

@@ -296,10 +296,10 @@ def run_searches(
             for c, (i, j) in enumerate(zip(owner, slot, strict=True)):
                 oks[i][j] = res.balanced[c]
             sims += len(pushes)
-        for i, e in failed_rows.items():
+        for i, err in failed_rows.items():
             pending.pop(i)
             gens[i].close()
-            results[i] = e
+            results[i] = err
         for i in list(pending):
             advance(i, oks[i])
         done = len(searches) - len(pending)

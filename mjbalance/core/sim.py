@@ -50,6 +50,7 @@ from typing import Protocol
 import mujoco
 import mujoco.batch
 import numpy as np
+import numpy.typing as npt
 
 from mjbalance import constants as C
 from mjbalance.core.models import BalanceModel
@@ -91,7 +92,7 @@ def failure_reasons(
     warned = np.asarray(new_warnings) > 0
     reasons = [""] * len(q)
 
-    def put(mask: np.ndarray, reason: str | Callable[[int], str]) -> None:
+    def put(mask: npt.ArrayLike, reason: str | Callable[[int], str]) -> None:
         for i in np.flatnonzero(mask):
             if not reasons[i]:
                 reasons[i] = reason if isinstance(reason, str) else reason(int(i))
@@ -362,9 +363,12 @@ def simulate(
     x0[:, :nj] = _per_case(q0, nj, n_cases, "initial angles")
     x0[:, nj:] = _per_case(qd0, nj, n_cases, "initial velocities")
     controller.reset(n_cases)
+    reference: np.ndarray
     if cost_reference is None:  # the controller's own target if it has one, else upright
-        cost_reference = getattr(controller, "cost_reference", getattr(controller, "desired_state", np.zeros(2 * nj)))
-    x_ref = check_state(cost_reference, nj, n_cases, "cost reference")
+        reference = getattr(controller, "cost_reference", getattr(controller, "desired_state", np.zeros(2 * nj)))
+    else:
+        reference = cost_reference
+    x_ref = check_state(reference, nj, n_cases, "cost reference")
 
     model = bm.model
     period = C.CONTROL_PERIOD_S

@@ -455,6 +455,7 @@ def _replayed_cop(bm: BalanceModel, result: SimResult, case: int, push: PushLike
     replayed: a pinned foot, no recorded torques, or a push the result shows but the caller did not give."""
     if bm.foot_variant == "pinned" or result.tau is None or result.qd is None or result.q is None:
         return None
+    assert result.push_force_n is not None  # recorded together with q
     if push is None and np.any(np.abs(result.push_force_n[case]) > 0):
         return None
     pushes: list[PushLike | None] = [None] * result.n_cases

@@ -39,6 +39,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import scipy.optimize
@@ -151,7 +152,8 @@ class _Search:
         res = simulate(self.bm, ctl, [self.cases.push] * (m * d), cost_reference=post_x,
                        config=verify_config(self.config.horizon_s, self.config.nthread))  # fmt: skip
         per_case = penalized_case_costs(self.bm, res, self.config.horizon_s, self.config.fall_penalty)
-        return per_case.reshape(m, d).sum(axis=1), ~res.failed.reshape(m, d).any(axis=1), list(res.fail_reason)
+        balanced = cast(np.ndarray, ~res.failed.reshape(m, d).any(axis=1))  # any(axis=1) of a 2-D array is an array
+        return per_case.reshape(m, d).sum(axis=1), balanced, list(res.fail_reason)
 
 
 def optimize_late(

@@ -63,6 +63,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.optimize
@@ -441,6 +442,7 @@ def verify_gains(
                         config.nthread, extra_penalty, rest_window_s=config.rest_window_s, radius_of=radius_of,
                         max_radius=config.max_radius)  # fmt: skip
     reasons = sorted({r for r in ev.fail_reason[0] if r})
+    assert ev.closed_loop_radius is not None  # evaluate_gains always fills it (NaN without radius_of)
     radius = None if radius_of is None else float(ev.closed_loop_radius[0])
     if radius is not None and not radius <= config.max_radius:
         reasons.append("closed_loop_radius")
@@ -517,7 +519,7 @@ def optimize_gains(
             k0, started_from, start_cost = k_de, f"de:{started_from}", de_cost
     ref = max(start_cost, 1e-9)
     z0 = np.clip((k0 / scale).ravel(), -config.bound, config.bound)
-    best = {"f": start_cost, "k": k0.copy()}
+    best: dict[str, Any] = {"f": start_cost, "k": k0.copy()}  # "f": float cost, "k": (n, 2n) gains
     cache: dict[bytes, float] = {}
 
     def gains_of(z: np.ndarray) -> np.ndarray:

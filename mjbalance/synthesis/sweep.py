@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -77,6 +78,7 @@ def _lifted_starts(spec: ChainSpec, bm) -> Callable[[float], dict]:
     from mjbalance.control.table import foot_key, load_table
     from mjbalance.synthesis.optimize import lift_gains
 
+    assert spec.lift_from is not None  # called only for a spec that lifts
     small = _load(spec.lift_from, spec.foot)
     table = load_table(spec.lift_from)
     entries = table.balanced_entries(foot_key(small), spec.kind, spec.site, spec.direction)
@@ -314,7 +316,7 @@ def sweep(
         rerun = rerun_done and s.sizes is None and "settings" in st
         if rerun or (s.sizes is not None and "settings" in st):
             sizes = None if s.sizes is None else list(s.sizes)
-            ext = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": sizes, **lift}
+            ext: dict[str, Any] = {"optimize": OptimizeConfig(**config_kwargs).describe(), "sizes": sizes, **lift}
             if rerun:
                 ext["rerun"] = True
             if ext not in st.setdefault("extensions", []):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any, TypeAlias, overload
 
 import casadi as ca
 import mujoco
@@ -30,8 +31,15 @@ from mjbalance.errors import MjBalanceError
 
 _AXIS = np.array([0.0, -1.0, 0.0])
 
+Scalar: TypeAlias = ca.SX | float
+"""A chain quantity that is a plain number until a symbol enters it (e.g. a running sum from 0.0)."""
+Number: TypeAlias = ca.DM | np.ndarray | float
+"""A numeric argument of the chain's functions (their result is then a DM)."""
+Value: TypeAlias = ca.SX | Number
+"""What the chain's functions take: CasADi symbols or numbers (a symbol makes the result SX)."""
 
-def _rot(q_abs: ca.SX, x: float, z: float) -> tuple[ca.SX, ca.SX]:
+
+def _rot(q_abs: Scalar, x: float, z: float) -> tuple[Scalar, Scalar]:
     """A body-frame point (x, z) of a link at absolute angle q_abs, in world axes (m)."""
     c, s = ca.cos(q_abs), ca.sin(q_abs)
     return x * c - z * s, x * s + z * c
@@ -110,10 +118,14 @@ class PlanarChain:
     link_body_ids: tuple[int, ...]
 
     # --- symbolic kinematics --------------------------------------------------------------------------------------
-    def _frames(self, q: ca.SX) -> tuple[list[tuple], list[tuple], list[ca.SX]]:
+    def _frames(self, q: ca.SX) -> tuple[list[tuple[Scalar, Scalar]], list[tuple[Scalar, Scalar]], list[Scalar]]:
         """Joint origins, CoMs (x, z) and absolute angles of every link at q, relative to the ankle."""
-        origins, coms, angles = [], [], []
-        ox, oz, qa = 0.0, 0.0, 0.0
+        origins: list[tuple[Scalar, Scalar]] = []
+        coms: list[tuple[Scalar, Scalar]] = []
+        angles: list[Scalar] = []
+        ox: Scalar = 0.0
+        oz: Scalar = 0.0
+        qa: Scalar = 0.0
         for i in range(self.n):
             if i > 0:
                 dx, dz = _rot(qa, *self.link_pos[i])
@@ -138,8 +150,8 @@ class PlanarChain:
         return i, m.site_pos[sid][[0, 2]] - self.link_ipos[i]
 
     @cached_property
-    def _sym(self) -> dict[str, ca.SX]:
-        """Symbols and the mass matrix, bias and Jacobians (SX).
+    def _sym(self) -> dict[str, Any]:
+        """Symbols and the mass matrix, bias and Jacobians (SX; "jc", "jw", "coms", "angles" are per-link lists).
 
         M and h are built in absolute link angles th = T q (T: lower-triangular ones), where a planar chain's mass
         matrix is M_jk = alpha_jk cos(th_k - th_j) + beta_jk sin(th_k - th_j) (+ I_j on the diagonal) with constant
@@ -180,7 +192,7 @@ class PlanarChain:
         bias = t.T @ h_th
         return {"q": q, "qd": qd, "M": mass, "h": bias, "jc": jc, "jw": jw, "coms": coms, "angles": angles}
 
-    def push_generalized(self, q: ca.SX, site: str, force: ca.SX, q_stale: ca.SX) -> ca.SX:
+    def push_generalized(self, q: Value, site: str, force: Value, q_stale: Value) -> ca.SX | ca.DM:
         """Generalized force (n,) of a world-x force ``force`` (N) at ``site`` as ``core.sim`` applies it: at the push
         body's CoM, plus the moment r_z F about +y with r (site minus CoM) taken at the posture ``q_stale``."""
         return self._push_function(site)(q, force, q_stale)
@@ -215,7 +227,7 @@ class PlanarChain:
         qdd = ca.solve(s["M"], tau + qf - s["h"])
         return ca.Function("qacc", [s["q"], s["qd"], tau, qf], [qdd])
 
-    def qacc(self, q: ca.SX, qd: ca.SX, tau: ca.SX, site: str, force: ca.SX, q_stale: ca.SX) -> ca.SX:
+    def qacc(self, q: Value, qd: Value, tau: Value, site: str, force: Value, q_stale: Value) -> ca.SX | ca.DM:
         """qdd of the chain under torques and a push (as symbols or numbers)."""
         return self.qacc_function(q, qd, tau, self.push_generalized(q, site, force, q_stale))
 
@@ -277,11 +289,19 @@ class PlanarChain:
             names.append("wrench_sub")
         return ca.Function("period_id", [x, tau, acc, force, q_stale], outs, ["x", "tau", "qdd", "f", "q_stale"], names)
 
-    def hold_torques(self, q: ca.SX, site: str, force: ca.SX) -> ca.SX:
+    @overload
+    def hold_torques(self, q: ca.SX, site: str, force: Value) -> ca.SX: ...
+    @overload
+    def hold_torques(self, q: Number, site: str, force: Number) -> ca.DM: ...
+    def hold_torques(self, q: Value, site: str, force: Value) -> ca.SX | ca.DM:
         """Torques (N m) that hold posture q at rest under a constant push ``force`` at ``site`` (moment at q)."""
         return self.bias_function(q, np.zeros(self.n)) - self.push_generalized(q, site, force, q)
 
-    def ground_wrench(self, q: ca.SX, qd: ca.SX, qdd: ca.SX, site: str, force: ca.SX, q_stale: ca.SX) -> ca.SX:
+    @overload
+    def ground_wrench(self, q: ca.SX, qd: Value, qdd: Value, site: str, force: Value, q_stale: Value) -> ca.SX: ...
+    @overload
+    def ground_wrench(self, q: Number, qd: Number, qdd: Number, site: str, force: Number, q_stale: Number) -> ca.DM: ...
+    def ground_wrench(self, q: Value, qd: Value, qdd: Value, site: str, force: Value, q_stale: Value) -> ca.SX | ca.DM:
         """The ground's wrench on the base (foot held still): (F_x, F_z, M_y about the ankle) in N and N m.
 
         Newton-Euler of the whole body: F_ground = sum m_i a_i - M g - F_push and M_ground = dL_ankle/dt minus the
@@ -301,7 +321,9 @@ class PlanarChain:
         i_push, (px, pz) = self.site_link(site)
         _, _, stale_angles = self._frames(q_stale)
         _, r_z = _rot(stale_angles[i_push], px, pz)
-        fx, fz, my = 0.0, 0.0, 0.0
+        fx: Scalar = 0.0
+        fz: Scalar = 0.0
+        my: Scalar = 0.0
         for i in range(self.n):
             j = s["jc"][i]
             a = j @ qdd + ca.jacobian(j @ qd, q) @ qd
@@ -325,7 +347,7 @@ def build_chain(bm: BalanceModel) -> PlanarChain:
     reproduce exactly (``check_model``) or one that is not a serial chain of -y hinges from the foot."""
     check_model(bm)
     m = bm.model
-    bodies = []
+    bodies: list[int] = []
     for name in bm.joint_names:
         jid = m.joint(name).id
         if m.jnt_type[jid] != mujoco.mjtJoint.mjJNT_HINGE or not np.allclose(m.jnt_axis[jid], _AXIS):
