@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import cast
 
 import numpy as np
 
@@ -131,7 +132,8 @@ def online_balanced(bm, kind: str, site: str, direction: int, sizes, table, conf
     every one of ``config.draws`` encoder-noise draws; all sizes and draws in one batch."""
     sizes = np.asarray(sizes, float)
     pushes = [Push(kind, float(s), direction, site) for s in sizes] * config.draws
-    return online_recovered(bm, pushes, table, config).reshape(config.draws, len(sizes)).all(axis=0)
+    recovered = online_recovered(bm, pushes, table, config).reshape(config.draws, len(sizes))
+    return cast(np.ndarray, recovered.all(axis=0))  # all(axis=0) of a 2-D array is an array
 
 
 def online_recovered(bm, pushes: list[Push], table, config: CompareConfig) -> np.ndarray:
@@ -214,6 +216,8 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
                     row["target_held"] = int(np.sum(online_recovered(bm, pushes, table, config)))
                     row["target_draws"] = config.target_draws
                 rows.append(row)
+    default_guard = OnlineConfig.limit_guard
+    assert default_guard is not None  # OnlineConfig's default is a LimitGuard
     return {
         "foot": config.foot,
         "site": config.site,
@@ -221,7 +225,7 @@ def compare(models: Sequence[str], config: CompareConfig = CompareConfig(), tabl
         "seed": config.seed,
         "burst_constant_cap": config.burst_constant_cap,
         "limit_margin_rad": config.limit_margin_rad,
-        "limit_guard": asdict(OnlineConfig.limit_guard) if config.limit_guard else None,
+        "limit_guard": asdict(default_guard) if config.limit_guard else None,
         "predict_horizon_s": config.predict_horizon_s,
         "late_entries": config.late_entries,
         "guard_in_prediction": config.guard_in_prediction,
@@ -297,7 +301,9 @@ class OracleProfileController:
                 self._lookups[key] = (e.gains, np.zeros(2 * n))
             else:
                 # as the online controller does: the nearest site with entries, at the same ankle moment
-                near, size = self.table.at_nearest_site(self.bm, "constant", abs(force), location)
+                found = self.table.at_nearest_site(self.bm, "constant", abs(force), location)
+                assert found is not None  # None only for a table without constant entries, which cannot serve here
+                near, size = found
                 e = self.table.lookup(self.bm, "constant", size, 1 if force > 0 else -1, site=near)
                 self._lookups[key] = (e.gains, e.desired_state)
         return self._lookups[key]
