@@ -33,7 +33,7 @@ from mjbalance.core.models import BalanceModel
 from mjbalance.errors import MjBalanceError
 
 if TYPE_CHECKING:
-    from mjbalance.control.estimator import EstimatorConfig
+    from mjbalance.control.estimator_config import EstimatorConfig
 
 MIN_NOISE_RAD = 1e-6
 """Floor on the encoder noise the filter assumes, so a noise-free encoder (0 deg) keeps R invertible."""
