@@ -710,7 +710,8 @@ def _run_sections(chosen: Sequence[str], cfg: ReportConfig, bars: _Bars) -> dict
             done[key] = sec = _run_section(key, fns[key], cfg, ctx, functools.partial(bars.update, key))
             bars.finish(key, sec)
         return done
-    mp = multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork")
+    # spawn, never fork: the parent holds MuJoCo thread pools and locks, and a forked child can deadlock on them
+    mp = multiprocessing.get_context("spawn")
     queue = mp.SimpleQueue()
     waiting = sorted(chosen, key=START_ORDER.index)
     running: dict[Future, str] = {}
