@@ -21,7 +21,7 @@ import inspect
 from collections.abc import Callable
 from typing import Any
 
-from mjbalance.media.render import default_mujoco_gl
+from mjbalance.media.gl import default_mujoco_gl
 
 # Headless by default: dm_control picks its OpenGL backend at import (GLFW needs a display); the user's choice wins.
 default_mujoco_gl()

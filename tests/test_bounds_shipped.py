@@ -141,7 +141,7 @@ def test_cli_reads_the_shipped_row(capsys) -> None:
 @pytest.mark.slow
 def test_video_of_a_bound(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("MUJOCO_GL", "egl")
-    from mjbalance.media.render import read_video, render_bound
+    from mjbalance.media.video import read_video, render_bound
 
     bm = _bm("two_link", "pinned")
     out = render_bound(bm, "impulse", "head", 1, tmp_path / "bound.mp4", _small_video())

@@ -129,7 +129,7 @@ def test_maxpush_optimize_and_report_see_the_divergence(model_cache):
     from mjbalance.core.lqr import solve_lqr
     from mjbalance.core.recovery import balanced_sizes
     from mjbalance.media.render import verdict_text
-    from mjbalance.report import _fails
+    from mjbalance.report.videos import _fails
     from mjbalance.synthesis.optimize import fall_penalty_nm2s, penalized_case_costs
 
     bm = model_cache("one_link", "contact")

@@ -17,7 +17,7 @@ from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import SimConfig, simulate
 from mjbalance.errors import MjBalanceError
-from mjbalance.media import render
+from mjbalance.media import gl, render, video
 
 pytestmark = pytest.mark.render
 
@@ -109,11 +109,11 @@ def test_cop_marker_only_with_contact(one_link):
 def test_video_decodes_back(tmp_path, one_link, recorded):
     push, result = recorded
     path = tmp_path / "case.mp4"
-    info = render.write_video(path, render.replay_frames(one_link, result, 0, push, SMALL), SMALL)
-    video = render.read_video(path)
+    info = video.write_video(path, render.replay_frames(one_link, result, 0, push, SMALL), SMALL)
+    frames = video.read_video(path)
     n = len(render.frame_times_s(0.5, SMALL.fps))
     assert info["frames"] == n
-    assert video.shape == (n, 120, 160, 3)
+    assert frames.shape == (n, 120, 160, 3)
     assert info["bytes"] == path.stat().st_size > 0
 
 
@@ -145,10 +145,10 @@ def test_replay_needs_a_recording(one_link):
 
 
 def test_backend_order_and_fallback():
-    assert render.backend_order(None) == ("egl", "osmesa")
-    assert render.backend_order("osmesa") == ("osmesa",)
+    assert gl.backend_order(None) == ("egl", "osmesa")
+    assert gl.backend_order("osmesa") == ("osmesa",)
     with pytest.raises(MjBalanceError, match="MUJOCO_GL"):
-        render.backend_order("vulkan")
+        gl.backend_order("vulkan")
 
     class Ctx:
         pass
@@ -158,7 +158,7 @@ def test_backend_order_and_fallback():
             raise ImportError("Cannot initialize a EGL device display")
         return Ctx
 
-    assert render.select_backend(("egl", "osmesa"), egl_broken) == ("osmesa", Ctx)
+    assert gl.select_backend(("egl", "osmesa"), egl_broken) == ("osmesa", Ctx)
 
 
 def test_no_backend_names_the_missing_packages():
@@ -166,7 +166,7 @@ def test_no_backend_names_the_missing_packages():
         raise ImportError(f"{name} library not found")
 
     with pytest.raises(MjBalanceError) as e:
-        render.select_backend(("egl", "osmesa"), broken)
+        gl.select_backend(("egl", "osmesa"), broken)
     msg = str(e.value)
     assert "\n" not in msg
     for pkg in ("libegl1", "libegl-mesa0", "libgl1-mesa-dri", "libgl1", "libosmesa6"):
@@ -186,10 +186,10 @@ def test_broken_egl_falls_back_or_says_what_to_install():
     back to another backend that draws, or raises one line naming the packages (run in a fresh process, since the
     backend is chosen once per process)."""
     code = (
-        "from mjbalance.media import render\n"
+        "from mjbalance.media import gl, render\n"
         "from mjbalance.errors import MjBalanceError\n"
         "try:\n"
-        "    name = render.gl_backend()\n"
+        "    name = gl.gl_backend()\n"
         "except MjBalanceError as e:\n"
         "    print('ERROR', e)\n"
         "else:\n"
@@ -222,7 +222,7 @@ def test_dm_control_episode_is_drawn_with_its_push():
         task_kwargs={"random": 0, "time_limit": 0.4, "size": 8.0, "direction": 1, "start_s": 0.1},
     )
     cfg = render.VideoConfig(width_px=320, height_px=240, fps=30.0, show_text=False)
-    frames, summary = render.episode_frames(env, ControllerPolicy(env, "lqr"), cfg)
+    frames, summary = video.episode_frames(env, ControllerPolicy(env, "lqr"), cfg)
     times = render.frame_times_s(0.4, cfg.fps)
     assert len(frames) == len(times)
     assert summary["steps"] == 40 and not summary["fell"]
@@ -239,7 +239,7 @@ def test_video_command(tmp_path, capsys):
             "--horizon", "0.3", "--fps", "30", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     assert "balanced" in capsys.readouterr().out
-    assert render.read_video(out).shape == (len(render.frame_times_s(0.3, 30.0)), 120, 160, 3)
+    assert video.read_video(out).shape == (len(render.frame_times_s(0.3, 30.0)), 120, 160, 3)
     assert main(["video", "--model", "one_link", "--out", str(out)]) == 2
     assert "give --push" in capsys.readouterr().err
     assert main(["video", "--model", "one_link", "--push", "impulse:5@nose", "--out", str(out)]) == 2
@@ -272,7 +272,7 @@ def test_replay_goes_past_a_failure_only_when_the_case_kept_stepping(one_link):
     from mjbalance.contact.readouts import replay_contacts
 
     push = Push("impulse", 30.0, 1, "head", start_s=0.05)
-    going = render.simulate_for_video(one_link, "lqr", push, horizon_s=0.6)
+    going = video.simulate_for_video(one_link, "lqr", push, horizon_s=0.6)
     assert going.failed[0] and not going.stopped_on_failure
     replay = replay_contacts(one_link, going, [push], 0, past_failure=True)
     k = len(going.time_s) - 1
@@ -289,8 +289,8 @@ def test_mujoco_gl_default_is_set_once_for_renderer_and_tasks(user, expected):
         "import os\n"
         "import mjbalance.tasks\n"
         "import dm_control._render as r\n"
-        "from mjbalance.media import render\n"
-        "print(os.environ['MUJOCO_GL'], r.BACKEND, render.default_mujoco_gl())\n"
+        "from mjbalance.media import gl\n"
+        "print(os.environ['MUJOCO_GL'], r.BACKEND, gl.default_mujoco_gl())\n"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     if user:

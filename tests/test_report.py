@@ -62,7 +62,7 @@ def test_compare_is_the_rate_measurement(report):
     """The default comparison is ``rates.report_rates``: every one_link row with its draws, and a row's count of
     recovered draws is what the draws give when run again one by one."""
     from mjbalance.analysis.rates import RateRow, run_draw
-    from mjbalance.report import QUICK_RATE_DRAWS, RATE_NOISE_DEG
+    from mjbalance.report.config import QUICK_RATE_DRAWS, RATE_NOISE_DEG
 
     doc = json.loads((report / "compare.json").read_text())
     rows = doc["rows"]
@@ -79,6 +79,7 @@ def test_compare_is_the_rate_measurement(report):
 def _fake_sections(log):
     """Sections that only report progress (and the videos what Table 1 gave them)."""
     from mjbalance import report as rep
+    from mjbalance.report.config import TITLES
 
     def make(key):
         def fn(cfg, ctx, progress):
@@ -90,7 +91,7 @@ def _fake_sections(log):
                 data["rows"] = ctx["table1_rows"]
             if key == "videos":
                 data["rows_seen"] = ctx.get("table1_rows")
-            return rep.Section(key, rep._TITLES[key], data=data, markdown=f"{key} body")
+            return rep.Section(key, TITLES[key], data=data, markdown=f"{key} body")
 
         return fn
 
@@ -133,13 +134,17 @@ def test_sections_run_at_once_with_progress(tmp_path, monkeypatch, workers):
     """With 2 workers the sections run in other processes, each one's progress reaches its bar in order, and the
     videos start after Table 1 with its rows; with 1 they run here, one after another, to the same README."""
     from mjbalance import report as rep
+    from mjbalance.report import build, runner
+    from mjbalance.report.config import TITLES
 
-    monkeypatch.setattr(rep, "SECTIONS", _fake_sections([]))
-    monkeypatch.setattr(rep, "_Bars", _RecordingBars)
+    fakes = _fake_sections([])
+    monkeypatch.setattr(build, "SECTIONS", fakes)
+    monkeypatch.setattr(runner, "SECTIONS", fakes)
+    monkeypatch.setattr(build, "Bars", _RecordingBars)
     _RecordingBars.log = []
     meta = rep.make_report(rep.ReportConfig(out_dir=tmp_path, workers=workers))
     log = _RecordingBars.log
-    for key in rep._TITLES:
+    for key in TITLES:
         mine = [e for e in log if e[1] == key]
         assert mine[0] == ("start", key) and mine[-1] == ("finish", key, "ok")
         assert [e[2:] for e in mine if e[0] == "update"][-3:] == [(1, 3), (2, 3), (3, 3)]
@@ -147,19 +152,20 @@ def test_sections_run_at_once_with_progress(tmp_path, monkeypatch, workers):
     assert log.index(("finish", "table1", "ok")) < log.index(("start", "videos"))
     videos = json.loads((tmp_path / "videos.json").read_text())
     assert videos["rows_seen"] == [{"model": "one_link"}]
-    pids = {json.loads((tmp_path / f"{k}.json").read_text())["pid"] for k in rep._TITLES}
+    pids = {json.loads((tmp_path / f"{k}.json").read_text())["pid"] for k in TITLES}
     assert (pids == {__import__("os").getpid()}) == (workers == 1)
     text = (tmp_path / "README.md").read_text()
-    assert [line for line in text.splitlines() if line.startswith("## ")] == [f"## {t}" for t in rep._TITLES.values()]
+    assert [line for line in text.splitlines() if line.startswith("## ")] == [f"## {t}" for t in TITLES.values()]
 
 
 def test_a_failing_section_says_so(tmp_path):
     from mjbalance import report as rep
+    from mjbalance.report.runner import run_section
 
     def boom(cfg, ctx, progress):
         raise RuntimeError("no numbers here")
 
-    sec = rep._run_section("compare", boom, rep.ReportConfig(out_dir=tmp_path, quick=True), {})
+    sec = run_section("compare", boom, rep.ReportConfig(out_dir=tmp_path, quick=True), {})
     assert sec.status == "error" and "RuntimeError: no numbers here" in sec.markdown
 
 
@@ -181,7 +187,7 @@ def test_full_compare_counts_the_draws_held_at_90_percent(tmp_path):
     from mjbalance.control.table import cached_table
     from mjbalance.core.models import load_model
     from mjbalance.core.pushes import Push
-    from mjbalance.report import QUICK_TARGET_DRAWS
+    from mjbalance.report.config import QUICK_TARGET_DRAWS
 
     out = tmp_path / "full"
     assert main(["report", "--quick", "--full", "--sections", "compare", "--out", str(out), "--no-progress"]) == 0
@@ -200,9 +206,10 @@ def test_bar_clock_starts_with_the_first_unit_count():
     loading sizes) is not spread over the units."""
     import time
 
-    from mjbalance.report import Section, _Bars
+    from mjbalance.report.config import Section
+    from mjbalance.report.runner import Bars
 
-    bars = _Bars(["table1"], enabled=True)
+    bars = Bars(["table1"], enabled=True)
     bars.start("table1")
     time.sleep(1.0)  # set-up, no units yet
     bars.update("table1", 0, 4)

@@ -7,9 +7,9 @@ from mjbalance.cli import main
 from mjbalance.contact.checks import Verdict
 from mjbalance.contact.footsweep import _shortest
 from mjbalance.contact.readouts import contact_trace
+from mjbalance.contact.real_foot import classify_limit
 from mjbalance.contact.validate import (
     PAPER_TABLE1_HEAD,
-    classify_limit,
     gains_for,
     paper_grid,
     run_pushes,

@@ -16,7 +16,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from mjbalance.report import ReportConfig, cpu_count, make_report
+from mjbalance.report import ReportConfig, make_report
+from mjbalance.report.config import cpu_count
 
 
 def _cpu_s() -> float:

@@ -63,7 +63,7 @@ def add_json_flag(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from mjbalance.media.render import default_mujoco_gl
+    from mjbalance.media.gl import default_mujoco_gl
 
     default_mujoco_gl()  # headless by default, before a subcommand imports dm_control (the tasks) or renders
     parser = build_parser()

@@ -48,12 +48,12 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     report = validate(args.models, args.controllers, config)
     text = format_text(report)
     if args.table1:
-        from mjbalance.contact.validate import format_table1, real_foot_table1
+        from mjbalance.contact.real_foot import format_table1, real_foot_table1
 
         report["table1_real_foot"] = real_foot_table1(args.models, controllers=args.controllers, config=config)
         text += "\n" + format_table1(report["table1_real_foot"])
     if args.foot_aware:
-        from mjbalance.contact.validate import foot_aware_comparison
+        from mjbalance.contact.real_foot import foot_aware_comparison
 
         rows = []
         for m in args.models:

@@ -38,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
-    from mjbalance.media import render
+    from mjbalance.media import render, video
 
     width, height = render.parse_size(args.size)
     config = render.VideoConfig(width_px=width, height_px=height, fps=args.fps, camera=args.camera)
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     push = parse_push(args.push)
     bm.push_point(push.location)
     options = {"table": args.table} if args.table else {}
-    out = render.render_case(bm, args.controller, push, args.out, args.horizon, config, **options)
+    out = video.render_case(bm, args.controller, push, args.out, args.horizon, config, **options)
     v = out["video"]
     verdict = "balanced" if out["balanced"] else f"FELL at {out['fail_time_s']:.2f} s ({out['fail_reason']})"
     text = (
@@ -84,19 +84,19 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
 
 def _bound_video(args: argparse.Namespace, config: VideoConfig) -> dict:
     """The certificate of a shipped bound, ``KIND@SITE[:+|-]``, rendered."""
-    from mjbalance.media import render
+    from mjbalance.media import video
 
     spec, _, sign = args.bound.partition(":")
     kind, _, site = spec.partition("@")
     if sign not in ("", "+", "-") or not kind:
         raise MjBalanceError(f"--bound wants KIND@SITE[:+|-] (e.g. impulse@head:-), got {args.bound!r}")
     bm = model_from_args(args)
-    return render.render_bound(bm, kind, site or "head", -1 if sign == "-" else 1, args.out, config)
+    return video.render_bound(bm, kind, site or "head", -1 if sign == "-" else 1, args.out, config)
 
 
 def _task_video(args: argparse.Namespace, config: VideoConfig) -> dict:
     """One episode of an ``mjbalance.tasks`` environment under a controller policy."""
-    from mjbalance.media import render
+    from mjbalance.media import video
 
     try:
         tasks = importlib.import_module("mjbalance.tasks")
@@ -111,7 +111,7 @@ def _task_video(args: argparse.Namespace, config: VideoConfig) -> dict:
     env = tasks.load(args.model, task, task_kwargs={"random": args.seed, "time_limit": args.horizon})
     options = {"table": args.table} if args.table else {}
     policy = ControllerPolicy(env, args.controller, **options)
-    frames, summary = render.episode_frames(env, policy, config, title=None)
-    info = render.write_video(args.out, frames, config)
+    frames, summary = video.episode_frames(env, policy, config, title=None)
+    info = video.write_video(args.out, frames, config)
     return {"model": args.model, "task": task, "seed": args.seed, "controller": args.controller, **summary,
             "video": info}  # fmt: skip

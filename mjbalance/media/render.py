@@ -1,10 +1,4 @@
-"""Headless pictures and videos of simulated push recoveries.
-
-Rendering is offscreen OpenGL without a display: EGL by default (a GPU, or Mesa's llvmpipe software rasterizer on a
-CPU), falling back to OSMesa. ``MUJOCO_GL`` is set to ``egl`` here when the user has not set it
-(``default_mujoco_gl``), so that a process which imports this module before dm_control renders through EGL
-everywhere. Whatever was imported first,
-this module makes its own GL context from the backend that works (``gl_backend``), so it never needs a display.
+"""Headless pictures of simulated push recoveries: one frame at a time, from a recorded result or a live MjData.
 
 Each frame shows:
 
@@ -17,62 +11,27 @@ Each frame shows:
 
 A case is drawn either from a ``SimResult`` recorded with ``record=True`` (``replay_frames``: the joint angles and the
 foot's pose are written into an ``MjData`` step by step, nothing is re-simulated) or from a live ``MjData`` such as a
-dm_control episode's physics (``render_data``, ``episode_frames``), where the push is read back from ``xfrc_applied``.
+dm_control episode's physics (``render_data``), where the push is read back from ``xfrc_applied``. The OpenGL
+context comes from ``mjbalance.media.gl``; videos, simulated cases and episodes are ``mjbalance.media.video``.
 """
 
 from __future__ import annotations
 
-import os
+import copy
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
 
-DEFAULT_MUJOCO_GL = "egl"
-"""The headless backend ``MUJOCO_GL`` is set to when the user has not chosen one."""
-_USER_MUJOCO_GL: list[str | None] = []
+import mujoco
+import numpy as np
 
-
-def default_mujoco_gl() -> str | None:
-    """Set ``MUJOCO_GL`` to ``DEFAULT_MUJOCO_GL`` unless the user set it; return the user's value (None if unset).
-
-    The package's one place for this default (the renderer, ``mjbalance.tasks`` and the command line call it). It
-    must run before dm_control is imported, which picks its OpenGL backend then (GLFW, the library's own default,
-    needs a display). The user's value is the one seen at the first call, so that a later call, after this default
-    was set, still knows that the user chose nothing (and the renderer may fall back to OSMesa).
-    """
-    if not _USER_MUJOCO_GL:
-        _USER_MUJOCO_GL.append(os.environ.get("MUJOCO_GL") or None)
-        if _USER_MUJOCO_GL[0] is None:
-            os.environ["MUJOCO_GL"] = DEFAULT_MUJOCO_GL
-    return _USER_MUJOCO_GL[0]
-
-
-default_mujoco_gl()
-
-import copy  # noqa: E402
-import importlib  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable, Iterable, Sequence  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from mjbalance import constants as C  # noqa: E402
-from mjbalance.contact.readouts import floor_contacts, replay_contacts  # noqa: E402
-from mjbalance.core.models import BalanceModel  # noqa: E402
-from mjbalance.core.pushes import PushLike  # noqa: E402
-from mjbalance.core.sim import SimResult  # noqa: E402
-from mjbalance.errors import MjBalanceError  # noqa: E402
-from mjbalance.io import atomic_write_bytes  # noqa: E402
-
-GL_PACKAGES: dict[str, str] = {
-    "egl": "libegl1 libegl-mesa0 libgl1-mesa-dri libgl1",
-    "osmesa": "libosmesa6",
-}
-"""Debian packages each headless backend needs (EGL on a CPU fails without ``libgl1-mesa-dri``)."""
+from mjbalance import constants as C
+from mjbalance.contact.readouts import floor_contacts, replay_contacts
+from mjbalance.core.models import BalanceModel
+from mjbalance.core.pushes import PushLike
+from mjbalance.core.sim import SimResult
+from mjbalance.errors import MjBalanceError
+from mjbalance.media.gl import context_class
 
 ARROW_M_PER_N = 0.004
 """Arrow length per newton of push: a 10 N.s impulse (100 N over 0.1 s) draws 0.4 m, a 40 N push 0.16 m."""
@@ -95,119 +54,6 @@ MARKER_EMISSION = 0.7
 FORCE_EPS_N = 1e-6
 """Forces below this are treated as no push (the arrow is hidden): the per-period mean force of an impulse leaves
 rounding residues of about 1e-13 N in the period where it ends."""
-
-
-# --- the OpenGL backend --------------------------------------------------------------------------------------------
-_BACKEND: tuple[str, type] | None = None
-
-
-_PROBE = """
-import sys, mujoco
-from mujoco.{name} import GLContext
-ctx = GLContext(8, 8)
-ctx.make_current()
-model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
-con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
-con.free()
-ctx.free()
-print("ok")
-"""
-PROBE_TIMEOUT_S = 60.0
-
-
-def _try_backend(name: str) -> type:
-    """Import a backend's ``GLContext``, open a tiny context and a MuJoCo render context on it; raise what fails."""
-    module = importlib.import_module(f"mujoco.{name}")
-    ctx = module.GLContext(8, 8)
-    try:
-        ctx.make_current()
-        model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
-        mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100).free()
-    finally:
-        ctx.free()
-    return module.GLContext
-
-
-def _probe_in_subprocess(name: str) -> None:
-    """Open the backend in a child process; raise with its last error line if it fails.
-
-    A backend that fails in this process cannot be swapped for another: its GL library stays loaded, and MuJoCo's
-    GL loader then resolves functions through it (OSMesa after a failed EGL dies with ``gladLoadGL error``).
-    So EGL, tried first, is tried where a failure costs nothing.
-    """
-    import subprocess
-
-    env = dict(os.environ, MUJOCO_GL=name, PYOPENGL_PLATFORM=name)
-    try:
-        out = subprocess.run(
-            [sys.executable, "-c", _PROBE.format(name=name)],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=PROBE_TIMEOUT_S,
-        )
-    except subprocess.TimeoutExpired:
-        raise RuntimeError(f"opening a {name} context took over {PROBE_TIMEOUT_S:g} s") from None
-    if out.returncode != 0 or out.stdout.strip() != "ok":
-        lines = [ln for ln in out.stderr.strip().splitlines() if ln.strip()]
-        raise RuntimeError(lines[-1] if lines else f"exit code {out.returncode}")
-
-
-def _try_with_fallback_probe(name: str) -> type:
-    if name == "egl":
-        _probe_in_subprocess(name)
-    return _try_backend(name)
-
-
-def backend_order(requested: str | None) -> tuple[str, ...]:
-    """Backends to try for a ``MUJOCO_GL`` value: EGL then OSMesa unless the user asked for another one."""
-    value = (requested or "").lower().strip()
-    if value == "":
-        return ("egl", "osmesa")
-    if value in ("egl", "osmesa", "glfw", "glx"):
-        return (value,)
-    raise MjBalanceError(
-        f"MUJOCO_GL={requested!r} is not a headless backend; use egl or osmesa (or glfw with a display)"
-    )
-
-
-def select_backend(order: Sequence[str], try_backend: Callable[[str], type] = _try_backend) -> tuple[str, type]:
-    """The first backend of ``order`` that opens a context, or one ``MjBalanceError`` naming the missing packages."""
-    failures = []
-    for name in order:
-        try:
-            return name, try_backend(name)
-        except Exception as e:  # noqa: BLE001 - any failure here means "this backend does not work"
-            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-            failures.append((name, f"{type(e).__name__}: {first}" if first else type(e).__name__))
-    parts = []
-    for name, why in failures:
-        pkgs = GL_PACKAGES.get(name)
-        parts.append(f"{name.upper()} failed ({why})" + (f"; it needs the Debian packages: {pkgs}" if pkgs else ""))
-    raise MjBalanceError(
-        "no headless OpenGL backend works: " + "; ".join(parts) + ". Install them (apt-get install ...) "
-        "or set MUJOCO_GL to a backend that works"
-    )
-
-
-def gl_backend() -> str:
-    """The headless backend in use (``egl`` or ``osmesa``), found once per process.
-
-    With ``MUJOCO_GL`` set by the user, exactly that backend; otherwise EGL (checked in a child process first, about
-    a second) and then OSMesa.
-    """
-    return _gl()[0]
-
-
-def _gl() -> tuple[str, type]:
-    global _BACKEND
-    if _BACKEND is None:
-        requested = default_mujoco_gl()
-        if "OpenGL" in sys.modules and os.environ.get("PYOPENGL_PLATFORM") in ("egl", "osmesa"):
-            requested = os.environ["PYOPENGL_PLATFORM"]  # PyOpenGL is already bound to this one
-        order = backend_order(requested)
-        _BACKEND = select_backend(order, _try_with_fallback_probe if len(order) > 1 else _try_backend)
-    return _BACKEND
 
 
 # --- configuration -------------------------------------------------------------------------------------------------
@@ -296,7 +142,7 @@ class FrameRenderer:
         cams = [model.camera(i).name for i in range(model.ncam)]
         if config.camera not in cams:
             raise MjBalanceError(f"unknown camera {config.camera!r}; valid: {', '.join(cams)}")
-        _, context_cls = _gl()
+        context_cls = context_class()
         self._gl = context_cls(w, h)
         self._gl.make_current()
         scale = mujoco.mjtFontScale.mjFONTSCALE_100 if h <= 360 else mujoco.mjtFontScale.mjFONTSCALE_150
@@ -502,201 +348,3 @@ def render_data(
     t = float(data.time) if time_s is None else time_s
     overlay = Overlay(t, f"{push}  ({force:+.0f} N now)" if push else f"{force:+.0f} N", torque, verdict)
     return renderer.render(data, force, point, cop, overlay)
-
-
-def episode_frames(
-    env: Any, policy: Callable[[Any], np.ndarray], config: VideoConfig = VideoConfig(), title: str | None = None
-) -> tuple[list[np.ndarray], dict]:
-    """Run one dm_control episode under ``policy`` (TimeStep -> action), then draw it at ``config.fps``.
-
-    The episode runs first, keeping each control step's ``qpos``, ``qvel``, ``xfrc_applied`` and ``ctrl``,
-    so that every frame can show the episode's outcome. The push arrow is read back from ``xfrc_applied``: any task
-    that pushes through it is drawn. Returns the frames and a summary (steps, final time, fell, fail reason, return).
-    """
-    physics = env.physics
-    model, data = physics.model.ptr, physics.data.ptr
-    timestep = env.reset()
-    task = getattr(env, "task", None)
-    label = title if title is not None else push_label(getattr(task, "push", None))
-    states = []
-    steps, ret = 0, 0.0
-
-    def keep() -> None:
-        states.append((float(data.time), data.qpos.copy(), data.xfrc_applied.copy(), data.ctrl.copy(),
-                       data.qvel.copy()))  # fmt: skip
-
-    keep()
-    while not timestep.last():
-        action = policy(timestep)
-        timestep = env.step(action)
-        ret += float(timestep.reward or 0.0)
-        steps += 1
-        keep()  # the state reached, and the push and torques that acted over the step to it
-    fell = bool(timestep.discount is not None and timestep.discount == 0)
-    reason = getattr(task, "fail_reason", None)
-    times = np.array([st[0] for st in states]) - states[0][0]
-    end_s = float(times[-1])
-    verdict = f"fell at {end_s:.2f} s ({reason or 'discount 0'})" if fell else f"stood {end_s:.1f} s"
-    frames: list[np.ndarray] = []
-    d = mujoco.MjData(model)
-    with FrameRenderer(model, config) as renderer:
-        for t in frame_times_s(end_s, config.fps):
-            i = min(int(np.searchsorted(times, t - 1e-9)), len(states) - 1)
-            d.qpos[:], d.qvel[:] = states[i][1], states[i][4]
-            # what acts from this state on: the push and torques recorded with the next state
-            nxt = states[i + 1] if i + 1 < len(states) else None
-            d.xfrc_applied[:] = 0.0 if nxt is None else nxt[2]
-            d.ctrl[:] = 0.0 if nxt is None else nxt[3]
-            mujoco.mj_forward(model, d)
-            frames.append(render_data(renderer, d, time_s=float(t), push=label, verdict=verdict))
-    summary = {"steps": steps, "time_s": end_s, "fell": fell, "fail_reason": reason, "return": ret, "push": label}
-    return frames, summary
-
-
-# --- files ---------------------------------------------------------------------------------------------------------
-def _set_ffmpeg() -> None:
-    import imageio_ffmpeg
-    import mediapy
-
-    mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
-
-
-def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], config: VideoConfig = VideoConfig()) -> dict:
-    """Encode frames to an mp4 (h264, or an animated GIF for a ``.gif`` path), atomically; returns a summary.
-
-    Frames are streamed to the encoder (a long video never sits in memory). The summary holds the frame count,
-    size, bytes and the wall time, including rendering when ``frames`` is a generator.
-    """
-    import mediapy
-
-    _set_ffmpeg()
-    path = Path(path)
-    shape = (config.height_px, config.width_px)
-    gif = path.suffix.lower() == ".gif"
-    start = time.perf_counter()
-    n = 0
-    with tempfile.TemporaryDirectory(prefix=".mjbalance-video-") as tmp:
-        tmp_path = Path(tmp) / ("video" + (".gif" if gif else ".mp4"))
-        kwargs: dict[str, Any] = {"fps": config.fps}
-        if gif:
-            kwargs["codec"] = "gif"
-        else:
-            kwargs["crf"] = config.crf
-        with mediapy.VideoWriter(tmp_path, shape, **kwargs) as writer:
-            for frame in frames:
-                if frame.shape[:2] != shape:
-                    raise MjBalanceError(f"frame of shape {frame.shape} does not match the video's {shape}")
-                writer.add_image(frame)
-                n += 1
-        if n == 0:
-            raise MjBalanceError("no frames to write")
-        data = tmp_path.read_bytes()
-    atomic_write_bytes(path, data)
-    wall = time.perf_counter() - start
-    return {
-        "path": str(path),
-        "frames": n,
-        "width_px": config.width_px,
-        "height_px": config.height_px,
-        "fps": config.fps,
-        "bytes": len(data),
-        "wall_s": round(wall, 3),
-        "frames_per_s": round(n / wall, 2) if wall > 0 else None,
-        "backend": gl_backend(),
-    }
-
-
-def read_video(path: str | os.PathLike) -> np.ndarray:
-    """Decode a video back to (frames, H, W, 3) uint8 (for checks)."""
-    import mediapy
-
-    _set_ffmpeg()
-    return np.asarray(mediapy.read_video(str(path)))
-
-
-# --- one case, simulated and drawn ---------------------------------------------------------------------------------
-VIDEO_HORIZON_S = 3.0
-"""Default simulated time of a video: long enough to see a recovery settle or a fall reach the floor."""
-AFTER_FALL_S = 1.0
-"""A fall's video goes on this long after the failure, then stops: MuJoCo does not enforce the joint ranges (the
-paper's state constraints are checked, not simulated), so a body that went on longer would fold through them."""
-
-
-def simulate_for_video(
-    bm: BalanceModel,
-    controller: str | Any,
-    push: PushLike,
-    horizon_s: float = VIDEO_HORIZON_S,
-    **controller_options: Any,
-) -> SimResult:
-    """Simulate one case for a video: recorded, and the physics goes on after a failure so the fall is seen.
-
-    ``controller`` is a registered name (built for this push) or a ready ``sim.Controller``. The verdict (``failed``,
-    ``fail_time_s``, ``fail_reason``) is the simulator's first failure, as everywhere else.
-    """
-    from mjbalance.control.registry import make_controller
-    from mjbalance.core.sim import SimConfig, simulate
-
-    ctrl = make_controller(controller, bm, push, **controller_options) if isinstance(controller, str) else controller
-    config = SimConfig(horizon_s=horizon_s, nthread=1, record=True, stop_on_failure=False)
-    return simulate(bm, ctrl, [push], config=config)
-
-
-def render_case(
-    bm: BalanceModel,
-    controller: str | Any,
-    push: PushLike,
-    out: str | os.PathLike,
-    horizon_s: float = VIDEO_HORIZON_S,
-    config: VideoConfig = VideoConfig(),
-    controller_label: str | None = None,
-    **controller_options: Any,
-) -> dict:
-    """Simulate one push under a controller (a name or a ``sim.Controller``) and write its video.
-
-    Returns the verdict and the video's summary.
-    """
-    result = simulate_for_video(bm, controller, push, horizon_s, **controller_options)
-    label = controller_label or (controller if isinstance(controller, str) else type(controller).__name__)
-    title = f"{push_label(push)} | {label}"
-    until = None if not result.failed[0] else float(result.fail_time_s[0]) + AFTER_FALL_S
-    info = write_video(out, replay_frames(bm, result, 0, push, config, title=title, until_s=until), config)
-    return {
-        "model": bm.name,
-        "foot": bm.foot_variant,
-        "controller": label,
-        "push": push_label(push),
-        "horizon_s": horizon_s,
-        **result.case_summary(0),
-        "video": info,
-    }
-
-
-def render_bound(
-    bm: BalanceModel,
-    kind: str,
-    site: str,
-    direction: int,
-    out: str | os.PathLike,
-    config: VideoConfig = VideoConfig(),
-    cache_path: str | os.PathLike | None = None,
-) -> dict:
-    """The optimal recovery of a shipped bound: its certificate (the reserve NLP trajectory, ``certified`` size)
-    tracked by its time-varying LQR in the simulator, as a video. Raises where the bound has no certificate."""
-    from pathlib import Path
-
-    from mjbalance.analysis.bounds.cache import certificate_path, viability_bound
-    from mjbalance.analysis.bounds.certificate import load_certificate
-    from mjbalance.analysis.bounds.rows import ROW_CERT, certificate_controller
-
-    cache = None if cache_path is None else Path(cache_path)
-    bound = viability_bound(bm, kind, site, direction, cache_path=cache)
-    path = certificate_path(bound, cache)
-    if path is None or not path.is_file():
-        raise MjBalanceError(f"the {bound.method} bound of {bm.name} ({bm.foot_variant}) {kind} at {site} has no "
-                             "certificate trajectory to show")  # fmt: skip
-    cert = load_certificate(path)
-    ctrl, push = certificate_controller(cert, bm)
-    horizon_s = float(cert.times_s[-1]) + ROW_CERT.settle_s
-    info = render_case(bm, ctrl, push, out, horizon_s, config, controller_label="bound certificate (TVLQR)")
-    return {**info, "bound": bound.bound, "certified": cert.certified, "unit": bound.unit, "certificate": str(path)}

@@ -17,7 +17,7 @@ import pytest
 
 from mjbalance import constants as C
 from mjbalance.contact.footsweep import static_hold
-from mjbalance.contact.validate import ValidateConfig, _load_table, gains_for, run_pushes
+from mjbalance.contact.validate import ValidateConfig, gains_for, run_pushes, shipped_table
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
 
@@ -42,7 +42,7 @@ def report():
 def _require_same_table(doc, model):
     """A model's rows were made with its table then; fail (stale report) if the shipped table is another one."""
     checksum = doc["table_checksums"].get(model)
-    t = _load_table(model)
+    t = shipped_table(model)
     now = None if t is None else t.doc.get("checksum")
     if now != checksum:
         pytest.fail(f"the report's {model} table ({checksum}) is not the shipped one ({now}); {REGENERATE}")
