@@ -46,11 +46,14 @@ def test_bench_report_document(monkeypatch, tmp_path):
     import mjbalance.bench.report as br
 
     calls = []
-    monkeypatch.setattr(t1, "table1", lambda: calls.append("table1") or time.sleep(0.2))
+    monkeypatch.setattr(t1, "table1", lambda search="stored": calls.append(("table1", search)) or time.sleep(0.2))
     monkeypatch.setattr(br, "make_report", lambda cfg, progress: calls.append(("report", cfg.quick, cfg.out_dir)))
     doc = br.bench_report(out_dir=tmp_path)
-    assert calls == ["table1", ("report", True, tmp_path / "quick"), ("report", False, tmp_path / "full")]
+    assert calls == [("table1", "stored"), ("report", True, tmp_path / "quick"), ("report", False, tmp_path / "full")]
     assert doc["cores"] >= 1 and doc["table1_s"] >= 0.2
     for key in ("table1", "report_quick", "report"):
         assert doc[f"{key}_s"] >= 0 and doc[f"{key}_cpu_s"] >= 0 and len(doc[f"{key}_load"]) == 2
     assert "report_s" not in br.bench_report(full=False, out_dir=tmp_path)
+    calls.clear()
+    doc = br.bench_report(full=False, quick=False, table1_full=True, out_dir=tmp_path)
+    assert calls == [("table1", "stored"), ("table1", "full")] and doc["table1_full_s"] >= 0.2

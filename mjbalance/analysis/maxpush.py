@@ -74,6 +74,8 @@ class MaxPushResult:
     the case is at rest there (it was recovered), so this is how far from x_d it came to rest."""
     final_speed_rad_s: float | None = None
     """At the horizon, the largest joint speed of the max-size case."""
+    grid_top: float | None = None
+    """The top of the grid every size below the max was checked on (module docstring; None when nothing balanced)."""
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -127,7 +129,7 @@ def max_pushes(
     out: list[Any] = [None] * len(queries)
     for i, q in enumerate(queries):
         try:
-            gains_for, upper, frontier_failed = _controller(bm, q)
+            gains_for, upper, frontier_failed = query_controller(bm, q)
         except MjBalanceError as e:
             out[i] = e
             continue
@@ -144,7 +146,7 @@ def max_pushes(
         if isinstance(r, MjBalanceError):
             out[i] = r
             continue
-        lo, hi, sims = r
+        lo, hi, sims, top = r
         deviation, speed = next(states) if lo > 0 else (None, None)
         out[i] = MaxPushResult(
             model=bm.name,
@@ -161,11 +163,12 @@ def max_pushes(
             horizon_s=horizon_s,
             final_deviation_rad=deviation,
             final_speed_rad_s=speed,
+            grid_top=float(top) if top else None,
         )
     return out
 
 
-def _controller(bm: BalanceModel, q: MaxPushQuery) -> tuple[Callable, float | None, float | None]:
+def query_controller(bm: BalanceModel, q: MaxPushQuery) -> tuple[Callable, float | None, float | None]:
     """(gains_for, the grid's top or None to bisect for it, the frontier's smallest failed size) of a query."""
     from mjbalance.control.table import cached_table
 
@@ -192,17 +195,31 @@ def _controller(bm: BalanceModel, q: MaxPushQuery) -> tuple[Callable, float | No
 
 def _max_push_steps(kind: str, upper: float | None, hi: float | None, resolution: float) -> Search:
     """The max (module docstring) as a search: the grid's top by bisection unless given, then every size on a grid of
-    spacing ``resolution`` x top, bisecting below its first failure; returns (max, smallest failed, simulations)."""
+    spacing ``resolution`` x top, bisecting below its first failure; returns (max, smallest failed, simulations,
+    top)."""
     sims = 0
     if upper is None:
         upper, hi, sims = yield from bisect_max_steps(kind, resolution)
     lo = 0.0
     if upper > 0:
-        n = math.ceil(1.0 / resolution - 1e-9)
-        lo, failed, s2 = yield from grid_max_steps(upper * np.arange(1, n + 1) / n, resolution)
+        lo, failed, s2 = yield from grid_max_steps(grid_sizes(upper, resolution), resolution)
         sims += s2
         hi = hi if failed is None else failed
-    return lo, hi, sims
+    return lo, hi, sims, upper
+
+
+def grid_sizes(top: float, resolution: float = RESOLUTION) -> np.ndarray:
+    """The grid of the max's check: ``top`` x k / n, k = 1..n, n = ceil(1 / resolution)."""
+    n = math.ceil(1.0 / resolution - 1e-9)
+    return top * np.arange(1, n + 1) / n
+
+
+def final_deviation(
+    bm: BalanceModel, qpos: np.ndarray, qvel: np.ndarray, desired_state: np.ndarray
+) -> tuple[float, float]:
+    """(largest |q - q_d|, largest |qdot|) of one case's final MuJoCo state."""
+    q, qd = qpos[bm.qpos_adr], qvel[bm.dof_adr]
+    return float(np.abs(q - np.asarray(desired_state)[: bm.n_joints]).max()), float(np.abs(qd).max())
 
 
 def _final_states(bm: BalanceModel, cases: Sequence[tuple[SearchRow, float]], horizon_s: float,
@@ -217,10 +234,8 @@ def _final_states(bm: BalanceModel, cases: Sequence[tuple[SearchRow, float]], ho
     pushes = [Push(row.kind, float(size), row.direction, row.site) for _, row, size, _ in run]
     res = simulate(bm, ctrl, pushes, config=verify_config(horizon_s, nthread))
     assert res.final_qpos is not None and res.final_qvel is not None  # simulate always sets the final state
-    n = bm.n_joints
     for c, (i, _, _, g) in enumerate(run):
-        q, qd = res.final_qpos[c][bm.qpos_adr], res.final_qvel[c][bm.dof_adr]
-        out[i] = (float(np.abs(q - np.asarray(g[1])[:n]).max()), float(np.abs(qd).max()))
+        out[i] = final_deviation(bm, res.final_qpos[c], res.final_qvel[c], g[1])
     return out
 
 

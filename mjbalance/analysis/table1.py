@@ -10,6 +10,11 @@ Bounds are only read: exact for one_link, from the shipped cache of certificates
 (``bounds.cache.viability_bound``); a bound that is not cached is left out (``compute_bounds=True`` runs the
 bound NLP for it instead, minutes per bound).
 
+Each row's search is about a hundred 6 s simulations; the answers are stored (``table1_store``, shipped for the
+shipped tables) and, by default, each stored answer is replayed in MuJoCo (the cases that decide it, in one batch)
+instead of searched again; a row with no stored answer, or whose replay disagrees, is searched. ``search="full"``
+searches every row.
+
 All rows of one model and foot are searched together (``maxpush.max_pushes``): each round of their bisections is one
 ``mujoco.batch`` call on ``nthread`` threads (0: one per CPU), with the same answers as one row at a time. With
 ``workers`` > 1, models and feet run in that many processes at once.
@@ -23,13 +28,17 @@ from typing import Any
 
 from mjbalance import constants as C
 from mjbalance import paper
+from mjbalance.analysis import table1_store
 from mjbalance.analysis.bounds.cache import viability_bound
 from mjbalance.analysis.maxpush import MaxPushQuery, max_pushes
 from mjbalance.core.models import load_model
+from mjbalance.core.recovery import RESOLUTION, VERIFY_HORIZON_S
 from mjbalance.errors import MjBalanceError
 
 CONTROLLERS = ("lqr", "optimized")
 """Per push, the paper's LQR and the optimized push table (``maxpush``'s ``table`` controller)."""
+SEARCHES = ("stored", "full")
+"""``stored``: replay each stored answer, search the rest; ``full``: search every row."""
 
 
 def table1(
@@ -45,6 +54,9 @@ def table1(
     bound_cache: Path | None = None,
     progress: Callable[[int, int], None] | None = None,
     workers: int = 1,
+    search: str = "stored",
+    store_path: Path | None = None,
+    write_store: bool = False,
 ) -> list[dict]:
     """Rows: model, foot, controller (lqr|optimized), kind, site, direction, max, unit, paper (+ bound, fraction).
 
@@ -55,13 +67,20 @@ def table1(
         progress: ``progress(rows done, rows in all)``, called as rows finish.
         workers: processes, each searching one model and foot at a time (1: all here, one after another); the
             rows and their order are the same either way.
+        search: ``stored`` (replay stored answers, search the rest) or ``full`` (search every row); each row says
+            which it got (``verified``: ``replay`` or ``search``).
+        store_path: another store file (default: the shipped ``data/table1.json``).
+        write_store: merge the rows searched here into the store.
     """
     if workers < 1:
         raise MjBalanceError(f"workers must be >= 1, got {workers}")
+    if search not in SEARCHES:
+        raise MjBalanceError(f"unknown search {search!r}; valid: {', '.join(SEARCHES)}")
     groups = [(model, foot) for model in models for foot in feet]
     per_group = len(kinds) * len(directions) * len(CONTROLLERS)
     total = len(groups) * per_group
-    args = (tuple(kinds), tuple(directions), site, table_dir, nthread, bounds, compute_bounds, bound_cache)
+    args = (tuple(kinds), tuple(directions), site, table_dir, nthread, bounds, compute_bounds, bound_cache, search,
+            store_path)  # fmt: skip
     out: list[list[dict] | None] = [None] * len(groups)
     if workers == 1 or len(groups) == 1:
         for g, (model, foot) in enumerate(groups):
@@ -85,7 +104,14 @@ def table1(
                 out[futures[fut]] = fut.result()
                 if progress is not None:
                     progress((n + 1) * per_group, total)
-    return [row for rows in out for row in rows or ()]
+    rows = [row for rows in out for row in rows or ()]
+    searched = {row["store_key"]: row for row in rows
+                if row["verified"] == "search" and row.get("error") is None and row["store_key"]}  # fmt: skip
+    if write_store and searched:
+        table1_store.write_store(searched, store_path)
+    for row in rows:
+        del row["store_key"]
+    return rows
 
 
 def _group_rows(
@@ -99,29 +125,46 @@ def _group_rows(
     bounds: bool,
     compute_bounds: bool,
     bound_cache: Path | None,
+    search: str = "stored",
+    store_path: Path | None = None,
     on_round: Callable[[int, int], None] | None = None,
 ) -> list[dict]:
-    """The rows of one model and foot, every search in the same batches (``maxpush.max_pushes``)."""
+    """The rows of one model and foot: stored answers replayed (``table1_store``), every other search in the same
+    batches (``maxpush.max_pushes``)."""
     table = None if table_dir is None else Path(table_dir) / f"{model}.json"
     bm = load_model(model, foot=foot)
-    keys = [(kind, d, controller) for kind in kinds for d in directions for controller in CONTROLLERS]
+    row_keys = [(kind, d, controller) for kind in kinds for d in directions for controller in CONTROLLERS]
     queries = [MaxPushQuery(kind, site, d, "lqr" if controller == "lqr" else "table", table)
-               for kind, d, controller in keys]  # fmt: skip
-    found = max_pushes(bm, queries, nthread=nthread, on_round=on_round)
+               for kind, d, controller in row_keys]  # fmt: skip
+    keys = [_store_key(bm, q) for q in queries]
+    store = table1_store.read_store(store_path) if search == "stored" else {}
+    stored = [None if k is None else store.get(k) for k in keys]
+    replayed = table1_store.replay_rows(bm, queries, stored, RESOLUTION, VERIFY_HORIZON_S, nthread)
+    todo = [i for i, r in enumerate(replayed) if r is None]
+    searched = max_pushes(bm, [queries[i] for i in todo], nthread=nthread, on_round=on_round) if todo else []
+    found: list[Any] = list(replayed)
+    for i, r in zip(todo, searched, strict=True):
+        found[i] = r
     bound_of = {}
     for kind in kinds:
         for d in directions:
             bound_of[kind, d] = _bound(bm, kind, site, d, compute_bounds, bound_cache) if bounds else None
     rows = []
-    for (kind, d, controller), r in zip(keys, found, strict=True):
+    for i, ((kind, d, controller), r) in enumerate(zip(row_keys, found, strict=True)):
         row: dict[str, Any] = {"model": model, "foot": foot, "controller": controller, "kind": kind, "site": site,
                                "direction": d}  # fmt: skip
+        unit = "N.s" if kind == "impulse" else "N"
         if isinstance(r, MjBalanceError):
-            row.update(max=None, unit="N.s" if kind == "impulse" else "N", smallest_failed=None, error=str(r))
+            row.update(max=None, unit=unit, smallest_failed=None, error=str(r), verified="search")
         else:
-            row.update(max=r.max, unit=r.unit, smallest_failed=r.smallest_failed, error=None,
-                       final_deviation_rad=r.final_deviation_rad,
-                       final_speed_rad_s=r.final_speed_rad_s)  # fmt: skip
+            got = r if isinstance(r, dict) else {**r.as_dict(), "verified": "search"}
+            row.update({f: got.get(f) for f in table1_store.STORED_FIELDS}, unit=unit, error=None,
+                       verified=got["verified"])  # fmt: skip
+            if "replay_simulations" in got:
+                row["replay_simulations"] = got["replay_simulations"]
+        if stored[i] is not None and row["verified"] == "search":
+            row["stored_disagreed"] = True
+        row["store_key"] = keys[i]
         row["paper"] = paper.table1_value(model, controller, kind, d)
         bound = bound_of[kind, d]
         if bound is not None and bound.bound is not None:
@@ -132,6 +175,14 @@ def _group_rows(
             )
         rows.append(row)
     return rows
+
+
+def _store_key(bm, q: MaxPushQuery) -> str | None:
+    """The row's store key, or None where its controller cannot be built (its search then gives the error)."""
+    try:
+        return table1_store.row_key(bm, q, RESOLUTION, VERIFY_HORIZON_S)
+    except MjBalanceError:
+        return None
 
 
 def _bound(bm, kind: str, site: str, direction: int, compute: bool, cache_path: Path | None):

@@ -33,9 +33,18 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
     return time.perf_counter() - wall, _cpu_s() - cpu
 
 
-def bench_report(full: bool = True, quick: bool = True, table1: bool = True, out_dir: Path | None = None) -> dict:
+def bench_report(
+    full: bool = True,
+    quick: bool = True,
+    table1: bool = True,
+    table1_full: bool = False,
+    out_dir: Path | None = None,
+) -> dict:
     """Wall and CPU seconds of Table 1, the quick report and the full report (those asked for), with the load
-    average (1 min) before and after each: ``table1_s``, ``report_quick_s``, ``report_s``, ``cores``."""
+    average (1 min) before and after each: ``table1_s``, ``report_quick_s``, ``report_s``, ``cores``.
+
+    ``table1_s`` is ``mjbalance table1`` as shipped (stored answers replayed, ``analysis.table1_store``);
+    ``table1_full`` also times every row searched again (``table1_full_s``, ``mjbalance table1 --full``)."""
     from mjbalance.analysis.table1 import table1 as make_table1
 
     doc: dict = {"cores": cpu_count()}
@@ -44,6 +53,8 @@ def bench_report(full: bool = True, quick: bool = True, table1: bool = True, out
         runs: list[tuple[str, Callable[[], object]]] = []
         if table1:
             runs.append(("table1", make_table1))
+        if table1_full:
+            runs.append(("table1_full", lambda: make_table1(search="full")))
         if quick:
             runs.append(("report_quick", lambda: make_report(ReportConfig(out_dir=base / "quick", quick=True),
                                                              progress=False)))  # fmt: skip

@@ -28,6 +28,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-full", action="store_true", help="with --report: leave out the full report")
     p.add_argument(
+        "--table1-full",
+        action="store_true",
+        help="with --report: also time Table 1 with every row searched again (table1 --full; minutes)",
+    )
+    p.add_argument(
         "--bounds",
         action="store_true",
         help="only time one bound NLP solve per model (one start, one core)",
@@ -52,11 +57,11 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.report:
         from mjbalance.bench.report import bench_report
 
-        doc = bench_report(full=not args.no_full)
+        doc = bench_report(full=not args.no_full, table1_full=args.table1_full)
         text = f"{doc['cores']} cores: " + ", ".join(
             f"{k.removesuffix('_s')} {doc[k]:.0f} s (CPU {doc[k.removesuffix('_s') + '_cpu_s']:.0f} s, load "
             f"{doc[k.removesuffix('_s') + '_load'][0]:.1f})"
-            for k in ("table1_s", "report_quick_s", "report_s")
+            for k in ("table1_s", "table1_full_s", "report_quick_s", "report_s")
             if k in doc
         )
         return doc, text

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from mjbalance import constants as C
 from mjbalance.cli import add_json_flag
@@ -28,6 +29,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--workers", type=int, default=1, help="processes, one model and foot each at a time (default 1: threads only)"
     )
+    p.add_argument(
+        "--full",
+        action="store_true",
+        help="search every row again (minutes) instead of replaying the stored answers (default: replay them, "
+        "search only rows with no stored answer or whose replay disagrees)",
+    )
+    p.add_argument(
+        "--write-store", action="store_true", help="write the rows searched here into the store (data/table1.json)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--markdown", action="store_true", help="print the README's headline table (Markdown)")
     add_json_flag(p)
@@ -51,7 +61,13 @@ def run(args: argparse.Namespace) -> tuple[list, str]:
         compute_bounds=args.compute_bounds,
         progress=None if args.no_progress else _bar(),
         workers=args.workers,
+        search="full" if args.full else "stored",
+        write_store=args.write_store,
     )
+    for row in rows:
+        if row.get("stored_disagreed"):
+            print(f"note: the stored answer of {row['model']} {row['foot']} {row['controller']} {row['kind']} "
+                  f"{row['direction']:+d} disagreed with its replay; searched again", file=sys.stderr)  # fmt: skip
     return rows, markdown(rows) if args.markdown else render(rows)
 
 
