@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 
 import pytest
@@ -76,28 +77,6 @@ def test_compare_is_the_rate_measurement(report):
                for x in lines)  # fmt: skip
 
 
-def _fake_sections(log):
-    """Sections that only report progress (and the videos what Table 1 gave them)."""
-    from mjbalance import report as rep
-    from mjbalance.report.config import TITLES
-
-    def make(key):
-        def fn(cfg, ctx, progress):
-            for i in range(3):
-                progress(i + 1, 3)
-            data = {"key": key, "ctx": sorted(ctx), "pid": __import__("os").getpid()}
-            if key == "table1":
-                ctx["table1_rows"] = [{"model": "one_link"}]
-                data["rows"] = ctx["table1_rows"]
-            if key == "videos":
-                data["rows_seen"] = ctx.get("table1_rows")
-            return rep.Section(key, TITLES[key], data=data, markdown=f"{key} body")
-
-        return fn
-
-    return tuple((k, make(k)) for k, _ in rep.SECTIONS)
-
-
 class _RecordingBars:
     log: list = []
 
@@ -117,29 +96,18 @@ class _RecordingBars:
         pass
 
 
-@pytest.mark.parametrize(
-    "workers",
-    [
-        1,
-        pytest.param(
-            2,
-            marks=pytest.mark.skip(
-                reason="the fake sections are monkeypatched in this process; the report's workers are spawned "
-                "(a fork can deadlock on MuJoCo's thread pools) and do not see them: needs importable fake sections"
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("workers", [1, 2])
 def test_sections_run_at_once_with_progress(tmp_path, monkeypatch, workers):
-    """With 2 workers the sections run in other processes, each one's progress reaches its bar in order, and the
-    videos start after Table 1 with its rows; with 1 they run here, one after another, to the same README."""
+    """With 2 workers the sections run in spawned processes, Table 1 and the comparison at once, each one's progress
+    reaches its bar in order, and the videos start after Table 1 with its rows; with 1 they run here, one after
+    another, to the same README. (The stand-in sections are importable by name: ``tests/fake_report_sections.py``.)"""
+    from fake_report_sections import FAKE_SECTIONS, TOGETHER
+
     from mjbalance import report as rep
-    from mjbalance.report import build, runner
+    from mjbalance.report import build
     from mjbalance.report.config import TITLES
 
-    fakes = _fake_sections([])
-    monkeypatch.setattr(build, "SECTIONS", fakes)
-    monkeypatch.setattr(runner, "SECTIONS", fakes)
+    monkeypatch.setattr(build, "SECTIONS", FAKE_SECTIONS)
     monkeypatch.setattr(build, "Bars", _RecordingBars)
     _RecordingBars.log = []
     meta = rep.make_report(rep.ReportConfig(out_dir=tmp_path, workers=workers))
@@ -147,13 +115,21 @@ def test_sections_run_at_once_with_progress(tmp_path, monkeypatch, workers):
     for key in TITLES:
         mine = [e for e in log if e[1] == key]
         assert mine[0] == ("start", key) and mine[-1] == ("finish", key, "ok")
-        assert [e[2:] for e in mine if e[0] == "update"][-3:] == [(1, 3), (2, 3), (3, 3)]
+        assert [e[2:] for e in mine if e[0] == "update"] == [(1, 3), (2, 3), (3, 3)]
         assert meta["sections"][key]["status"] == "ok"
     assert log.index(("finish", "table1", "ok")) < log.index(("start", "videos"))
-    videos = json.loads((tmp_path / "videos.json").read_text())
-    assert videos["rows_seen"] == [{"model": "one_link"}]
-    pids = {json.loads((tmp_path / f"{k}.json").read_text())["pid"] for k in TITLES}
-    assert (pids == {__import__("os").getpid()}) == (workers == 1)
+    docs = {k: json.loads((tmp_path / f"{k}.json").read_text()) for k in TITLES}
+    assert docs["videos"]["rows_seen"] == [{"model": "one_link"}]
+    pids = {d["pid"] for d in docs.values()}
+    if workers == 1:
+        assert pids == {os.getpid()}
+        one_after_another = [event for key in TITLES for event in (("start", key), ("finish", key, "ok"))]
+        assert [e for e in log if e[0] != "update"] == one_after_another
+    else:
+        assert os.getpid() not in pids and len(pids) > 1
+        assert all(docs[k]["saw_other_start"] for k in TOGETHER)  # each waited for the other: they ran at once
+        both_started = max(log.index(("start", k)) for k in TOGETHER)
+        assert both_started < min(log.index(("finish", k, "ok")) for k in TOGETHER)
     text = (tmp_path / "README.md").read_text()
     assert [line for line in text.splitlines() if line.startswith("## ")] == [f"## {t}" for t in TITLES.values()]
 

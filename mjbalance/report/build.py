@@ -48,8 +48,8 @@ def make_report(cfg: ReportConfig = ReportConfig(), progress: bool = True) -> di
     start = time.perf_counter()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    chosen = [k for k, _ in SECTIONS if cfg.sections is None or k in cfg.sections]
-    bars = Bars(chosen, progress)
+    chosen = {k: fn for k, fn in SECTIONS if cfg.sections is None or k in cfg.sections}
+    bars = Bars(list(chosen), progress)
     try:
         done = run_sections(chosen, cfg, bars)
     finally:

@@ -138,3 +138,8 @@ class Section:
     data: Any = None
     files: list[Path] = field(default_factory=list)
     wall_s: float = 0.0
+
+
+SectionFn = Callable[[ReportConfig, dict, Progress], Section]
+"""A section: ``(settings, what earlier sections left, progress) -> Section``. One that runs in a worker process is
+sent there by name, so it must be importable: a module-level function, or a ``functools.partial`` of one."""

@@ -8,16 +8,16 @@ import multiprocessing
 import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any
 
-from mjbalance.report.config import TITLES, Progress, ReportConfig, Section
-from mjbalance.report.sections import NEEDS, SECTIONS, START_ORDER
+from mjbalance.report.config import TITLES, Progress, ReportConfig, Section, SectionFn
+from mjbalance.report.sections import NEEDS, START_ORDER
 
 
 def run_section(
-    key: str, fn: Callable[[ReportConfig, dict, Progress], Section], cfg: ReportConfig, ctx: dict,
+    key: str, fn: SectionFn, cfg: ReportConfig, ctx: dict,
     progress: Progress | None = None,
 ) -> Section:  # fmt: skip
     start = time.perf_counter()
@@ -40,10 +40,9 @@ def _init_worker(queue: Any) -> None:
     _QUEUE = queue
 
 
-def _section_in_worker(key: str, cfg: ReportConfig, ctx: dict) -> tuple[Section, dict]:
+def _section_in_worker(key: str, fn: SectionFn, cfg: ReportConfig, ctx: dict) -> tuple[Section, dict]:
     """Run one section in a worker process, its progress sent to the parent as (key, done, total); the section and
     what it left in ``ctx`` for later sections."""
-    fn = dict(SECTIONS)[key]
     _QUEUE.put((key, 0, None))
     sec = run_section(key, fn, cfg, ctx, lambda done, total: _QUEUE.put((key, done, total)))
     return sec, ctx
@@ -99,16 +98,16 @@ class Bars:
             b.close()
 
 
-def run_sections(chosen: Sequence[str], cfg: ReportConfig, bars: Bars) -> dict[str, Section]:
-    """Every chosen section, those whose ``NEEDS`` are done at once in ``cfg.n_workers`` + 1 processes (one more
-    than CPUs: the comparison's own process mostly waits for its row workers), or one after another here."""
+def run_sections(chosen: Mapping[str, SectionFn], cfg: ReportConfig, bars: Bars) -> dict[str, Section]:
+    """Every chosen section (key -> function), those whose ``NEEDS`` are done at once in ``cfg.n_workers`` + 1
+    processes (one more than CPUs: the comparison's own process mostly waits for its row workers), or one after
+    another here."""
     done: dict[str, Section] = {}
     ctx: dict = {}
     if cfg.n_workers == 1 or len(chosen) == 1:
-        fns = dict(SECTIONS)
-        for key in chosen:
+        for key, fn in chosen.items():
             bars.start(key)
-            done[key] = sec = run_section(key, fns[key], cfg, ctx, functools.partial(bars.update, key))
+            done[key] = sec = run_section(key, fn, cfg, ctx, functools.partial(bars.update, key))
             bars.finish(key, sec)
         return done
     # spawn, never fork: the parent holds MuJoCo thread pools and locks, and a forked child can deadlock on them
@@ -121,7 +120,7 @@ def run_sections(chosen: Sequence[str], cfg: ReportConfig, bars: Bars) -> dict[s
         while waiting or running:
             for key in [k for k in waiting if all(n in done or n not in chosen for n in NEEDS.get(k, ()))]:
                 waiting.remove(key)
-                running[pool.submit(_section_in_worker, key, cfg, dict(ctx))] = key
+                running[pool.submit(_section_in_worker, key, chosen[key], cfg, dict(ctx))] = key
             finished, _ = wait(running, timeout=0.2, return_when=FIRST_COMPLETED)
             while not queue.empty():
                 key, n, total = queue.get()

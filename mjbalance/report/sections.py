@@ -19,9 +19,7 @@ ones (Table 1's rows for the videos), ``progress(done, total)`` counts its work 
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
-from mjbalance.report.config import RATE_NOISE_DEG, TITLES, Progress, ReportConfig, Section
+from mjbalance.report.config import RATE_NOISE_DEG, TITLES, Progress, ReportConfig, Section, SectionFn
 from mjbalance.report.markdown import fmt, md_table, rel
 from mjbalance.report.videos import section_videos
 
@@ -269,7 +267,7 @@ def section_figures(cfg: ReportConfig, ctx: dict, progress: Progress) -> Section
     return Section("figures", "The paper's figures, redrawn", data=data, markdown="\n".join(md), files=files)
 
 
-SECTIONS: tuple[tuple[str, Callable[[ReportConfig, dict, Progress], Section]], ...] = (
+SECTIONS: tuple[tuple[str, SectionFn], ...] = (
     ("table1", section_table1),
     ("contact", section_contact),
     ("compare", section_compare),
