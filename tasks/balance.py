@@ -24,8 +24,9 @@ the episode with discount 0, by the rules of ``mjbalance.core.sim.failure_reason
 its range, a body geom touched the floor, the foot pitched past ``sim.FOOT_TIP_RAD``, or MuJoCo raised another
 warning. MuJoCo's warnings end the episode as a failure (``diverged`` or ``mujoco_warning:<KIND>``) instead of
 dm_control's ``PhysicsError``: on a bad acceleration MuJoCo resets the data, so the episode must end there, and a
-push-recovery experiment records it as a fall. Errors are measured from upright for every task; the paper measures
-the constant-push cost from the push's equilibrium posture instead, which this reward does not use.
+push-recovery experiment records it as a fall. The step at the time limit is judged too (``BalanceEnvironment``).
+Errors are measured from upright for every task; the paper measures the constant-push cost from the push's
+equilibrium posture instead, which this reward does not use.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import dm_env
 import mujoco as mj
 import numpy as np
 from dm_control import mujoco
@@ -496,6 +498,23 @@ class BalanceTask(base.Task):
         return 0.0
 
 
+class BalanceEnvironment(control.Environment):
+    """A ``control.Environment`` whose step at the time limit is judged by the failure rules like any other.
+
+    dm_control ends an episode at its time limit with discount 1 without asking the task, so a fall on that step (a
+    divergence, a joint past its range) would pass as standing; here it ends with discount 0 and the task's
+    ``fail_reason``, as on every other step.
+    """
+
+    def step(self, action: Any) -> dm_env.TimeStep:
+        timestep = super().step(action)
+        if timestep.last() and getattr(self.task, "fail_reason", None) is None:
+            discount = self.task.get_termination(self.physics)
+            if discount is not None:
+                timestep = timestep._replace(discount=discount)
+        return timestep
+
+
 def make_environment(
     model: str,
     foot: str,
@@ -515,4 +534,4 @@ def make_environment(
     task = BalanceTask(pushes, observe_push=observe_push, initial_angle_rad=initial_angle_rad, random=random)
     kwargs = dict(environment_kwargs or {})
     kwargs.setdefault("control_timestep", CONTROL_TIMESTEP_S)
-    return control.Environment(physics, task, time_limit=time_limit, **kwargs)
+    return BalanceEnvironment(physics, task, time_limit=time_limit, **kwargs)

@@ -89,6 +89,25 @@ def test_task_episode_ends_as_diverged():
     assert kept.fail_reason is None and kept.mujoco_warnings == {}
 
 
+def test_task_divergence_on_the_last_step_is_a_fall():
+    """The step at the time limit is judged like any other: the huge push in the episode's last control period ends
+    it with discount 0 and reason ``diverged`` (dm_control alone ends every episode at its time limit with discount
+    1), while an episode that stands to its time limit still ends with discount 1."""
+    from mjbalance.tasks.balance import CONTROL_TIMESTEP_S
+
+    kwargs = {"direction": 1, "time_limit": 0.1}
+    calm = tasks.load("one_link", "impulse", task_kwargs={**kwargs, "size": 0.5, "start_s": 0.0})
+    stood = run_episode(calm, ZeroPolicy(calm))
+    n = stood.n_steps
+    assert n == round(0.1 / CONTROL_TIMESTEP_S) and not stood.fell and stood.discounts[-1] == 1.0
+    last = (n - 1) * CONTROL_TIMESTEP_S
+    env = tasks.load("one_link", "impulse", task_kwargs={**kwargs, "size": 1e7, "start_s": last})
+    episode = run_episode(env, ZeroPolicy(env))
+    assert episode.n_steps == n and episode.discounts[:-1].tolist() == [1.0] * (n - 1)
+    assert episode.discounts[-1] == 0.0 and episode.fail_reason == "diverged"
+    assert episode.mujoco_warnings == {"BADQACC": 1}
+
+
 def test_failure_rules_and_their_order(model_cache):
     """One case per rule, and a case breaking several gets the first: diverged, joint limit, body on the floor,
     foot tipped, other warnings."""
