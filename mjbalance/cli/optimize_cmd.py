@@ -59,6 +59,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="largest closed-loop spectral radius at the desired state (default 0.999; 0: no stability term)",
     )
     p.add_argument(
+        "--optimizer",
+        default=None,
+        help="slsqp (default: finite differences of the simulated cost) or exact (IPOPT on the closed loop's exact "
+        "derivatives, from the LQR, the previous entry and the bound's recovery)",
+    )
+    p.add_argument(
         "--recheck",
         action="store_true",
         help="verify the chains' existing entries again under the current check (to rest over 6 s, radius within "
@@ -122,6 +128,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         cfg["stiff_joints"] = stiff
     if args.max_radius is not None:
         cfg["max_radius"] = args.max_radius  # OptimizeConfig refuses a negative one
+    if args.optimizer is not None:
+        cfg["optimizer"] = args.optimizer  # OptimizeConfig refuses an unknown one
     from mjbalance.synthesis.optimize import OptimizeConfig
 
     OptimizeConfig(**cfg)  # bad settings refused here, before a progress bar or a table file

@@ -83,6 +83,8 @@ FALL_PENALTY = 1.0
 GAIN_SCALE_FLOOR = 0.1
 """Scale of a gain relative to the largest LQR gain of its row, for gains that LQR sets near zero."""
 
+OPTIMIZERS: tuple[str, ...] = ("slsqp", "exact")
+"""How an entry's gains are found: this module's SLSQP, or ``synthesis.exact``."""
 MAX_RADIUS = 0.999
 """Largest closed-loop spectral radius at the desired state an optimized entry may have (module docstring)."""
 STABILITY_PENALTY_SLOPE = 100.0
@@ -115,6 +117,9 @@ class OptimizeConfig:
     """Gain sets per differential-evolution generation (one batch)."""
     de_spread: float = 0.3
     """Standard deviation, in scaled gains z, of the first population around the best start."""
+    optimizer: str = "slsqp"
+    """``slsqp`` (this module: finite differences of the simulated cost) or ``exact`` (``synthesis.exact``: IPOPT on
+    the closed loop's exact derivatives, with ``exact.ExactConfig``'s defaults)."""
 
     def __post_init__(self) -> None:
         for name in ("horizon_s", "verify_horizon_s", "fd_step", "ftol", "bound"):
@@ -139,6 +144,10 @@ class OptimizeConfig:
             )
         if not (math.isfinite(self.max_radius) and self.max_radius >= 0):
             raise MjBalanceError(f"optimize max_radius must be >= 0 (0: no stability term), got {self.max_radius!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise MjBalanceError(f"unknown optimizer {self.optimizer!r}; valid: {', '.join(OPTIMIZERS)}")
+        if self.optimizer == "exact" and (self.lqr_starts or self.de_generations):
+            raise MjBalanceError("the exact optimizer has its own starts: no lqr_starts or de_generations")
 
     def describe(self) -> dict:
         """The settings a table records (the start search only when it is on, so older records stay equal)."""
@@ -154,6 +163,14 @@ class OptimizeConfig:
         if not self.de_generations:
             for k in ("de_generations", "de_population", "de_spread"):
                 d.pop(k)
+        if self.optimizer == "slsqp":
+            d.pop("optimizer")
+        else:
+            from mjbalance.synthesis.exact import ExactConfig
+
+            for k in ("maxiter", "fd_step", "ftol", "bound"):  # SLSQP's alone
+                d.pop(k)
+            d["exact"] = ExactConfig().describe()
         return d
 
 

@@ -109,11 +109,16 @@ def run_chain(
     """
     from mjbalance.control.table import SIZE_DECIMALS, foot_key
     from mjbalance.core.recovery import bisect_max, lqr_gains_for
-    from mjbalance.synthesis.optimize import OptimizeConfig, optimize_gains, stiff_lqr_gains
+    from mjbalance.synthesis.optimize import OptimizeConfig, OptimizeResult, optimize_gains, stiff_lqr_gains
 
     bm = _load(spec.model, spec.foot)
     cfg = OptimizeConfig(**config_kwargs)
     fk = foot_key(bm)
+    optimize: Callable[..., OptimizeResult] = optimize_gains
+    if cfg.optimizer == "exact":
+        from mjbalance.synthesis.exact import optimize_exact
+
+        optimize = optimize_exact
     best: dict = {"gains": None}
 
     lifted = _lifted_starts(spec, bm) if spec.lift_from else None
@@ -126,8 +131,8 @@ def run_chain(
             push = Push(spec.kind, size, spec.direction, spec.site)
             extra = lifted(size) if lifted else None
             try:
-                r = optimize_gains(bm, push, start_gains=best["gains"], config=cfg, extra_penalty=extra_penalty,
-                                   extra_starts=extra)  # fmt: skip
+                r = optimize(bm, push, start_gains=best["gains"], config=cfg, extra_penalty=extra_penalty,
+                             extra_starts=extra)  # fmt: skip
             except NoEquilibriumError as e:
                 sink(("note", spec.key, {"stop_reason": str(e), "size": size}))
                 return None
