@@ -24,6 +24,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 CONTACT_REPORT = ROOT / "mjbalance" / "data" / "contact_validity.json"
+ONLINE_BASELINE = ROOT / "mjbalance" / "data" / "online_baseline.json"
 TEST_COMMAND = 'python3 -m venv .venv && .venv/bin/pip install -q -e ".[test]" && .venv/bin/python -m pytest'
 MAX_PROSE_WORDS = 1500
 HISTORY = re.compile(r"session [0-9]|the issue'?s|issue [0-9]", re.IGNORECASE)
@@ -130,6 +131,14 @@ def test_prose_is_short() -> None:
 def test_contact_table_is_the_shipped_report() -> None:
     report = json.loads(CONTACT_REPORT.read_text())
     assert block(_readme(), "contact") == contact_markdown(report)
+
+
+def test_rates_table_is_the_shipped_baseline() -> None:
+    """The online controller's recovery rates in the README are the shipped measurement's
+    (``analysis.rates.rates_markdown`` of ``data/online_baseline.json``)."""
+    from mjbalance.analysis.rates import rates_markdown
+
+    assert block(_readme(), "rates") == rates_markdown(json.loads(ONLINE_BASELINE.read_text()))
 
 
 def test_contact_table_counts_add_up() -> None:
@@ -281,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = json.loads(Path(args[0]).read_text()) if args else _table1_rows()
     text = with_block(_readme(), "table1", markdown(rows))
     text = with_block(text, "contact", contact_markdown(json.loads(CONTACT_REPORT.read_text())))
+    from mjbalance.analysis.rates import rates_markdown
+
+    text = with_block(text, "rates", rates_markdown(json.loads(ONLINE_BASELINE.read_text())))
     README.write_text(text)
     print(f"wrote {README.relative_to(ROOT)}: {prose_words(text)} words of prose")
     return 0

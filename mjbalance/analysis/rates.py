@@ -506,6 +506,29 @@ def format_rates(result: dict) -> str:
     return "\n".join(lines)
 
 
+def rates_markdown(result: dict) -> str:
+    """The measurement as a Markdown table: a line per row, a column per encoder noise (size, held, rate and its
+    95% interval; an incomplete cell says so)."""
+    noises = sorted({r["noise_deg"] for r in result["rows"]}, reverse=True)
+    cells: dict[tuple, dict[float, dict]] = {}
+    for r in result["rows"]:
+        cells.setdefault((r["model"], r["foot"], r["site"], r["kind"], r["direction"]), {})[r["noise_deg"]] = r
+
+    def cell(r: dict | None) -> str:
+        if r is None or not r["draws"]:
+            return "not run"
+        text = (f"{r['size']:.2f} {r['unit']}: {r['recovered']}/{r['draws']}, {r['rate']:.2f} "
+                f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]")  # fmt: skip
+        return text if r["complete"] else text + " (incomplete)"
+
+    head = "| model | foot | push | " + " | ".join(f"{n:g} deg: size, held, rate [95% CI]" for n in noises) + " |"
+    lines = [head, "|" + "---|" * (3 + len(noises))]
+    for (model, foot, site, kind, d), by in cells.items():
+        push = f"{kind} {'+x' if d > 0 else '-x'}" + ("" if site == "head" else f" at {site}")
+        lines.append(f"| {model} | {foot} | {push} | " + " | ".join(cell(by.get(n)) for n in noises) + " |")
+    return "\n".join(lines)
+
+
 def rate_summary(result: dict) -> dict[str, Any]:
     """Totals over the rows of a measurement: draws, recovered, and the pooled rate."""
     n = sum(r["draws"] for r in result["rows"])
