@@ -139,3 +139,18 @@ def test_cli_unknown_optimizer_is_one_line_exit_2(tmp_path):
                         "--out", str(out)], capture_output=True, text=True)  # fmt: skip
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "bfgs" in p.stderr
     assert not out.exists()
+
+
+def test_family_reach_one_link_impulse_stays_below_the_exact_bound(model_cache):
+    """The family's largest impulse found by the NLP with the size as a variable (from LQR) is at least where LQR
+    itself meets the constraints, and what verifies in MuJoCo never exceeds one_link's exact bound (no controller
+    within the torque limits can)."""
+    from mjbalance.analysis.family import ReachConfig, family_reach
+
+    bm = model_cache("one_link", "pinned")
+    doc = family_reach(bm, "impulse", "head", 1, ReachConfig(starts=("lqr",), horizon_s=1.5))
+    (row,) = doc["starts"]
+    assert row["converged"] and row["nlp_size"] >= row["start_feasible_size"] > 0
+    assert row["verified_size"] is not None and 0 < row["verified_size"] <= doc["bound"]
+    assert doc["best_of_bound"] == pytest.approx(row["verified_size"] / doc["bound"])
+    assert doc["fit"] is None  # one_link's bound is exact: no certificate to fit

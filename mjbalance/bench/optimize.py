@@ -6,11 +6,16 @@ Then one finite-difference gradient is timed twice on the same gains: as ONE bat
 (1 + n_par) gain sets x 5 cases (what the optimizer does), and as (1 + n_par) x 5 separate single-case simulations
 (finite differences one simulation at a time). Their ratio is the speed-up; the entry's time without batching is
 estimated as the gradient share of its time multiplied by it.
+
+``exact_vs_slsqp``: one four_link entry (the same impulse, pinned foot) made by both optimizers in the same run, from
+LQR alone: wall and CPU seconds of each (the exact one's NLP build apart, since a chain builds it once), MuJoCo's
+cost and the verdict of each.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -19,7 +24,7 @@ from mjbalance.core.lqr import solve_lqr
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
-from mjbalance.synthesis.optimize import OptimizeConfig, evaluate_gains, optimize_gains, push_cases
+from mjbalance.synthesis.optimize import OptimizeConfig, OptimizeResult, evaluate_gains, optimize_gains, push_cases
 
 BENCH_IMPULSE = 8.0
 """N.s at the head: below every model's LQR max on the contact foot, so the entry is a typical balanced one."""
@@ -34,8 +39,39 @@ def _gradient_sets(bm, cfg: OptimizeConfig) -> np.ndarray:
     return ks
 
 
-def bench_optimize(foot: str = "contact", nthread: int = 2, models: tuple[str, ...] = C.MODEL_NAMES) -> dict:
-    """Per model: entry wall time, evaluations, and the batched gradient's speed-up over one simulation at a time."""
+def _entry(r: OptimizeResult, seconds: float, cpu: float) -> dict:
+    return {"seconds": round(seconds, 2), "cpu_seconds": round(cpu, 2), "cost": r.cost, "lqr_cost": r.lqr_cost,
+            "all_balanced": r.all_balanced, "iterations": r.iterations, "status": r.status}  # fmt: skip
+
+
+def bench_exact_vs_slsqp(model: str = "four_link", foot: str = "pinned", nthread: int = 2,
+                         horizon_s: float | None = None) -> dict:  # fmt: skip
+    """One entry of ``model`` by the SLSQP optimizer and by the exact one (LQR start), timed in one run."""
+    from mjbalance.synthesis.exact import ExactConfig, ExactNlp, optimize_exact
+
+    bm = load_model(model, foot=foot)
+    push = Push("impulse", BENCH_IMPULSE, 1, "head")
+    cfg = OptimizeConfig(nthread=nthread, horizon_s=horizon_s or OptimizeConfig().horizon_s)
+    t, c = time.perf_counter(), time.process_time()
+    old = optimize_gains(bm, push, config=cfg)
+    slsqp = _entry(old, time.perf_counter() - t, time.process_time() - c)
+    exact = ExactConfig(starts=("lqr",))
+    xcfg = replace(cfg, optimizer="exact")
+    t, c = time.perf_counter(), time.process_time()
+    ExactNlp(bm, push, xcfg, exact).problem(False)
+    build_s, build_cpu = time.perf_counter() - t, time.process_time() - c
+    t, c = time.perf_counter(), time.process_time()
+    new = optimize_exact(bm, push, config=xcfg, exact=exact)
+    row = _entry(new, time.perf_counter() - t, time.process_time() - c)
+    row.update(build_s=round(build_s, 2), build_cpu_s=round(build_cpu, 2), optimized=new.optimized)
+    return {"model": model, "foot": foot, "push": push.text(), "horizon_s": cfg.horizon_s, "slsqp": slsqp,
+            "exact": row, "exact_to_slsqp_seconds": round(row["seconds"] / max(slsqp["seconds"], 1e-9), 3)}  # fmt: skip
+
+
+def bench_optimize(foot: str = "contact", nthread: int = 2, models: tuple[str, ...] = C.MODEL_NAMES,
+                   exact_model: str | None = "four_link") -> dict:  # fmt: skip
+    """Per model: entry wall time, evaluations, and the batched gradient's speed-up over one simulation at a time;
+    with ``exact_model``, that model's entry by both optimizers (``bench_exact_vs_slsqp``)."""
     rows = []
     for name in models:
         bm = load_model(name, foot=foot)
@@ -66,4 +102,7 @@ def bench_optimize(foot: str = "contact", nthread: int = 2, models: tuple[str, .
             "gradient_batched_s": round(t_batched, 4), "gradient_one_at_a_time_s": round(t_serial, 4),
             "gradient_speedup": round(speedup, 2), "entry_one_at_a_time_estimate_s": round(est_serial, 2),
         })  # fmt: skip
-    return {"optimize": rows, "horizon_s": OptimizeConfig().horizon_s, "maxiter": OptimizeConfig().maxiter}
+    doc = {"optimize": rows, "horizon_s": OptimizeConfig().horizon_s, "maxiter": OptimizeConfig().maxiter}
+    if exact_model is not None:
+        doc["exact_vs_slsqp"] = bench_exact_vs_slsqp(exact_model, nthread=nthread)
+    return doc

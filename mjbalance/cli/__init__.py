@@ -29,6 +29,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "estimate",
     "compare",
     "limits",
+    "family",
     "detection",
     "jitter",
     "video",

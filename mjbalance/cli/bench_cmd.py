@@ -75,7 +75,13 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         from mjbalance.bench.optimize import bench_optimize
 
         result["optimize"] = bench_optimize()
-        text += "\noptimize: " + ", ".join(f"{k}: {v}" for k, v in result["optimize"].items())
+        text += "\noptimize: " + ", ".join(f"{k}: {v}" for k, v in result["optimize"].items() if k != "exact_vs_slsqp")
+        x = result["optimize"]["exact_vs_slsqp"]
+        text += (
+            f"\n{x['model']} {x['foot']} {x['push']} entry: exact {x['exact']['seconds']} s (build "
+            f"{x['exact']['build_s']} s, cost {x['exact']['cost']:.4g}), slsqp {x['slsqp']['seconds']} s "
+            f"(cost {x['slsqp']['cost']:.4g})"
+        )
     if args.online:
         from mjbalance.bench.online import bench_online
 
