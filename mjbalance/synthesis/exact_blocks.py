@@ -96,7 +96,7 @@ def _block_hessian(lagrangian: ca.SX, v: ca.SX, inputs: list[ca.SX]) -> tuple[ca
     h = ca.triu(ca.hessian(lagrangian, v)[0])
     sp = h.sparsity()
     rows, cols = np.array(sp.row()), np.array(sp.get_col())
-    vals = ca.vertcat(*h.nonzeros()) if h.nnz() else ca.SX(0, 1)
+    vals = h.nz[:] if h.nnz() else ca.SX(0, 1)
     return ca.Function("block_hessian", inputs, [vals]), rows, cols
 
 
@@ -195,7 +195,7 @@ def constraint_jacobian(chain: Any, site: str, scale: np.ndarray, sharpness: int
     jac = ca.jacobian(ca.vertcat(-x_next, -stale_next, ca.vec(res)), v)
     sp = jac.sparsity()
     j_rows, j_cols = np.array(sp.row()), np.array(sp.get_col())
-    block = ca.Function("block_jacobian", [v, xd, f], [ca.vertcat(*jac.nonzeros())])
+    block = ca.Function("block_jacobian", [v, xd, f], [jac.nz[:]])
     per = np.arange(M)
     case, t = per // N, per % N
     node = case * (N + 1) + t
@@ -237,7 +237,7 @@ def constraint_jacobian(chain: Any, site: str, scale: np.ndarray, sharpness: int
     rv_in = ca.vertcat(qs, ca.vec(z), s, rv)
     r_jac = ca.jacobian(ca.vertcat(*outs), rv_in)
     r_sp = r_jac.sparsity()
-    r_block = ca.Function("rest_jacobian", [rv_in, xd, fe], [ca.vertcat(*r_jac.nonzeros())])
+    r_block = ca.Function("rest_jacobian", [rv_in, xd, fe], [r_jac.nz[:]])
     r_index = np.concatenate([index["qs"] + np.arange(n), index["z"] + np.arange(nz_), [index["s"]],
                               index["r"] + np.arange(rv.shape[0])])  # fmt: skip
     r_rows = g_offsets["equilibrium"] + np.array(r_sp.row())  # equilibrium, stability and trace rows follow

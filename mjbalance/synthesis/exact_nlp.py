@@ -115,7 +115,8 @@ class _Structure:
 
 def _build(chain: Any, site: str, n_cases: int, n_periods: int, scale: np.ndarray, ex: ExactConfig,
            stable: bool, block_hessian: bool = True) -> _Structure:  # fmt: skip
-    """The NLP (MX over the mapped SX period, so building stays fast for thousands of periods) and its solver."""
+    """The NLP (MX over the mapped SX period, so building stays fast for thousands of periods) and its solver; with
+    ``block_hessian`` its Hessian and Jacobian from per-period blocks (``exact_blocks``), else CasADi's own."""
     n, N, k = chain.n, n_periods, chain.substeps
     M = n_cases * N
     Z = ca.MX.sym("z", n, 2 * n)
