@@ -81,6 +81,31 @@ def test_period_step_matches_five_mj_steps(name: str) -> None:
         x, q_stale = np.array(x_next).ravel(), np.array(stale_next).ravel()
 
 
+@pytest.mark.parametrize("foot", ["pinned", "contact"])
+def test_packed_rollout_satisfies_the_nlp_dynamics(foot: str) -> None:
+    """A rollout of the forward period step (held to mj_step above) under the LQR and a push, packed as an NLP
+    point, satisfies the NLP's multiple-shooting and equations-of-motion rows: the velocity-increment variables and
+    the push moment's posture q_k - h qd_k reproduce the simulator's step. A trajectory with one torque changed
+    does not."""
+    bm = load_model("two_link", foot=foot)
+    nlp = BoundNlp(bm, "constant", "head", 1, BoundNlpConfig(horizon_s=0.5))
+    gains = solve_lqr(load_model("two_link", foot="pinned")).gains
+    states, torques = nlp.rollout(gains, 20.0)
+    groups = nlp.constraint_groups(nlp.pack(20.0, states, torques))
+    assert set(groups) == {"dynamics", "eom", "ranges", "hold", "size"} | ({"foot"} if foot == "contact" else set())
+    for name in ("dynamics", "eom", "size"):
+        assert np.abs(groups[name][0]).max() < 1e-9, name
+    q = states[:, : nlp.n]
+    assert np.all(q > nlp.chain.joint_range_rad[:, 0]) and np.all(q < nlp.chain.joint_range_rad[:, 1])
+    values, lower, upper = groups["ranges"]
+    assert np.all(values >= lower) and np.all(values <= upper)  # the substeps of a rollout inside the range
+    bad = torques.copy()
+    bad[10, 0] += 5.0
+    assert np.abs(nlp.constraint_groups(nlp.pack(20.0, states, bad))["dynamics"][0]).max() > 1e-4
+    with pytest.raises(MjBalanceError, match="a start needs states"):
+        nlp.pack(20.0, states[:-1], torques)
+
+
 @pytest.mark.parametrize("name", ["two_link", "four_link"])
 def test_hold_torques_hold_in_mujoco(name: str) -> None:
     """The final posture's holding torques under a constant push give zero acceleration in mj_forward."""

@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         doc = bench_bounds()
         text = ", ".join(
             f"{m}: {r['seconds']:.1f} s (CPU {r['cpu_seconds']:.1f} s, {r['iterations']} iterations, "
-            f"build {r['build_s']:.1f} s)"
+            f"build {r['build_s']:.1f} s, CPU {r.get('build_cpu_s', float('nan')):.1f} s)"
             for m, r in doc["models"].items()
         )
         return doc, text

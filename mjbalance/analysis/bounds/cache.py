@@ -168,8 +168,9 @@ def compute_rows(
         keys[r] = cache_key(bm, r.kind, r.site, r.direction, nlp_config)
     have = read_entries(cache_path)
     out = {r: have[k] for r, k in keys.items() if k in have and not refresh}
-    # head rows first (Table 1 reads them), then the smaller models (faster solves) first
-    todo = sorted((r for r in rows if r not in out), key=lambda r: (r.site != "head", C.MODEL_NAMES.index(r.model)))
+    # pinned before contact, head rows (Table 1 reads them) before chest rows, the smaller models (faster) first
+    todo = sorted((r for r in rows if r not in out),
+                  key=lambda r: (r.foot != "pinned", r.site != "head", C.MODEL_NAMES.index(r.model)))  # fmt: skip
     bounds_dir = bounds_dir_for(cache_path)
 
     def done(r: RowKey, entry: dict[str, Any] | None, err: str | None) -> None:

@@ -1,11 +1,12 @@
 """The largest recoverable push as a sparse multiple-shooting NLP with exact derivatives (CasADi), solved by IPOPT.
 
 Decision variables: the state x_k = (q, qd) at every control period k = 0..N (0.01 s apart), the torque of every
-period (scaled by the limit), the stale posture the simulator's push moment uses in every period (``chain``), and
-the push size s (N.s for an impulse, N for a constant push). Constraints: x_0 upright at rest; x_{k+1} = the
-chain's period step (five 2 ms substeps, exactly ``core.sim``'s physics and push); |tau| <= (1 - torque_reserve)
-tau_max; every joint inside its range shrunk by ``range_reserve_rad`` at every substep; at the horizon zero velocity
-in a posture whose static holding torques (under the push, for a constant one) are within the torque bound. With the
+period (scaled by the limit), the velocity increment h qdd of every 2 ms substep, and the push size s (N.s for an
+impulse, N for a constant push). Constraints: x_0 upright at rest; x_{k+1} = the chain's period step (five
+substeps of semi-implicit Euler, exactly ``core.sim``'s physics and push: ``chain``); at every substep the equations
+of motion M qdd + h = tau + push (inverse dynamics, in torque fractions); |tau| <= (1 - torque_reserve) tau_max;
+every joint inside its range shrunk by ``range_reserve_rad`` at every substep; at the horizon zero velocity in a
+posture whose static holding torques (under the push, for a constant one) are within the torque bound. With the
 contact foot (the foot held still as the base) also the ground wrench's centre of pressure on the sole with
 ``cop_margin_m`` to spare and the ground force inside the friction cone of ``mu - friction_margin``, at every substep
 and in the final posture. Objective: maximize s, with a tiny torque regularizer.
@@ -14,18 +15,14 @@ A solution is a recovery *found*: a lower estimate of what physics allows (exact
 independent of any controller (the starts are the zero trajectory and the LQR's rollout, never a tuned
 controller). ``certificate`` replays one in MuJoCo.
 
-Formulation notes. Each substep's acceleration is a variable with the inverse-dynamics equation M qdd + h = tau +
-push as a constraint (no symbolic solve of M, so the exact Hessian stays small); the push size is copied per period
-and chained by equalities so the KKT matrix stays banded (one size variable in every period made MUMPS fill in);
-one solver is built per model, site, horizon and margins (kind and direction enter as the parameter p, reserves as
-bounds). Measured 18 Dec 2026 on a shared, heavily loaded 2-CPU machine (CPU seconds of the IPOPT solve, one core):
-one_link 0.3 s, two_link 2.0-2.3 s (31-49 iterations), three_link 131 s (681 iterations; slow convergence, see the
-report), building the solver 1 s (one_link) to 10 s of CPU (two_link). Pinned head bounds (full limits / 5 % torque
-and 0.02 rad reserve, replayed under TVLQR): two_link impulse +x 20.58 / 19.78 N.s, -x 15.93 / 15.15 N.s, constant
-+x 83.69 / 78.58 N, -x 45.88 / 43.57 N; horizon 3 / 4.5 / 6 s: 20.57962 / 20.57959 / 20.57959 N.s. Contact foot
-(5 mm CoP margin, mu - 0.05), two_link head +x: impulse 17.96 / 17.62 N.s (replayed), constant 63.48 / 61.40 N (its
-replay left the hip range: not certified). one_link equals the exact bound within 0.05 % (pinned and a CoP-limited
-contact foot).
+Formulation notes. Inverse dynamics keeps every expression small (no symbolic solve of M), so the exact Hessian
+is cheap. The substep unknowns are velocity increments h qdd (rad/s, the scale of the velocities), not the
+accelerations (hundreds of rad/s^2, entering the states through h and h^2): with the accelerations IPOPT's
+adaptive barrier often collapsed far from the optimum and crawled for hundreds of iterations. The push moment's
+posture (the simulator's positions at the start of the last substep before the period) is q_k - h qd_k, a linear
+function of the node state, so it needs no variables. The push size is copied per period and chained by equalities
+so the KKT matrix stays banded (one size variable in every period made MUMPS fill in). One solver is built per
+model, site, horizon and margins (kind and direction enter as the parameter p, reserves as bounds).
 """
 
 from __future__ import annotations
@@ -51,7 +48,16 @@ KINDS: tuple[str, ...] = ("impulse", "constant")
 UNITS: dict[str, str] = {"impulse": "N.s", "constant": "N"}
 STARTS: tuple[str, ...] = ("zero", "lqr")
 SYM = ca.SX
-_SOLVERS: dict[tuple, tuple[ca.Function, list[int]]] = {}
+_SOLVERS: dict[tuple, tuple[ca.Function, dict[str, int]]] = {}
+SOLVER_OPTIONS: tuple[tuple[str, Any], ...] = (
+    ("linear_solver", "mumps"),
+    ("hessian_approximation", "exact"),
+    ("mu_strategy", "adaptive"),
+    ("mumps_mem_percent", 20),
+)
+"""IPOPT's options for the bound NLP: exact Hessian, MUMPS, the adaptive barrier update, and MUMPS's work space
+20 % above its estimate (IPOPT's default of 1000 % made every factorization's allocation cost a tenth of the
+solve in system time; MUMPS asks for more when it needs it)."""
 
 
 @dataclass(frozen=True)
@@ -71,7 +77,8 @@ class BoundNlpConfig:
         max_iter, tol: IPOPT's iteration limit and tolerance.
         feasibility_tol: largest constraint violation a solution may keep (scaled units: rad, rad/s, torque
             fractions).
-        ipopt_options: extra IPOPT options as (name, value) pairs (e.g. ``("mu_strategy", "monotone")``).
+        ipopt_options: IPOPT's options as (name, value) pairs (``SOLVER_OPTIONS`` by default; IPOPT's own
+            defaults for any option not named).
     """
 
     horizon_s: float = 3.0
@@ -84,7 +91,7 @@ class BoundNlpConfig:
     max_iter: int = 3000
     tol: float = 1e-8
     feasibility_tol: float = 1e-6
-    ipopt_options: tuple[tuple[str, Any], ...] = ()
+    ipopt_options: tuple[tuple[str, Any], ...] = SOLVER_OPTIONS
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.horizon_s) and self.horizon_s > 0):
@@ -191,79 +198,72 @@ class BoundNlp:
         r_hi = np.minimum(cfg.range_reserve_rad, 0.5 * ch.joint_range_rad[:, 1])
         lo, hi = ch.joint_range_rad[:, 0] + r_lo, ch.joint_range_rad[:, 1] - r_hi
         tmax = 1.0 - cfg.torque_reserve
-        k_sub = ch.substeps
         sizes = self._g_sizes
-        n_inner = sizes[3] // n
-        lbg = [np.zeros(sizes[0]), np.zeros(sizes[1]), np.zeros(sizes[2]), np.tile(lo, n_inner), np.full(n, -tmax)]
-        ubg = [np.zeros(sizes[0]), np.zeros(sizes[1]), np.zeros(sizes[2]), np.tile(hi, n_inner), np.full(n, tmax)]
-        if self.contact:
-            rows = sizes[5] + sizes[6]
-            lbg.append(np.zeros(rows))
-            ubg.append(np.full(rows, np.inf))
-        lbg.append(np.zeros(sizes[-1]))  # the push size's copies are equal
-        ubg.append(np.zeros(sizes[-1]))
-        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        n_inner = sizes["ranges"] // n
+        bounds: dict[str, tuple[float | np.ndarray, float | np.ndarray]] = {
+            "dynamics": (0.0, 0.0),
+            "eom": (0.0, 0.0),
+            "ranges": (np.tile(lo, n_inner), np.tile(hi, n_inner)),
+            "hold": (-tmax, tmax),
+            "foot": (0.0, np.inf),
+            "size": (0.0, 0.0),
+        }
+        self.lbg = np.concatenate([np.broadcast_to(bounds[g][0], (m,)) for g, m in sizes.items()])
+        self.ubg = np.concatenate([np.broadcast_to(bounds[g][1], (m,)) for g, m in sizes.items()])
         inf = np.inf
         xlb = np.tile(np.concatenate([lo, np.full(n, -inf)]), (N + 1, 1)).T
         xub = np.tile(np.concatenate([hi, np.full(n, inf)]), (N + 1, 1)).T
         xlb[:, 0] = xub[:, 0] = 0.0  # upright at rest
         xlb[n:, N] = xub[n:, N] = 0.0  # at rest at the horizon
-        qslb, qsub_ = np.full((n, N), -inf), np.full((n, N), inf)
-        qslb[:, 0] = qsub_[:, 0] = 0.0  # the first period's moment uses the initial posture
-        na = n * k_sub * N
-        self.lbx = np.concatenate(
-            [np.zeros(N), xlb.ravel("F"), np.full(n * N, -tmax), qslb.ravel("F"), np.full(na, -inf)]
-        )
-        self.ubx = np.concatenate(
-            [np.full(N, inf), xub.ravel("F"), np.full(n * N, tmax), qsub_.ravel("F"), np.full(na, inf)]
-        )
+        nv = n * ch.substeps * N
+        self.lbx = np.concatenate([np.zeros(N), xlb.ravel("F"), np.full(n * N, -tmax), np.full(nv, -inf)])
+        self.ubx = np.concatenate([np.full(N, inf), xub.ravel("F"), np.full(n * N, tmax), np.full(nv, inf)])
 
-    def _structure(self) -> tuple[ca.Function, list[int]]:
+    def _structure(self) -> tuple[ca.Function, dict[str, int]]:
         """The NLP's expressions and its IPOPT solver; the push profile per unit size is the parameter p (N,)."""
         ch, cfg, n, N = self.chain, self.config, self.n, self.N
-        tau_max = ch.torque_limit_nm
+        tau_max, h, k_sub = ch.torque_limit_nm, ch.timestep_s, ch.substeps
         S = SYM.sym("s", N)  # the push size, one copy per period chained by equalities: keeps the KKT banded
         X = SYM.sym("X", 2 * n, N + 1)
         U = SYM.sym("U", n, N)  # torque / tau_max
-        QS = SYM.sym("QS", n, N)  # the posture the push moment of each period uses
-        k_sub = ch.substeps
-        A = SYM.sym("A", n, k_sub * N)  # the acceleration of every substep (rad/s^2)
+        # each substep's velocity increment h qdd (rad/s, the scale of the velocities; the accelerations themselves,
+        # hundreds of rad/s^2 entering the states as h qdd and h^2 qdd, made IPOPT crawl: 681 iterations on
+        # three_link against 71)
+        V = SYM.sym("V", n, k_sub * N)
         P = SYM.sym("p", N)  # the push force per unit size in every period (N per N.s or N)
-        w = ca.vertcat(S, ca.vec(X), ca.vec(U), ca.vec(QS), ca.vec(A))
+        w = ca.vertcat(S, ca.vec(X), ca.vec(U), ca.vec(V))
         force = (S * P).T
         tau = ca.DM(np.diag(tau_max)) @ U
+        # the posture the push moment of period k uses: q at the start of the last substep before it, which is
+        # q_k - h qd_k under semi-implicit Euler (and q_0 for the first period, which starts at rest)
+        q_stale = X[:n, :N] - h * X[n:, :N]
         period = ch.period_residual_function(self.site, wrench=self.contact)
-        outs = period.map(N)(X[:, :N], tau, A, force, QS)
-        x_next, q_sub, stale_next = outs[0], outs[1], outs[2]
-        g = [
-            X[:, 1:] - x_next,  # dynamics (multiple shooting)
-            QS[:, 1:] - stale_next[:, : N - 1],  # the push moment's posture
-            ca.DM(np.diag(1 / tau_max)) @ outs[3],  # equations of motion at every substep (torque fractions)
-            q_sub[:, [j for j in range(k_sub * N) if j % k_sub != k_sub - 1]],  # ranges between nodes
-        ]
+        outs = period.map(N)(X[:, :N], tau, V / h, force, q_stale)
+        x_next, q_sub = outs[0], outs[1]
+        groups: dict[str, ca.SX] = {
+            "dynamics": X[:, 1:] - x_next,  # multiple shooting
+            "eom": ca.DM(np.diag(1 / tau_max)) @ outs[3],  # equations of motion at every substep (torque fractions)
+            "ranges": q_sub[:, [j for j in range(k_sub * N) if j % k_sub != k_sub - 1]],  # ranges between nodes
+        }
         q_end = X[:n, N]
         f_end = force[N - 1]  # zero for an impulse, the push for a constant one
-        g.append(ch.hold_torques(q_end, self.site, f_end) / tau_max)
+        groups["hold"] = ch.hold_torques(q_end, self.site, f_end) / tau_max
         if self.contact:
-            g.append(self._foot_rows(outs[4]))
             static = ch.ground_wrench(q_end, np.zeros(n), np.zeros(n), self.site, f_end, q_end)
-            g.append(self._foot_rows(static))
-        g = [ca.vec(e) for e in g]
-        g.append(S[1:] - S[:-1])
+            groups["foot"] = ca.horzcat(self._foot_rows(outs[4]), self._foot_rows(static))
+        groups["size"] = S[1:] - S[:-1]
+        g = {k: ca.vec(e) for k, e in groups.items()}
         objective = -S[0] + cfg.torque_weight * ca.sumsqr(U)
-        nlp = {"x": w, "p": P, "f": objective, "g": ca.vertcat(*g)}
+        nlp = {"x": w, "p": P, "f": objective, "g": ca.vertcat(*g.values())}
         opts = {
             "print_time": False,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
-            "ipopt.linear_solver": "mumps",
-            "ipopt.hessian_approximation": "exact",
             "ipopt.max_iter": cfg.max_iter,
             "ipopt.tol": cfg.tol,
-            "ipopt.mu_strategy": "adaptive",
             **{"ipopt." + k: v for k, v in cfg.ipopt_options},
         }
-        return ca.nlpsol("bound", "ipopt", nlp, opts), [e.shape[0] for e in g]
+        return ca.nlpsol("bound", "ipopt", nlp, opts), {k: e.shape[0] for k, e in g.items()}
 
     def _foot_rows(self, wrench: ca.SX) -> ca.SX:
         """CoP on the sole and force in the friction cone as rows >= 0, scaled by the body weight (3, m) -> (4, m)."""
@@ -278,21 +278,36 @@ class BoundNlp:
             raise MjBalanceError("the CoP or friction margin leaves no support: reduce cop_margin_m/friction_margin")
         return ca.vertcat(-moment + heel * fz, toe * fz + moment, mu * fz - fx, mu * fz + fx) / weight
 
-    def _pack(self, size: float, states: np.ndarray, torques: np.ndarray) -> np.ndarray:
-        """A start vector from a trajectory (states (N+1, 2n), torques N m (N, n))."""
-        qs = np.zeros((self.n, self.N))
-        acc = np.zeros((self.n, self.chain.substeps * self.N))
-        q_stale = np.zeros(self.n)
-        k_sub = self.chain.substeps
-        for k in range(self.N):  # the stale postures and accelerations the trajectory implies
-            qs[:, k] = q_stale
-            _, _, st, qdd = self._period(states[k], torques[k], size * self.unit_force[k], q_stale)
-            q_stale = np.array(st).ravel()
-            acc[:, k * k_sub : (k + 1) * k_sub] = np.array(qdd)
+    def pack(self, size: float, states: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        """The NLP's variable vector of a trajectory: a start for ``solve_from``.
+
+        Args:
+            size: the push size (N.s or N).
+            states: (N+1, 2n) the state at every control period (rad, rad/s).
+            torques: (N, n) the torque of every period (N m).
+        """
+        n, N, k_sub = self.n, self.N, self.chain.substeps
+        if states.shape != (N + 1, 2 * n) or torques.shape != (N, n):
+            raise MjBalanceError(f"a start needs states ({N + 1}, {2 * n}) and torques ({N}, {n}), got "
+                                 f"{states.shape} and {torques.shape}")  # fmt: skip
+        dv = np.zeros((n, k_sub * N))
+        h = self.chain.timestep_s
+        for k in range(N):  # the velocity increments the trajectory implies
+            q_stale = states[k, :n] - h * states[k, n:]
+            qdd = self._period(states[k], torques[k], size * self.unit_force[k], q_stale)[3]
+            dv[:, k * k_sub : (k + 1) * k_sub] = h * np.array(qdd)
         u = torques / self.chain.torque_limit_nm
-        return np.concatenate(
-            [np.full(self.N, size), states.T.ravel("F"), u.T.ravel("F"), qs.ravel("F"), acc.ravel("F")]
-        )
+        return np.concatenate([np.full(N, size), states.T.ravel("F"), u.T.ravel("F"), dv.ravel("F")])
+
+    def constraint_groups(self, w: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The constraint values at ``w`` by group (``dynamics``, ``eom``, ``ranges``, ``hold``, [``foot``,]
+        ``size``), each with its lower and upper bound: {group: (values, lower, upper)}."""
+        g = np.array(self.solver.get_function("nlp_g")(w, self.unit_force)).ravel()
+        out, i = {}, 0
+        for name, m in self._g_sizes.items():
+            out[name] = (g[i : i + m], self.lbg[i : i + m], self.ubg[i : i + m])
+            i += m
+        return out
 
     def _unpack(self, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         n, N = self.n, self.N
@@ -331,7 +346,7 @@ class BoundNlp:
                 break
             best = (size, xs, us)
             size *= 1.5
-        return self._pack(*best)
+        return self.pack(*best)
 
     def zero_start(self) -> np.ndarray:
         return np.zeros(self.lbx.shape)
@@ -409,14 +424,16 @@ def solve_bound(bm: BalanceModel, kind: str, site: str = "head", direction: int 
     return BoundNlp(bm, kind, site, direction, config).solve()
 
 
-def bench_bound_solve(model_name: str, kind: str = "impulse", foot: str = "pinned") -> dict[str, float]:
+def bench_bound_solve(model_name: str, kind: str = "impulse", foot: str = "pinned") -> dict[str, Any]:
     """Time one solve (zero start, full limits, head push toward +x; IPOPT and MUMPS run on one core unless the
     BLAS is told otherwise, so set ``OMP_NUM_THREADS=1``): seconds (wall, solve only), cpu_seconds (this process's
-    CPU time, the honest figure on a shared machine), build seconds, iterations, size."""
+    CPU time of the solve, the honest figure on a shared machine), build_s and build_cpu_s (expressions,
+    derivatives and IPOPT set-up), iterations, size, status."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     nlp = BoundNlp(load_model(model_name, foot=foot), kind, "head", 1, replace(BoundNlpConfig(), starts=("zero",)))
-    build = time.perf_counter() - t0
+    build, build_cpu = time.perf_counter() - t0, time.process_time() - c0
     run = nlp.solve_from(nlp.zero_start())
     keys = ("iterations", "size", "status")
-    return {"seconds": run["solve_s"], "cpu_seconds": run["cpu_s"], "build_s": build, **{k: run[k] for k in keys}}
+    return {"seconds": run["solve_s"], "cpu_seconds": run["cpu_s"], "build_s": build, "build_cpu_s": build_cpu,
+            **{k: run[k] for k in keys}}  # fmt: skip

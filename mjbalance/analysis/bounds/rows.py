@@ -46,15 +46,33 @@ from mjbalance.errors import MjBalanceError
 
 METHOD = "nlp"
 """The ``Bound.method`` of an NLP row."""
-METHOD_VERSION = 1
-"""Bumped when the row's recipe changes (it enters the cache key)."""
-ROW_NLP = BoundNlpConfig(horizon_s=3.0, torque_weight=1e-6, cop_margin_m=0.005, friction_margin=0.05,
-                         starts=("zero", "lqr"), max_iter=3000, tol=1e-8, feasibility_tol=1e-6)  # fmt: skip
-"""The shipped rows' NLP: 3 s horizon, zero and LQR starts, full limits (spelled out: the shipped rows keep these
-settings, and their cache keys, whatever the defaults become)."""
+METHOD_VERSION = 2
+"""Bumped when the row's recipe changes (it enters the cache key). 2: the NLP's substep accelerations as velocity
+increments, the push moment's posture from the node state."""
+ROW_NLP = BoundNlpConfig(
+    horizon_s=3.0,
+    torque_reserve=0.0,
+    range_reserve_rad=0.0,
+    torque_weight=1e-6,
+    cop_margin_m=0.005,
+    friction_margin=0.05,
+    starts=("zero", "lqr"),
+    max_iter=3000,
+    tol=1e-8,
+    feasibility_tol=1e-6,
+    ipopt_options=(
+        ("linear_solver", "mumps"),
+        ("hessian_approximation", "exact"),
+        ("mu_strategy", "adaptive"),
+        ("mumps_mem_percent", 20),
+    ),
+)
+"""The shipped rows' NLP, every setting spelled out (the rows keep these settings, and their cache keys, whatever
+the defaults become): 3 s horizon, zero and LQR starts, full limits (``compute_row`` sets the reserves)."""
 ROW_CERT = CertificateConfig(torque_reserve=0.05, range_reserve_rad=0.02, settle_s=2.0, rest_window_s=1.0,
-                             state_weight=1.0)  # fmt: skip
-"""The shipped rows' reserve (5 % of torque, 0.02 rad of range) and replay (2 s more, at rest over the last 1 s)."""
+                             state_weight=1.0, torque_weight=C.TORQUE_COST_WEIGHT)  # fmt: skip
+"""The shipped rows' reserve (5 % of torque, 0.02 rad of range) and replay (2 s more, at rest over the last 1 s;
+the tracker's LQR weights), every setting spelled out."""
 RESERVE_LADDER: tuple[CertificateConfig, ...] = (ROW_CERT, replace(ROW_CERT, torque_reserve=0.10,
                                                                     range_reserve_rad=0.05))  # fmt: skip
 """The reserves tried in turn until the replay keeps balance (the tracker needs more room on some rows)."""
@@ -80,13 +98,9 @@ class RowKey:
 
 
 def config_key(nlp_config: BoundNlpConfig = ROW_NLP, cert_config: CertificateConfig = ROW_CERT) -> str:
-    """A short hash of everything that decides a row's numbers besides the model and MuJoCo. Settings left empty
-    (an empty tuple of extra solver options) are left out, so that adding such a setting keeps the keys."""
-
-    def settings(cfg: Any) -> dict[str, Any]:
-        return {k: v for k, v in asdict(cfg).items() if v != ()}
-
-    doc = {"method": METHOD, "version": METHOD_VERSION, "nlp": settings(nlp_config), "cert": settings(cert_config)}
+    """A short hash of everything that decides a row's numbers besides the model and MuJoCo: the recipe's version
+    and every NLP and certificate setting."""
+    doc = {"method": METHOD, "version": METHOD_VERSION, "nlp": asdict(nlp_config), "cert": asdict(cert_config)}
     return hashlib.sha1(json.dumps(doc, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 
@@ -208,7 +222,7 @@ def compute_row(key: RowKey, nlp_config: BoundNlpConfig = ROW_NLP, cert_config: 
                 controller: bool = True) -> dict[str, Any]:  # fmt: skip
     """The row's cache entry (``Bound`` fields, JSON-ready); writes its certificate npz into ``bounds_dir`` (None:
     not written)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     bm = load_model(key.model, foot=key.foot)
     full_cfg = replace(nlp_config, torque_reserve=0.0, range_reserve_rad=0.0)
     nlp = BoundNlp(bm, key.kind, key.site, key.direction, full_cfg)
@@ -226,7 +240,7 @@ def compute_row(key: RowKey, nlp_config: BoundNlpConfig = ROW_NLP, cert_config: 
     if controller:
         rollout = controller_start(nlp, table_path)
         if rollout is not None:
-            run = nlp.solve_from(nlp._pack(*rollout))
+            run = nlp.solve_from(nlp.pack(*rollout))
             per_start["controller"] = {**_run_summary(run), "start_size": rollout[0]}
             if run["converged"] and run["violation"] <= tol:
                 ok["controller"] = run
@@ -252,6 +266,7 @@ def compute_row(key: RowKey, nlp_config: BoundNlpConfig = ROW_NLP, cert_config: 
         "per_start": per_start,
         "certified_solve": {k: getattr(rres, k) for k in ("status", "iterations", "solve_s", "violation")},
         "row_s": time.perf_counter() - t0,
+        "row_cpu_s": time.process_time() - c0,
         "config_key": config_key(nlp_config, cert_config),
     }
     if bounds_dir is not None:
