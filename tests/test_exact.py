@@ -154,28 +154,3 @@ def test_family_reach_one_link_impulse_stays_below_the_exact_bound(model_cache):
     assert row["verified_size"] is not None and 0 < row["verified_size"] <= doc["bound"]
     assert doc["best_of_bound"] == pytest.approx(row["verified_size"] / doc["bound"])
     assert doc["fit"] is None  # one_link's bound is exact: no certificate to fit
-
-
-@pytest.mark.parametrize("name,stable", [("two_link", False), ("three_link", True)])
-def test_block_derivatives_equal_casadis_own(model_cache, name, stable):
-    """The Lagrangian Hessian and constraint Jacobian assembled from per-period blocks equal CasADi's own
-    derivatives of the same NLP, value and pattern, at a random point (2 cases, 4 periods)."""
-    from mjbalance.synthesis.exact_blocks import chain_of
-    from mjbalance.synthesis.exact_nlp import _build
-    from mjbalance.synthesis.optimize import gain_scale
-
-    bm = model_cache(name, "pinned")
-    args = (chain_of(bm), "head", 2, 4, gain_scale(bm), ExactConfig(), stable)
-    own, blocks = _build(*args, block_hessian=False), _build(*args, block_hessian=True)
-    rng = np.random.default_rng(1)
-    h_own, h_blk = own.solver.get_function("nlp_hess_l"), blocks.solver.get_function("nlp_hess_l")
-    w, p, lam_g = (rng.normal(size=h_own.size1_in(i)) for i in (0, 1, 3))
-    w *= 0.3
-    assert h_blk.sparsity_out(0) == h_own.sparsity_out(0)
-    h1, h0 = (np.array(ca.densify(h(w, p, 1.7, lam_g))) for h in (h_blk, h_own))
-    assert np.allclose(h1, h0, rtol=1e-10, atol=1e-10)
-    j_own, j_blk = own.solver.get_function("nlp_jac_g"), blocks.solver.get_function("nlp_jac_g")
-    assert j_blk.sparsity_out(1) == j_own.sparsity_out(1)
-    (g0, j0), (g1, j1) = j_own(w, p), j_blk(w, p)
-    assert np.array_equal(np.array(g0), np.array(g1))
-    assert np.allclose(np.array(ca.densify(j1)), np.array(ca.densify(j0)), rtol=1e-12, atol=1e-12)

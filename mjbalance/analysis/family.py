@@ -132,12 +132,7 @@ def family_reach(bm: BalanceModel, kind: str, site: str = "head", direction: int
 
     if kind not in PUSH_UNITS:
         raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(PUSH_UNITS)}")
-    cert = bound_trajectory(bm, kind, site, direction)
-    if cert is not None:  # the shipped certificate carries the bound it certifies
-        bound_size, certified = float(cert.bound), float(cert.certified)
-    else:
-        b = viability_bound(bm, kind, site, direction)
-        bound_size, certified = b.bound, b.details.get("certified")
+    bound = viability_bound(bm, kind, site, direction)
     cfg = OptimizeConfig(horizon_s=config.horizon_s)
     exact = ExactConfig()
     shipped = _shipped_frontier(bm, kind, site, direction)
@@ -152,7 +147,7 @@ def family_reach(bm: BalanceModel, kind: str, site: str = "head", direction: int
     rows: list[dict[str, Any]] = []
     for name, k0 in starts.items():
         t0, c0 = time.perf_counter(), time.process_time()
-        s0 = _feasible_size(bm, kind, site, direction, k0, bound_size, cfg)
+        s0 = _feasible_size(bm, kind, site, direction, k0, bound.bound, cfg)
         row: dict[str, Any] = {"start": name, "start_feasible_size": s0}
         if s0 <= 0:
             rows.append({**row, "status": "no size at which the start meets the constraints", "nlp_size": None,
@@ -162,8 +157,8 @@ def family_reach(bm: BalanceModel, kind: str, site: str = "head", direction: int
             run = ExactNlp(bm, Push(kind, s0, direction, site), cfg, exact).solve(k0, maximize=True)
             size = run["size"]
         else:
-            run = solve_continued(bm, Push(kind, bound_size, direction, site), k0, cfg, exact, config.max_solves)
-            size = bound_size * run["reached"]
+            run = solve_continued(bm, Push(kind, bound.bound, direction, site), k0, cfg, exact, config.max_solves)
+            size = bound.bound * run["reached"]
         gains = run["gains"]
         row.update(nlp_size=size, status=run["status"], converged=run["converged"], iterations=run["iterations"],
                    chain_radius=run["chain_radius"], continuation=run.get("continuation"),
@@ -175,9 +170,9 @@ def family_reach(bm: BalanceModel, kind: str, site: str = "head", direction: int
     best = max(verified) if verified else None
     return {
         "model": bm.name, "foot": bm.foot_variant, "kind": kind, "site": site, "direction": direction,
-        "unit": PUSH_UNITS[kind], "bound": bound_size, "certified": certified,
+        "unit": PUSH_UNITS[kind], "bound": bound.bound, "certified": bound.details.get("certified"),
         "shipped_frontier": None if shipped is None else shipped["size"],
-        "best_verified": best, "best_of_bound": None if best is None else best / bound_size,
+        "best_verified": best, "best_of_bound": None if best is None else best / bound.bound,
         "starts": rows, "fit": history, "config": asdict(config), "exact": exact.describe(),
         "period_s": C.CONTROL_PERIOD_S,
     }  # fmt: skip

@@ -21,15 +21,6 @@ from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import check_gains, push_schedule
 from mjbalance.errors import MjBalanceError
-from mjbalance.synthesis.exact_blocks import (
-    chain_of,
-    closed_period,
-    constraint_jacobian,
-    lagrangian_hessian,
-    linearization,
-    rest_function,
-    tril_count,
-)
 from mjbalance.synthesis.fit import smooth_clip
 from mjbalance.synthesis.optimize import OptimizeConfig, PushCases, gain_scale, push_cases
 
@@ -38,6 +29,7 @@ MAXIMIZE_COST_WEIGHT = 1e-3
 """When the push size is maximized, the weight of the paper's cost (over the start's) beside the size (over the
 start's): a tie-break among the gains that hold the largest push."""
 _STRUCTURES: dict[tuple, _Structure] = {}
+_CHAINS: dict[tuple[str, str, str], Any] = {}
 _STEPS: dict[tuple, ca.Function] = {}
 
 
@@ -103,6 +95,39 @@ class ExactConfig:
         return d
 
 
+def _tril_count(m: int) -> int:
+    return m * (m + 1) // 2
+
+
+def _tril(v: ca.SX, m: int) -> ca.SX:
+    """A lower-triangular (m, m) matrix from its entries row by row."""
+    r = ca.SX.zeros(m, m)
+    i = 0
+    for a in range(m):
+        for b in range(a + 1):
+            r[a, b] = v[i]
+            i += 1
+    return r
+
+
+def _chain(bm: BalanceModel) -> Any:
+    """The planar chain of ``bm`` (``analysis.bounds.chain``: the one generated copy of its dynamics), cached."""
+    from mjbalance.analysis.bounds.chain import build_chain
+
+    key = (bm.name, bm.foot_variant, bm.fingerprint)
+    if key not in _CHAINS:
+        _CHAINS[key] = build_chain(bm)
+    return _CHAINS[key]
+
+
+def _linearization(chain: Any, site: str) -> ca.Function:
+    """(x, tau, force) -> (A, B) of one period with the push moment at the current posture (as at rest)."""
+    n = chain.n
+    x, tau, f = ca.SX.sym("x", 2 * n), ca.SX.sym("tau", n), ca.SX.sym("f")
+    x_next = chain.period_function(site)(x, tau, f, x[:n])[0]
+    return ca.Function("lin", [x, tau, f], [ca.jacobian(x_next, x), ca.jacobian(x_next, tau)])
+
+
 @dataclass(eq=False)
 class _Structure:
     """The NLP's solver and functions for one chain, site, number of cases and periods, and ``ExactConfig``."""
@@ -113,10 +138,44 @@ class _Structure:
     sizes: dict[str, int]
 
 
+def _closed_period(chain: Any, site: str, scale: np.ndarray, sharpness: int) -> ca.Function:
+    """One closed-loop period in implicit form: (x, z, x_d, qdd_sub, force, q_stale) -> (x_next, q_stale_next,
+    residual / tau_max, stage cost), the torque -K (x - x_d) smoothly saturated and held over the substeps."""
+    n, k = chain.n, chain.substeps
+    x, z, xd = ca.SX.sym("x", 2 * n), ca.SX.sym("z", n, 2 * n), ca.SX.sym("xd", 2 * n)
+    acc, f, q_stale = ca.SX.sym("a", n, k), ca.SX.sym("f"), ca.SX.sym("qs", n)
+    tau_max = ca.DM(chain.torque_limit_nm)
+    e = x - xd
+    tau = smooth_clip(-(ca.DM(scale) * z) @ e, tau_max, sharpness)
+    x_next, _, stale_next, res = chain.period_residual_function(site)(x, tau, acc, f, q_stale)
+    stage = C.CONTROL_PERIOD_S * (ca.sumsqr(e) + C.TORQUE_COST_WEIGHT * ca.sumsqr(tau))
+    res = ca.DM(np.diag(1 / chain.torque_limit_nm)) @ res
+    return ca.Function("closed_period", [x, z, xd, acc, f, q_stale], [x_next, stale_next, res, stage])
+
+
+def _rest_function(chain: Any, site: str, scale: np.ndarray, ex: ExactConfig, stable: bool) -> ca.Function:
+    """(q*, z, x_d, f_end, r) -> (equilibrium rows, Lyapunov rows, trace row): the gains hold the chain at rest at
+    q*, and (``stable``) A_cl' R R' A_cl - r^2 R R' + I = 0 there, trace(R R') / ``lyapunov_trace_max``."""
+    n, m = chain.n, 2 * chain.n
+    qs, z, xd, f_end = ca.SX.sym("qs", n), ca.SX.sym("z", n, 2 * n), ca.SX.sym("xd", 2 * n), ca.SX.sym("f_end")
+    rv = ca.SX.sym("r", _tril_count(m) if stable else 0)
+    K = ca.DM(scale) * z
+    hold = chain.hold_torques(qs, site, f_end)
+    outs = [(hold + K[:, :n] @ (qs - xd[:n])) / ca.DM(chain.torque_limit_nm)]
+    if stable:
+        a_lin, b_lin = _linearization(chain, site)(ca.vertcat(qs, ca.DM.zeros(n)), hold, f_end)
+        a_cl = a_lin - b_lin @ K
+        R = _tril(rv, m)
+        P = R @ R.T
+        lyap = a_cl.T @ P @ a_cl - ex.nlp_radius**2 * P + ca.DM.eye(m)
+        outs += [ca.vertcat(*[lyap[a, b] for a in range(m) for b in range(a, m)]),
+                 ca.sumsqr(rv) / ex.lyapunov_trace_max]  # fmt: skip
+    return ca.Function("rest", [qs, z, xd, f_end, rv], outs)
+
+
 def _build(chain: Any, site: str, n_cases: int, n_periods: int, scale: np.ndarray, ex: ExactConfig,
-           stable: bool, block_hessian: bool = True) -> _Structure:  # fmt: skip
-    """The NLP (MX over the mapped SX period, so building stays fast for thousands of periods) and its solver; with
-    ``block_hessian`` its Hessian and Jacobian from per-period blocks (``exact_blocks``), else CasADi's own."""
+           stable: bool) -> _Structure:  # fmt: skip
+    """The NLP (MX over the mapped SX period, so building stays fast for thousands of periods) and its solver."""
     n, N, k = chain.n, n_periods, chain.substeps
     M = n_cases * N
     Z = ca.MX.sym("z", n, 2 * n)
@@ -125,7 +184,7 @@ def _build(chain: Any, site: str, n_cases: int, n_periods: int, scale: np.ndarra
     A = ca.MX.sym("A", n, k * M)
     qs = ca.MX.sym("qs", n)
     S = ca.MX.sym("s")  # the push size over the entry's (1, or a variable when maximized)
-    Rv = ca.MX.sym("r", tril_count(2 * n) if stable else 0)
+    Rv = ca.MX.sym("r", _tril_count(2 * n) if stable else 0)
     F = ca.MX.sym("F", M)
     xd = ca.MX.sym("xd", 2 * n)
     f_end = ca.MX.sym("f_end")
@@ -133,13 +192,12 @@ def _build(chain: Any, site: str, n_cases: int, n_periods: int, scale: np.ndarra
     starts = [c * (N + 1) + j for c in range(n_cases) for j in range(N)]
     nexts = [i + 1 for i in starts]
     finals = [c * (N + 1) + N for c in range(n_cases)]
-    x_next, stale_next, res, stage = closed_period(chain, site, scale, ex.sharpness).map(M)(
+    x_next, stale_next, res, stage = _closed_period(chain, site, scale, ex.sharpness).map(M)(
         X[:, starts], Z, xd, A, S * F.T, QS
     )
     stale_to = [c * N + j + 1 for c in range(n_cases) for j in range(N - 1)]
     stale_from = [c * N + j for c in range(n_cases) for j in range(N - 1)]
-    rest_fn = rest_function(chain, site, scale, stable, ex.nlp_radius, ex.lyapunov_trace_max)
-    rest = rest_fn.call([qs, Z, xd, S * f_end, Rv])
+    rest = _rest_function(chain, site, scale, ex, stable)(qs, Z, xd, S * f_end, Rv)
     groups = {
         "dynamics": ca.vec(X[:, nexts] - x_next),
         "stale": ca.vec(QS[:, stale_to] - stale_next[:, stale_from]),
@@ -164,23 +222,11 @@ def _build(chain: Any, site: str, n_cases: int, n_periods: int, scale: np.ndarra
         "ipopt.mu_strategy": "adaptive",
         **{"ipopt." + key: v for key, v in ex.ipopt_options},
     }
-    sizes = {name: int(e.shape[0]) for name, e in groups.items()}
-    sizes.update(z=Z.numel(), X=X.numel(), QS=QS.numel(), A=A.numel(), qs=n, s=1, r=int(Rv.shape[0]))
-    if block_hessian:
-        index, at = {}, 0
-        for name in ("z", "X", "QS", "A", "qs", "s", "r"):
-            index[name], at = at, at + sizes[name]
-        g_at, at = {}, 0
-        for name in groups:
-            g_at[name], at = at, at + sizes[name]
-        g_at["total"] = at
-        opts["hess_lag"] = lagrangian_hessian(chain, site, scale, ex.sharpness, n_cases, N, index, w.shape[0], g_at,
-                                              rest_fn, stable)  # fmt: skip
-        opts["jac_g"] = constraint_jacobian(chain, site, scale, ex.sharpness, n_cases, N, index, g_at, rest_fn, stable,
-                                            w, p, g)  # fmt: skip
     solver = ca.nlpsol("exact_gains", "ipopt", {"x": w, "p": p, "f": w_cost * cost - w_size * S, "g": g}, opts)
     objective = ca.Function("cost", [w, p], [cost])
     constraints = ca.Function("g", [w, p], [g])
+    sizes = {name: int(e.shape[0]) for name, e in groups.items()}
+    sizes.update(z=Z.numel(), X=X.numel(), QS=QS.numel(), A=A.numel(), qs=n, s=1, r=int(Rv.shape[0]))
     return _Structure(solver, objective, constraints, sizes)
 
 
@@ -192,7 +238,7 @@ class ExactNlp:
         config = config or OptimizeConfig()
         self.bm, self.push, self.config, self.exact = bm, push, config, exact
         self.cases = cases or push_cases(bm, push)
-        self.chain = chain_of(bm)
+        self.chain = _chain(bm)
         self.chain.site_link(push.location)  # a site off the chain raises here
         self.n, self.N = bm.n_joints, round(config.horizon_s / C.CONTROL_PERIOD_S)
         self.n_cases = len(self.cases.pushes)
@@ -303,7 +349,7 @@ class ExactNlp:
         """A - B K of the chain at rest at q*."""
         n, site = self.n, self.push.location
         hold = np.array(self.chain.hold_torques(q_star, site, self.f_end)).ravel()
-        a, b = linearization(self.chain, site)(np.concatenate([q_star, np.zeros(n)]), hold, self.f_end)
+        a, b = _linearization(self.chain, site)(np.concatenate([q_star, np.zeros(n)]), hold, self.f_end)
         return np.array(a) - np.array(b) @ np.asarray(gains, float)
 
     def radius(self, gains: np.ndarray) -> float:
@@ -469,7 +515,7 @@ def closed_loop_objective(bm: BalanceModel, push: Push, horizon_s: float, sharpn
     """K (n, 2n) -> the paper's cost of the five cases rolled out on the chain (single shooting, MX): with the
     smooth saturation of ``sharpness``, or the hard clip for None (the simulator's torque; not differentiable)."""
     cases = cases or push_cases(bm, push)
-    chain = chain_of(bm)
+    chain = _chain(bm)
     n, N = bm.n_joints, round(horizon_s / C.CONTROL_PERIOD_S)
     force, _, _ = push_schedule(bm, list(cases.pushes), N)
     period = chain.period_function(push.location)
