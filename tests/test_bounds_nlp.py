@@ -20,6 +20,7 @@ from mjbalance.analysis.bounds.certificate import (
 from mjbalance.analysis.bounds.chain import build_chain
 from mjbalance.analysis.bounds.exact import exact_one_link
 from mjbalance.analysis.bounds.nlp import BoundNlp, BoundNlpConfig, bench_bound_solve, solve_bound
+from mjbalance.cli import main as cli_main
 from mjbalance.core.lqr import solve_lqr
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
@@ -250,3 +251,25 @@ def test_two_link_horizon_converged() -> None:
     sizes = [solve_bound(bm, "impulse", "head", 1, BoundNlpConfig(horizon_s=h)).size for h in (3.0, 4.5, 6.0)]
     assert sizes[1] == pytest.approx(sizes[0], rel=0.01)
     assert sizes[2] == pytest.approx(sizes[0], rel=0.01)
+
+
+def test_horizon_study_sees_a_short_horizon() -> None:
+    """one_link: at 1.5 s the NLP reaches the exact bound (0.5 %); 0.3 s is too short to stop the body, and the
+    study says the 0.3 s optimum is not converged."""
+    from mjbalance.analysis.bounds.horizon import horizon_study
+
+    bm = load_model("one_link", foot="pinned")
+    exact_size = exact_one_link(bm, "impulse", "head", 1).bound
+    study = horizon_study(bm, "impulse", "head", 1, (0.3, 1.5))
+    short, long = study["runs"]
+    assert long["size"] == pytest.approx(exact_size, rel=0.005)
+    assert short["size"] < 0.9 * exact_size
+    assert not study["converged"]
+    assert horizon_study(bm, "impulse", "head", 1, (1.5, 2.0))["converged"]
+
+
+def test_horizon_study_bad_input(capsys) -> None:
+    for bad in ("1.5", "1,x", "1,-2"):
+        assert cli_main(["limits", "--model", "one_link", "--kind", "impulse", "--horizon-study", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "error" in err[0]

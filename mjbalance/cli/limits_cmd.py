@@ -32,6 +32,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--all", action="store_true", help="every shipped row (two_link to four_link, head and chest)")
     p.add_argument("--workers", type=int, default=2, help="--all: processes (default 2)")
     p.add_argument("--details", action="store_true", help="include the per-start solves in --json")
+    p.add_argument(
+        "--horizon-study",
+        default=None,
+        metavar="H1,H2,...",
+        help="solve the row's full-limit NLP at these horizons (s) and compare (no cache)",
+    )
     add_json_flag(p)
     p.set_defaults(run=run)
 
@@ -60,6 +66,27 @@ def _text(o: dict) -> str:
     return text
 
 
+def _horizon_study(args: argparse.Namespace, bm) -> tuple[dict, str]:
+    from mjbalance.analysis.bounds.horizon import horizon_study
+    from mjbalance.cli.common import csv_list
+
+    try:
+        horizons = tuple(float(h) for h in csv_list(args.horizon_study))
+    except ValueError:
+        raise MjBalanceError(f"--horizon-study takes seconds separated by commas, got {args.horizon_study!r}") from None
+    out = horizon_study(bm, args.kind, args.site, args.direction, horizons, replace(ROW_NLP, horizon_s=horizons[0]))
+    lines = [
+        f"{out['model']} {out['foot']} {out['kind']} at {out['site']} toward {'+' if out['direction'] > 0 else '-'}x"
+    ]
+    lines += [
+        f"  horizon {r['horizon_s']:g} s: {r['size']:.4g} {out['unit']} ({100 * r['relative']:+.2f} %), "
+        f"{'converged' if r['success'] else 'NOT converged'}, {r['cpu_s']} CPU s"
+        for r in out["runs"]
+    ]
+    lines.append(f"  within {100 * out['tolerance']:g} %: {'yes' if out['converged'] else 'no'}")
+    return out, "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> tuple[dict | list, str]:
     if args.method not in METHODS:
         raise MjBalanceError(f"unknown method {args.method!r}; valid: {', '.join(METHODS)}")
@@ -86,6 +113,8 @@ def run(args: argparse.Namespace) -> tuple[dict | list, str]:
     bm = model_from_args(args)
     if bm.foot_variant not in ("pinned", "contact"):
         raise MjBalanceError(f"bounds are for the pinned or contact foot, got {args.foot!r}")
+    if args.horizon_study is not None:
+        return _horizon_study(args, bm)
     b = viability_bound(bm, args.kind, args.site, args.direction, method=args.method, nlp_config=nlp_config,
                         use_cache=not args.no_cache, allow_compute=True, refresh=args.refresh)  # fmt: skip
     out = _summary(b.to_json(), args.details)
