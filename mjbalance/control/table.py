@@ -11,6 +11,7 @@ File layout (``SCHEMA_VERSION`` 1)::
                                            "smallest_failed", "stop_reason", "attempts", "settings",
                                            "extensions"}},
      "late": {"pinned/head/+1": {"entries": [...], "settings"}},    # optional: mjbalance.synthesis.late
+     "trajectories": {"pinned/impulse/head/+1": {"entries": [...], "settings"}},  # optional: control.trajectory
      "checksum": "<sha256 of everything else>"}
 
 A foot key is ``pinned``, ``contact`` (the default 0.24 m sole), ``human`` or ``contact:toe=..:heel=..``.
@@ -206,6 +207,42 @@ class PushTable:
     def late_entries(self, foot: str, site: str, direction: int, balanced_only: bool = True) -> list[dict]:
         """The late entries of one chain by increasing force (only those whose cases all kept balance)."""
         return self._chain_entries("late", foot, site, direction, balanced_only)
+
+    # --- trajectory entries (``mjbalance.control.trajectory``, made by ``mjbalance.synthesis.trajectory``) ------
+    def put_trajectory(self, entry: dict, settings: dict) -> None:
+        """Add or replace the trajectory entry of the same size in its chain (foot, kind, site, direction) of the
+        ``trajectories`` section; as for ``put_late``, an entry made with other settings than its chain's carries
+        its own."""
+        key = chain_key(entry["foot"], entry["kind"], entry["site"], int(entry["direction"]))
+        chain = self.doc.setdefault("trajectories", {}).setdefault(key, {"entries": []})
+        if chain.get("settings") not in (None, settings):
+            entry = dict(entry, settings=settings)
+        else:
+            chain["settings"] = settings
+        size = round(float(entry["size"]), SIZE_DECIMALS)
+        chain["entries"] = sorted([e for e in chain["entries"] if e["size"] != size] + [dict(entry, size=size)],
+                                  key=lambda e: e["size"])  # fmt: skip
+
+    def trajectory_entries(self, foot: str, kind: str, site: str, direction: int,
+                           balanced_only: bool = True) -> list[dict]:  # fmt: skip
+        """The trajectory entries of one chain by increasing size (by default only those verified balanced)."""
+        chain = self.doc.get("trajectories", {}).get(chain_key(foot, kind, site, direction), {})
+        return [e for e in chain.get("entries", []) if e.get("all_balanced") or not balanced_only]
+
+    def lookup_trajectory(self, bm: BalanceModel, push: Push) -> dict:
+        """The stored trajectory entry for a known push: the balanced one of the same foot, kind, site and direction
+        nearest at or above its size (the lookup rule of the other entries); ``TableError`` beyond the largest."""
+        foot = self.check_model(bm)
+        es = self.trajectory_entries(foot, push.kind, push.location, push.direction)
+        where = f"{push.kind} at {push.location} direction {push.direction:+d} ({foot})"
+        if not es:
+            raise TableError(f"table {self.path} has no balanced trajectory entries for {bm.name} {where}")
+        for e in es:
+            if e["size"] >= push.size * (1 - 1e-9):
+                return e
+        unit = PUSH_UNITS[push.kind]
+        raise TableError(f"{push.kind} push {push.size:g} {unit} is beyond the largest trajectory entry "
+                         f"{es[-1]['size']:g} {unit} for {bm.name} {where}; no extrapolation")  # fmt: skip
 
     # --- queries -----------------------------------------------------------------------------------------------
     def check_model(self, bm: BalanceModel) -> str:

@@ -1,0 +1,274 @@
+"""Trajectory entries: a stored optimal recovery and its time-varying LQR, tracked from the push's onset.
+
+After Liu and Atkeson (2009, standing balance with a trajectory library). An entry holds, for one push (foot, kind,
+site, direction, size), the recovery that minimizes the paper's cost at that size (``synthesis.trajectory``: the
+bound NLP at a fixed size with a torque and range reserve), the time-varying LQR gains along it and the LQR at its
+final posture with the static holding torques there. This module is the stored form and the controller; it knows
+nothing of how an entry was made.
+
+**Stored form** (``TRAJECTORY_VERSION``): the states, feed-forward torques and gains at *knots*, a subset of the
+control periods chosen so that linear interpolation between knots reproduces every period's values within
+``knot_tol`` of each channel's range (``choose_knots``); ``decode`` restores every period. An entry is verified in
+MuJoCo as decoded, so what is verified is what is stored.
+
+**Controller.** At period k after the push's onset, tau = u_k - K_k (x - x_k) + J(q)^T (f_entry,k - f_k); after
+the entry's horizon tau = u_hold - K_end (x - x_end) + J(q)^T (f_entry,k - f_k). J is the push point's horizontal
+Jacobian at the measured posture, f_entry the entry's own push, f the push the case sees (known, as for the ``table``
+controller). The last term feeds forward the difference between the two pushes as generalized forces, so the closed
+loop sees the entry's own push wherever the torque limits allow: a smaller constant push ends at the entry's final
+posture, at rest, held by the static torques of the *actual* force there (the entry's hold corrected by the same
+term), instead of drifting under a hold made for another force. Before the onset the robot is held upright by
+the first period's gains.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mjbalance import constants as C
+from mjbalance.core.equilibrium import static_torques
+from mjbalance.core.lqr import solve_lqr
+from mjbalance.core.models import BalanceModel
+from mjbalance.core.pushes import PUSH_UNITS, Push
+from mjbalance.core.sim import Controller, LinearFeedback
+from mjbalance.errors import TableError
+
+TRAJECTORY_VERSION = 1
+"""Version of a trajectory entry's stored form; an entry of another version is refused."""
+DIGITS = 7
+"""Significant digits kept for stored numbers."""
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A decoded trajectory entry, every control period.
+
+    Attributes:
+        size: the push the entry was made for (N.s or N); kind, site, direction, foot: its push and foot.
+        states (N+1, 2n), torques (N, n), gains (N, n, 2n): the recovery and its time-varying LQR.
+        final_state (2n,), hold_torques (n,), final_gains (n, 2n): the LQR it hands over to at the horizon.
+    """
+
+    foot: str
+    kind: str
+    site: str
+    direction: int
+    size: float
+    states: np.ndarray
+    torques: np.ndarray
+    gains: np.ndarray
+    final_state: np.ndarray
+    hold_torques: np.ndarray
+    final_gains: np.ndarray
+
+    @property
+    def n_periods(self) -> int:
+        return len(self.torques)
+
+    @property
+    def push(self) -> Push:
+        """The entry's own push."""
+        return Push(self.kind, self.size, self.direction, self.site)
+
+
+def _round(a: np.ndarray) -> list:
+    return np.vectorize(lambda v: float(f"{v:.{DIGITS}g}"), otypes=[float])(np.asarray(a, float)).tolist()
+
+
+def _channels(states: np.ndarray, torques: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """Every stored channel per period 0..N, (N+1, m): torques and gains repeat their last period at N."""
+    n_per = len(torques)
+    t = np.concatenate([torques, torques[-1:]])
+    g = np.concatenate([gains, gains[-1:]]).reshape(n_per + 1, -1)
+    return np.concatenate([states, t, g], axis=1)
+
+
+def choose_knots(values: np.ndarray, tol: float) -> list[int]:
+    """Knots (increasing period indices, first and last included) such that linear interpolation between them
+    reproduces every row of ``values`` (N+1, m) within ``tol`` x each column's range (greedy: each segment as long
+    as it may be)."""
+    n = len(values)
+    span = np.ptp(values, axis=0)
+    scale = np.where(span > 1e-12, span, 1.0) * tol
+    knots = [0]
+    while knots[-1] < n - 1:
+        a = knots[-1]
+        b = a + 1
+        while b + 1 < n:
+            c = b + 1
+            w = (np.arange(a, c + 1) - a)[:, None] / (c - a)
+            interp = values[a] + w * (values[c] - values[a])
+            if np.any(np.abs(interp - values[a : c + 1]) > scale):
+                break
+            b = c
+        knots.append(b)
+    return knots
+
+
+def _interpolate(knots: np.ndarray, values: np.ndarray, n_rows: int) -> np.ndarray:
+    rows = np.arange(n_rows)
+    flat = values.reshape(len(knots), -1)
+    out = np.stack([np.interp(rows, knots, flat[:, j]) for j in range(flat.shape[1])], axis=1)
+    return out.reshape(n_rows, *values.shape[1:])
+
+
+def encode(traj: Trajectory, knot_tol: float = 1e-3) -> dict[str, Any]:
+    """The stored fields of a trajectory entry (the caller adds how it was made and its verification)."""
+    if not (math.isfinite(knot_tol) and knot_tol > 0):
+        raise TableError(f"knot tolerance must be a finite number > 0, got {knot_tol!r}")
+    knots = choose_knots(_channels(traj.states, traj.torques, traj.gains), knot_tol)
+    n_per = traj.n_periods
+    tk = [min(k, n_per - 1) for k in knots]
+    return {
+        "foot": traj.foot,
+        "kind": traj.kind,
+        "site": traj.site,
+        "direction": int(traj.direction),
+        "size": float(traj.size),
+        "unit": PUSH_UNITS[traj.kind],
+        "version": TRAJECTORY_VERSION,
+        "period_s": C.CONTROL_PERIOD_S,
+        "n_periods": n_per,
+        "knots": knots,
+        "states": _round(traj.states[knots]),
+        "torques": _round(traj.torques[tk]),
+        "gains": _round(traj.gains[tk]),
+        "final_state": _round(traj.final_state),
+        "hold_torques": _round(traj.hold_torques),
+        "final_gains": _round(traj.final_gains),
+    }
+
+
+def decode(entry: dict[str, Any]) -> Trajectory:
+    """The trajectory of a stored entry, every control period; raises ``TableError`` for another version or a
+    malformed entry."""
+    if entry.get("version") != TRAJECTORY_VERSION:
+        raise TableError(f"trajectory entry of version {entry.get('version')!r}, this is {TRAJECTORY_VERSION}; "
+                         "compute it again with: mjbalance trajectory")  # fmt: skip
+    if entry.get("period_s") != C.CONTROL_PERIOD_S:
+        raise TableError(f"trajectory entry made for a control period of {entry.get('period_s')} s, "
+                         f"not {C.CONTROL_PERIOD_S}")  # fmt: skip
+    try:
+        n_per = int(entry["n_periods"])
+        knots = np.asarray(entry["knots"], int)
+        states = np.asarray(entry["states"], float)
+        torques = np.asarray(entry["torques"], float)
+        gains = np.asarray(entry["gains"], float)
+        n = torques.shape[1]
+        m = len(knots)
+        ok = (knots[0] == 0 and knots[-1] == n_per and np.all(np.diff(knots) > 0) and states.shape == (m, 2 * n)
+              and torques.shape == (m, n) and gains.shape == (m, n, 2 * n))  # fmt: skip
+        final = (np.asarray(entry["final_state"], float), np.asarray(entry["hold_torques"], float),
+                 np.asarray(entry["final_gains"], float))  # fmt: skip
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise TableError(f"malformed trajectory entry ({type(e).__name__}: {e})") from None
+    if not ok or final[0].shape != (2 * n,) or final[1].shape != (n,) or final[2].shape != (n, 2 * n):
+        raise TableError("malformed trajectory entry (knots or array shapes do not agree)")
+    return Trajectory(
+        foot=str(entry["foot"]),
+        kind=str(entry["kind"]),
+        site=str(entry["site"]),
+        direction=int(entry["direction"]),
+        size=float(entry["size"]),
+        states=_interpolate(knots, states, n_per + 1),
+        torques=_interpolate(knots, torques, n_per + 1)[:n_per],
+        gains=_interpolate(knots, gains, n_per + 1)[:n_per],
+        final_state=final[0],
+        hold_torques=final[1],
+        final_gains=final[2],
+    )
+
+
+def push_jacobian_x(bm: BalanceModel, q: np.ndarray, location: str) -> np.ndarray:
+    """J_x(q)^T (n,): the joint torques a unit horizontal force at ``location`` exerts at posture ``q`` (pinned
+    body), from ``equilibrium.static_torques`` by linearity in the force."""
+    return static_torques(bm, q, 0.0, location) - static_torques(bm, q, 1.0, location)
+
+
+class TrajectoryController:
+    """The trajectory controller (module docstring) for a batch: one (entry, push) per case.
+
+    Implements ``core.sim.Controller``; the simulator clips the torques to the limits. ``compensate`` False leaves
+    out the push-difference term (the plain tracker, for comparison).
+    """
+
+    def __init__(self, bm: BalanceModel, entries: Sequence[Trajectory], pushes: Sequence[Push],
+                 compensate: bool = True) -> None:  # fmt: skip
+        if len(entries) != len(pushes) or not entries:
+            raise TableError("the trajectory controller needs one entry per push (and at least one)")
+        n = bm.n_joints
+        if any(e.states.shape[1] != 2 * n for e in entries):
+            raise TableError(f"trajectory entry for another number of joints than {bm.name}'s {n}")
+        self.bm, self.entries, self.pushes, self.compensate = bm, list(entries), list(pushes), compensate
+        n_max = max(e.n_periods for e in entries)
+        self.n_periods = np.array([e.n_periods for e in entries])
+        self.states = np.stack([_pad(e.states[:-1], n_max) for e in entries])
+        self.ff = np.stack([_pad(e.torques, n_max) for e in entries])
+        self.gains = np.stack([_pad(e.gains, n_max) for e in entries])
+        self.final_state = np.stack([e.final_state for e in entries])
+        self.hold = np.stack([e.hold_torques for e in entries])
+        self.final_gains = np.stack([e.final_gains for e in entries])
+        self.onset_k = np.array([round(p.start_s / C.CONTROL_PERIOD_S) for p in pushes])
+
+    @property
+    def cost_reference(self) -> np.ndarray:
+        """The state the paper's cost is measured from: each entry's final state."""
+        return self.final_state
+
+    def reset(self, n_cases: int) -> None:
+        if n_cases != len(self.entries):
+            raise TableError(f"trajectory controller built for {len(self.entries)} cases, simulated with {n_cases}")
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        k_abs = round(time_s / C.CONTROL_PERIOD_S)
+        k = k_abs - self.onset_k
+        x = np.concatenate([q, qd], axis=1)
+        cases = np.arange(len(k))
+        in_traj = (k >= 0) & (k < self.n_periods)
+        ki = np.clip(k, 0, self.states.shape[1] - 1)
+        ref = np.where(in_traj[:, None], self.states[cases, ki], self.final_state)
+        ff = np.where(in_traj[:, None], self.ff[cases, ki], self.hold)
+        gains = np.where(in_traj[:, None, None], self.gains[cases, ki], self.final_gains)
+        before = k < 0
+        ref[before] = 0.0
+        ff[before] = 0.0
+        gains[before] = self.gains[cases[before], 0]
+        tau = ff - np.einsum("cij,cj->ci", gains, x - ref)
+        if self.compensate:
+            t0, t1 = time_s, time_s + C.CONTROL_PERIOD_S
+            for c, (e, p) in enumerate(zip(self.entries, self.pushes, strict=True)):
+                if k[c] < 0 or not np.all(np.isfinite(q[c])):
+                    continue
+                onset = self.onset_k[c] * C.CONTROL_PERIOD_S
+                df = e.push.mean_force_n(t0 - onset, t1 - onset) - p.mean_force_n(t0, t1)
+                if df:
+                    tau[c] += push_jacobian_x(self.bm, q[c], p.location) * df
+        return tau
+
+
+def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None, compensate: bool = True,
+                          **_: Any) -> Controller:  # fmt: skip
+    """The trajectory controller for a known push: the push table's trajectory entry at or above its size
+    (``PushTable.lookup_trajectory``); a push of size 0 gets the paper's LQR, upright."""
+    from mjbalance.control.table import PushTable, cached_table
+
+    if not isinstance(push, Push):
+        raise TableError("the trajectory controller needs the push (kind, size, direction, site) to look up")
+    t = table if isinstance(table, PushTable) else cached_table(bm.name, table)
+    if push.size == 0:
+        t.check_model(bm)
+        return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=np.zeros(2 * bm.n_joints))
+    return TrajectoryController(bm, [decode(t.lookup_trajectory(bm, push))], [push], compensate=compensate)
+
+
+def _pad(a: np.ndarray, n: int) -> np.ndarray:
+    return a if len(a) == n else np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
+
+
+__all__ = ["DIGITS", "TRAJECTORY_VERSION", "Trajectory", "TrajectoryController", "choose_knots", "decode", "encode",
+           "push_jacobian_x", "trajectory_controller"]  # fmt: skip
