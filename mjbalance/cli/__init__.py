@@ -23,6 +23,8 @@ SUBCOMMANDS: tuple[str, ...] = (
     "bench",
     "optimize",
     "late",
+    "tables",
+    "trajectory",
     "maxpush",
     "table1",
     "validate",

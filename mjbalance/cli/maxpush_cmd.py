@@ -16,7 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--site", default="head", help="push site (default head)")
     p.add_argument("--direction", type=direction, default=1, help="+ (toward +x, default) or -")
     p.add_argument(
-        "--controller", default="lqr", help="lqr (equilibrium target for constant pushes), lqr_upright or table"
+        "--controller",
+        default="lqr",
+        help="lqr (equilibrium target for constant pushes), lqr_upright, table or trajectory",
     )
     p.add_argument("--table", default=None, help="push table JSON (default: the shipped table of the model)")
     p.add_argument("--resolution", type=positive_float, default=0.01, help="relative resolution (default 0.01)")

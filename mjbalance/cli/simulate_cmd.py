@@ -16,7 +16,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate one push under one controller")
     add_model_args(p)
     p.add_argument("--push", required=True, help="e.g. impulse:10@head, constant:-20@chest,t=0.5, step:20>35@head,t=1")
-    p.add_argument("--controller", default="lqr", help="lqr, table or online (where available)")
+    p.add_argument("--controller", default="lqr", help="lqr, table, online or trajectory (where available)")
     p.add_argument("--table", default=None, help="push table JSON (default: the shipped table of the model)")
     p.add_argument("--horizon", type=positive_float, default=3.0, help="simulated time, s (default 3)")
     p.add_argument("--threads", type=int, default=1)

@@ -5,6 +5,8 @@
 - ``lqr_upright``: the same gains, always aimed upright.
 - ``table``: desired state and gains looked up in the push table for the (known) push (``control.table``).
 - ``online``: the push estimated online by the EKF bank, then looked up (``control.online``).
+- ``trajectory``: the stored optimal recovery for the (known) push tracked by its time-varying LQR, then the LQR at
+  its final posture (``control.trajectory``).
 
 Each builder takes the model and the push the case will see (the ``table`` controller reads it as an oracle; the
 ``online`` one must not) and returns a batched controller for one case.
@@ -18,6 +20,7 @@ from typing import Any
 from mjbalance.control.feedback import lqr_controller, lqr_upright_controller
 from mjbalance.control.online import online_controller
 from mjbalance.control.table import table_controller
+from mjbalance.control.trajectory import trajectory_controller
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import PushLike
 from mjbalance.core.sim import Controller
@@ -30,6 +33,7 @@ CONTROLLERS: dict[str, ControllerBuilder] = {
     "lqr_upright": lqr_upright_controller,
     "table": table_controller,
     "online": online_controller,
+    "trajectory": trajectory_controller,
 }
 
 

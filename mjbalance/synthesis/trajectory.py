@@ -263,6 +263,7 @@ def make_entry(tnlp: TrajectoryNlp, size: float, warm: np.ndarray | None = None)
     """One stored, verified trajectory entry (module docstring) and its recovery (a warm start for the next)."""
     cfg = tnlp.config
     c0 = time.process_time()
+    size = round(float(size), SIZE_DECIMALS)  # the size the table stores
     rec = tnlp.solve(size, warm)
     stored = encode(tnlp.trajectory(rec), cfg.knot_tol)
     traj = decode(stored)  # verify what is stored

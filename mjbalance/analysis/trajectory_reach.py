@@ -1,0 +1,89 @@
+"""The largest push the trajectory controller recovers (``control.trajectory``), by the max-push rule.
+
+The same definition as ``analysis.maxpush`` for a table: every size on a grid of spacing ``resolution`` x the
+largest balanced trajectory entry is simulated in one batch, each with the entry the lookup gives for it (nearest at
+or above); sizes above the largest entry have no controller, so the max is at most that entry. Below the first
+failed grid size the max is refined by bisection to ``resolution``. Recovered: nothing fails within the horizon
+(6 s) and at rest over its last 0.5 s (``recovery.verify_config``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mjbalance.analysis.maxpush import MaxPushResult, grid_sizes
+from mjbalance.control.table import PushTable, cached_table
+from mjbalance.control.trajectory import Trajectory, TrajectoryController, decode
+from mjbalance.core.models import BalanceModel
+from mjbalance.core.pushes import PUSH_UNITS, Push
+from mjbalance.core.recovery import RESOLUTION, VERIFY_HORIZON_S, verify_config
+from mjbalance.core.sim import simulate
+from mjbalance.errors import MjBalanceError, TableError
+
+CANDIDATES = 8
+"""Sizes per bisection round (one batch)."""
+
+
+def _recovered(bm: BalanceModel, table: PushTable, kind: str, site: str, direction: int,
+               sizes: Sequence[float] | np.ndarray, horizon_s: float, compensate: bool,
+               cache: dict[float, Trajectory]) -> np.ndarray:  # fmt: skip
+    pushes = [Push(kind, float(s), direction, site) for s in sizes]
+    entries = []
+    for p in pushes:
+        e = table.lookup_trajectory(bm, p)
+        if e["size"] not in cache:
+            cache[e["size"]] = decode(e)
+        entries.append(cache[e["size"]])
+    ctrl = TrajectoryController(bm, entries, pushes, compensate=compensate)
+    return ~simulate(bm, ctrl, pushes, config=verify_config(horizon_s)).failed
+
+
+def trajectory_max_push(
+    bm: BalanceModel,
+    kind: str,
+    site: str = "head",
+    direction: int = 1,
+    table: PushTable | str | Path | None = None,
+    resolution: float = RESOLUTION,
+    horizon_s: float = VERIFY_HORIZON_S,
+    compensate: bool = True,
+) -> MaxPushResult:
+    """The largest push of ``kind`` at ``site`` toward ``direction`` the trajectory controller recovers (module
+    docstring), with the table's trajectory entries (the shipped table by default)."""
+    if kind not in PUSH_UNITS:
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(PUSH_UNITS)}")
+    if not 0 < resolution < 1:
+        raise MjBalanceError(f"resolution must be a fraction in (0, 1), got {resolution!r}")
+    bm.push_point(site)
+    t = table if isinstance(table, PushTable) else cached_table(bm.name, table)
+    foot = t.check_model(bm)
+    es = t.trajectory_entries(foot, kind, site, direction)
+    if not es:
+        raise TableError(f"table has no balanced trajectory entries for {bm.name} {kind} at {site} direction "
+                         f"{direction:+d} ({foot}); make them with: mjbalance trajectory")  # fmt: skip
+    top = float(es[-1]["size"])
+    cache: dict[float, Trajectory] = {}
+    grid = grid_sizes(top, resolution)
+    ok = _recovered(bm, t, kind, site, direction, grid, horizon_s, compensate, cache)
+    sims = len(grid)
+    if ok.all():
+        lo, hi = top, None
+    else:
+        first = int(np.argmin(ok))
+        lo, hi_f = (float(grid[first - 1]) if first else 0.0), float(grid[first])
+        while hi_f - lo > resolution * top * 0.5:
+            cand = lo + (hi_f - lo) * np.arange(1, CANDIDATES + 1) / (CANDIDATES + 1)
+            ok_c = _recovered(bm, t, kind, site, direction, cand, horizon_s, compensate, cache)
+            sims += len(cand)
+            j = int(np.argmin(ok_c)) if not ok_c.all() else len(cand)
+            lo, hi_f = (float(cand[j - 1]) if j else lo), (float(cand[j]) if j < len(cand) else hi_f)
+        hi = hi_f
+    return MaxPushResult(model=bm.name, foot=foot, controller="trajectory", kind=kind, site=site,
+                         direction=direction, max=lo, unit=PUSH_UNITS[kind], smallest_failed=hi,
+                         resolution=resolution, simulations=sims, horizon_s=horizon_s, grid_top=top)  # fmt: skip
+
+
+__all__ = ["trajectory_max_push"]

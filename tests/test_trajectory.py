@@ -1,0 +1,122 @@
+"""Trajectory entries: the least-cost recovery at a fixed push size and its TVLQR tracker recover their own push in
+MuJoCo and lose one well above the physical bound; the feed-forward of the push difference rests a smaller constant
+push at the entry's posture; the stored form (knots) round-trips through the push table with its checks."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mjbalance.analysis.bounds.cache import viability_bound
+from mjbalance.analysis.trajectory_reach import trajectory_max_push
+from mjbalance.control.registry import make_controller
+from mjbalance.control.table import PushTable, load_table
+from mjbalance.control.trajectory import (
+    TRAJECTORY_VERSION,
+    TrajectoryController,
+    choose_knots,
+    decode,
+    push_jacobian_x,
+)
+from mjbalance.core.equilibrium import static_torques
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import SimConfig, simulate
+from mjbalance.errors import TableError
+from mjbalance.synthesis.trajectory import TrajectoryConfig, TrajectoryNlp, make_entry, recovered
+
+CONFIG = TrajectoryConfig(horizon_s=1.5, verify_horizon_s=4.0, basin_offsets=(0.05,))
+
+
+@pytest.fixture(scope="module")
+def one_link():
+    return load_model("one_link", foot="pinned")
+
+
+@pytest.fixture(scope="module")
+def entries(one_link):
+    """An impulse and a constant entry on one_link at 0.9 of the exact bound (+x, head)."""
+    out = {}
+    for kind in ("impulse", "constant"):
+        bound = viability_bound(one_link, kind, "head", 1).bound
+        entry, rec = make_entry(TrajectoryNlp(one_link, kind, "head", 1, CONFIG), 0.9 * bound)
+        out[kind] = (bound, entry, rec)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["impulse", "constant"])
+def test_entry_recovers_its_push_and_loses_one_above_the_bound(one_link, entries, kind):
+    bound, entry, rec = entries[kind]
+    assert rec.success and entry["all_balanced"], entry["fail_reason"] or entry["nlp"]
+    # the paper's cost of the replay, measured by the simulator from the same reference, is the NLP's optimum
+    # over the recovery's horizon (the chain's physics is MuJoCo's; the knots and the rounding move it a little)
+    traj = decode(entry)
+    push = Push(kind, entry["size"], 1, "head")
+    res = simulate(one_link, TrajectoryController(one_link, [traj], [push]), [push],
+                   cost_reference=np.asarray(entry["reference_state"]),
+                   config=SimConfig(horizon_s=CONFIG.horizon_s, nthread=1, record=False))  # fmt: skip
+    assert res.cost[0] == pytest.approx(entry["cost"], rel=0.02)
+    ok, why = recovered(one_link, traj, [1.15 * bound, 1.3 * bound], CONFIG.verify_horizon_s)
+    assert not ok.any(), why
+
+
+def test_compensation_rests_a_smaller_constant_push_at_the_entry_posture(one_link, entries):
+    _, entry, _ = entries["constant"]
+    traj = decode(entry)
+    smaller = Push("constant", 0.8 * entry["size"], 1, "head")
+    res = simulate(one_link, TrajectoryController(one_link, [traj], [smaller]), [smaller],
+                   config=SimConfig(horizon_s=4.0, nthread=1, rest_window_s=0.5))  # fmt: skip
+    assert not res.failed[0], res.fail_reason[0]
+    q_end = res.q[0, -1]
+    assert np.allclose(q_end, traj.final_state[:1], atol=2e-3)
+    # at rest there, the torque is the static torque of the *actual* force at that posture
+    assert res.tau[0, -1] == pytest.approx(static_torques(one_link, q_end, smaller.force_n, "head"), abs=0.5)
+
+
+def test_push_jacobian_is_the_moment_arm(one_link):
+    # one link: a horizontal force F at height h along the link tilted by q exerts -F h cos(q) about the ankle
+    # (a push toward +x tips the body toward +x, i.e. negative angles in this package's sign rule)
+    h = one_link.site_height_m("head")
+    for q in (0.0, 0.3, -0.2):
+        assert push_jacobian_x(one_link, np.array([q]), "head")[0] == pytest.approx(-h * np.cos(q), rel=1e-6)
+
+
+def test_knots_reproduce_every_period():
+    t = np.linspace(0, 3, 301)
+    values = np.stack([np.sin(5 * t) * np.exp(-t), np.cos(2 * t), t**2], axis=1)
+    knots = choose_knots(values, 1e-3)
+    assert knots[0] == 0 and knots[-1] == 300 and len(knots) < 150
+    interp = np.stack([np.interp(np.arange(301), knots, values[knots, j]) for j in range(3)], axis=1)
+    assert np.all(np.abs(interp - values) <= 1e-3 * np.ptp(values, axis=0) + 1e-12)
+
+
+def test_table_round_trip_lookup_and_checks(tmp_path, one_link, entries):
+    _, entry, _ = entries["impulse"]
+    t = PushTable.new("one_link")
+    t.add_fingerprint(one_link)
+    t.put_trajectory(entry, CONFIG.settings())
+    path = t.save(tmp_path / "one_link.json")
+    loaded = load_table("one_link", path)
+    stored = loaded.lookup_trajectory(one_link, Push("impulse", 0.5 * entry["size"], 1, "head"))
+    a, b = decode(entry), decode(stored)
+    assert np.array_equal(a.gains, b.gains) and np.array_equal(a.states, b.states)
+    with pytest.raises(TableError, match="beyond the largest trajectory entry"):
+        loaded.lookup_trajectory(one_link, Push("impulse", 1.01 * entry["size"], 1, "head"))
+    with pytest.raises(TableError, match="no balanced trajectory entries"):
+        loaded.lookup_trajectory(one_link, Push("impulse", 1.0, -1, "head"))
+    # the registry's controller, from the file
+    ctrl = make_controller("trajectory", one_link, Push("impulse", entry["size"], 1, "head"), table=path)
+    assert isinstance(ctrl, TrajectoryController)
+    # the max push of the trajectory controller is its one entry: every size below it recovered
+    mp = trajectory_max_push(one_link, "impulse", "head", 1, table=path, horizon_s=CONFIG.verify_horizon_s)
+    assert mp.max == pytest.approx(entry["size"]) and mp.controller == "trajectory"
+    # an edited entry fails the table's checksum; another version fails the entry's decoding
+    doc = json.loads(path.read_text())
+    doc["trajectories"]["pinned/impulse/head/+1"]["entries"][0]["gains"][0][0][0] += 1.0
+    path.write_text(json.dumps(doc))
+    with pytest.raises(TableError, match="checksum"):
+        load_table("one_link", path)
+    with pytest.raises(TableError, match="version"):
+        decode(dict(entry, version=TRAJECTORY_VERSION + 1))
+    with pytest.raises(TableError, match="malformed"):
+        decode(dict(entry, knots=entry["knots"][:-1]))
