@@ -16,7 +16,7 @@ import numpy as np
 
 from mjbalance.analysis.maxpush import MaxPushResult, grid_sizes
 from mjbalance.control.table import PushTable, cached_table
-from mjbalance.control.trajectory import Trajectory, TrajectoryController, decode
+from mjbalance.control.trajectory import Trajectory, TrajectoryController, decode, default_path
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.recovery import RESOLUTION, VERIFY_HORIZON_S, verify_config
@@ -52,13 +52,13 @@ def trajectory_max_push(
     compensate: bool = True,
 ) -> MaxPushResult:
     """The largest push of ``kind`` at ``site`` toward ``direction`` the trajectory controller recovers (module
-    docstring), with the table's trajectory entries (the shipped table by default)."""
+    docstring), with the table's trajectory entries (by default the shipped ``control.trajectory.default_path``)."""
     if kind not in PUSH_UNITS:
         raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(PUSH_UNITS)}")
     if not 0 < resolution < 1:
         raise MjBalanceError(f"resolution must be a fraction in (0, 1), got {resolution!r}")
     bm.push_point(site)
-    t = table if isinstance(table, PushTable) else cached_table(bm.name, table)
+    t = table if isinstance(table, PushTable) else cached_table(bm.name, table or default_path(bm.name))
     foot = t.check_model(bm)
     es = t.trajectory_entries(foot, kind, site, direction)
     if not es:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -251,15 +252,23 @@ class TrajectoryController:
         return tau
 
 
+def default_path(model: str) -> Path:
+    """The shipped trajectory entries of a model: a push table of its own (``<model>-trajectories.json`` beside the
+    paper's table, with the same schema and checks), so that the paper's table and what is keyed by its checksum
+    (Table 1's stored answers) do not change when trajectory entries are added."""
+    return C.TABLES_DIR / f"{model}-trajectories.json"
+
+
 def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None, compensate: bool = True,
                           **_: Any) -> Controller:  # fmt: skip
-    """The trajectory controller for a known push: the push table's trajectory entry at or above its size
-    (``PushTable.lookup_trajectory``); a push of size 0 gets the paper's LQR, upright."""
+    """The trajectory controller for a known push: the trajectory entry at or above its size
+    (``PushTable.lookup_trajectory``) in ``table`` (default: the shipped ``default_path``); a push of size 0 gets
+    the paper's LQR, upright."""
     from mjbalance.control.table import PushTable, cached_table
 
     if not isinstance(push, Push):
         raise TableError("the trajectory controller needs the push (kind, size, direction, site) to look up")
-    t = table if isinstance(table, PushTable) else cached_table(bm.name, table)
+    t = table if isinstance(table, PushTable) else cached_table(bm.name, table or default_path(bm.name))
     if push.size == 0:
         t.check_model(bm)
         return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=np.zeros(2 * bm.n_joints))
@@ -270,5 +279,6 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
     return a if len(a) == n else np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
 
 
-__all__ = ["DIGITS", "TRAJECTORY_VERSION", "Trajectory", "TrajectoryController", "choose_knots", "decode", "encode",
+__all__ = ["DIGITS", "TRAJECTORY_VERSION", "Trajectory", "TrajectoryController", "choose_knots", "decode",
+           "default_path", "encode",
            "push_jacobian_x", "trajectory_controller"]  # fmt: skip

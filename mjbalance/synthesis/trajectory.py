@@ -68,7 +68,7 @@ class TrajectoryConfig:
     horizon_s: float = 3.0
     torque_reserve: float = 0.05
     range_reserve_rad: float = 0.02
-    max_iter: int = 3000
+    max_iter: int = 1000
     tol: float = 1e-8
     feasibility_tol: float = 1e-6
     knot_tol: float = 1e-3
