@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from mjbalance import paper
@@ -42,8 +43,11 @@ IMPULSE_DURATION_S = paper.IMPULSE_DURATION_S
 GRAVITY_M_S2 = 9.81
 """Only for closed forms in messages; the simulation uses the compiled model's own gravity."""
 
-DATA_DIR: Path = _PACKAGE_DIR / "data"
-"""Shipped data (push tables, golden values)."""
+DATA_DIR_ENV = "MJBALANCE_DATA_DIR"
+"""Environment variable naming another data folder (same layout) for every read and write of shipped data: how
+``mjbalance tables build`` runs its stages against the folder it builds. Read once, when mjbalance is imported."""
+DATA_DIR: Path = Path(os.environ[DATA_DIR_ENV]).resolve() if os.environ.get(DATA_DIR_ENV) else _PACKAGE_DIR / "data"
+"""Shipped data (push tables, bounds, golden values): the package's ``data/`` unless ``MJBALANCE_DATA_DIR`` is set."""
 TABLES_DIR: Path = DATA_DIR / "tables"
 """Shipped push tables, one JSON file per model: ``<model>.json``."""
 

@@ -11,6 +11,21 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+TIMING_KEYS: frozenset[str] = frozenset(
+    {"wall_s", "wall_time_s", "cpu_s", "solve_s", "row_s", "row_cpu_s", "total_s", "build_s", "build_cpu_s"}
+)
+"""Fields that say how long something took. They vary from run to run, so shipped files keep them out of their
+checksums (push tables: a ``timing`` section) and ``recipe.build`` compares outputs without them."""
+
+
+def strip_timing(obj: Any) -> Any:
+    """``obj`` (JSON-like) without any ``TIMING_KEYS`` field, at any depth."""
+    if isinstance(obj, dict):
+        return {k: strip_timing(v) for k, v in obj.items() if k not in TIMING_KEYS}
+    if isinstance(obj, list):
+        return [strip_timing(v) for v in obj]
+    return obj
+
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (readers see the old file or the new one, never half of one)."""

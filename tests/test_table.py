@@ -170,3 +170,23 @@ def test_a_site_without_entries_is_looked_up_at_the_nearest_site_at_the_same_ank
     t.put_late("pinned", "head", -1, {"size": 30.0, "gains": [[1.0, 1.0]], "all_balanced": True}, {})
     assert t.at_nearest_site(bm, "late", 20.0, "chest", 1) == ("hip", pytest.approx(20.0 * h["chest"] / h["hip"]))
     assert t.at_nearest_site(bm, "late", 20.0, "chest", -1)[0] == "head"
+
+
+def test_timing_stays_out_of_the_checksum(tmp_path, model_cache):
+    """Two tables that differ only in how long their entries took have one checksum; the time is kept (``timing``)
+    and a changed gain still changes the checksum."""
+    bm = model_cache("one_link", "pinned")
+    sums = []
+    for wall, gain in ((1.5, 100.0), (9.25, 100.0), (1.5, 101.0)):
+        t = PushTable.new("one_link", {"horizon_s": 2.0})
+        t.add_fingerprint(bm)
+        t.put_entry({**_entry(10.0, 0.1, gain), "wall_time_s": wall})
+        t.put_late("pinned", "head", 1, {"size": 5.0, "gains": [[gain, 1.0]], "wall_time_s": wall}, {"s": 1})
+        path = t.save(tmp_path / f"t{len(sums)}.json")
+        doc = json.loads(path.read_text())
+        assert "wall_time_s" not in doc["entries"][0]
+        assert doc["timing"]["entries"]["pinned/constant/head/1/10.0"] == {"wall_time_s": wall}
+        assert doc["timing"]["late"]["pinned/head/+1/5.0"] == {"wall_time_s": wall}
+        load_table("one_link", path)
+        sums.append(doc["checksum"])
+    assert sums[0] == sums[1] != sums[2]

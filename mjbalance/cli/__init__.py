@@ -24,6 +24,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "optimize",
     "late",
     "tables",
+    "tables",
     "trajectory",
     "maxpush",
     "table1",

@@ -12,6 +12,7 @@ File layout (``SCHEMA_VERSION`` 1)::
                                            "extensions"}},
      "late": {"pinned/head/+1": {"entries": [...], "settings"}},    # optional: mjbalance.synthesis.late
      "trajectories": {"pinned/impulse/head/+1": {"entries": [...], "settings"}},  # optional: control.trajectory
+     "timing": {"entries": {"pinned/impulse/head/1/12.5": {"wall_time_s": ...}}, "late": {...}},  # not checked
      "checksum": "<sha256 of everything else>"}
 
 A foot key is ``pinned``, ``contact`` (the default 0.24 m sole), ``human`` or ``contact:toe=..:heel=..``.
@@ -53,7 +54,7 @@ from mjbalance.core.models import FOOT_PRESETS, BalanceModel, load_model
 from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.sim import Controller, LinearFeedback
 from mjbalance.errors import TableError
-from mjbalance.io import atomic_write_json
+from mjbalance.io import TIMING_KEYS, atomic_write_json
 
 SCHEMA_VERSION = 1
 SIZE_DECIMALS = 4
@@ -96,7 +97,8 @@ def reoptimize_hint(model: str, foot: str = "pinned,contact") -> str:
 
 
 def _checksum(doc: dict) -> str:
-    body = {k: v for k, v in doc.items() if k != "checksum"}
+    """sha256 of the document without its checksum and its ``timing`` section (how long each entry took)."""
+    body = {k: v for k, v in doc.items() if k not in ("checksum", "timing")}
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
@@ -161,11 +163,18 @@ class PushTable:
 
     def put_entry(self, entry: dict) -> None:
         """Add or replace the entry with the same key (foot, kind, site, direction, size)."""
-        entry = dict(entry)
+        entry = self._split_timing(dict(entry), "entries", "/".join(str(x) for x in _entry_key(entry)))
         entry["size"] = round(float(entry["size"]), SIZE_DECIMALS)
         key = _entry_key(entry)
         self.doc["entries"] = [e for e in self.entries if _entry_key(e) != key] + [entry]
         self.doc["entries"].sort(key=_entry_key)
+
+    def _split_timing(self, record: dict, section: str, key: str) -> dict:
+        """``record`` without its ``TIMING_KEYS``; those go to the ``timing`` section (outside the checksum)."""
+        timing = {k: record.pop(k) for k in sorted(TIMING_KEYS) if k in record}
+        if timing:
+            self.doc.setdefault("timing", {}).setdefault(section, {})[key] = timing
+        return record
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write atomically (a reader sees the old file or the new one)."""
@@ -182,6 +191,7 @@ class PushTable:
         else:
             chain["settings"] = settings
         size = round(float(record["size"]), SIZE_DECIMALS)
+        record = self._split_timing(dict(record), section, f"{late_key(foot, site, direction)}/{size}")
         chain["entries"] = sorted([e for e in chain["entries"] if e["size"] != size] + [dict(record, size=size)],
                                   key=lambda e: e["size"])  # fmt: skip
 
