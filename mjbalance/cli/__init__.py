@@ -24,7 +24,6 @@ SUBCOMMANDS: tuple[str, ...] = (
     "optimize",
     "late",
     "tables",
-    "tables",
     "trajectory",
     "maxpush",
     "table1",
