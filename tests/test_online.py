@@ -452,6 +452,15 @@ def _burst_estimate(bm, time_s: float, force_n: float, std_n: float, site: str =
                         qd=np.zeros(n))  # fmt: skip
 
 
+def _with_burst(belief, start_s: float):
+    """``belief`` with its detector in a burst that began at ``start_s``."""
+    import dataclasses
+
+    return dataclasses.replace(
+        belief, detector=dataclasses.replace(belief.detector, phase="burst", burst_start_s=start_s)
+    )
+
+
 def test_a_long_burst_is_looked_up_as_the_constant_push_it_is():
     """During the first 0.16 s of a burst the constant lookup is capped (it may be an impulse); later a 0.1 s impulse
     would have been seen to end, so the burst gets the uncapped constant entry at the estimate."""
@@ -463,9 +472,8 @@ def test_a_long_burst_is_looked_up_as_the_constant_push_it_is():
     force = 0.9 * frontier
     assert force > BURST_CONSTANT_CAP * frontier
     for t, expected in ((0.1, BURST_CONSTANT_CAP * frontier), (BURST_NOT_IMPULSE_S + 0.03, force)):
-        ctl.reset(1)
-        det = ctl.estimators[0].detector
-        det.phase, det.burst_start_s = "burst", 0.0
+        ctl.reset(1)  # the controller reads the burst's start from the case's belief
+        ctl.beliefs[0] = _with_burst(ctl.beliefs[0], 0.0)
         gains, xd = ctl.choose(0, _burst_estimate(bm, t, -force, 1.0))
         want = ctl._lookup(0, "constant", expected, -1, "head")
         assert gains is want[0] and np.array_equal(xd, want[1])
@@ -562,7 +570,7 @@ def test_an_impulse_hypothesis_dates_the_burst_from_before_it_was_first_seen():
     bm = load_model("two_link", foot="pinned")
     ctl = OnlineController(bm, _shipped_table("two_link", ("impulse",)), OnlineConfig(hold_s=0.5))
     ctl.reset(1)
-    ctl.estimators[0].detector.burst_start_s = 0.05
+    ctl.beliefs[0] = _with_burst(ctl.beliefs[0], 0.05)
     est = types.SimpleNamespace(time_s=0.08, site="head")
     period = online_mod.BURST_ONSET_LEAD_S
     for onset, start in ((0.05, 0.05), (0.02, 0.02), (0.05 - online_mod.BLIP_MERGE_S - 0.01, 0.05), (None, 0.05)):

@@ -28,7 +28,9 @@ class PushDetector:
     Phases: ``none`` -> ``burst`` when |F| leaves the dead band; ``burst`` -> ``impulse`` if it returns within
     ``impulse_max_s`` (size: the integral of the estimate over the burst), ``burst`` -> ``constant`` if it does
     not. ``impulse`` and ``constant`` go back to ``burst`` at the next onset (``impulse``) or to ``none`` when the
-    constant push ends.
+    constant push ends. ``burst_impulse_std_ns`` and ``last_impulse_std_ns``: the standard deviation of those
+    integrals, the estimate's errors taken as fully correlated over the burst (the sum of std x period: an upper
+    bound).
     """
 
     onset_force_n: float
@@ -40,6 +42,8 @@ class PushDetector:
     burst_impulse_ns: float = 0.0
     last_impulse_ns: float = 0.0
     last_impulse_time_s: float = -math.inf
+    burst_impulse_std_ns: float = 0.0
+    last_impulse_std_ns: float = 0.0
     burst_site: str | None = None
     events: list[dict] = field(default_factory=list)
 
@@ -50,6 +54,8 @@ class PushDetector:
         self.burst_impulse_ns = 0.0
         self.last_impulse_ns = 0.0
         self.last_impulse_time_s = -math.inf
+        self.burst_impulse_std_ns = 0.0
+        self.last_impulse_std_ns = 0.0
         self.events = []
 
     def band_n(self, force_std_n: float) -> float:
@@ -71,6 +77,7 @@ class PushDetector:
                 self.phase = "burst"
                 self.burst_start_s = t_s
                 self.burst_impulse_ns = force_n * dt_s
+                self.burst_impulse_std_ns = force_std_n * dt_s
                 self.burst_site = site
         elif self.phase == "burst":
             lasted = t_s - self.burst_start_s >= MIN_BURST_PERIODS * dt_s - 1e-9
@@ -80,6 +87,7 @@ class PushDetector:
                 out = False  # the estimate swung through zero: the burst is over (the swing is the correction)
             else:
                 self.burst_impulse_ns += force_n * dt_s
+                self.burst_impulse_std_ns += force_std_n * dt_s
                 if out and site is not None:
                     self.burst_site = site
             if not out:
@@ -88,6 +96,7 @@ class PushDetector:
                     return self.phase
                 self.phase = "impulse"
                 self.last_impulse_ns = self.burst_impulse_ns
+                self.last_impulse_std_ns = self.burst_impulse_std_ns
                 self.last_impulse_time_s = t_s
                 self.events.append({"time_s": round(t_s, 6), "kind": "impulse", "size": self.burst_impulse_ns})
             elif t_s - self.burst_start_s > self.impulse_max_s:

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from mjbalance.control.estimator import EstimatorConfig, PushEstimate, PushEstimator
+from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, PushEstimator
 from mjbalance.core.models import BalanceModel
 from mjbalance.errors import MjBalanceError
 
@@ -20,13 +20,15 @@ class EstimatingController:
 
     Each control step, per case: the encoder angles (true angles plus Gaussian noise of ``config.noise_deg``,
     drawn from ``seed``) go to the case's estimator with the torques applied over the last period; ``policy`` turns
-    the estimate into torques, which are clipped to the torque limits here (exactly as the simulator clips them), so
-    the estimator is told the torques that were really applied. The true push is never read.
+    the estimator's belief (``PushEstimator.belief``) into torques, which are clipped to the torque limits here
+    (exactly as the simulator clips them), so the estimator is told the torques that were really applied. The true
+    push is never read.
 
     The default ``policy`` is the upright LQR on the estimated state (output feedback), which is what
     ``mjbalance estimate`` runs; ``mjbalance.control.online`` overrides it with the table lookup.
 
-    After a run, ``history[c]`` holds the ``PushEstimate`` of every step of case c.
+    After a run, ``history[c]`` holds the ``PushEstimate`` of every step of case c and ``beliefs[c]`` the latest
+    belief (after ``reset``, the prior); with ``record_beliefs`` ``belief_history[c]`` holds every step's.
     """
 
     def __init__(
@@ -52,6 +54,10 @@ class EstimatingController:
         self.record_covariance = False
         """Set True to keep the chosen filter's (x, P) of every step in ``posteriors`` (consistency checks)."""
         self.posteriors: list[list[tuple[np.ndarray, np.ndarray]]] = []
+        self.beliefs: list[PushBelief] = []
+        self.record_beliefs = False
+        """Set True to keep every step's belief in ``belief_history``."""
+        self.belief_history: list[list[PushBelief]] = []
 
     def reset(self, n_cases: int) -> None:
         self.n_cases = n_cases
@@ -60,6 +66,8 @@ class EstimatingController:
             e.reset()
         self.history = [[] for _ in range(n_cases)]
         self.posteriors = [[] for _ in range(n_cases)]
+        self.beliefs = [e.belief() for e in self.estimators]
+        self.belief_history = [[] for _ in range(n_cases)]
         self._rng = np.random.default_rng(self.seed)
         self._last_tau = np.zeros((n_cases, self.bm.n_joints))
         self.reset_policy(n_cases)
@@ -69,13 +77,13 @@ class EstimatingController:
 
         self._k_lqr = solve_lqr(self.bm).gains
 
-    def policy(self, case: int, est: PushEstimate) -> np.ndarray:
-        """Torques (before clipping) for one case from its estimate: LQR on the estimated state, and with
+    def policy(self, case: int, belief: PushBelief) -> np.ndarray:
+        """Torques (before clipping) for one case from its belief: LQR on the estimated state, and with
         ``compensate`` the estimated push's generalized force cancelled while a push acts (burst or constant)
         (tau_ff = -sum_i p_i J_x,i^T F_i over the bank)."""
-        tau = -self._k_lqr @ np.concatenate([est.q, est.qd])
-        if self.compensate and est.phase in ("burst", "constant"):
-            tau = tau - self.estimators[case].generalized_push(est.q)
+        tau = -self._k_lqr @ np.concatenate([belief.q, belief.qd])
+        if self.compensate and belief.detector.phase in ("burst", "constant"):
+            tau = tau - self.estimators[case].generalized_push(belief.q)
         return tau
 
     def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
@@ -88,9 +96,12 @@ class EstimatingController:
                 continue
             est = self.estimators[c].observe(time_s, z[c], self._last_tau[c])
             self.history[c].append(est)
+            belief = self.beliefs[c] = self.estimators[c].belief()
+            if self.record_beliefs:
+                self.belief_history[c].append(belief)
             if self.record_covariance:
                 bf = self.estimators[c].best_filter
                 self.posteriors[c].append((bf.x.copy(), bf.ekf.P.copy()))
-            out[c] = np.clip(self.policy(c, est), -self._tau_max, self._tau_max)
+            out[c] = np.clip(self.policy(c, belief), -self._tau_max, self._tau_max)
         self._last_tau = out
         return out

@@ -14,75 +14,36 @@ joint state and the push:
   observable.
 - **Impulse or constant**: ``control.detector.PushDetector`` on the likeliest filter's force estimate.
 
-Its only output is a ``PushEstimate`` per control step.
+Each control step ``observe`` returns the point estimate (``PushEstimate``: the likeliest filter and the
+detector's phase) and ``belief`` the whole belief (``control.belief.PushBelief``: the joint state and its
+covariance, the bank's filters and the weighted push hypotheses); a controller reads only those.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from mjbalance import constants as C
+from mjbalance.control.belief import (
+    DetectorState,
+    PushBelief,
+    PushEstimate,
+    SiteEstimate,
+    build_hypotheses,
+    push_probability,
+)
 from mjbalance.control.detector import PushDetector
 from mjbalance.control.estimator_config import EstimatorConfig
 from mjbalance.control.site_filter import SiteFilter
 from mjbalance.core.models import BalanceModel, load_model
 
+__all__ = ["LOST_LOG_LIKELIHOOD", "EstimatorConfig", "PushBelief", "PushEstimate", "PushEstimator", "pinned_model"]
+
 LOST_LOG_LIKELIHOOD = -1000.0
 """Log-likelihood booked for a period in which a filter went singular and was restarted (a well-tracking filter
 books about +6 per joint and period at 0.1 degree), so the bank does not pick it while it re-learns."""
-
-
-@dataclass(frozen=True)
-class PushEstimate:
-    """What the estimator believes after one control step.
-
-    Attributes:
-        time_s: time of the measurement.
-        force_n: estimated signed force at ``site`` (for one_link: moment / assumed site height).
-        force_std_n: its standard deviation.
-        moment_nm: estimated push moment about the ankle in the stand pose (F * h), signed.
-        site: the most likely site (for one_link the assumed one).
-        site_observable: False for one_link (only the moment is observable).
-        site_probabilities: posterior probability of each site of the bank.
-        phase: ``none`` (no push), ``burst`` (a push began, kind not yet known), ``impulse`` (the last push was a
-            short burst; it is over), ``constant`` (a lasting push).
-        kind: ``impulse`` or ``constant`` once known, else None.
-        size: the push size for the table: |impulse| (N.s) for an impulse or burst, |force| (N) for a constant push.
-        direction: +1 or -1 (0 when there is no push).
-        q, qd: the estimated joint state.
-    """
-
-    time_s: float
-    force_n: float
-    force_std_n: float
-    moment_nm: float
-    site: str
-    site_observable: bool
-    site_probabilities: dict[str, float]
-    phase: str
-    kind: str | None
-    size: float
-    direction: int
-    q: np.ndarray
-    qd: np.ndarray
-
-    def summary(self) -> dict:
-        """JSON-ready fields (without the state)."""
-        return {
-            "time_s": round(self.time_s, 6),
-            "force_n": self.force_n,
-            "force_std_n": self.force_std_n,
-            "moment_nm": self.moment_nm,
-            "site": self.site,
-            "site_probabilities": self.site_probabilities,
-            "phase": self.phase,
-            "kind": self.kind,
-            "size": self.size,
-            "direction": self.direction,
-        }
 
 
 def pinned_model(bm: BalanceModel) -> BalanceModel:
@@ -129,6 +90,71 @@ class PushEstimator:
         self._started = False
         self._best = 0
         self.latest: PushEstimate | None = None
+        n = self.pm.n_joints
+        f = self.filters[0]
+        prior = PushEstimate(
+            time_s=0.0,
+            force_n=f.force_n,
+            force_std_n=f.force_std_n,
+            moment_nm=f.force_n * self.heights_m[f.location],
+            site=f.location,
+            site_observable=self.site_observable,
+            site_probabilities={s: float(p) for s, p in zip(self.sites, self.site_probabilities(), strict=True)},
+            phase=self.detector.phase,
+            kind=None,
+            size=0.0,
+            direction=0,
+            q=f.x[:n].copy(),
+            qd=f.x[n : 2 * n].copy(),
+        )
+        self._belief = self._make_belief(prior, self.site_probabilities(), 0)
+
+    def belief(self) -> PushBelief:
+        """The current belief: after ``observe``, that period's; after ``reset``, the prior (at time 0)."""
+        return self._belief
+
+    def _make_belief(self, est: PushEstimate, prob: np.ndarray, best: int) -> PushBelief:
+        """The belief of the period ``est`` is the point estimate of (module docstring of ``control.belief``)."""
+        cfg, det = self.config, self.detector
+        sites = tuple(
+            SiteEstimate(
+                site=f.location,
+                probability=float(p),
+                force_n=f.force_n,
+                force_std_n=f.force_std_n,
+                push_probability=push_probability(
+                    f.force_n, f.force_std_n, cfg.initial_force_std_n, cfg.push_prior_probability
+                ),
+            )
+            for f, p in zip(self.filters, prob, strict=True)
+        )
+        state = DetectorState(
+            phase=det.phase,
+            burst_start_s=det.burst_start_s,
+            burst_impulse_ns=det.burst_impulse_ns,
+            last_impulse_ns=det.last_impulse_ns,
+            last_impulse_end_s=det.last_impulse_time_s,
+            burst_impulse_std_ns=det.burst_impulse_std_ns,
+            last_impulse_std_ns=det.last_impulse_std_ns,
+            dead_band_n=det.band_n(est.force_std_n),
+            burst_site=det.burst_site,
+        )
+        n = self.pm.n_joints
+        hyps = build_hypotheses(
+            sites, state, det.burst_site or self.filters[best].location, est.time_s, cfg.impulse_max_s,
+            self._decay, C.CONTROL_PERIOD_S,
+        )  # fmt: skip
+        return PushBelief(
+            time_s=est.time_s,
+            q=est.q,
+            qd=est.qd,
+            covariance=self.filters[best].ekf.P[: 2 * n, : 2 * n].copy(),
+            hypotheses=hyps,
+            sites=sites,
+            detector=state,
+            site_observable=self.site_observable,
+            estimate=est,
+        )
 
     def site_probabilities(self) -> np.ndarray:
         s = self._score - self._score.max()
@@ -136,7 +162,7 @@ class PushEstimator:
         return p / p.sum()
 
     def observe(self, time_s: float, q_measured: np.ndarray, tau_applied: np.ndarray | None) -> PushEstimate:
-        """One control step of the bank; returns the current estimate."""
+        """One control step of the bank; returns the current point estimate (``belief`` the whole belief)."""
         z = np.asarray(q_measured, float).ravel()
         if self._started:
             tau = np.zeros(self.pm.n_joints) if tau_applied is None else np.asarray(tau_applied, float).ravel()
@@ -189,6 +215,7 @@ class PushEstimator:
             qd=x[n : 2 * n].copy(),
         )
         self.latest = est
+        self._belief = self._make_belief(est, prob, best)
         return est
 
     def generalized_push(self, q: np.ndarray) -> np.ndarray:

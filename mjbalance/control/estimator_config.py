@@ -65,6 +65,9 @@ class EstimatorConfig:
         end_test_after_s: the end test runs only once the burst has lasted this long (its first periods are the
             onset, which a push ending cannot explain).
         end_force_std_n: the force's standard deviation the end test restarts from (the push ended: near zero).
+        push_prior_probability: the belief's prior probability that a force acts at a given period, against none
+            (``control.belief``; with ``initial_force_std_n`` as the force's prior scale it sets how many standard
+            deviations from zero an estimated force must be to be believed).
     """
 
     noise_deg: float = 0.1
@@ -89,6 +92,7 @@ class EstimatorConfig:
     end_test_probability: float = 1e-4
     end_test_after_s: float = 0.03
     end_force_std_n: float = 4.0
+    push_prior_probability: float = 0.5
 
     def __post_init__(self) -> None:
         for name in (
@@ -128,6 +132,10 @@ class EstimatorConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise MjBalanceError(f"estimator {name} must be a finite number >= 0, got {value!r}")
+        if not 0 < self.push_prior_probability < 1:
+            raise MjBalanceError(
+                f"estimator push_prior_probability must be in (0, 1), got {self.push_prior_probability!r}"
+            )
         if self.sites is not None and not self.sites:
             raise MjBalanceError("estimator sites must name at least one site (or be None for all)")
 

@@ -4,7 +4,9 @@ Per case and control step (``control.estimating.EstimatingController`` does the 
 noise) and the torques applied go to the EKF bank, which gives the joint state and the push (site, size, direction,
 and whether it is a burst, an impulse or a constant push). Gains K and desired state x_d are chosen from the push
 table (``control.table``) and tau = -K (x_hat - x_d), plus the joint-limit guard, clipped to the torque limits. It
-never reads the true push: the builder ignores the push it is given.
+never reads the true push: the builder ignores the push it is given. Of the estimator it reads only its belief
+(``control.belief.PushBelief``, the case's latest in ``beliefs``): the point estimate, the bank's filters and the
+detector's state there.
 
 What is chosen, by the estimator's phase:
 
@@ -59,7 +61,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.control.estimating import EstimatingController
-from mjbalance.control.estimator import EstimatorConfig, PushEstimate, pinned_model
+from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, pinned_model
 from mjbalance.control.feedback import LimitGuard
 from mjbalance.control.noise import RestLoop, cost_rate, rest_loop
 from mjbalance.control.predict import Candidate, Hypothesis, best_candidate, predict
@@ -324,8 +326,7 @@ class OnlineController(EstimatingController):
     def _update_held(self, case: int, est: PushEstimate) -> None:
         """Remember the impulse whose controller is held; a smaller one detected during the hold (the filter's
         rebound after a large impulse) does not replace it."""
-        det = self.estimators[case].detector
-        if est.phase != "impulse" or det.last_impulse_time_s != est.time_s:
+        if est.phase != "impulse" or self.beliefs[case].detector.last_impulse_end_s != est.time_s:
             return
         new = (est.size, est.direction, est.site, est.time_s)
         held = self._held[case]
@@ -338,7 +339,8 @@ class OnlineController(EstimatingController):
         return held if held is not None and time_s - held[3] <= self.online.hold_s else None
 
     def choose(self, case: int, est: PushEstimate) -> tuple[np.ndarray, np.ndarray]:
-        """Gains and desired state for one case's estimate (module docstring)."""
+        """Gains and desired state for one case's point estimate (module docstring); the detector's state and the
+        bank's filters are read from the case's latest belief (``beliefs[case]``)."""
         phase = est.phase
         if phase not in ("burst", "constant"):
             self._predicted[case] = None  # a later push is predicted afresh
@@ -379,7 +381,7 @@ class OnlineController(EstimatingController):
         self, case: int, est: PushEstimate, force: float, direction: int, projected: float
     ) -> tuple[np.ndarray, np.ndarray]:
         """A burst's controller once it is told from noise (module docstring, ``burst``)."""
-        start = self.estimators[case].detector.burst_start_s
+        start = self.beliefs[case].detector.burst_start_s
         if est.time_s - start > BURST_NOT_IMPULSE_S:  # no impulse of the paper's kind: resisted as a constant push
             choice = self._lookup(case, "constant", force, direction, est.site)
             if self.online.predict_horizon_s > 0:
@@ -428,7 +430,7 @@ class OnlineController(EstimatingController):
             choice = options[best]
             self.predictions[case] += 1
         self._predicted[case] = (key, projected_ns, est.time_s, choice, safe)
-        self._burst_gains[case] = (self.estimators[case].detector.burst_start_s, choice[0])
+        self._burst_gains[case] = (self.beliefs[case].detector.burst_start_s, choice[0])
         return choice
 
     def _last_prediction(
@@ -451,7 +453,7 @@ class OnlineController(EstimatingController):
         """The rest of a burst as an impulse of the paper's kind: ``force_n`` until 0.1 s after the burst's start
         (``BURST_ONSET_LEAD_S`` before its detected start; at least one control period), and that remaining time
         (s)."""
-        start = self.estimators[case].detector.burst_start_s
+        start = self.beliefs[case].detector.burst_start_s
         onset = self._onset[case]
         if onset is not None and start - onset <= BLIP_MERGE_S:  # a blip just before: the push began with it
             start = onset
@@ -572,11 +574,7 @@ class OnlineController(EstimatingController):
                 return last[2]
         options = [choice] + [(g, np.zeros(2 * n)) for g in self._candidate_gains("impulse", held[1], held[2])]
         resisted = self._burst_gains[case]
-        if (
-            HOLD_KEEPS_BURST_GAINS
-            and resisted is not None
-            and resisted[0] == self.estimators[case].detector.burst_start_s
-        ):
+        if HOLD_KEEPS_BURST_GAINS and resisted is not None and resisted[0] == self.beliefs[case].detector.burst_start_s:
             options.insert(1, (resisted[1], np.zeros(2 * n)))  # the gains this burst was resisted with
         if settled:  # back near upright: the zero-push entry too, and the noise's share of each one's cost
             options.append((self._none.gains, np.zeros(2 * n)))
@@ -677,12 +675,12 @@ class OnlineController(EstimatingController):
         """Whether no filter of the bank that is at all likely (``AGREE_MIN_PROBABILITY``) sees a significant push
         the other way: in a burst's first periods the head's and the hip's filters of two_link can both be
         confident of opposite signs, and the likelier one is the wrong one for some periods (module docstring)."""
-        bank = self.estimators[case]
-        if len(bank.filters) < 2:
+        sites = self.beliefs[case].sites
+        if len(sites) < 2:
             return True
-        prob = bank.site_probabilities()
-        for f, p in zip(bank.filters, prob, strict=True):
-            if p >= AGREE_MIN_PROBABILITY and -direction * f.force_n > self.significant_sigma * f.force_std_n:
+        for s in sites:
+            sure_other_way = -direction * s.force_n > self.significant_sigma * s.force_std_n
+            if s.probability >= AGREE_MIN_PROBABILITY and sure_other_way:
                 return False
         return True
 
@@ -706,7 +704,11 @@ class OnlineController(EstimatingController):
             self._rest_targets[key] = rest_desired_state(self.bm, gains, force, site, self.online.limit_margin_rad)
         return self._rest_targets[key]
 
-    def policy(self, case: int, est: PushEstimate) -> np.ndarray:
+    def policy(self, case: int, belief: PushBelief) -> np.ndarray:
+        """Torques (before clipping) from the case's belief: the gains and desired state ``choose`` gives its point
+        estimate, the rest target under a small push the estimate sees within the dead band, the joint-limit
+        guard."""
+        est = belief.estimate
         self._update_held(case, est)
         if est.phase == "none":
             self._onset[case] = None
@@ -714,7 +716,7 @@ class OnlineController(EstimatingController):
             self._onset[case] = est.time_s
         gains, xd = self.choose(case, est)
         if not np.any(xd):  # upright: rest inside the ranges (LIMIT_MARGIN_RAD), under a small push if one is seen
-            band = self.estimators[case].detector.band_n(est.force_std_n)
+            band = belief.detector.dead_band_n
             small = self.significant_sigma * est.force_std_n <= abs(est.force_n) <= band
             target = self.rest_target(gains, est.force_n if small else 0.0, est.site)
             xd = xd if target is None else target
