@@ -16,9 +16,11 @@ from mjbalance.control.trajectory import (
     TrajectoryController,
     choose_knots,
     decode,
+    pack_array,
     push_jacobian_x,
+    unpack_array,
 )
-from mjbalance.core.equilibrium import static_torques
+from mjbalance.core.equilibrium import desired_state, static_torques
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import SimConfig, simulate
@@ -60,17 +62,21 @@ def test_entry_recovers_its_push_and_loses_one_above_the_bound(one_link, entries
     assert not ok.any(), why
 
 
-def test_compensation_rests_a_smaller_constant_push_at_the_entry_posture(one_link, entries):
+def test_a_smaller_constant_push_rests_under_its_own_force(one_link, entries):
+    """``scale``: the scaled final posture, held by the static torque of the actual force there, near the
+    paper's equilibrium of that force (one link: eq. 4); ``feedforward``: the entry's own final posture."""
     _, entry, _ = entries["constant"]
     traj = decode(entry)
     smaller = Push("constant", 0.8 * entry["size"], 1, "head")
-    res = simulate(one_link, TrajectoryController(one_link, [traj], [smaller]), [smaller],
-                   config=SimConfig(horizon_s=4.0, nthread=1, rest_window_s=0.5))  # fmt: skip
-    assert not res.failed[0], res.fail_reason[0]
-    q_end = res.q[0, -1]
-    assert np.allclose(q_end, traj.final_state[:1], atol=2e-3)
-    # at rest there, the torque is the static torque of the *actual* force at that posture
-    assert res.tau[0, -1] == pytest.approx(static_torques(one_link, q_end, smaller.force_n, "head"), abs=0.5)
+    cfg = SimConfig(horizon_s=4.0, nthread=1, rest_window_s=0.5)
+    for mode, q_rest in (("scale", 0.8 * traj.final_state[:1]), ("feedforward", traj.final_state[:1])):
+        res = simulate(one_link, TrajectoryController(one_link, [traj], [smaller], mode=mode), [smaller], config=cfg)
+        assert not res.failed[0], (mode, res.fail_reason[0])
+        q_end = res.q[0, -1]
+        assert np.allclose(q_end, q_rest, atol=2e-3), mode
+        assert res.tau[0, -1] == pytest.approx(static_torques(one_link, q_end, smaller.force_n, "head"), abs=0.5)
+    eq = desired_state(one_link, smaller)[:1]
+    assert np.allclose(0.8 * traj.final_state[:1], eq, atol=0.03)
 
 
 def test_push_jacobian_is_the_moment_arm(one_link):
@@ -112,11 +118,22 @@ def test_table_round_trip_lookup_and_checks(tmp_path, one_link, entries):
     assert mp.max == pytest.approx(entry["size"]) and mp.controller == "trajectory"
     # an edited entry fails the table's checksum; another version fails the entry's decoding
     doc = json.loads(path.read_text())
-    doc["trajectories"]["pinned/impulse/head/+1"]["entries"][0]["gains"][0][0][0] += 1.0
+    doc["trajectories"]["pinned/impulse/head/+1"]["entries"][0]["cost"] += 1.0
     path.write_text(json.dumps(doc))
     with pytest.raises(TableError, match="checksum"):
         load_table("one_link", path)
     with pytest.raises(TableError, match="version"):
         decode(dict(entry, version=TRAJECTORY_VERSION + 1))
+    knots = unpack_array(entry["knots"])
     with pytest.raises(TableError, match="malformed"):
-        decode(dict(entry, knots=entry["knots"][:-1]))
+        decode(dict(entry, knots=pack_array(knots[:-1], "<i4")))
+    with pytest.raises(TableError, match="malformed"):
+        decode(dict(entry, gains=dict(entry["gains"], data=entry["gains"]["data"][:-8])))
+
+
+def test_arrays_round_trip_as_float32():
+    a = np.random.default_rng(0).normal(size=(7, 2, 4))
+    b = unpack_array(json.loads(json.dumps(pack_array(a))))
+    assert b.shape == a.shape and np.array_equal(b, a.astype(np.float32).astype(float))
+    with pytest.raises(TableError, match="dtype"):
+        unpack_array(dict(pack_array(a), dtype=">f8"))

@@ -28,7 +28,7 @@ CANDIDATES = 8
 
 
 def _recovered(bm: BalanceModel, table: PushTable, kind: str, site: str, direction: int,
-               sizes: Sequence[float] | np.ndarray, horizon_s: float, compensate: bool,
+               sizes: Sequence[float] | np.ndarray, horizon_s: float, mode: str,
                cache: dict[float, Trajectory]) -> np.ndarray:  # fmt: skip
     pushes = [Push(kind, float(s), direction, site) for s in sizes]
     entries = []
@@ -37,7 +37,7 @@ def _recovered(bm: BalanceModel, table: PushTable, kind: str, site: str, directi
         if e["size"] not in cache:
             cache[e["size"]] = decode(e)
         entries.append(cache[e["size"]])
-    ctrl = TrajectoryController(bm, entries, pushes, compensate=compensate)
+    ctrl = TrajectoryController(bm, entries, pushes, mode=mode)
     return ~simulate(bm, ctrl, pushes, config=verify_config(horizon_s)).failed
 
 
@@ -49,7 +49,7 @@ def trajectory_max_push(
     table: PushTable | str | Path | None = None,
     resolution: float = RESOLUTION,
     horizon_s: float = VERIFY_HORIZON_S,
-    compensate: bool = True,
+    mode: str = "scale",
 ) -> MaxPushResult:
     """The largest push of ``kind`` at ``site`` toward ``direction`` the trajectory controller recovers (module
     docstring), with the table's trajectory entries (by default the shipped ``control.trajectory.default_path``)."""
@@ -67,7 +67,7 @@ def trajectory_max_push(
     top = float(es[-1]["size"])
     cache: dict[float, Trajectory] = {}
     grid = grid_sizes(top, resolution)
-    ok = _recovered(bm, t, kind, site, direction, grid, horizon_s, compensate, cache)
+    ok = _recovered(bm, t, kind, site, direction, grid, horizon_s, mode, cache)
     sims = len(grid)
     if ok.all():
         lo, hi = top, None
@@ -76,7 +76,7 @@ def trajectory_max_push(
         lo, hi_f = (float(grid[first - 1]) if first else 0.0), float(grid[first])
         while hi_f - lo > resolution * top * 0.5:
             cand = lo + (hi_f - lo) * np.arange(1, CANDIDATES + 1) / (CANDIDATES + 1)
-            ok_c = _recovered(bm, t, kind, site, direction, cand, horizon_s, compensate, cache)
+            ok_c = _recovered(bm, t, kind, site, direction, cand, horizon_s, mode, cache)
             sims += len(cand)
             j = int(np.argmin(ok_c)) if not ok_c.all() else len(cand)
             lo, hi_f = (float(cand[j - 1]) if j else lo), (float(cand[j]) if j < len(cand) else hi_f)

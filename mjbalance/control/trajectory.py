@@ -8,21 +8,34 @@ nothing of how an entry was made.
 
 **Stored form** (``TRAJECTORY_VERSION``): the states, feed-forward torques and gains at *knots*, a subset of the
 control periods chosen so that linear interpolation between knots reproduces every period's values within
-``knot_tol`` of each channel's range (``choose_knots``); ``decode`` restores every period. An entry is verified in
-MuJoCo as decoded, so what is verified is what is stored.
+``knot_tol`` of each channel's range (``choose_knots``), each array as little-endian float32 in base64
+(``pack_array``; the push table's JSON writes one number a line, which made a two_link entry 30 kB); ``decode``
+restores every period. An entry is verified in MuJoCo as decoded, so what is verified is what is stored.
 
-**Controller.** At period k after the push's onset, tau = u_k - K_k (x - x_k) + J(q)^T (f_entry,k - f_k); after
-the entry's horizon tau = u_hold - K_end (x - x_end) + J(q)^T (f_entry,k - f_k). J is the push point's horizontal
-Jacobian at the measured posture, f_entry the entry's own push, f the push the case sees (known, as for the ``table``
-controller). The last term feeds forward the difference between the two pushes as generalized forces, so the closed
-loop sees the entry's own push wherever the torque limits allow: a smaller constant push ends at the entry's final
-posture, at rest, held by the static torques of the *actual* force there (the entry's hold corrected by the same
-term), instead of drifting under a hold made for another force. Before the onset the robot is held upright by
-the first period's gains.
+**Controller.** At period k after the push's onset, tau = u_k - K_k (x - x_k); after the entry's horizon
+tau = u_hold - K_end (x - x_end) (the time-varying LQR along the recovery, then the LQR at its final posture).
+Before the onset the robot is held upright by the first period's gains. A push other than the entry's own (the
+lookup gives the entry at or above the push; the push is known, as for the ``table`` controller) is handled by
+``mode``:
+
+- ``scale`` (default): the reference states, the feed-forward torques and the final posture scaled by
+  r = size / entry size, and the hold the static torques of the scaled final posture under the *actual* push
+  that stays (``equilibrium.static_torques``: the constant force, zero after an impulse). The body's equations
+  are linear in (x, tau, push) to first order, so the scaled recovery is exactly the recovery from the smaller
+  push for the linearized body and exactly the entry's own at r = 1; the time-varying LQR takes up the rest. A
+  constant push's end state and holding torque follow the actual force, and the robot comes to rest under it.
+- ``feedforward``: the stored trajectory unchanged plus J(q)^T (f_entry,k - f_k), the difference of the two
+  pushes as generalized forces at the measured posture (J the push point's horizontal Jacobian): the closed loop
+  sees the entry's own push wherever the torques allow. Exact for an impulse; a constant push well below the
+  entry leaves the body leaning into a force that is not there, held by torques that can exceed the limits.
+- ``plain``: the entry as stored, for comparison (a constant push's end posture and hold are then its own
+  force's, and a smaller push drifts).
 """
 
 from __future__ import annotations
 
+import base64
+import binascii
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,8 +54,6 @@ from mjbalance.errors import TableError
 
 TRAJECTORY_VERSION = 1
 """Version of a trajectory entry's stored form; an entry of another version is refused."""
-DIGITS = 7
-"""Significant digits kept for stored numbers."""
 
 
 @dataclass(frozen=True)
@@ -77,8 +88,22 @@ class Trajectory:
         return Push(self.kind, self.size, self.direction, self.site)
 
 
-def _round(a: np.ndarray) -> list:
-    return np.vectorize(lambda v: float(f"{v:.{DIGITS}g}"), otypes=[float])(np.asarray(a, float)).tolist()
+def pack_array(a: np.ndarray, dtype: str = "<f4") -> dict[str, Any]:
+    """An array as JSON: its shape, its dtype (little-endian float32 by default) and its bytes in base64."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return {"dtype": dtype, "shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def unpack_array(obj: Any) -> np.ndarray:
+    """The array of ``pack_array`` (as float64, or int for an integer dtype); ``TableError`` when malformed."""
+    try:
+        if obj["dtype"] not in ("<f4", "<f8", "<i4"):
+            raise ValueError(f"dtype {obj['dtype']!r}")
+        dtype = np.dtype(obj["dtype"])
+        a = np.frombuffer(base64.b64decode(obj["data"], validate=True), dtype=dtype).reshape(obj["shape"])
+    except (KeyError, TypeError, ValueError, binascii.Error) as e:
+        raise TableError(f"malformed trajectory entry (array: {type(e).__name__}: {e})") from None
+    return a.astype(int if dtype.kind == "i" else float)
 
 
 def _channels(states: np.ndarray, torques: np.ndarray, gains: np.ndarray) -> np.ndarray:
@@ -135,13 +160,13 @@ def encode(traj: Trajectory, knot_tol: float = 1e-3) -> dict[str, Any]:
         "version": TRAJECTORY_VERSION,
         "period_s": C.CONTROL_PERIOD_S,
         "n_periods": n_per,
-        "knots": knots,
-        "states": _round(traj.states[knots]),
-        "torques": _round(traj.torques[tk]),
-        "gains": _round(traj.gains[tk]),
-        "final_state": _round(traj.final_state),
-        "hold_torques": _round(traj.hold_torques),
-        "final_gains": _round(traj.final_gains),
+        "knots": pack_array(np.asarray(knots), "<i4"),
+        "states": pack_array(traj.states[knots]),
+        "torques": pack_array(traj.torques[tk]),
+        "gains": pack_array(traj.gains[tk]),
+        "final_state": pack_array(traj.final_state),
+        "hold_torques": pack_array(traj.hold_torques),
+        "final_gains": pack_array(traj.final_gains),
     }
 
 
@@ -156,16 +181,16 @@ def decode(entry: dict[str, Any]) -> Trajectory:
                          f"not {C.CONTROL_PERIOD_S}")  # fmt: skip
     try:
         n_per = int(entry["n_periods"])
-        knots = np.asarray(entry["knots"], int)
-        states = np.asarray(entry["states"], float)
-        torques = np.asarray(entry["torques"], float)
-        gains = np.asarray(entry["gains"], float)
+        knots = unpack_array(entry["knots"])
+        states = unpack_array(entry["states"])
+        torques = unpack_array(entry["torques"])
+        gains = unpack_array(entry["gains"])
         n = torques.shape[1]
         m = len(knots)
         ok = (knots[0] == 0 and knots[-1] == n_per and np.all(np.diff(knots) > 0) and states.shape == (m, 2 * n)
               and torques.shape == (m, n) and gains.shape == (m, n, 2 * n))  # fmt: skip
-        final = (np.asarray(entry["final_state"], float), np.asarray(entry["hold_torques"], float),
-                 np.asarray(entry["final_gains"], float))  # fmt: skip
+        final = (unpack_array(entry["final_state"]), unpack_array(entry["hold_torques"]),
+                 unpack_array(entry["final_gains"]))  # fmt: skip
     except (KeyError, IndexError, TypeError, ValueError) as e:
         raise TableError(f"malformed trajectory entry ({type(e).__name__}: {e})") from None
     if not ok or final[0].shape != (2 * n,) or final[1].shape != (n,) or final[2].shape != (n, 2 * n):
@@ -191,34 +216,52 @@ def push_jacobian_x(bm: BalanceModel, q: np.ndarray, location: str) -> np.ndarra
     return static_torques(bm, q, 0.0, location) - static_torques(bm, q, 1.0, location)
 
 
+MODES: tuple[str, ...] = ("scale", "feedforward", "plain")
+"""How the tracker treats a push other than the entry's own (module docstring): ``scale`` (the default),
+``feedforward`` (the push difference as generalized forces) or ``plain`` (the entry as stored)."""
+
+
 class TrajectoryController:
     """The trajectory controller (module docstring) for a batch: one (entry, push) per case.
 
-    Implements ``core.sim.Controller``; the simulator clips the torques to the limits. ``compensate`` False leaves
-    out the push-difference term (the plain tracker, for comparison).
+    Implements ``core.sim.Controller``; the simulator clips the torques to the limits. ``mode`` (``MODES``): what a
+    push other than the entry's own changes.
     """
 
     def __init__(self, bm: BalanceModel, entries: Sequence[Trajectory], pushes: Sequence[Push],
-                 compensate: bool = True) -> None:  # fmt: skip
+                 mode: str = "scale") -> None:  # fmt: skip
         if len(entries) != len(pushes) or not entries:
             raise TableError("the trajectory controller needs one entry per push (and at least one)")
+        if mode not in MODES:
+            raise TableError(f"unknown trajectory tracking mode {mode!r}; valid: {', '.join(MODES)}")
         n = bm.n_joints
         if any(e.states.shape[1] != 2 * n for e in entries):
             raise TableError(f"trajectory entry for another number of joints than {bm.name}'s {n}")
-        self.bm, self.entries, self.pushes, self.compensate = bm, list(entries), list(pushes), compensate
+        if any(e.kind != p.kind or e.site != p.location or e.direction != p.direction for e, p in
+               zip(entries, pushes, strict=True)):  # fmt: skip
+            raise TableError("a trajectory entry tracks pushes of its own kind, site and direction only")
+        self.bm, self.entries, self.pushes, self.mode = bm, list(entries), list(pushes), mode
         n_max = max(e.n_periods for e in entries)
+        ratio = np.array([p.size / e.size if mode == "scale" and e.size > 0 else 1.0
+                          for e, p in zip(entries, pushes, strict=True)])  # fmt: skip
+        self.ratio = ratio
         self.n_periods = np.array([e.n_periods for e in entries])
-        self.states = np.stack([_pad(e.states[:-1], n_max) for e in entries])
-        self.ff = np.stack([_pad(e.torques, n_max) for e in entries])
+        self.states = ratio[:, None, None] * np.stack([_pad(e.states[:-1], n_max) for e in entries])
+        self.ff = ratio[:, None, None] * np.stack([_pad(e.torques, n_max) for e in entries])
         self.gains = np.stack([_pad(e.gains, n_max) for e in entries])
-        self.final_state = np.stack([e.final_state for e in entries])
+        self.final_state = ratio[:, None] * np.stack([e.final_state for e in entries])
         self.hold = np.stack([e.hold_torques for e in entries])
+        if mode == "scale":  # the static torques of the scaled final posture under the push that stays
+            for c, p in enumerate(pushes):
+                if ratio[c] != 1.0:
+                    f_end = p.force_n if p.kind == "constant" else 0.0
+                    self.hold[c] = static_torques(bm, self.final_state[c, :n], f_end, p.location)
         self.final_gains = np.stack([e.final_gains for e in entries])
         self.onset_k = np.array([round(p.start_s / C.CONTROL_PERIOD_S) for p in pushes])
 
     @property
     def cost_reference(self) -> np.ndarray:
-        """The state the paper's cost is measured from: each entry's final state."""
+        """The state the paper's cost is measured from: each case's final reference state."""
         return self.final_state
 
     def reset(self, n_cases: int) -> None:
@@ -240,7 +283,7 @@ class TrajectoryController:
         ff[before] = 0.0
         gains[before] = self.gains[cases[before], 0]
         tau = ff - np.einsum("cij,cj->ci", gains, x - ref)
-        if self.compensate:
+        if self.mode == "feedforward":
             t0, t1 = time_s, time_s + C.CONTROL_PERIOD_S
             for c, (e, p) in enumerate(zip(self.entries, self.pushes, strict=True)):
                 if k[c] < 0 or not np.all(np.isfinite(q[c])):
@@ -259,7 +302,7 @@ def default_path(model: str) -> Path:
     return C.TABLES_DIR / f"{model}-trajectories.json"
 
 
-def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None, compensate: bool = True,
+def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None, mode: str = "scale",
                           **_: Any) -> Controller:  # fmt: skip
     """The trajectory controller for a known push: the trajectory entry at or above its size
     (``PushTable.lookup_trajectory``) in ``table`` (default: the shipped ``default_path``); a push of size 0 gets
@@ -272,13 +315,13 @@ def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None,
     if push.size == 0:
         t.check_model(bm)
         return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=np.zeros(2 * bm.n_joints))
-    return TrajectoryController(bm, [decode(t.lookup_trajectory(bm, push))], [push], compensate=compensate)
+    return TrajectoryController(bm, [decode(t.lookup_trajectory(bm, push))], [push], mode=mode)
 
 
 def _pad(a: np.ndarray, n: int) -> np.ndarray:
     return a if len(a) == n else np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
 
 
-__all__ = ["DIGITS", "TRAJECTORY_VERSION", "Trajectory", "TrajectoryController", "choose_knots", "decode",
+__all__ = ["MODES", "TRAJECTORY_VERSION", "Trajectory", "TrajectoryController", "choose_knots", "decode",
            "default_path", "encode",
-           "push_jacobian_x", "trajectory_controller"]  # fmt: skip
+           "pack_array", "push_jacobian_x", "trajectory_controller", "unpack_array"]  # fmt: skip

@@ -231,23 +231,23 @@ class TrajectoryNlp:
 
 
 def recovered(bm: BalanceModel, traj: Trajectory, sizes: Sequence[float], horizon_s: float = VERIFY_HORIZON_S,
-              compensate: bool = True) -> tuple[np.ndarray, list[str]]:  # fmt: skip
+              mode: str = "scale") -> tuple[np.ndarray, list[str]]:  # fmt: skip
     """Whether the entry's own controller recovers a push of each size (the max-push rule: nothing fails within
     ``horizon_s`` and at rest over its last ``REST_WINDOW_S``), and each case's failure reason."""
     pushes = [Push(traj.kind, float(s), traj.direction, traj.site) for s in sizes]
-    ctrl = TrajectoryController(bm, [traj] * len(pushes), pushes, compensate=compensate)
+    ctrl = TrajectoryController(bm, [traj] * len(pushes), pushes, mode=mode)
     cfg = SimConfig(horizon_s=horizon_s, nthread=1, record=False, rest_window_s=REST_WINDOW_S)
     res = simulate(bm, ctrl, pushes, config=cfg)
     return ~res.failed, list(res.fail_reason)
 
 
 def basin(bm: BalanceModel, traj: Trajectory, offsets: Sequence[float], horizon_s: float = VERIFY_HORIZON_S,
-          compensate: bool = True) -> dict[str, Any]:  # fmt: skip
+          mode: str = "scale") -> dict[str, Any]:  # fmt: skip
     """The entry's basin: pushes ``offsets`` below and above its size under its own controller (one batch);
     ``below``/``above``: the largest offset up to which every tested one is recovered (0 if the smallest is not)."""
     offs = sorted(float(o) for o in offsets)
     sizes = [traj.size * (1 - o) for o in offs] + [traj.size * (1 + o) for o in offs]
-    ok, why = recovered(bm, traj, sizes, horizon_s, compensate)
+    ok, why = recovered(bm, traj, sizes, horizon_s, mode)
 
     def reach(flags: np.ndarray) -> float:
         n_ok = int(np.argmin(flags)) if not flags.all() else len(flags)
