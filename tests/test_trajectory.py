@@ -20,7 +20,7 @@ from mjbalance.control.trajectory import (
     push_jacobian_x,
     unpack_array,
 )
-from mjbalance.core.equilibrium import desired_state, static_torques
+from mjbalance.core.equilibrium import one_link_angle_rad, static_torques
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import SimConfig, simulate
@@ -63,20 +63,35 @@ def test_entry_recovers_its_push_and_loses_one_above_the_bound(one_link, entries
 
 
 def test_a_smaller_constant_push_rests_under_its_own_force(one_link, entries):
-    """``scale``: the scaled final posture, held by the static torque of the actual force there, near the
-    paper's equilibrium of that force (one link: eq. 4); ``feedforward``: the entry's own final posture."""
+    """``feedforward`` (the default): at rest at the paper's equilibrium of the actual force (one link: eq. 4, in
+    closed form) with the static torque of that force; ``scale``: at the scaled final posture, held likewise."""
     _, entry, _ = entries["constant"]
     traj = decode(entry)
     smaller = Push("constant", 0.8 * entry["size"], 1, "head")
-    cfg = SimConfig(horizon_s=4.0, nthread=1, rest_window_s=0.5)
-    for mode, q_rest in (("scale", 0.8 * traj.final_state[:1]), ("feedforward", traj.final_state[:1])):
+    g = -float(one_link.model.opt.gravity[2])
+    eq4 = one_link_angle_rad(smaller.force_n, one_link.site_height_m("head"), one_link.body_mass_kg,
+                             one_link.com_height_m, g)  # fmt: skip
+    cfg = SimConfig(horizon_s=5.0, nthread=1, rest_window_s=0.5)
+    for mode, q_rest in (("feedforward", np.array([eq4])), ("scale", 0.8 * traj.final_state[:1])):
         res = simulate(one_link, TrajectoryController(one_link, [traj], [smaller], mode=mode), [smaller], config=cfg)
         assert not res.failed[0], (mode, res.fail_reason[0])
         q_end = res.q[0, -1]
-        assert np.allclose(q_end, q_rest, atol=2e-3), mode
+        assert np.allclose(q_end, q_rest, atol=2e-3), (mode, q_end, q_rest)
         assert res.tau[0, -1] == pytest.approx(static_torques(one_link, q_end, smaller.force_n, "head"), abs=0.5)
-    eq = desired_state(one_link, smaller)[:1]
-    assert np.allclose(0.8 * traj.final_state[:1], eq, atol=0.03)
+    # the two rest postures differ from each other and from the entry's own by more than the tolerance
+    assert abs(traj.final_state[0] - eq4) > 5e-3 and abs(0.8 * traj.final_state[0] - eq4) > 5e-3
+
+
+def test_feedforward_replays_the_entry_under_a_smaller_impulse(one_link, entries):
+    """The push difference fed forward as generalized forces: the motion is the entry's own (to the tracking error),
+    though the push is 20 % smaller."""
+    _, entry, _ = entries["impulse"]
+    traj = decode(entry)
+    pushes = [Push("impulse", s * entry["size"], 1, "head") for s in (1.0, 0.8)]
+    ctrl = TrajectoryController(one_link, [traj, traj], pushes)
+    res = simulate(one_link, ctrl, pushes, config=SimConfig(horizon_s=CONFIG.horizon_s, nthread=1))
+    assert not res.failed.any()
+    assert np.abs(res.q[1] - res.q[0]).max() < 0.01 * np.abs(res.q[0]).max()
 
 
 def test_push_jacobian_is_the_moment_arm(one_link):

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from mjbalance.analysis.maxpush import MaxPushResult, grid_sizes
 from mjbalance.control.table import PushTable, cached_table
-from mjbalance.control.trajectory import Trajectory, TrajectoryController, decode, default_path
+from mjbalance.control.trajectory import MODES, Trajectory, TrajectoryController, decode, default_path
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.recovery import RESOLUTION, VERIFY_HORIZON_S, verify_config
@@ -86,4 +87,55 @@ def trajectory_max_push(
                          resolution=resolution, simulations=sims, horizon_s=horizon_s, grid_top=top)  # fmt: skip
 
 
-__all__ = ["trajectory_max_push"]
+def trajectory_report(
+    bm: BalanceModel,
+    kind: str,
+    site: str,
+    direction: int,
+    table: PushTable | str | Path | None = None,
+    modes: Sequence[str] = MODES,
+    offsets: Sequence[float] = (0.02, 0.05, 0.1),
+    horizon_s: float = VERIFY_HORIZON_S,
+) -> dict[str, Any]:
+    """One row's trajectory entries against its bound: every balanced entry's basin (``synthesis.trajectory.basin``)
+    under each tracking ``mode``, the trajectory controller's max push (default mode) and the shipped bound
+    (``analysis.bounds.cache.viability_bound``)."""
+    from mjbalance.analysis.bounds.cache import viability_bound
+    from mjbalance.synthesis.trajectory import basin
+
+    t = table if isinstance(table, PushTable) else cached_table(bm.name, table or default_path(bm.name))
+    foot = t.check_model(bm)
+    bound = viability_bound(bm, kind, site, direction).bound
+    entries = []
+    for e in t.trajectory_entries(foot, kind, site, direction):
+        traj = decode(e)
+        b = {m: basin(bm, traj, offsets, horizon_s, m) for m in modes}
+        entries.append(
+            {
+                "size": e["size"],
+                "fraction": e["size"] / bound,
+                "cost": e["cost"],
+                "n_knots": e["n_knots"],
+                "basin": {m: {"below": v["below"], "above": v["above"]} for m, v in b.items()},
+                "fail": {m: {"below": v["fail_below"], "above": v["fail_above"]} for m, v in b.items()},
+            }
+        )
+    mp = trajectory_max_push(bm, kind, site, direction, t, horizon_s=horizon_s)
+    return {
+        "model": bm.name,
+        "foot": foot,
+        "kind": kind,
+        "site": site,
+        "direction": direction,
+        "unit": PUSH_UNITS[kind],
+        "bound": bound,
+        "max": mp.max,
+        "max_over_bound": mp.max / bound,
+        "smallest_failed": mp.smallest_failed,
+        "simulations": mp.simulations,
+        "offsets": list(offsets),
+        "entries": entries,
+    }
+
+
+__all__ = ["trajectory_max_push", "trajectory_report"]

@@ -16,6 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("trajectory", help="trajectory entries: the least-cost recovery from a push and its TVLQR")
     p.add_argument("--kind", required=True, help="impulse or constant")
     size = p.add_mutually_exclusive_group(required=True)
+    size.add_argument("--report", action="store_true",
+                      help="compute nothing: each entry's basin in the table at --out under every tracking mode, and "
+                      "the trajectory controller's max push against the bound")  # fmt: skip
     size.add_argument("--sizes", default=None, help="push sizes (N.s or N, comma-separated)")
     size.add_argument("--fractions", default=None,
                       help="push sizes as fractions of the shipped bound of each row (comma-separated)")  # fmt: skip
@@ -47,6 +50,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
                              f"cost {e['cost']:.4g}, basin -{b['below']:g}/+{b['above']:g}, "
                              f"{e['cpu_s']:.0f} CPU s\n")  # fmt: skip
 
+    if args.report:
+        return _report(bm, args)
     rows: list[dict[str, Any]] = []
     for d in parse_directions(args.directions):
         if args.sizes is not None:
@@ -73,3 +78,17 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     )
     return {"model": bm.name, "foot": args.foot, "kind": args.kind, "site": args.site, "rows": rows,
             "config": config.settings(), "out": str(args.out)}, text  # fmt: skip
+
+
+def _report(bm: Any, args: argparse.Namespace) -> tuple[dict, str]:
+    from mjbalance.analysis.trajectory_reach import trajectory_report
+
+    rows = [trajectory_report(bm, args.kind, args.site, d, args.out) for d in parse_directions(args.directions)]
+    lines = []
+    for r in rows:
+        lines.append(f"{r['model']} {r['kind']} {r['direction']:+d}: max {r['max']:.4g} {r['unit']} = "
+                     f"{r['max_over_bound']:.3f} of the bound {r['bound']:.4g}")  # fmt: skip
+        for e in r["entries"]:
+            basins = ", ".join(f"{m} -{b['below']:g}/+{b['above']:g}" for m, b in e["basin"].items())
+            lines.append(f"  {e['size']:g} {r['unit']} ({e['fraction']:.2f}): {basins}")
+    return {"rows": rows}, "\n".join(lines)

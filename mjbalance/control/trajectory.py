@@ -36,24 +36,29 @@ from __future__ import annotations
 
 import base64
 import binascii
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from mjbalance import constants as C
-from mjbalance.core.equilibrium import static_torques
+from mjbalance.core.equilibrium import LIMIT_MARGIN_RAD, cached_equilibrium_posture, static_torques
 from mjbalance.core.lqr import solve_lqr
-from mjbalance.core.models import BalanceModel
+from mjbalance.core.models import BalanceModel, load_model
 from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.sim import Controller, LinearFeedback
 from mjbalance.errors import TableError
 
 TRAJECTORY_VERSION = 1
 """Version of a trajectory entry's stored form; an entry of another version is refused."""
+SETTLE_PERIODS = 100
+"""Control periods (1 s) over which ``feedforward`` moves a constant push's final posture to the equilibrium of
+the actual force."""
 
 
 @dataclass(frozen=True)
@@ -216,9 +221,37 @@ def push_jacobian_x(bm: BalanceModel, q: np.ndarray, location: str) -> np.ndarra
     return static_torques(bm, q, 0.0, location) - static_torques(bm, q, 1.0, location)
 
 
-MODES: tuple[str, ...] = ("scale", "feedforward", "plain")
+MODES: tuple[str, ...] = ("feedforward", "scale", "plain")
 """How the tracker treats a push other than the entry's own (module docstring): ``scale`` (the default),
 ``feedforward`` (the push difference as generalized forces) or ``plain`` (the entry as stored)."""
+
+
+@functools.lru_cache(maxsize=8)
+def _pinned(name: str) -> tuple[BalanceModel, mujoco.MjData]:
+    pb = load_model(name, foot="pinned")
+    return pb, mujoco.MjData(pb.model)
+
+
+def inverse_torques(bm: BalanceModel, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+    """Joint torques (m, n) that give accelerations ``qdd`` at states (``q``, ``qd``), each (m, n), with no push
+    (MuJoCo's inverse dynamics ``mj_inverse`` on the pinned body)."""
+    pb, d = _pinned(bm.name)
+    out = np.empty_like(np.asarray(q, float))
+    for i in range(len(out)):
+        d.qpos[pb.qpos_adr], d.qvel[pb.dof_adr], d.qacc[pb.dof_adr] = q[i], qd[i], qdd[i]
+        mujoco.mj_inverse(pb.model, d)
+        out[i] = d.qfrc_inverse[pb.dof_adr]
+    return out
+
+
+def _pushed_inverse(bm: BalanceModel, states: np.ndarray, forces: np.ndarray, location: str) -> np.ndarray:
+    """Per period k (N, n): the torques of the motion ``states`` (N+1, 2n) under the horizontal ``forces`` (N,),
+    the accelerations from consecutive velocities."""
+    n = bm.n_joints
+    q, qd = states[:-1, :n], states[:-1, n:]
+    qdd = np.diff(states[:, n:], axis=0) / C.CONTROL_PERIOD_S
+    push = np.array([push_jacobian_x(bm, qk, location) for qk in q]) * forces[:, None]
+    return inverse_torques(bm, q, qd, qdd) - push
 
 
 class TrajectoryController:
@@ -229,7 +262,7 @@ class TrajectoryController:
     """
 
     def __init__(self, bm: BalanceModel, entries: Sequence[Trajectory], pushes: Sequence[Push],
-                 mode: str = "scale") -> None:  # fmt: skip
+                 mode: str = "feedforward") -> None:  # fmt: skip
         if len(entries) != len(pushes) or not entries:
             raise TableError("the trajectory controller needs one entry per push (and at least one)")
         if mode not in MODES:
@@ -256,13 +289,39 @@ class TrajectoryController:
                 if ratio[c] != 1.0:
                     f_end = p.force_n if p.kind == "constant" else 0.0
                     self.hold[c] = static_torques(bm, self.final_state[c, :n], f_end, p.location)
+        if mode == "scale":  # the scaled motion's own torques under the actual push, as a correction
+            for c, (e, p) in enumerate(zip(entries, pushes, strict=True)):
+                if ratio[c] != 1.0:
+                    f0 = e.push.mean_forces_n(e.n_periods, C.CONTROL_PERIOD_S)
+                    at_onset = Push(p.kind, p.size, p.direction, p.location, 0.0, p.duration_s)
+                    f = at_onset.mean_forces_n(e.n_periods, C.CONTROL_PERIOD_S)
+                    corr = (_pushed_inverse(bm, ratio[c] * e.states, f, p.location)
+                            - ratio[c] * _pushed_inverse(bm, e.states, f0, p.location))  # fmt: skip
+                    self.ff[c, : e.n_periods] += corr
         self.final_gains = np.stack([e.final_gains for e in entries])
         self.onset_k = np.array([round(p.start_s / C.CONTROL_PERIOD_S) for p in pushes])
+        # after the horizon: the reference and the hold for every period of the settling (the last one holds on)
+        j = np.arange(SETTLE_PERIODS + 1) / SETTLE_PERIODS
+        self.settle_s = 3 * j**2 - 2 * j**3  # smoothstep 0 -> 1
+        self.settle_rate = (6 * j - 6 * j**2) / (SETTLE_PERIODS * C.CONTROL_PERIOD_S)
+        self.settle_to = self.final_state[:, :n].copy()
+        self.settle_hold = np.repeat(self.hold[:, None], SETTLE_PERIODS + 1, axis=1)
+        if mode == "feedforward":
+            for c, (e, p) in enumerate(zip(entries, pushes, strict=True)):
+                f_end = p.force_n if p.kind == "constant" else 0.0
+                if p.kind == "constant" and p.size != e.size:
+                    q_eq = cached_equilibrium_posture(bm.name, float(f_end), p.location, LIMIT_MARGIN_RAD)
+                    if q_eq is not None:
+                        self.settle_to[c] = q_eq
+                q_path = self.final_state[c, :n] + self.settle_s[:, None] * (
+                    self.settle_to[c] - self.final_state[c, :n]
+                )
+                self.settle_hold[c] = [static_torques(bm, qk, f_end, p.location) for qk in q_path]
 
     @property
     def cost_reference(self) -> np.ndarray:
         """The state the paper's cost is measured from: each case's final reference state."""
-        return self.final_state
+        return np.concatenate([self.settle_to, np.zeros_like(self.settle_to)], axis=1)
 
     def reset(self, n_cases: int) -> None:
         if n_cases != len(self.entries):
@@ -275,8 +334,12 @@ class TrajectoryController:
         cases = np.arange(len(k))
         in_traj = (k >= 0) & (k < self.n_periods)
         ki = np.clip(k, 0, self.states.shape[1] - 1)
-        ref = np.where(in_traj[:, None], self.states[cases, ki], self.final_state)
-        ff = np.where(in_traj[:, None], self.ff[cases, ki], self.hold)
+        js = np.clip(k - self.n_periods, 0, SETTLE_PERIODS)
+        q0 = self.final_state[:, : q.shape[1]]
+        settle = np.concatenate([q0 + self.settle_s[js, None] * (self.settle_to - q0),
+                                 self.settle_rate[js, None] * (self.settle_to - q0)], axis=1)  # fmt: skip
+        ref = np.where(in_traj[:, None], self.states[cases, ki], settle)
+        ff = np.where(in_traj[:, None], self.ff[cases, ki], self.settle_hold[cases, js])
         gains = np.where(in_traj[:, None, None], self.gains[cases, ki], self.final_gains)
         before = k < 0
         ref[before] = 0.0
@@ -286,8 +349,8 @@ class TrajectoryController:
         if self.mode == "feedforward":
             t0, t1 = time_s, time_s + C.CONTROL_PERIOD_S
             for c, (e, p) in enumerate(zip(self.entries, self.pushes, strict=True)):
-                if k[c] < 0 or not np.all(np.isfinite(q[c])):
-                    continue
+                if not in_traj[c] or not np.all(np.isfinite(q[c])):
+                    continue  # after the horizon the hold is the actual push's own
                 onset = self.onset_k[c] * C.CONTROL_PERIOD_S
                 df = e.push.mean_force_n(t0 - onset, t1 - onset) - p.mean_force_n(t0, t1)
                 if df:
@@ -302,7 +365,7 @@ def default_path(model: str) -> Path:
     return C.TABLES_DIR / f"{model}-trajectories.json"
 
 
-def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None, mode: str = "scale",
+def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None, mode: str = "feedforward",
                           **_: Any) -> Controller:  # fmt: skip
     """The trajectory controller for a known push: the trajectory entry at or above its size
     (``PushTable.lookup_trajectory``) in ``table`` (default: the shipped ``default_path``); a push of size 0 gets

@@ -37,7 +37,7 @@ import numpy as np
 
 from mjbalance import constants as C
 from mjbalance.control.table import SIZE_DECIMALS, PushTable, chain_key, foot_key, load_table
-from mjbalance.control.trajectory import Trajectory, TrajectoryController, decode, encode
+from mjbalance.control.trajectory import Trajectory, TrajectoryController, decode, encode, unpack_array
 from mjbalance.core.equilibrium import NoEquilibriumError, desired_state
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import PUSH_KINDS, Push
@@ -284,7 +284,7 @@ def make_entry(tnlp: TrajectoryNlp, size: float, warm: np.ndarray | None = None)
             "success": rec.success,
         },  # fmt: skip
         "basin": basin(tnlp.bm, traj, cfg.basin_offsets, cfg.verify_horizon_s),
-        "n_knots": len(stored["knots"]),
+        "n_knots": len(unpack_array(stored["knots"])),
         "cpu_s": time.process_time() - c0,
     }
     return entry, rec
