@@ -50,7 +50,7 @@ def trajectory_max_push(
     table: PushTable | str | Path | None = None,
     resolution: float = RESOLUTION,
     horizon_s: float = VERIFY_HORIZON_S,
-    mode: str = "scale",
+    mode: str = "feedforward",
 ) -> MaxPushResult:
     """The largest push of ``kind`` at ``site`` toward ``direction`` the trajectory controller recovers (module
     docstring), with the table's trajectory entries (by default the shipped ``control.trajectory.default_path``)."""

@@ -231,7 +231,7 @@ class TrajectoryNlp:
 
 
 def recovered(bm: BalanceModel, traj: Trajectory, sizes: Sequence[float], horizon_s: float = VERIFY_HORIZON_S,
-              mode: str = "scale") -> tuple[np.ndarray, list[str]]:  # fmt: skip
+              mode: str = "feedforward") -> tuple[np.ndarray, list[str]]:  # fmt: skip
     """Whether the entry's own controller recovers a push of each size (the max-push rule: nothing fails within
     ``horizon_s`` and at rest over its last ``REST_WINDOW_S``), and each case's failure reason."""
     pushes = [Push(traj.kind, float(s), traj.direction, traj.site) for s in sizes]
@@ -242,7 +242,7 @@ def recovered(bm: BalanceModel, traj: Trajectory, sizes: Sequence[float], horizo
 
 
 def basin(bm: BalanceModel, traj: Trajectory, offsets: Sequence[float], horizon_s: float = VERIFY_HORIZON_S,
-          mode: str = "scale") -> dict[str, Any]:  # fmt: skip
+          mode: str = "feedforward") -> dict[str, Any]:  # fmt: skip
     """The entry's basin: pushes ``offsets`` below and above its size under its own controller (one batch);
     ``below``/``above``: the largest offset up to which every tested one is recovered (0 if the smallest is not)."""
     offs = sorted(float(o) for o in offsets)
