@@ -16,6 +16,7 @@ from mjbalance.control.trajectory import (
     TrajectoryController,
     choose_knots,
     decode,
+    default_path,
     pack_array,
     push_jacobian_x,
     unpack_array,
@@ -152,3 +153,18 @@ def test_arrays_round_trip_as_float32():
     assert b.shape == a.shape and np.array_equal(b, a.astype(np.float32).astype(float))
     with pytest.raises(TableError, match="dtype"):
         unpack_array(dict(pack_array(a), dtype=">f8"))
+
+
+@pytest.mark.parametrize("model", ["one_link", "two_link"])
+def test_shipped_trajectory_entries_reach_the_bound_and_replay(model):
+    """The shipped file loads with its checks; every pinned head row has a balanced entry at >= 0.95 of its shipped
+    bound, and the largest one recovers its own push in MuJoCo as stored."""
+    bm = load_model(model, foot="pinned")
+    t = load_table(model, default_path(model))
+    for kind in ("impulse", "constant"):
+        for d in (1, -1):
+            es = t.trajectory_entries("pinned", kind, "head", d)
+            bound = viability_bound(bm, kind, "head", d).bound
+            assert es and es[-1]["size"] >= 0.95 * bound, (kind, d)
+            ok, why = recovered(bm, decode(es[-1]), [es[-1]["size"]])
+            assert ok[0], (kind, d, why)
