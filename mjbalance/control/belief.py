@@ -23,13 +23,17 @@ three probabilities:
      plus f_i times the expected remaining duration (d - a) / 2. No force now during a burst: no push (the burst
      was noise).
    - ``impulse`` (the detector saw the last burst end within d): a force acting now is a constant push (a new one,
-     not yet a burst); no force now is that impulse, over, with weight lambda^k, k control periods after its end
-     was seen, lambda = exp(-period / site_memory_s) (the bank's forgetting factor: its evidence fades as the
-     site scores' does), and no push with 1 - lambda^k.
+     not yet a burst); the "no force now" mass of all the sites is that impulse, over, with weight lambda^k, k
+     control periods after its end was seen, lambda = exp(-period / site_memory_s) (the bank's forgetting factor:
+     its evidence fades as the site scores' does), and no push with 1 - lambda^k. The impulse is at the burst's
+     site (the likeliest filter's while it lasted), of the detector's integral.
 
 The weights are non-negative and sum to 1 by construction (site x push-now x kind, each a probability). For one_link
 the bank has one filter whose push is the moment about the ankle; its hypotheses name the assumed site
 (``one_link_assumed_site``) and ``PushBelief.site_observable`` is False.
+
+The point estimate the belief carries (``PushEstimate``, which the table lookups read) is defined here too;
+``control.estimator`` re-exports it.
 """
 
 from __future__ import annotations
@@ -130,8 +134,9 @@ class PushHypothesis:
         weight: its probability, in [0, 1]; a belief's weights sum to 1.
         site: the push site (None for ``none``; for one_link the assumed site, the site is not observable).
         size: impulse: |J| in N.s; constant: |F| in N; none: 0. Always >= 0.
-        size_std: standard deviation of ``size`` (N.s or N): the filter's force standard deviation (for an impulse
-            times the duration it was integrated over, its errors taken as fully correlated); 0 for ``none``.
+        size_std: standard deviation of ``size`` (N.s or N): for a constant push the filter's force standard
+            deviation; for an impulse that of the detector's integral (the errors taken as fully correlated: an upper
+            bound) plus, during a burst, the force's times the expected remaining duration; 0 for ``none``.
         direction: +1 (+x) or -1 (-x); 0 for ``none``.
         onset_s: when the push began (s), as the detector saw it; None for ``none`` and for a constant push not yet
             detected (a force within the detector's dead band).
