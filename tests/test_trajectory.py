@@ -9,6 +9,7 @@ import pytest
 
 from mjbalance.analysis.bounds.cache import viability_bound
 from mjbalance.analysis.trajectory_reach import trajectory_max_push
+from mjbalance.cli import main as cli_main
 from mjbalance.control.registry import make_controller
 from mjbalance.control.table import PushTable, load_table
 from mjbalance.control.trajectory import (
@@ -168,3 +169,16 @@ def test_shipped_trajectory_entries_reach_the_bound_and_replay(model):
             assert es and es[-1]["size"] >= 0.95 * bound, (kind, d)
             ok, why = recovered(bm, decode(es[-1]), [es[-1]["size"]])
             assert ok[0], (kind, d, why)
+
+
+def test_cli(tmp_path, capsys):
+    """``simulate --controller trajectory`` with the shipped one_link entries; bad input: one line, exit 2."""
+    assert cli_main(["simulate", "--model", "one_link", "--foot", "pinned", "--push", "impulse:10@head",
+                     "--controller", "trajectory", "--horizon", "3"]) == 0  # fmt: skip
+    assert "balanced" in capsys.readouterr().out
+    out = str(tmp_path / "t.json")
+    for bad in (["--kind", "sideways", "--sizes", "1"], ["--kind", "impulse", "--sizes", "-1"],
+                ["--kind", "impulse", "--report"]):  # fmt: skip
+        assert cli_main(["trajectory", "--model", "one_link", "--out", out, *bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "error" in err, err

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from mjbalance.analysis.maxpush import MaxPushResult, grid_sizes
-from mjbalance.control.table import PushTable, cached_table
-from mjbalance.control.trajectory import MODES, Trajectory, TrajectoryController, decode, default_path
+from mjbalance.control.table import PushTable
+from mjbalance.control.trajectory import MODES, Trajectory, TrajectoryController, decode, trajectory_table
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.recovery import RESOLUTION, VERIFY_HORIZON_S, verify_config
@@ -59,7 +59,7 @@ def trajectory_max_push(
     if not 0 < resolution < 1:
         raise MjBalanceError(f"resolution must be a fraction in (0, 1), got {resolution!r}")
     bm.push_point(site)
-    t = table if isinstance(table, PushTable) else cached_table(bm.name, table or default_path(bm.name))
+    t = trajectory_table(bm.name, table)
     foot = t.check_model(bm)
     es = t.trajectory_entries(foot, kind, site, direction)
     if not es:
@@ -103,7 +103,7 @@ def trajectory_report(
     from mjbalance.analysis.bounds.cache import viability_bound
     from mjbalance.synthesis.trajectory import basin
 
-    t = table if isinstance(table, PushTable) else cached_table(bm.name, table or default_path(bm.name))
+    t = trajectory_table(bm.name, table)
     foot = t.check_model(bm)
     bound = viability_bound(bm, kind, site, direction).bound
     entries = []

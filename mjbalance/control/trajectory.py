@@ -365,16 +365,28 @@ def default_path(model: str) -> Path:
     return C.TABLES_DIR / f"{model}-trajectories.json"
 
 
+def trajectory_table(model: str, table: Any = None) -> Any:
+    """The push table holding ``model``'s trajectory entries: ``table`` itself when loaded, else the file at
+    ``table`` or at ``default_path`` (``table.cached_table``: checked and memoized)."""
+    from mjbalance.control.table import PushTable, cached_table
+
+    if isinstance(table, PushTable):
+        return table
+    path = Path(table) if table is not None else default_path(model)
+    if not path.is_file():
+        raise TableError(f"no trajectory entries at {path}; make them with: mjbalance trajectory --model {model} "
+                         f"--kind KIND --fractions 0.5,0.7,0.85,0.95 --out {path}")  # fmt: skip
+    return cached_table(model, path)
+
+
 def trajectory_controller(bm: BalanceModel, push: Any = None, table: Any = None, mode: str = "feedforward",
                           **_: Any) -> Controller:  # fmt: skip
     """The trajectory controller for a known push: the trajectory entry at or above its size
     (``PushTable.lookup_trajectory``) in ``table`` (default: the shipped ``default_path``); a push of size 0 gets
     the paper's LQR, upright."""
-    from mjbalance.control.table import PushTable, cached_table
-
     if not isinstance(push, Push):
         raise TableError("the trajectory controller needs the push (kind, size, direction, site) to look up")
-    t = table if isinstance(table, PushTable) else cached_table(bm.name, table or default_path(bm.name))
+    t = trajectory_table(bm.name, table)
     if push.size == 0:
         t.check_model(bm)
         return LinearFeedback(gains=solve_lqr(bm).gains, desired_state=np.zeros(2 * bm.n_joints))
@@ -387,4 +399,4 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
 
 __all__ = ["MODES", "TRAJECTORY_VERSION", "Trajectory", "TrajectoryController", "choose_knots", "decode",
            "default_path", "encode",
-           "pack_array", "push_jacobian_x", "trajectory_controller", "unpack_array"]  # fmt: skip
+           "pack_array", "push_jacobian_x", "trajectory_controller", "trajectory_table", "unpack_array"]  # fmt: skip
