@@ -18,18 +18,20 @@ Before the onset the robot is held upright by the first period's gains. A push o
 lookup gives the entry at or above the push; the push is known, as for the ``table`` controller) is handled by
 ``mode``:
 
-- ``scale`` (default): the reference states, the feed-forward torques and the final posture scaled by
-  r = size / entry size, and the hold the static torques of the scaled final posture under the *actual* push
-  that stays (``equilibrium.static_torques``: the constant force, zero after an impulse). The body's equations
-  are linear in (x, tau, push) to first order, so the scaled recovery is exactly the recovery from the smaller
-  push for the linearized body and exactly the entry's own at r = 1; the time-varying LQR takes up the rest. A
-  constant push's end state and holding torque follow the actual force, and the robot comes to rest under it.
-- ``feedforward``: the stored trajectory unchanged plus J(q)^T (f_entry,k - f_k), the difference of the two
-  pushes as generalized forces at the measured posture (J the push point's horizontal Jacobian): the closed loop
-  sees the entry's own push wherever the torques allow. Exact for an impulse; a constant push well below the
-  entry leaves the body leaning into a force that is not there, held by torques that can exceed the limits.
+- ``feedforward`` (default): during the recovery the stored trajectory plus J(q)^T (f_entry,k - f_k), the
+  difference of the two pushes as generalized forces at the measured posture (J the push point's horizontal
+  Jacobian): the body follows the entry's own motion while the torques stay within the limits. After the
+  horizon a constant push's reference moves in ``SETTLE_PERIODS`` (smoothstep) from the entry's final posture to
+  the equilibrium of the *actual* force (``equilibrium.cached_equilibrium_posture``; it stays where there is
+  none), held by that force's static torques along the way (``equilibrium.static_torques``): the end state and
+  the holding torque follow the actual force, and the robot rests where the paper's x_d for it is.
+- ``scale``: the reference states, the feed-forward torques and the final posture scaled by r = size / entry
+  size, the feed-forward corrected by inverse dynamics (the scaled motion's torques under the actual push minus r
+  times the entry's, so r = 1 is the entry itself), the hold the static torques of the scaled final posture under
+  the actual push. Exact for the linearized body; near the bound the optimum does not scale (the scaled motion
+  needs more ankle torque than the limits: ``docs/notes/2026-12-21-trajectory-entries.md``).
 - ``plain``: the entry as stored, for comparison (a constant push's end posture and hold are then its own
-  force's, and a smaller push drifts).
+  force's).
 """
 
 from __future__ import annotations
