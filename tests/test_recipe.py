@@ -65,11 +65,13 @@ def test_recipe_settings_are_checked() -> None:
         replace(SHIPPED_RECIPE, stages=("paper", "bake"))
     with pytest.raises(MjBalanceError, match="optimizer"):
         replace(SHIPPED_RECIPE, optimize=(("optimizer", "guess"),))
+    with pytest.raises(MjBalanceError, match="videos stage"):
+        replace(SHIPPED_RECIPE, models=("one_link",))
     with pytest.raises(MjBalanceError, match="resolution"):
         ChainGroup(("pinned",), ("head",), 1.5)
     # workers and backend do not change what is built
     assert replace(SHIPPED_RECIPE, workers=7).digest() == SHIPPED_RECIPE.digest()
-    assert replace(SHIPPED_RECIPE, models=("two_link",)).digest() != SHIPPED_RECIPE.digest()
+    assert replace(SHIPPED_RECIPE, models=("two_link",), stages=("paper",)).digest() != SHIPPED_RECIPE.digest()
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys) -> None:

@@ -84,6 +84,8 @@ class RecipeConfig:
         bad = [s for s in self.stages if s not in STAGES]
         if bad or not self.stages:
             raise MjBalanceError(f"unknown stage(s) {bad or self.stages!r}; valid: {', '.join(STAGES)}")
+        if "videos" in self.stages and set(self.models) != set(C.MODEL_NAMES):
+            raise MjBalanceError("the videos stage shows every model: build all four, or leave it out (--stages)")
         if self.workers < 1:
             raise MjBalanceError(f"workers must be >= 1, got {self.workers}")
         if self.backend not in ("local", "ray"):

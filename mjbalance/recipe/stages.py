@@ -9,7 +9,7 @@ and returns a JSON-ready summary.
 - ``late``: ``synthesis.late.late_chain`` at every multi-link pinned head constant chain, in the tables.
 - ``contact``: ``mjbalance validate --foot-sweep`` into ``contact_validity.json``.
 - ``table1``: every Table 1 row searched (``analysis.table1``, ``search="full"``) and stored in ``table1.json``.
-- ``videos``: the showcase videos (``report`` section ``videos``) into ``videos/``.
+- ``videos``: the showcase videos (``report`` section ``videos``, every model) into ``videos/``.
 """
 
 from __future__ import annotations
@@ -113,13 +113,15 @@ def table1_answers(cfg: RecipeConfig, out: Path, say: Say) -> dict[str, Any]:
 
 
 def videos(cfg: RecipeConfig, out: Path, say: Say) -> dict[str, Any]:
-    from mjbalance.cli import main as cli_main
+    from mjbalance.report import ReportConfig, make_report
 
     say("showcase videos")
     with tempfile.TemporaryDirectory() as tmp:
-        rc = cli_main(["report", "--sections", "videos", "--showcase-dir", str(out / "videos"), "--out", tmp])
-    if rc != 0:
-        raise MjBalanceError(f"videos: the report's videos section exited with {rc}")
+        meta = make_report(ReportConfig(out_dir=Path(tmp), showcase_dir=out / "videos", sections=("videos",),
+                                        workers=1, command="mjbalance tables build"), progress=False)  # fmt: skip
+    status = meta["sections"]["videos"]["status"]
+    if status != "ok":
+        raise MjBalanceError(f"videos: the report's videos section ended {status!r}")
     return {"folder": "videos"}
 
 
