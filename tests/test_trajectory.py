@@ -119,6 +119,12 @@ def test_table_round_trip_lookup_and_checks(tmp_path, one_link, entries):
     t.add_fingerprint(one_link)
     t.put_trajectory(entry, CONFIG.settings())
     path = t.save(tmp_path / "one_link.json")
+    # how long the entry took is kept out of the checksum (a rebuilt table is the same file but for timing)
+    again = PushTable.new("one_link")
+    again.add_fingerprint(one_link)
+    again.put_trajectory(dict(entry, cpu_s=entry["cpu_s"] + 1.0, solve_s=0.0), CONFIG.settings())
+    assert again.save(tmp_path / "again.json") and again.doc["checksum"] == t.doc["checksum"]
+    assert "cpu_s" not in t.doc["trajectories"]["pinned/impulse/head/+1"]["entries"][0]
     loaded = load_table("one_link", path)
     stored = loaded.lookup_trajectory(one_link, Push("impulse", 0.5 * entry["size"], 1, "head"))
     a, b = decode(entry), decode(stored)

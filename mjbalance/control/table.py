@@ -222,7 +222,7 @@ class PushTable:
     def put_trajectory(self, entry: dict, settings: dict) -> None:
         """Add or replace the trajectory entry of the same size in its chain (foot, kind, site, direction) of the
         ``trajectories`` section; as for ``put_late``, an entry made with other settings than its chain's carries
-        its own."""
+        its own, and its timing fields go to the ``timing`` section."""
         key = chain_key(entry["foot"], entry["kind"], entry["site"], int(entry["direction"]))
         chain = self.doc.setdefault("trajectories", {}).setdefault(key, {"entries": []})
         if chain.get("settings") not in (None, settings):
@@ -230,6 +230,7 @@ class PushTable:
         else:
             chain["settings"] = settings
         size = round(float(entry["size"]), SIZE_DECIMALS)
+        entry = self._split_timing(dict(entry), "trajectories", f"{key}/{size}")
         chain["entries"] = sorted([e for e in chain["entries"] if e["size"] != size] + [dict(entry, size=size)],
                                   key=lambda e: e["size"])  # fmt: skip
 

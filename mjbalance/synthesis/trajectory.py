@@ -279,12 +279,12 @@ def make_entry(tnlp: TrajectoryNlp, size: float, warm: np.ndarray | None = None)
             "start": rec.start,
             "status": rec.status,
             "iterations": rec.iterations,
-            "cpu_s": rec.cpu_s,
             "violation": rec.violation,
             "success": rec.success,
         },  # fmt: skip
         "basin": basin(tnlp.bm, traj, cfg.basin_offsets, cfg.verify_horizon_s),
         "n_knots": len(unpack_array(stored["knots"])),
+        "solve_s": rec.cpu_s,  # IPOPT's CPU seconds (timing fields stay out of the table's checksum)
         "cpu_s": time.process_time() - c0,
     }
     return entry, rec
