@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from mjbalance import constants as C
+from mjbalance.control.decide import POLICIES, DecisionConfig, ScoreRule
 from mjbalance.control.estimating import EstimatingController
 from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, pinned_model
 from mjbalance.control.feedback import LimitGuard
@@ -224,6 +225,8 @@ class OnlineConfig:
             constant entries only.
         guard_in_prediction: the predicted choice's simulations add ``limit_guard`` as the controller will (the
             guard changes what the impulse entries do near the knee's stop); False: the candidates' feedback alone.
+        policy: ``rules`` (this module's) or ``score`` (``control.decide``: the one expected-score rule).
+        decision: the ``score`` policy's settings (``decide.DecisionConfig``).
     """
 
     hold_s: float = 2.0
@@ -234,8 +237,12 @@ class OnlineConfig:
     predict_horizon_s: float = PREDICT_HORIZON_S
     late_entries: bool = True
     guard_in_prediction: bool = True
+    policy: str = "rules"
+    decision: DecisionConfig = DecisionConfig()
 
     def __post_init__(self) -> None:
+        if self.policy not in POLICIES or not isinstance(self.decision, DecisionConfig):
+            raise MjBalanceError(f"online policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
         if not math.isfinite(self.hold_s) or self.hold_s < 0:
             raise MjBalanceError(f"online hold_s must be a finite number >= 0, got {self.hold_s!r}")
         if not (math.isfinite(self.limit_margin_rad) and 0 <= self.limit_margin_rad < 0.5):
@@ -284,6 +291,7 @@ class OnlineController(EstimatingController):
         self._prediction_guard = self.online.limit_guard if self.online.guard_in_prediction else None
         self._noise_costs: dict[tuple, float] = {}
         self._rest_loops: dict[tuple, tuple[RestLoop, np.ndarray]] = {}
+        self.rule = ScoreRule(self, config.decision) if config.policy == "score" else None
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
@@ -294,6 +302,8 @@ class OnlineController(EstimatingController):
         self._burst_gains: list[tuple[float, np.ndarray] | None] = [None] * n_cases
         self._onset: list[float | None] = [None] * n_cases
         """Per case: when the estimator last left ``none`` (s), None while it is there."""
+        if self.rule is not None:
+            self.rule.reset(n_cases)
 
     def _lookup(self, case: int, kind: str, size: float, direction: int, site: str) -> tuple[np.ndarray, np.ndarray]:
         """Entry for a push at ``site``; a site without entries uses the nearest site (by height) that has them,
@@ -708,6 +718,10 @@ class OnlineController(EstimatingController):
         """Torques (before clipping) from the case's belief: the gains and desired state ``choose`` gives its point
         estimate, the rest target under a small push the estimate sees within the dead band, the joint-limit
         guard."""
+        if self.rule is not None:  # the expected-score policy (control.decide)
+            tau = self.rule.torques(case, belief)
+            guard = self.online.limit_guard
+            return tau if guard is None else tau + guard.torques(belief.q, belief.qd, self.bm.joint_range_rad)
         est = belief.estimate
         self._update_held(case, est)
         if est.phase == "none":

@@ -70,20 +70,25 @@ def predict(
     qd: np.ndarray,
     horizon_s: float,
     limit_guard: LimitGuard | None = None,
+    pairs: bool = False,
 ) -> Prediction:
     """Simulate every candidate under every hypothesis from joint state (q, qd) for ``horizon_s``, in one batch;
-    ``limit_guard``: added to every candidate's torques, as the online controller adds it."""
+    ``limit_guard``: added to every candidate's torques, as the online controller adds it. ``pairs``: candidate k
+    under hypothesis k only (equal lengths; the result has one column)."""
     if not candidates or not hypotheses:
         raise MjBalanceError("predict needs at least one candidate and one hypothesis")
-    n_c, n_h = len(candidates), len(hypotheses)
+    if pairs and len(candidates) != len(hypotheses):
+        raise MjBalanceError(f"paired prediction needs as many hypotheses as candidates, got {len(hypotheses)}")
+    n_c, n_h = (len(candidates), 1) if pairs else (len(candidates), len(hypotheses))
+    hyps = list(hypotheses) if pairs else list(hypotheses) * n_c
     gains = np.repeat(np.stack([c.gains for c in candidates]), n_h, axis=0)
     xd = np.repeat(np.stack([c.desired_state for c in candidates]), n_h, axis=0)
-    pushes = [h.push for h in hypotheses] * n_c
-    ref = np.tile(np.stack([h.rest_state for h in hypotheses]), (n_c, 1))
-    if any(h.switch_to is not None for h in hypotheses):
-        switch = np.tile([np.inf if h.switch_to is None else float(h.switch_s or 0.0) for h in hypotheses], n_c)
-        k_after = np.tile(np.stack([(h.switch_to or candidates[0]).gains for h in hypotheses]), (n_c, 1, 1))
-        xd_after = np.tile(np.stack([(h.switch_to or candidates[0]).desired_state for h in hypotheses]), (n_c, 1))
+    pushes = [h.push for h in hyps]
+    ref = np.stack([h.rest_state for h in hyps])
+    if any(h.switch_to is not None for h in hyps):
+        switch = np.array([np.inf if h.switch_to is None else float(h.switch_s or 0.0) for h in hyps])
+        k_after = np.stack([(h.switch_to or candidates[0]).gains for h in hyps])
+        xd_after = np.stack([(h.switch_to or candidates[0]).desired_state for h in hyps])
         controller: Controller = SwitchingFeedback(gains, xd, switch, k_after, xd_after)
     else:
         controller = LinearFeedback(gains=gains, desired_state=xd)

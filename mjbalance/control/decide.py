@@ -1,0 +1,329 @@
+"""One decision rule for the online controller: the candidate entry of least expected score over the push belief.
+
+At every re-plan (every ``DecisionConfig.replan_period_s``, on a fixed clock) the rule takes the belief's
+``hypotheses`` most probable push hypotheses (``control.belief.PushBelief``; weights renormalized over them) and,
+for each push hypothesis, ``size_points`` points of its size (1: the mean; 3: the Gauss-Hermite points mean and
+mean +- sqrt(3) std, weights 2/3, 1/6, 1/6, exact for the mean of a polynomial of degree 5 in a Gaussian size).
+Candidates are every kind of entry the table offers near those points:
+
+- the zero-push entry (the table's smallest impulse entry at the head), always;
+- per impulse point, the impulse entry at that size; per constant point, the constant entry and the late entry
+  (``synthesis.late``) nearest that force (a site without entries: the nearest site at the same ankle moment);
+- the entry in use (so that staying is always an option).
+
+Each (candidate, hypothesis point) pair is simulated from the belief's joint state over ``horizon_s`` on the
+filter's pinned model, all pairs in one ``mujoco.batch`` call (``control.predict.predict``, paired). Under a point,
+a candidate made for that point's push (same kind, site and direction; the zero-push entry for ``none``) runs the
+whole horizon; any other runs ``learn_s`` and is then replaced by the point's own entry (the table's entry of its
+kind at its size): the controller re-plans once the push is known, so committing now to the wrong push costs what
+it does in those first ``learn_s``, and waiting is worth what it is. The score of candidate c, w_j the weight of
+point j:
+
+    S_c = sum_j w_j [fall_weight F_cj + (1 - F_cj) (J_cj + N_cj)] + switch_penalty [c != in use]
+
+F_cj: 1 where the prediction falls; J_cj: the paper's cost over the horizon (from the point's rest state); N_cj:
+the encoder noise's expected cost at rest over the horizon of the entry running at the end (``control.noise.
+cost_rate`` at the rest under the point's force), ``fall_weight`` where that loop with the filter is not stable
+(it falls at rest). The least score is chosen; ties go to the first (the entry in use, then the zero-push entry).
+The switching penalty (cost units) also absorbs the spread of predicted costs that the estimate's own noise makes
+at rest (its jitter reaches 0.4 rad/s), which would otherwise switch among near-equal entries every re-plan.
+
+How a hypothesis is predicted:
+
+- ``none``, and an impulse that is over: no push from now on; cost about upright's rest.
+- an impulse going on (a burst): the push goes on at the site filter's force until the point's total size is
+  delivered (the detector's integral so far counts), then stops. The belief's size of a burst is biased high (its
+  duration model expects 0.15 s, the paper's impulses last 0.1 s); its ``size_std`` is large, and the size points
+  turn that spread into a spread of remaining durations, down to "it ends now". No special rule is needed.
+- a constant push: that force from now on; cost about its rest posture.
+
+There are no phases, timers or holds: what the controller believed before enters only through the switching
+penalty. Trajectory entries are not candidates (no model has a complete set yet).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from mjbalance.control.belief import PushBelief, PushHypothesis
+from mjbalance.control.noise import cost_rate
+from mjbalance.control.predict import Candidate, Hypothesis, predict
+from mjbalance.core.pushes import Push
+from mjbalance.errors import MjBalanceError
+
+if TYPE_CHECKING:
+    from mjbalance.control.online import OnlineController
+
+POLICIES = ("rules", "score")
+"""The online controller's policies: today's rules (``control.online``) or this module's expected score."""
+
+GAUSS_HERMITE_3 = ((0.0, 2.0 / 3.0), (-math.sqrt(3.0), 1.0 / 6.0), (math.sqrt(3.0), 1.0 / 6.0))
+"""(offset in standard deviations, weight) of the 3-point Gauss-Hermite rule for a Gaussian."""
+
+
+@dataclass(frozen=True)
+class DecisionConfig:
+    """The decision rule's settings (at most 10; every JSON output that used them records them).
+
+    Attributes:
+        fall_weight: score of a predicted fall (cost units; a recovery predicted over 1 s costs 0.1-100).
+        switch_penalty: score added to every candidate but the entry in use (cost units).
+        replan_period_s: time between re-plans (s); a multiple of the control period.
+        horizon_s: prediction horizon of each candidate under each hypothesis (s).
+        hypotheses: how many of the belief's most probable hypotheses are weighed (renormalized).
+        size_points: points of each push hypothesis' size: 1 (its mean) or 3 (Gauss-Hermite, +-sqrt(3) std).
+        late_entries: constant hypotheses also get the table's late entries as candidates (where it has them).
+        learn_s: under each hypothesis point a candidate runs this long (s), then that point's own entry (the
+            controller will have learned the push and re-planned); 0: every candidate for the whole horizon.
+    """
+
+    fall_weight: float = 1000.0
+    switch_penalty: float = 5.0
+    replan_period_s: float = 0.05
+    horizon_s: float = 2.0
+    hypotheses: int = 3
+    size_points: int = 3
+    late_entries: bool = True
+    learn_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("fall_weight", "switch_penalty"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise MjBalanceError(f"decision {name} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.replan_period_s, (int, float)) and 0 < self.replan_period_s <= 1.0):
+            raise MjBalanceError(f"decision replan_period_s must be in (0, 1] s, got {self.replan_period_s!r}")
+        if not (isinstance(self.horizon_s, (int, float)) and 0 < self.horizon_s <= 10.0):
+            raise MjBalanceError(f"decision horizon_s must be in (0, 10] s, got {self.horizon_s!r}")
+        if isinstance(self.hypotheses, bool) or not isinstance(self.hypotheses, int) or self.hypotheses < 1:
+            raise MjBalanceError(f"decision hypotheses must be a whole number >= 1, got {self.hypotheses!r}")
+        if self.size_points not in (1, 3) or isinstance(self.size_points, bool):
+            raise MjBalanceError(f"decision size_points must be 1 or 3, got {self.size_points!r}")
+        if not (isinstance(self.learn_s, (int, float)) and 0 <= self.learn_s <= self.horizon_s):
+            raise MjBalanceError(f"decision learn_s must be in [0, horizon_s] s, got {self.learn_s!r}")
+        if not isinstance(self.late_entries, bool):
+            raise MjBalanceError(f"decision late_entries must be true or false, got {self.late_entries!r}")
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> DecisionConfig:
+        """The config from ``to_json``'s dict; unknown keys are refused."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(doc) - names
+        if unknown:
+            raise MjBalanceError(f"unknown decision settings: {', '.join(sorted(unknown))}; valid: {', '.join(names)}")
+        return cls(**doc)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One candidate: the entry's gains and desired state, and what it is (kind ``none``, ``impulse``,
+    ``constant`` or ``late``, its table size and site)."""
+
+    kind: str
+    size: float
+    site: str
+    direction: int
+    gains: np.ndarray
+    desired_state: np.ndarray
+
+    def same(self, other: Entry | None) -> bool:
+        return (
+            other is not None
+            and np.array_equal(self.gains, other.gains)
+            and np.array_equal(self.desired_state, other.desired_state)
+        )
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One re-plan's outcome: when, the entry chosen, its score and P(fall), how many candidates and points."""
+
+    time_s: float
+    entry: Entry
+    score: float
+    fall_probability: float
+    candidates: int
+    points: int
+
+    def summary(self) -> dict[str, Any]:
+        e = self.entry
+        return {"time_s": round(self.time_s, 6), "kind": e.kind, "size": e.size, "site": e.site,
+                "score": self.score, "fall_probability": self.fall_probability}  # fmt: skip
+
+
+def size_points(h: PushHypothesis, n: int) -> list[tuple[float, float]]:
+    """(size, weight) points of a hypothesis' size: its mean alone, or the 3-point Gauss-Hermite rule (sizes
+    clipped at 0)."""
+    if h.kind == "none" or n == 1 or h.size_std <= 0:
+        return [(h.size, 1.0)]
+    return [(max(h.size + z * h.size_std, 0.0), w) for z, w in GAUSS_HERMITE_3]
+
+
+class ScoreRule:
+    """The expected-score rule for one ``OnlineController`` (which owns the table, the rest targets and the noise
+    loops); ``torques`` is its policy."""
+
+    def __init__(self, ctl: OnlineController, config: DecisionConfig) -> None:
+        self.ctl = ctl
+        self.config = config
+        self.period_steps = max(round(config.replan_period_s / _period()), 1)
+        self._noise: dict[tuple, float] = {}
+        n = ctl.bm.n_joints
+        self.zero = Entry("none", 0.0, ctl._rest_site, 0, ctl._none.gains, ctl._upright_target(ctl._none.gains))
+        self._upright_rest = np.concatenate([ctl.rest_posture, np.zeros(n)])
+
+    def reset(self, n_cases: int) -> None:
+        self.current: list[Entry] = [self.zero] * n_cases
+        self.last_plan: list[float | None] = [None] * n_cases
+        self.decisions: list[list[Decision]] = [[] for _ in range(n_cases)]
+
+    def torques(self, case: int, belief: PushBelief) -> np.ndarray:
+        """tau = -K (x_hat - x_d) of the entry in use, re-planned on the re-plan clock."""
+        last = self.last_plan[case]
+        if last is None or belief.time_s - last >= self.period_steps * _period() - 1e-9:
+            self.last_plan[case] = belief.time_s
+            d = self.decide(belief, self.current[case])
+            self.decisions[case].append(d)
+            self.current[case] = d.entry
+            self.ctl.predictions[case] += 1
+        e = self.current[case]
+        return -e.gains @ (np.concatenate([belief.q, belief.qd]) - e.desired_state)
+
+    def decide(self, belief: PushBelief, in_use: Entry | None = None) -> Decision:
+        """The candidate of least expected score (module docstring) for ``belief``."""
+        cfg = self.config
+        hyps = sorted(belief.hypotheses, key=lambda h: -h.weight)[: cfg.hypotheses]
+        total = sum(h.weight for h in hyps)
+        if not total > 0:
+            raise MjBalanceError("the belief's most probable hypotheses have no weight")
+        points: list[tuple[float, PushHypothesis, float]] = []
+        cands: list[Entry] = [] if in_use is None else [in_use]
+        cands.append(self.zero)
+        for h in hyps:
+            for size, w in size_points(h, cfg.size_points):
+                points.append((h.weight / total * w, h, size))
+                cands.extend(self._entries(h, size))
+        unique: list[Entry] = []
+        for c in cands:
+            if not any(c.same(u) for u in unique):
+                unique.append(c)
+        weights = np.array([w for w, _, _ in points])
+        # per point: the push, and the entry that replaces a candidate made for another push after learn_s
+        pushes = [self._push_of(h, size, belief) for _, h, size in points]
+        owns = [self._own(h, size) for _, h, size in points]
+        # a candidate made for a point's push (same kind, site and direction) is kept under it; others switch
+        keeps = np.array([[_answers(c, h) for _, h, _ in points] for c in unique])
+        learn = cfg.learn_s if cfg.learn_s > 0 else cfg.horizon_s
+        pairs = [(i, j) for i in range(len(unique)) for j in range(len(points))]
+        run = [Hypothesis(pushes[j].push, pushes[j].rest_state, None if keeps[i, j] else learn,
+                          None if keeps[i, j] else Candidate(owns[j].gains, owns[j].desired_state))
+               for i, j in pairs]  # fmt: skip
+        p = predict(self.ctl._predict_model, [Candidate(unique[i].gains, unique[i].desired_state) for i, _ in pairs],
+                    run, belief.q, belief.qd, cfg.horizon_s, self.ctl._prediction_guard, pairs=True)  # fmt: skip
+        shape = (len(unique), len(points))
+        fell = p.failed[:, 0].reshape(shape).astype(float)
+        cost = np.where(fell > 0, 0.0, p.cost[:, 0].reshape(shape))
+        noise = np.array([[self._noise_cost(unique[i] if keeps[i, j] else owns[j], points[j][1])
+                           for j in range(shape[1])] for i in range(shape[0])])  # fmt: skip
+        score = (fell * cfg.fall_weight + (1 - fell) * (cost + noise)) @ weights
+        switch = np.array([0.0 if c.same(in_use) else cfg.switch_penalty for c in unique])
+        score = score + switch
+        best = int(np.argmin(score))
+        return Decision(belief.time_s, unique[best], float(score[best]), float(fell[best] @ weights),
+                        len(unique), len(points))  # fmt: skip
+
+    def _own(self, h: PushHypothesis, size: float) -> Entry:
+        """The entry a hypothesis point calls for once known: the table's entry of its kind at its size (the
+        constant entry for a constant push), the zero-push entry for ``none``."""
+        es = self._entries(h, size)
+        return es[0] if es else self.zero
+
+    def _push_of(self, h: PushHypothesis, size: float, belief: PushBelief) -> Hypothesis:
+        """A hypothesis point as the push the prediction applies from now on, and the state it should rest at."""
+        ctl = self.ctl
+        if h.kind == "constant" and h.site is not None:
+            push = Push("constant", size, h.direction, h.site) if size > 0 else None
+            return Hypothesis(push, ctl._rest_state(h.direction * size, h.site))
+        if h.kind == "impulse" and h.ended_s is None and h.site is not None:  # going on: the rest of it
+            delivered = h.direction * belief.detector.burst_impulse_ns
+            force = next((abs(s.force_n) for s in belief.sites if s.site == h.site), 0.0)
+            remaining = size - delivered
+            if force > 0 and remaining > force * _period():
+                duration = min(remaining / force, self.config.horizon_s)
+                push = Push("impulse", force * duration, h.direction, h.site, duration_s=duration)
+                return Hypothesis(push, self._upright_rest)
+        return Hypothesis(None, self._upright_rest)
+
+    def _entries(self, h: PushHypothesis, size: float) -> list[Entry]:
+        """The table's entries near a hypothesis point: impulse entry for an impulse, constant and late entry for
+        a constant push (none for ``none``)."""
+        ctl = self.ctl
+        if h.kind == "none" or h.site is None or size <= 0:
+            return []
+        out = []
+        gains, xd = ctl._lookup(0, h.kind, size, h.direction, h.site)
+        if h.kind == "impulse":
+            xd = ctl._upright_target(gains)
+        out.append(Entry(h.kind, size, h.site, h.direction, gains, xd))
+        if h.kind == "constant" and self.config.late_entries:
+            late = self._late(size, h.direction, h.site)
+            if late is not None:
+                out.append(late)
+        return out
+
+    def _late(self, force_n: float, direction: int, site: str) -> Entry | None:
+        """The balanced late entry nearest ``force_n`` (at the nearest site that has them, same ankle moment)."""
+        ctl = self.ctl
+        at = ctl.table.at_nearest_site(ctl.bm, "late", force_n, site, direction)
+        if at is None:
+            return None
+        near, f_near = at
+        es = ctl.table.late_entries(ctl.foot, near, direction)
+        if not es:
+            return None
+        e = min(es, key=lambda e: abs(e["size"] - f_near))
+        gains = np.asarray(e["gains"], float)
+        target = ctl.rest_target(gains, direction * force_n, site)
+        xd = np.zeros(2 * ctl.bm.n_joints) if target is None else target
+        return Entry("late", force_n, site, direction, gains, xd)
+
+    def _noise_cost(self, c: Entry, h: PushHypothesis) -> float:
+        """The encoder noise's expected cost at rest over the horizon for entry ``c`` under hypothesis ``h``'s
+        force (none and impulses: no push); ``fall_weight`` where the loop is not stable at rest."""
+        from mjbalance.control.online import REST_FORCE_STEP_N
+
+        ctl = self.ctl
+        force = h.direction * h.size if h.kind == "constant" else 0.0
+        site = h.site if h.kind == "constant" and h.site is not None else ctl._rest_site
+        force = round(force / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
+        key = (c.gains.tobytes(), force, site)
+        if key not in self._noise:
+            loop_key = (force, site)
+            if loop_key not in ctl._rest_loops:
+                ctl._rest_loops[loop_key] = ctl._rest_loop(force, site)
+            loop, kalman = ctl._rest_loops[loop_key]
+            rate = cost_rate(loop, c.gains, kalman)
+            self._noise[key] = self.config.horizon_s * rate if math.isfinite(rate) else self.config.fall_weight
+        return self._noise[key]
+
+
+def _answers(c: Entry, h: PushHypothesis) -> bool:
+    """Whether entry ``c`` was made for hypothesis ``h``'s push: the zero-push entry for ``none``, an impulse
+    entry for an impulse, a constant or late entry for a constant push, at the same site and direction."""
+    if h.kind == "none":
+        return c.kind == "none"
+    kinds = ("impulse",) if h.kind == "impulse" else ("constant", "late")
+    return c.kind in kinds and c.site == h.site and c.direction == h.direction
+
+
+def _period() -> float:
+    from mjbalance import constants as C
+
+    return C.CONTROL_PERIOD_S
