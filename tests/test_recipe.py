@@ -19,12 +19,14 @@ TINY = RecipeConfig(
     directions=(1,),
     chains=(ChainGroup(("pinned",), ("head",), 0.2),),
     optimize=(("maxiter", 2),),
+    trajectory_fractions=(("impulse", (0.6,)),),
     late_directions=(),
-    stages=("paper", "bounds", "late", "contact", "table1"),
+    stages=("paper", "bounds", "trajectory", "late", "contact", "table1"),
     workers=1,
 )
-"""A recipe of seconds: one one_link chain to 20 %, two SLSQP iterations per entry, its contact verdicts and its
-Table 1 rows (one_link has no bound rows or late entries: those stages have nothing to do)."""
+"""A recipe of seconds: one one_link chain to 20 %, two SLSQP iterations per entry, one trajectory entry at 0.6 of
+the exact bound, its contact verdicts and its Table 1 rows (one_link has no bound rows or late entries: those
+stages have nothing to do)."""
 
 
 @pytest.mark.slow
@@ -32,7 +34,9 @@ def test_tiny_recipe_is_deterministic_and_resumes(tmp_path) -> None:
     a = build(TINY, tmp_path / "a", progress=False)
     b = build(replace(TINY, workers=2), tmp_path / "b", progress=False)
     assert a["output_digests"] == b["output_digests"]
-    assert {"tables/one_link.json", "contact_validity.json", "table1.json"} <= set(a["output_digests"])
+    assert {"tables/one_link.json", "tables/one_link-trajectories.json", "contact_validity.json",
+            "table1.json"} <= set(a["output_digests"])  # fmt: skip
+    assert a["stages"]["trajectory"]["summary"]["one_link:impulse:+1"]["balanced"]
     assert all(s["done"] and s["wall_s"] >= 0 for s in a["stages"].values())
     table = json.loads((tmp_path / "a" / "tables" / "one_link.json").read_text())
     assert table["entries"] and "timing" in table

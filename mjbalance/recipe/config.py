@@ -5,16 +5,19 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mjbalance import constants as C
 from mjbalance.errors import MjBalanceError
 
-STAGES: tuple[str, ...] = ("paper", "bounds", "late", "contact", "table1", "videos")
+if TYPE_CHECKING:
+    from mjbalance.synthesis.trajectory import TrajectoryConfig
+
+STAGES: tuple[str, ...] = ("paper", "bounds", "trajectory", "late", "contact", "table1", "videos")
 """Every stage, in dependency order: the paper's entries (push tables), the physical bounds (their chest rows and the
-controller start read the tables), the late entries (they extend the tables' pinned head constant chains), the
-contact-validity file (the tables' gains on the real foot), Table 1's stored answers (tables and bounds), the
-showcase videos (Table 1's maxima)."""
+controller start read the tables), the trajectory entries (sizes as fractions of the bounds), the late entries (they
+extend the tables' pinned head constant chains), the contact-validity file (the tables' gains on the real foot),
+Table 1's stored answers (tables and bounds), the showcase videos (Table 1's maxima)."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,9 @@ class RecipeConfig:
         kinds, directions: the pushes of every chain (``impulse``/``constant``; +1: toward +x).
         chains: the chain groups of the ``paper`` stage, in order (the pinned head chains first: Table 1 reads them).
         optimize: ``synthesis.optimize.OptimizeConfig`` settings of every entry, as (name, value) pairs.
+        trajectory_fractions: per push kind, the trajectory entries' sizes as fractions of the row's bound (pinned
+            foot, head, every model and direction); empty: none.
+        trajectory_reserve: the trajectory entries' (torque fraction, range margin in rad) left to the tracker.
         late_directions: directions of the late entries (pinned foot, head, multi-link models).
         stages: the stages to run (a subset of ``STAGES``; run in ``STAGES`` order).
         workers: processes (or Ray tasks) for the chains and the bounds.
@@ -66,6 +72,11 @@ class RecipeConfig:
         ChainGroup(("pinned", "contact"), ("chest",), 0.05),
     )
     optimize: tuple[tuple[str, Any], ...] = (("optimizer", "exact"),)
+    trajectory_fractions: tuple[tuple[str, tuple[float, ...]], ...] = (
+        ("impulse", (0.5, 0.7, 0.85, 0.95, 0.97)),
+        ("constant", (0.25, 0.5, 0.7, 0.85, 0.95, 0.97)),
+    )
+    trajectory_reserve: tuple[float, float] = (0.02, 0.01)
     late_directions: tuple[int, ...] = (1, -1)
     stages: tuple[str, ...] = STAGES
     workers: int = 2
@@ -91,6 +102,18 @@ class RecipeConfig:
         if self.backend not in ("local", "ray"):
             raise MjBalanceError(f"unknown backend {self.backend!r}; valid: local, ray")
         OptimizeConfig(**dict(self.optimize))  # bad optimizer settings refused before any work
+        for kind, fractions in self.trajectory_fractions:
+            if kind not in ("impulse", "constant") or not all(0 < f <= 1 for f in fractions):
+                raise MjBalanceError(f"trajectory fractions: a push kind and fractions in (0, 1], got {kind!r} "
+                                     f"{fractions!r}")  # fmt: skip
+        self.trajectory_config()  # a bad reserve refused here
+
+    def trajectory_config(self) -> TrajectoryConfig:
+        """The trajectory entries' settings (``synthesis.trajectory``), with the recipe's reserve."""
+        from mjbalance.synthesis.trajectory import TrajectoryConfig
+
+        torque, range_rad = self.trajectory_reserve
+        return TrajectoryConfig(torque_reserve=torque, range_reserve_rad=range_rad)
 
     @property
     def ordered_stages(self) -> tuple[str, ...]:
@@ -102,6 +125,7 @@ class RecipeConfig:
         for k in ("workers", "backend", "stages"):
             d.pop(k)
         d["optimize"] = {k: v for k, v in self.optimize}
+        d["trajectory"] = self.trajectory_config().settings()
         return d
 
     def digest(self) -> str:

@@ -6,6 +6,8 @@ and returns a JSON-ready summary.
   starts: no per-size patch steps), into ``tables/<model>.json``.
 - ``bounds``: ``analysis.bounds.cache.compute_rows`` for every multi-link row of the tables (``limits_cache.json``,
   ``bounds/*.npz``); one_link's bound is exact and needs no file.
+- ``trajectory``: ``synthesis.trajectory.trajectory_chain`` at fractions of every pinned head row's bound, into
+  ``tables/<model>-trajectories.json``.
 - ``late``: ``synthesis.late.late_chain`` at every multi-link pinned head constant chain, in the tables.
 - ``contact``: ``mjbalance validate --foot-sweep`` into ``contact_validity.json``.
 - ``table1``: every Table 1 row searched (``analysis.table1``, ``search="full"``) and stored in ``table1.json``.
@@ -69,6 +71,33 @@ def bounds(cfg: RecipeConfig, out: Path, say: Say) -> dict[str, Any]:
     return {"rows": len(done)}
 
 
+def trajectory_entries(cfg: RecipeConfig, out: Path, say: Say) -> dict[str, Any]:
+    from mjbalance.analysis.bounds.cache import viability_bound
+    from mjbalance.core.models import load_model
+    from mjbalance.synthesis.trajectory import trajectory_chain
+
+    config = cfg.trajectory_config()
+    summary: dict[str, Any] = {}
+    for model in cfg.models:
+        bm = load_model(model, foot="pinned")
+        for kind, fractions in cfg.trajectory_fractions:
+            if kind not in cfg.kinds or not fractions:
+                continue
+            for d in cfg.directions:
+                bound = viability_bound(bm, kind, "head", d, cache_path=out / "limits_cache.json").bound
+
+                def progress(e: dict, model: str = model) -> None:
+                    ok = "balanced" if e["all_balanced"] else "not balanced"
+                    say(f"{model} trajectory {e['kind']} {e['direction']:+d} {e['size']:g} {e['unit']}: {ok}")
+
+                table = trajectory_chain(bm, kind, "head", d, [f * bound for f in fractions],
+                                         out / "tables" / f"{model}-trajectories.json", config, progress)  # fmt: skip
+                ok = [e["size"] for e in table.doc["trajectories"][f"pinned/{kind}/head/{d:+d}"]["entries"]
+                      if e["all_balanced"]]  # fmt: skip
+                summary[f"{model}:{kind}:{d:+d}"] = {"bound": bound, "balanced": ok}
+    return summary
+
+
 def late_entries(cfg: RecipeConfig, out: Path, say: Say) -> dict[str, Any]:
     from mjbalance.core.models import load_model
     from mjbalance.synthesis.late import LateConfig, late_chain
@@ -128,6 +157,7 @@ def videos(cfg: RecipeConfig, out: Path, say: Say) -> dict[str, Any]:
 STAGE_FUNCTIONS: dict[str, Callable[[RecipeConfig, Path, Say], dict[str, Any]]] = {
     "paper": paper_entries,
     "bounds": bounds,
+    "trajectory": trajectory_entries,
     "late": late_entries,
     "contact": contact_validity,
     "table1": table1_answers,
