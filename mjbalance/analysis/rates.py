@@ -51,9 +51,10 @@ HELD_OUT_SEED_BASE = 1000
 WILSON_Z = 1.959963984540054
 """Normal quantile of the 95% two-sided interval, Phi^-1(0.975)."""
 BACKENDS = ("local", "ray")
-CONTROLLERS = ("online", "table", "lqr")
-"""The controllers a rate measurement can run: the online one (sees only the noisy encoders), the table told the
-true push (the oracle) and LQR; the last two ignore the encoder noise."""
+CONTROLLERS = ("online", "online-score", "table", "lqr")
+"""The controllers a rate measurement can run: the online one (sees only the noisy encoders; ``online-score`` with
+the expected-score policy of ``control.decide`` at its default ``DecisionConfig``), the table told the true push (the
+oracle) and LQR; the last two ignore the encoder noise."""
 SCHEMA = 1
 
 
@@ -181,12 +182,13 @@ def build_controller(name: str, bm, push: Push, noise_deg: float, seed: int):
     ``noise_deg``), or ``table`` / ``lqr`` (which read no encoders)."""
     from mjbalance.control.table import cached_table
 
-    if name == "online":
+    if name in ("online", "online-score"):
         from mjbalance.control.estimator import EstimatorConfig
         from mjbalance.control.online import OnlineConfig, OnlineController
 
+        policy = "score" if name == "online-score" else "rules"
         return OnlineController(
-            bm, cached_table(bm.name), OnlineConfig(seed=seed), EstimatorConfig(noise_deg=noise_deg)
+            bm, cached_table(bm.name), OnlineConfig(seed=seed, policy=policy), EstimatorConfig(noise_deg=noise_deg)
         )
     if name == "table":
         from mjbalance.control.table import table_controller
@@ -347,6 +349,10 @@ def measure_rates(
         "interval": "Wilson score, 95%",
         "mujoco_version": mujoco.__version__,
     }
+    if config.controller == "online-score":  # the decision rule's settings (control.decide)
+        from mjbalance.control.decide import DecisionConfig
+
+        settings["decision"] = DecisionConfig().to_json()
     records: dict[tuple[str, float, int], dict] = {}
     extra: list[dict] = []
     extra_sizes: list[dict] = []
