@@ -1,0 +1,109 @@
+"""The expected-score decision rule (``control.decide``): its settings, and what it chooses in seeded two_link cases
+(pinned foot, 0.1 degree encoders, seed 0): the zero-push entry at rest, the impulse entries for a clear impulse, the
+constant entries for a clear constant push, and a step and a reversal followed."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from mjbalance.control.belief import PushHypothesis
+from mjbalance.control.decide import DecisionConfig, size_points
+from mjbalance.control.estimator import EstimatorConfig
+from mjbalance.control.online import OnlineConfig, OnlineController
+from mjbalance.control.table import cached_table
+from mjbalance.core.models import load_model
+from mjbalance.core.pushes import parse_any_push
+from mjbalance.core.sim import SimConfig, simulate
+from mjbalance.errors import MjBalanceError
+
+
+def test_config_round_trips_through_json():
+    c = DecisionConfig(fall_weight=500.0, switch_penalty=1.5, replan_period_s=0.1, horizon_s=1.5, hypotheses=4,
+                       size_points=1, late_entries=False, learn_s=0.0)  # fmt: skip
+    assert DecisionConfig.from_json(json.loads(json.dumps(c.to_json()))) == c
+    assert DecisionConfig.from_json(json.loads(json.dumps(DecisionConfig().to_json()))) == DecisionConfig()
+    with pytest.raises(MjBalanceError, match="unknown decision settings: hold_s"):
+        DecisionConfig.from_json({**c.to_json(), "hold_s": 1.0})
+
+
+def test_at_most_ten_settings():
+    assert len(fields(DecisionConfig)) <= 10
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [({"fall_weight": -1.0}, "fall_weight"), ({"replan_period_s": 0.0}, "replan_period_s"),
+     ({"size_points": 2}, "size_points"), ({"hypotheses": 0}, "hypotheses"), ({"learn_s": 5.0}, "learn_s")],
+)  # fmt: skip
+def test_bad_settings_are_refused(bad, message):
+    with pytest.raises(MjBalanceError, match=message):
+        DecisionConfig(**bad)
+    with pytest.raises(MjBalanceError, match="online policy"):
+        OnlineConfig(policy="oracle")
+
+
+def test_size_points_are_the_gauss_hermite_rule():
+    h = PushHypothesis("constant", 1.0, "head", 30.0, 2.0, -1)
+    pts = size_points(h, 3)
+    sizes, weights = np.array(pts).T
+    assert np.isclose(weights.sum(), 1.0)
+    assert np.isclose(weights @ sizes, 30.0)  # the mean
+    assert np.isclose(weights @ (sizes - 30.0) ** 2, 4.0)  # the variance
+    assert np.isclose(weights @ (sizes - 30.0) ** 4, 3 * 2.0**4)  # a Gaussian's fourth moment
+    assert size_points(h, 1) == [(30.0, 1.0)]
+
+
+def _run(push: str | None, horizon_s: float):
+    bm = load_model("two_link", foot="pinned")
+    ctl = OnlineController(bm, cached_table("two_link"), OnlineConfig(seed=0, policy="score"),
+                           EstimatorConfig(noise_deg=0.1))  # fmt: skip
+    p = None if push is None else parse_any_push(push)
+    r = simulate(bm, ctl, [p], config=SimConfig(horizon_s=horizon_s, nthread=1, record=False))
+    assert ctl.rule is not None
+    return r, ctl.rule.decisions[0]
+
+
+def test_rest_keeps_the_zero_push_entry():
+    r, decisions = _run(None, 0.5)
+    assert not r.failed[0]
+    assert len(decisions) >= 9
+    assert all(d.entry.kind == "none" for d in decisions)
+
+
+def test_a_clear_impulse_gets_impulse_entries():
+    r, decisions = _run("impulse:8@head", 0.5)
+    assert not r.failed[0]
+    after = [d.entry for d in decisions if d.time_s >= 0.05]
+    assert after and all(e.kind == "impulse" and e.direction == 1 and e.site == "head" for e in after)
+
+
+def test_a_clear_constant_push_gets_constant_entries_at_its_force():
+    r, decisions = _run("constant:-30@head", 0.6)
+    assert not r.failed[0]
+    after = [d.entry for d in decisions if d.time_s >= 0.3]
+    assert after and all(e.kind in ("constant", "late") and e.direction == -1 for e in after)
+    assert all(abs(e.size - 30.0) <= 3.0 for e in after)
+
+
+@pytest.mark.slow
+def test_a_step_is_followed():
+    r, decisions = _run("step:15>30@head,t=0.6", 1.8)
+    assert not r.failed[0]
+    before = [d.entry for d in decisions if 0.4 <= d.time_s < 0.6]
+    after = [d.entry for d in decisions if d.time_s >= 1.1]
+    assert before and all(e.kind in ("constant", "late") and abs(e.size - 15.0) <= 3.0 for e in before)
+    assert after and all(e.kind in ("constant", "late") and abs(e.size - 30.0) <= 3.0 for e in after)
+
+
+@pytest.mark.slow
+def test_a_reversal_is_followed():
+    r, decisions = _run("reverse:10@head,t=0.6", 1.8)
+    assert not r.failed[0]
+    before = [d.entry for d in decisions if 0.4 <= d.time_s < 0.6]
+    after = [d.entry for d in decisions if d.time_s >= 1.1]
+    assert before and all(e.direction == 1 for e in before if e.kind != "none")
+    assert after and all(e.kind in ("constant", "late") and e.direction == -1 for e in after)
