@@ -57,3 +57,50 @@ def bench_online(model: str = "two_link", n_cases: int = 8, horizon_s: float = 2
         "predictions_per_case": float(np.mean(predictions)),
         "balanced": {k: int(v.sum()) for k, v in held.items()},
     }
+
+
+def bench_control_step(
+    model: str = "four_link", policies: tuple[str, ...] = ("rules", "score"), horizon_s: float = 1.5
+) -> dict:
+    """Wall time of each control step (estimator and policy, ms) of the online controller on one case, one thread:
+    a constant push at the head toward +x of the model's judged size at 0.1 degree (``data/judged_sizes.json``),
+    per policy (``OnlineConfig.policy``): mean, p99 and max, and whether the case kept balance."""
+    from mjbalance.analysis.judged_sizes import judged_size, load_judged_sizes
+    from mjbalance.control.estimator import EstimatorConfig
+    from mjbalance.control.online import OnlineConfig, OnlineController
+    from mjbalance.control.table import cached_table
+
+    bm = load_model(model, foot="pinned")
+    size = judged_size(load_judged_sizes(), model, "constant", 1, 0.1)["size"]
+    push = Push("constant", float(size), 1, "head")
+    out: dict = {"model": model, "push": push.text(), "horizon_s": horizon_s, "threads": 1, "policies": {}}
+    for policy in policies:
+        ctl = OnlineController(bm, cached_table(model), OnlineConfig(seed=0, policy=policy), EstimatorConfig())
+        timed = _TimedController(ctl)
+        r = simulate(bm, timed, [push], config=SimConfig(horizon_s=horizon_s, nthread=1, record=False))
+        ms = 1e3 * np.array(timed.steps_s)
+        entry: dict = {"steps": len(ms), "mean_ms": float(ms.mean()), "p99_ms": float(np.percentile(ms, 99)),
+                          "max_ms": float(ms.max()), "failed": bool(r.failed[0])}  # fmt: skip
+        if ctl.rule is not None:
+            entry["decision"] = ctl.rule.config.to_json()
+        out["policies"][policy] = entry
+    return out
+
+
+class _TimedController:
+    """A controller that times each of the wrapped controller's ``torques`` calls (wall seconds, ``steps_s``)."""
+
+    def __init__(self, ctl) -> None:
+        self.ctl = ctl
+        self.steps_s: list[float] = []
+
+    def reset(self, n_cases: int) -> None:
+        self.ctl.reset(n_cases)
+
+    def torques(self, time_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        import time
+
+        t0 = time.perf_counter()
+        tau = self.ctl.torques(time_s, q, qd)
+        self.steps_s.append(time.perf_counter() - t0)
+        return tau

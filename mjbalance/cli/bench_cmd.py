@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
             f"(cost {x['slsqp']['cost']:.4g})"
         )
     if args.online:
-        from mjbalance.bench.online import bench_online
+        from mjbalance.bench.online import bench_control_step, bench_online
 
         result["online"] = o = bench_online()
         text += (
@@ -91,4 +91,10 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
             f"{o['oracle_s_per_case_second']:.3g} ({o['online_to_oracle']:.1f}x), "
             f"{o['predictions_per_case']:.1f} predictions per case"
         )
+        result["online_step"] = s = bench_control_step()
+        for name, x in s["policies"].items():
+            text += (
+                f"\nonline {name} policy, {s['model']} {s['push']}: {x['mean_ms']:.2f} ms mean, {x['p99_ms']:.2f} ms "
+                f"p99 per control step ({x['steps']} steps, {'fell' if x['failed'] else 'balanced'})"
+            )
     return result, text
