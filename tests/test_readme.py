@@ -252,7 +252,11 @@ def test_inline_commands_name_real_subcommands_and_options() -> None:
         name = words[0].rstrip(",")
         assert name in subparsers or name == "<command>", f"unknown subcommand in `mjbalance {span}`"
         if name in subparsers:
-            options = {s for a in subparsers[name]._actions for s in a.option_strings}
+            parser = subparsers[name]
+            nested = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+            if nested and len(words) > 1 and words[1] in nested[0].choices:  # e.g. `tables build`
+                parser = nested[0].choices[words[1]]
+            options = {s for a in parser._actions for s in a.option_strings}
             for flag in (w for w in words[1:] if w.startswith("--")):
                 assert flag in options, f"`mjbalance {span}`: {name} has no option {flag}"
 
