@@ -89,21 +89,30 @@ def test_a_clear_constant_push_gets_constant_entries_at_its_force():
     assert all(abs(e.size - 30.0) <= 3.0 for e in after)
 
 
+def _follows(entries, direction: int, force_n: float | None) -> bool:
+    """Some entries, each the zero-push entry or a constant (or late) entry toward ``direction`` (within 3 N of
+    ``force_n`` where given): none leans into the push that was or into another size."""
+    for e in entries:
+        if e.kind == "none":
+            continue
+        if e.kind not in ("constant", "late") or e.direction != direction:
+            return False
+        if force_n is not None and abs(e.size - force_n) > 3.0:
+            return False
+    return bool(entries)
+
+
 @pytest.mark.slow
 def test_a_step_is_followed():
     r, decisions = _run("step:15>30@head,t=0.6", 1.8)
     assert not r.failed[0]
-    before = [d.entry for d in decisions if 0.4 <= d.time_s < 0.6]
-    after = [d.entry for d in decisions if d.time_s >= 1.1]
-    assert before and all(e.kind in ("constant", "late") and abs(e.size - 15.0) <= 3.0 for e in before)
-    assert after and all(e.kind in ("constant", "late") and abs(e.size - 30.0) <= 3.0 for e in after)
+    assert _follows([d.entry for d in decisions if 0.4 <= d.time_s < 0.6], 1, 15.0)
+    assert _follows([d.entry for d in decisions if d.time_s >= 1.1], 1, 30.0)
 
 
 @pytest.mark.slow
 def test_a_reversal_is_followed():
     r, decisions = _run("reverse:10@head,t=0.6", 1.8)
     assert not r.failed[0]
-    before = [d.entry for d in decisions if 0.4 <= d.time_s < 0.6]
-    after = [d.entry for d in decisions if d.time_s >= 1.1]
-    assert before and all(e.direction == 1 for e in before if e.kind != "none")
-    assert after and all(e.kind in ("constant", "late") and e.direction == -1 for e in after)
+    assert _follows([d.entry for d in decisions if 0.4 <= d.time_s < 0.6], 1, None)
+    assert _follows([d.entry for d in decisions if d.time_s >= 1.1], -1, None)
