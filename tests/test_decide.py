@@ -116,3 +116,34 @@ def test_a_reversal_is_followed():
     assert not r.failed[0]
     assert _follows([d.entry for d in decisions if 0.4 <= d.time_s < 0.6], 1, None)
     assert _follows([d.entry for d in decisions if d.time_s >= 1.1], -1, None)
+
+
+def test_paired_prediction_is_the_diagonal_of_the_full_one():
+    from mjbalance.control.predict import Candidate, Hypothesis, predict
+    from mjbalance.core.pushes import Push
+
+    bm = load_model("two_link", foot="pinned")
+    table = cached_table("two_link")
+    a, b = (table.lookup(bm, "constant", f, 1, site="head") for f in (10.0, 30.0))
+    cands = [Candidate(e.gains, e.desired_state) for e in (a, b)]
+    rest = np.zeros(4)
+    hyps = [Hypothesis(Push("constant", 30.0, 1, "head"), rest), Hypothesis(Push("impulse", 12.0, -1, "head"), rest)]
+    full = predict(bm, cands, hyps, np.zeros(2), np.zeros(2), 0.5)
+    paired = predict(bm, cands, hyps, np.zeros(2), np.zeros(2), 0.5, pairs=True)
+    assert paired.cost.shape == (2, 1)
+    assert np.allclose(paired.cost[:, 0], np.diag(full.cost))
+    assert np.array_equal(paired.failed[:, 0], np.diag(full.failed))
+    with pytest.raises(MjBalanceError, match="as many hypotheses as candidates"):
+        predict(bm, cands, hyps[:1], np.zeros(2), np.zeros(2), 0.5, pairs=True)
+
+
+def test_bench_times_each_control_step_per_policy():
+    from mjbalance.bench.online import bench_control_step
+
+    doc = bench_control_step("two_link", horizon_s=0.1)
+    for name in ("rules", "score"):
+        x = doc["policies"][name]
+        assert x["steps"] == 10
+        assert 0 < x["mean_ms"] <= x["max_ms"] and x["p99_ms"] <= x["max_ms"]
+    assert doc["policies"]["score"]["decision"] == DecisionConfig().to_json()
+    assert "decision" not in doc["policies"]["rules"]
