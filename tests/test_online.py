@@ -83,7 +83,7 @@ def test_constant_push_follows_the_estimate(one_link):
     assert np.array_equal(gains, want.gains)
     # the desired state is the rest target under the estimated force (rounded to REST_FORCE_STEP_N): for one link
     # the paper's eq. (4) lean, which the table's interpolated desired state follows too
-    from mjbalance.control.online import REST_FORCE_STEP_N
+    from mjbalance.control.noise import REST_FORCE_STEP_N
     from mjbalance.core.equilibrium import one_link_angle_rad
 
     force = round(est.size / REST_FORCE_STEP_N) * REST_FORCE_STEP_N

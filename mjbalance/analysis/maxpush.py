@@ -104,13 +104,9 @@ def max_push(
     horizon_s: float = VERIFY_HORIZON_S,
     nthread: int = 1,
 ) -> MaxPushResult:
-    """The largest push of ``kind`` at ``site`` the controller recovers (``lqr``, ``table`` or ``trajectory``, the
-    last by ``analysis.trajectory_reach``), to 1% (module docstring: every size below it on a 1% grid is recovered
-    too)."""
-    if controller == "trajectory":
-        from mjbalance.analysis.trajectory_reach import trajectory_max_push
-
-        return trajectory_max_push(bm, kind, site, direction, table, resolution, horizon_s)
+    """The largest push of ``kind`` at ``site`` the controller recovers (``lqr`` or ``table``; the trajectory
+    controller's: ``analysis.trajectory_reach``), to 1% (module docstring: every size below it on a 1% grid is
+    recovered too)."""
     out = max_pushes(bm, [MaxPushQuery(kind, site, direction, controller, table)], resolution, horizon_s, nthread)[0]
     if isinstance(out, MjBalanceError):
         raise out

@@ -42,10 +42,17 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(PUSH_KINDS)}")
     bm = model_from_args(args)
     bm.push_point(args.site)
-    r = max_push(bm, args.kind, args.site, args.direction, args.controller, args.table, args.resolution,
-                 args.horizon or VERIFY_HORIZON_S, check_threads(args.threads))  # fmt: skip
+    if args.controller == "trajectory":
+        from mjbalance.analysis.trajectory_reach import trajectory_max_push
+
+        r = trajectory_max_push(bm, args.kind, args.site, args.direction, args.table, args.resolution,
+                                args.horizon or VERIFY_HORIZON_S)  # fmt: skip
+    else:
+        r = max_push(bm, args.kind, args.site, args.direction, args.controller, args.table, args.resolution,
+                     args.horizon or VERIFY_HORIZON_S, check_threads(args.threads))  # fmt: skip
     out = r.as_dict()
+    failed = "no size failed" if r.smallest_failed is None else f"fails at {r.smallest_failed:.4g} {r.unit}"
     text = (f"{r.model} ({r.foot}) {r.controller}: largest {r.kind} push at {r.site} toward "
             f"{'+x' if r.direction > 0 else '-x'} kept balanced: {r.max:.4g} {r.unit} "
-            f"(fails at {r.smallest_failed} {r.unit}; {r.simulations} simulations)")  # fmt: skip
+            f"({failed}; {r.simulations} simulations)")  # fmt: skip
     return out, text

@@ -50,7 +50,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mjbalance.control.belief import PushBelief, PushHypothesis
-from mjbalance.control.noise import cost_rate
+from mjbalance.control.noise import REST_FORCE_STEP_N, cost_rate
 from mjbalance.control.predict import Candidate, Hypothesis, predict
 from mjbalance.core.pushes import Push
 from mjbalance.errors import MjBalanceError
@@ -297,8 +297,6 @@ class ScoreRule:
     def _noise_cost(self, c: Entry, h: PushHypothesis) -> float:
         """The encoder noise's expected cost at rest over the horizon for entry ``c`` under hypothesis ``h``'s
         force (none and impulses: no push); ``fall_weight`` where the loop is not stable at rest."""
-        from mjbalance.control.online import REST_FORCE_STEP_N
-
         ctl = self.ctl
         force = h.direction * h.size if h.kind == "constant" else 0.0
         site = h.site if h.kind == "constant" and h.site is not None else ctl._rest_site

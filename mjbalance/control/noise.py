@@ -75,6 +75,11 @@ class RestLoop:
         return np.hstack([np.eye(n), np.zeros((n, m - n))])
 
 
+REST_FORCE_STEP_N = 0.25
+"""A small push seen while no push is detected (inside the estimator's dead band) moves the online controller's rest
+target and its noise cost in steps of this force (N), so each rest posture and closed loop is solved once per step."""
+
+
 def stationary_covariance(
     loop: RestLoop, gains: np.ndarray, kalman_gain: np.ndarray | None = None
 ) -> np.ndarray | None:

@@ -64,7 +64,7 @@ from mjbalance.control.decide import POLICIES, DecisionConfig, ScoreRule
 from mjbalance.control.estimating import EstimatingController
 from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, pinned_model
 from mjbalance.control.feedback import LimitGuard
-from mjbalance.control.noise import RestLoop, cost_rate, rest_loop
+from mjbalance.control.noise import REST_FORCE_STEP_N, RestLoop, cost_rate, rest_loop
 from mjbalance.control.predict import Candidate, Hypothesis, best_candidate, predict
 from mjbalance.core.equilibrium import cached_equilibrium_posture, equilibrium_posture, rest_desired_state
 from mjbalance.core.models import BalanceModel
@@ -186,9 +186,6 @@ prediction from an early estimate can be wrong, and the state it leads to shows 
 RESELECT_MOVING_RAD_S = 0.05
 """Joint speed (estimated, rad/s) above which the robot is not at rest for ``RESELECT_MAX_S``."""
 
-REST_FORCE_STEP_N = 0.25
-"""A small push seen while no push is detected (inside the estimator's dead band) moves the rest target
-(``OnlineController.rest_target``) in steps of this force (N), so the rest postures are solved once per step."""
 
 LIMIT_MARGIN_RAD = C.REST_MARGIN_RAD
 """Default ``OnlineConfig.limit_margin_rad``: where the closed loop comes to rest, at least this far (rad) inside
