@@ -20,3 +20,18 @@ def model_cache():
         return cache[name, foot]
 
     return get
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _free_caches_after_each_file():
+    """Each test file leaves the simulator's batches and the NLP solvers it built behind it: a worker process that
+    runs many files would otherwise hold them all (gigabytes) and then fail to start a subprocess (Ray)."""
+    yield
+    import gc
+
+    from mjbalance.analysis.bounds import nlp
+    from mjbalance.core import sim
+
+    sim._BATCHES.clear()
+    nlp._SOLVERS.clear()
+    gc.collect()
