@@ -134,6 +134,48 @@ def test_a_short_foot_tilts_where_the_default_foot_stays_flat(model_cache):
     assert np.abs(flat.foot_pose[0, :, 2]).max() < 0.01
 
 
+@pytest.mark.parametrize("frame", ["foot", "world"])
+def test_a_world_frame_controller_sees_the_ankle_from_the_vertical(frame, model_cache):
+    """On the contact foot a controller with ``base_frame = "world"`` sees the ankle's angle and speed plus the
+    foot's pitch (which tilts under a push that loads the toe); the other joints, the recorded states and the cost
+    are the encoders' either way, so the two frames' runs differ only through what the controller sees."""
+    bm = model_cache("one_link", "contact")
+    k = solve_lqr(bm).gains
+
+    class Seen(LinearFeedback):
+        base_frame = frame
+
+        def torques(self, time_s, q, qd):
+            self.seen.append((q.copy(), qd.copy()))
+            return super().torques(time_s, q, qd)
+
+    ctl = Seen(k, np.zeros(2))
+    ctl.seen = []
+    r = simulate(bm, ctl, [parse_push("constant:20@head")], config=SimConfig(horizon_s=0.5, nthread=1))
+    q_seen = np.array([s[0][0] for s in ctl.seen])
+    qd_seen = np.array([s[1][0] for s in ctl.seen])
+    n = len(q_seen)
+    pitch = r.foot_pose[0, :n, 2]
+    assert np.abs(pitch).max() > 1e-3  # the foot tilts, so the frames differ
+    shift = pitch if frame == "world" else 0.0
+    np.testing.assert_allclose(q_seen[:, 0], r.q[0, :n, 0] + shift, atol=1e-12)
+    speed_shift = qd_seen[:, 0] - r.qd[0, :n, 0]
+    if frame == "world":  # the pitch rate, against a central difference of the pitch
+        rate = np.gradient(pitch, C.CONTROL_PERIOD_S)
+        assert np.abs(speed_shift).max() > 1e-3
+        np.testing.assert_allclose(speed_shift[1:-1], rate[1:-1], atol=0.2 * np.abs(speed_shift).max())
+    else:
+        assert np.all(speed_shift == 0)
+
+
+def test_an_unknown_base_frame_is_refused(model_cache):
+    bm = model_cache("one_link", "pinned")
+    ctl = LinearFeedback(solve_lqr(bm).gains, np.zeros(2))
+    ctl.base_frame = "ankle"
+    with pytest.raises(MjBalanceError, match="base frame"):
+        simulate(bm, ctl, [None], config=SimConfig(horizon_s=0.1, nthread=1))
+
+
 def test_diverging_case_is_a_failure_not_a_crash(model_cache):
     bm = model_cache("two_link")
     q0 = np.array([[0.0, 0.0], [1e6, 0.0]])

@@ -185,6 +185,13 @@ class BalanceModel:
         return np.array([self.model.joint(j).qposadr[0] for j in C.ROOT_JOINTS])
 
     @cached_property
+    def root_dof_adr(self) -> np.ndarray | None:
+        """qvel addresses of (root_x, root_z, root_pitch) for the contact foot, None when pinned."""
+        if self.foot_variant != "contact":
+            return None
+        return np.array([self.model.joint(j).dofadr[0] for j in C.ROOT_JOINTS])
+
+    @cached_property
     def site_names(self) -> tuple[str, ...]:
         """Push points of this model (head, chest, hip, and knee where the model has one)."""
         names = [self.model.site(i).name for i in range(self.model.nsite)]

@@ -109,8 +109,18 @@ def failure_reasons(
     return reasons
 
 
+BASE_FRAMES: tuple[str, ...] = ("foot", "world")
+"""What a controller's first joint angle is measured from (``Controller``): the foot (the ankle encoder) or the
+vertical (the ankle plus the foot's pitch). They differ only on the contact foot, where the foot can tilt."""
+
+
 class Controller(Protocol):
-    """A batched torque controller: joint state of every case in, desired joint torques out (clipped later)."""
+    """A batched torque controller: joint state of every case in, desired joint torques out (clipped later).
+
+    A controller built on a model whose foot is fixed to the world (the bound NLP's chain) may set the attribute
+    ``base_frame = "world"`` (``BASE_FRAMES``): on the contact foot it then sees the shank's angle and speed from the
+    vertical, the ankle's plus the foot's pitch, which is that model's first coordinate. The default is ``"foot"``.
+    """
 
     def reset(self, n_cases: int) -> None: ...
 
@@ -395,6 +405,11 @@ def simulate(
 
         tau_max = bm.torque_limit_nm
         pitch_adr = None if bm.root_qpos_adr is None else bm.root_qpos_adr[2]
+        base_frame = getattr(controller, "base_frame", "foot")
+        if base_frame not in BASE_FRAMES:
+            raise MjBalanceError(f"unknown controller base frame {base_frame!r}; valid: {', '.join(BASE_FRAMES)}")
+        world_base = base_frame == "world" and pitch_adr is not None
+        pitch_dof = None if bm.root_dof_adr is None else bm.root_dof_adr[2]
         foot_sl = bm.sensor_slice(C.FOOT_FLOOR_SENSOR)
         body_floor_adr = bm.sensor_slice(C.BODY_FLOOR_SENSOR).start
         act = bm.actuator_ids
@@ -459,11 +474,18 @@ def simulate(
                 break
             # control: zero-order hold over the substeps. A case that stopped stepping is shown to the controller as
             # NaN, so a controller that works per case (the online estimator and its predictions) skips it.
+            q_seen, qd_seen = q, qd
+            if world_base:  # the ankle's angle and speed from the vertical
+                q_seen, qd_seen = q.copy(), qd.copy()
+                q_seen[:, 0] += qpos[:, pitch_adr]
+                qd_seen[:, 0] += qvel[:, pitch_dof]
             if len(active) < n_cases:
                 stopped = np.ones(n_cases, dtype=bool)
                 stopped[active] = False
                 q, qd = np.where(stopped[:, None], np.nan, q), np.where(stopped[:, None], np.nan, qd)
-            tau = np.clip(np.nan_to_num(controller.torques(t, q, qd)), -tau_max, tau_max)
+                q_seen = np.where(stopped[:, None], np.nan, q_seen)
+                qd_seen = np.where(stopped[:, None], np.nan, qd_seen)
+            tau = np.clip(np.nan_to_num(controller.torques(t, q_seen, qd_seen)), -tau_max, tau_max)
             ctrl[:, act] = tau
             err = np.concatenate([q, qd], axis=1) - x_ref
             step_cost = period * (np.sum(err**2, axis=1) + w_tau * np.sum(tau**2, axis=1))

@@ -13,7 +13,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
@@ -70,9 +70,12 @@ def _linearization(chain: PlanarChain, site: str) -> ca.Function:
 class TrackingController:
     """tau = u_k - K_k (x - x_k) along a trajectory (k = the control period), then u_hold - K_end (x - x_end).
 
-    Implements ``core.sim.Controller``; the simulator clips the torques to the limits.
+    Implements ``core.sim.Controller``; the simulator clips the torques to the limits. Its states are the chain's,
+    whose foot is fixed to the world, so it reads the ankle from the vertical (``base_frame``): on the contact foot
+    the foot's small tilt under load then is not mistaken for an ankle error.
     """
 
+    base_frame: ClassVar[str] = "world"
     states: np.ndarray
     torques_ff: np.ndarray
     gains: np.ndarray
