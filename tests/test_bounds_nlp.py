@@ -273,3 +273,7 @@ def test_horizon_study_bad_input(capsys) -> None:
         assert cli_main(["limits", "--model", "one_link", "--kind", "impulse", "--horizon-study", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "error" in err[0]
+    for extra in (["--starts", "best", "--horizon-study", "1,2"], ["--starts", "zero"]):
+        assert cli_main(["limits", "--model", "two_link", "--kind", "impulse", *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "error" in err[0]

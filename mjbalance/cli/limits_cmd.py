@@ -10,6 +10,7 @@ from dataclasses import replace
 from mjbalance import constants as C
 from mjbalance.analysis.bounds.cache import METHODS, compute_rows, viability_bound
 from mjbalance.analysis.bounds.exact import KINDS
+from mjbalance.analysis.bounds.nlp import STARTS
 from mjbalance.analysis.bounds.rows import ROW_NLP, RowKey, shipped_rows
 from mjbalance.cli import add_json_flag
 from mjbalance.cli.common import direction, model_from_args
@@ -37,6 +38,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="H1,H2,...",
         help="solve the row's full-limit NLP at these horizons (s) and compare (no cache)",
+    )
+    p.add_argument(
+        "--starts",
+        default=None,
+        metavar="S1,S2",
+        help=f"--horizon-study: the NLP's starts ({', '.join(STARTS)}; default the rows' {','.join(ROW_NLP.starts)})",
     )
     add_json_flag(p)
     p.set_defaults(run=run)
@@ -74,9 +81,13 @@ def _horizon_study(args: argparse.Namespace, bm) -> tuple[dict, str]:
         horizons = tuple(float(h) for h in csv_list(args.horizon_study))
     except ValueError:
         raise MjBalanceError(f"--horizon-study takes seconds separated by commas, got {args.horizon_study!r}") from None
-    out = horizon_study(bm, args.kind, args.site, args.direction, horizons, replace(ROW_NLP, horizon_s=horizons[0]))
+    starts = ROW_NLP.starts if args.starts is None else tuple(csv_list(args.starts))
+    config = replace(ROW_NLP, horizon_s=horizons[0], starts=starts)  # validates the starts
+    out = horizon_study(bm, args.kind, args.site, args.direction, horizons, config)
+    out["starts"] = list(starts)
     lines = [
         f"{out['model']} {out['foot']} {out['kind']} at {out['site']} toward {'+' if out['direction'] > 0 else '-'}x"
+        f" (starts {', '.join(starts)})"
     ]
     lines += [
         f"  horizon {r['horizon_s']:g} s: {r['size']:.4g} {out['unit']} ({100 * r['relative']:+.2f} %), "
@@ -115,6 +126,8 @@ def run(args: argparse.Namespace) -> tuple[dict | list, str]:
         raise MjBalanceError(f"bounds are for the pinned or contact foot, got {args.foot!r}")
     if args.horizon_study is not None:
         return _horizon_study(args, bm)
+    if args.starts is not None:
+        raise MjBalanceError("--starts goes with --horizon-study (the rows keep their own starts)")
     b = viability_bound(bm, args.kind, args.site, args.direction, method=args.method, nlp_config=nlp_config,
                         use_cache=not args.no_cache, allow_compute=True, refresh=args.refresh)  # fmt: skip
     out = _summary(b.to_json(), args.details)
