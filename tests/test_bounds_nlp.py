@@ -277,3 +277,18 @@ def test_horizon_study_bad_input(capsys) -> None:
         assert cli_main(["limits", "--model", "two_link", "--kind", "impulse", *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "error" in err[0]
+
+
+def test_needs_recertify_reads_the_reserve_ladder() -> None:
+    """A row is certified again when its certificate did not replay, and with ``from_smallest`` also when it
+    replayed only with a larger reserve than the ladder's first (after a tracker change)."""
+    from mjbalance.analysis.bounds.rows import RESERVE_LADDER, needs_recertify
+
+    small, large = (c.torque_reserve for c in RESERVE_LADDER[:2])
+
+    def entry(fraction: float, replayed: bool) -> dict:
+        return {"details": {"replayed": replayed, "reserve": {"torque_fraction": fraction}}}
+
+    assert needs_recertify(entry(small, False)) and needs_recertify(entry(large, False), from_smallest=True)
+    assert not needs_recertify(entry(large, True)) and needs_recertify(entry(large, True), from_smallest=True)
+    assert not needs_recertify(entry(small, True), from_smallest=True)

@@ -32,6 +32,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refresh", action="store_true", help="compute the bound again and replace the cached one")
     p.add_argument("--all", action="store_true", help="every shipped row (two_link to four_link, head and chest)")
     p.add_argument("--workers", type=int, default=2, help="--all: processes (default 2)")
+    p.add_argument(
+        "--recertify",
+        action="store_true",
+        help="--all: certify again from the smallest reserve every row that needed a larger one (after a tracker "
+        "change)",
+    )
     p.add_argument("--details", action="store_true", help="include the per-start solves in --json")
     p.add_argument(
         "--horizon-study",
@@ -112,11 +118,13 @@ def run(args: argparse.Namespace) -> tuple[dict | list, str]:
             print(f"limits: {r.name}: {what}", file=sys.stderr, flush=True)
 
         done = compute_rows(rows, workers=args.workers, refresh=args.refresh, nlp_config=nlp_config,
-                            progress=progress)  # fmt: skip
+                            progress=progress, recertify_all=args.recertify)  # fmt: skip
         summaries = [_summary(e, args.details) for e in done.values()]
         missing = [r.name for r in rows if r not in done]
         text = "\n".join(_text(o) for o in summaries) + (f"\nmissing: {', '.join(missing)}" if missing else "")
         return summaries, text
+    if args.recertify:
+        raise MjBalanceError("--recertify goes with --all")
     if args.model is None or args.kind is None:
         raise MjBalanceError("limits needs --model and --kind (or --all)")
     if args.kind not in KINDS:

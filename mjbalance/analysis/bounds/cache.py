@@ -18,7 +18,16 @@ import mujoco
 from mjbalance import constants as C
 from mjbalance.analysis.bounds.exact import KINDS, Bound, exact_one_link
 from mjbalance.analysis.bounds.nlp import BoundNlpConfig
-from mjbalance.analysis.bounds.rows import BOUNDS_DIR, ROW_CERT, ROW_NLP, RowKey, compute_row, config_key, recertify
+from mjbalance.analysis.bounds.rows import (
+    BOUNDS_DIR,
+    ROW_CERT,
+    ROW_NLP,
+    RowKey,
+    compute_row,
+    config_key,
+    needs_recertify,
+    recertify,
+)
 from mjbalance.core.models import BalanceModel, load_model
 from mjbalance.errors import MjBalanceError
 from mjbalance.io import atomic_write_json
@@ -152,11 +161,13 @@ def compute_rows(
     nlp_config: BoundNlpConfig = ROW_NLP,
     cache_path: Path | None = None,
     progress: Callable[[RowKey, dict[str, Any] | None, str | None], None] | None = None,
+    recertify_all: bool = False,
 ) -> dict[RowKey, dict[str, Any]]:
     """Compute the rows not yet cached (all of them with ``refresh``) in ``workers`` processes, storing each in
     the cache as it finishes (a killed run resumes where it stopped); then certify again, with the larger reserves
-    of ``rows.RESERVE_LADDER``, every row whose certificate did not replay. Returns every row's entry (cached or new);
-    a row that failed is reported to ``progress(row, None, error)`` and left out."""
+    of ``rows.RESERVE_LADDER``, every row whose certificate did not replay (``recertify_all``: also every row that
+    needed a larger reserve than the ladder's first, from the first again). Returns every row's entry (cached or
+    new); a row that failed is reported to ``progress(row, None, error)`` and left out."""
     if workers < 1:
         raise MjBalanceError(f"workers must be >= 1, got {workers}")
     models = {r.model: load_model(r.model, foot=r.foot) for r in rows if r.foot == "pinned"}
@@ -203,9 +214,9 @@ def compute_rows(
                 else:
                     done(r, entry, None)
     # a cached row whose certificate did not replay: certified again with the larger reserves (full solves kept)
-    for r in [r for r in rows if r in out and not out[r]["details"].get("replayed", True)]:
+    for r in [r for r in rows if r in out and needs_recertify(out[r], recertify_all)]:
         try:
-            entry = recertify(out[r], bounds_dir, nlp_config)
+            entry = recertify(out[r], bounds_dir, nlp_config, from_smallest=recertify_all)
         except Exception as e:  # noqa: BLE001 - reported, the row keeps its entry
             if progress is not None:
                 progress(r, None, f"recertify: {type(e).__name__}: {e}")

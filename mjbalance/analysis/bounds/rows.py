@@ -184,24 +184,40 @@ def _certify(bm: BalanceModel, key: RowKey, start: str, nlp_config: BoundNlpConf
     return cert, rres, cfg, attempts
 
 
-def recertify(entry: dict[str, Any], bounds_dir: Path | None = BOUNDS_DIR,
-              nlp_config: BoundNlpConfig = ROW_NLP) -> dict[str, Any]:  # fmt: skip
-    """A cached entry whose certificate did not replay, certified again with the larger reserves of
-    ``RESERVE_LADDER`` (the full-limit solves are kept): the updated entry."""
+def needs_recertify(entry: dict[str, Any], from_smallest: bool = False) -> bool:
+    """Whether ``recertify`` would certify ``entry`` again: its certificate did not replay, or (``from_smallest``)
+    it replayed only with a larger reserve than the ladder's first."""
     d = entry["details"]
-    if d["replayed"]:
+    if not d.get("replayed", True):
+        return True
+    return from_smallest and d["reserve"]["torque_fraction"] > RESERVE_LADDER[0].torque_reserve
+
+
+def recertify(entry: dict[str, Any], bounds_dir: Path | None = BOUNDS_DIR, nlp_config: BoundNlpConfig = ROW_NLP,
+              from_smallest: bool = False) -> dict[str, Any]:  # fmt: skip
+    """A cached entry whose certificate did not replay, certified again with the larger reserves of
+    ``RESERVE_LADDER`` (the full-limit solves are kept): the updated entry. With ``from_smallest`` the ladder is
+    climbed again from its first reserve, for every entry that needed a larger one (after the tracker changed: the
+    attempts recorded are then the new ones only)."""
+    d = entry["details"]
+    if not needs_recertify(entry, from_smallest):
         return entry
     key = RowKey(entry["model"], entry["foot"], entry["kind"], entry["site"], int(entry["direction"]))
     bm = load_model(key.model, foot=key.foot)
     start = d["start"] if d["start"] != "controller" else max(
         (k for k in d["per_start"] if k != "controller"), key=lambda k: d["per_start"][k]["size"])  # fmt: skip
-    tried = d.get("certificate_attempts") or [{"torque_fraction": d["reserve"]["torque_fraction"],
-        "range_rad": d["reserve"]["range_rad"], "certified": d["certified"], "replayed": False,
-        "fail_reason": d["fail_reason"]}]  # fmt: skip
-    larger = [c for c in RESERVE_LADDER if c.torque_reserve > d["reserve"]["torque_fraction"]]
-    if not larger:
-        return entry
-    cert, rres, used, attempts = _certify(bm, key, start, nlp_config, larger[0], float(entry["bound"]))
+    if from_smallest:
+        tried: list[dict[str, Any]] = []
+        first = RESERVE_LADDER[0]
+    else:
+        tried = d.get("certificate_attempts") or [{"torque_fraction": d["reserve"]["torque_fraction"],
+            "range_rad": d["reserve"]["range_rad"], "certified": d["certified"], "replayed": False,
+            "fail_reason": d["fail_reason"]}]  # fmt: skip
+        larger = [c for c in RESERVE_LADDER if c.torque_reserve > d["reserve"]["torque_fraction"]]
+        if not larger:
+            return entry
+        first = larger[0]
+    cert, rres, used, attempts = _certify(bm, key, start, nlp_config, first, float(entry["bound"]))
     details = {
         **d,
         "certified": float(rres.size),
@@ -349,6 +365,7 @@ __all__ = [
     "compute_row",
     "config_key",
     "controller_start",
+    "needs_recertify",
     "recertify",
     "replay_certificate",
     "shipped_rows",
