@@ -292,3 +292,17 @@ def test_needs_recertify_reads_the_reserve_ladder() -> None:
     assert needs_recertify(entry(small, False)) and needs_recertify(entry(large, False), from_smallest=True)
     assert not needs_recertify(entry(large, True)) and needs_recertify(entry(large, True), from_smallest=True)
     assert not needs_recertify(entry(small, True), from_smallest=True)
+
+
+def test_prune_drops_only_another_recipes_entries(tmp_path) -> None:
+    from mjbalance.analysis.bounds.cache import cache_key, prune_stale, read_entries, store_entry
+
+    bm = load_model("two_link", foot="pinned")
+    path = tmp_path / "cache.json"
+    current = cache_key(bm, "impulse", "head", 1)
+    old = current.rsplit("|", 1)[0] + "|000000000000"
+    for key in (current, old):
+        store_entry(path, key, {"bound": 1.0})
+    assert prune_stale(path) == [old]
+    assert list(read_entries(path)) == [current]
+    assert prune_stale(path) == [] and prune_stale(tmp_path / "none.json") == []

@@ -32,6 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refresh", action="store_true", help="compute the bound again and replace the cached one")
     p.add_argument("--all", action="store_true", help="every shipped row (two_link to four_link, head and chest)")
     p.add_argument("--workers", type=int, default=2, help="--all: processes (default 2)")
+    p.add_argument("--prune", action="store_true", help="drop the cache entries of another recipe and exit")
     p.add_argument(
         "--recertify",
         action="store_true",
@@ -108,6 +109,11 @@ def run(args: argparse.Namespace) -> tuple[dict | list, str]:
     if args.method not in METHODS:
         raise MjBalanceError(f"unknown method {args.method!r}; valid: {', '.join(METHODS)}")
     nlp_config = replace(ROW_NLP, horizon_s=args.horizon)  # validates the horizon
+    if args.prune:
+        from mjbalance.analysis.bounds.cache import prune_stale
+
+        dropped = prune_stale(nlp_config=nlp_config)
+        return {"dropped": dropped}, f"dropped {len(dropped)} cache entries of another recipe"
     if args.all:
         if args.workers < 1:
             raise MjBalanceError(f"--workers must be >= 1, got {args.workers}")

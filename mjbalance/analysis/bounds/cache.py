@@ -146,6 +146,29 @@ def store_entry(path: Path | None, key: str, entry: dict[str, Any]) -> None:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+def prune_stale(path: Path | None = None, nlp_config: BoundNlpConfig = ROW_NLP) -> list[str]:
+    """Drop the entries of another recipe (their settings hash is not ``config_key``'s: no row can find them).
+    Under the same lock as ``store_entry``; returns the keys dropped."""
+    import fcntl
+
+    path = Path(path or CACHE_PATH)
+    if not path.exists():
+        return []
+    lock = path.with_name(f".{path.name}.lock")
+    settings = config_key(nlp_config, ROW_CERT)
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            entries = read_entries(path)
+            stale = [k for k in entries if k.rsplit("|", 1)[-1] != settings]
+            if stale:
+                kept = {k: v for k, v in entries.items() if k not in stale}
+                atomic_write_json(path, {"mujoco_version": mujoco.__version__, "entries": dict(sorted(kept.items()))})
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+    return stale
+
+
 def _compute_one(row: RowKey, nlp_config: BoundNlpConfig, bounds_dir: Path) -> dict[str, Any]:
     import os
 
@@ -227,4 +250,4 @@ def compute_rows(
 
 
 __all__ = ["CACHE_PATH", "METHODS", "bounds_dir_for", "cache_key", "certificate_path", "compute_rows",
-           "read_entries", "store_entry", "viability_bound"]  # fmt: skip
+           "prune_stale", "read_entries", "store_entry", "viability_bound"]  # fmt: skip
