@@ -116,3 +116,23 @@ def test_workers_give_the_same_rows():
 
     args = (["one_link"], ["pinned", "contact"], ["impulse"], [1])
     assert table1(*args, workers=2, bounds=False) == table1(*args, workers=1, bounds=False)
+
+
+def test_trajectory_rows_are_the_trajectory_max_push_and_within_the_exact_bound() -> None:
+    """``table1(trajectory=True)`` adds the trajectory controller's row where the model has trajectory entries
+    (one_link pinned, impulse +x): its max is ``trajectory_max_push``'s, at most the largest entry and the exact
+    bound; the contact foot has no entries, so no row; the Markdown gains the column only with such rows."""
+    from mjbalance.analysis.table1 import TRAJECTORY, markdown, table1
+    from mjbalance.analysis.trajectory_reach import trajectory_max_push
+    from mjbalance.core.models import load_model
+
+    rows = table1(["one_link"], ["pinned", "contact"], ["impulse"], [1], nthread=1, trajectory=True)
+    traj = [r for r in rows if r["controller"] == TRAJECTORY]
+    assert [(r["foot"], r["kind"], r["direction"]) for r in traj] == [("pinned", "impulse", 1)]
+    (row,) = traj
+    direct = trajectory_max_push(load_model("one_link", foot="pinned"), "impulse", "head", 1)
+    assert row["max"] == direct.max and row["smallest_failed"] == direct.smallest_failed
+    assert row["max"] <= row["grid_top"] and row["bound_method"] == "exact" and row["max"] <= row["bound"]
+    assert "trajectory" in markdown(rows).splitlines()[2]
+    plain = [r for r in rows if r["controller"] != TRAJECTORY]
+    assert "trajectory" not in markdown(plain)

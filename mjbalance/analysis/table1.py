@@ -5,6 +5,10 @@ for the pinned foot (the paper's idealization) and the contact foot: the largest
 the optimized push table (``maxpush.max_push``, 1%). The table's entries come from the table file, but each max is
 found again by simulating pushes with the looked-up gains, not read back from the file.
 
+With ``trajectory=True`` the model's trajectory entries (``control.trajectory``, beyond the paper) add a row
+``controller: "trajectory"`` wherever they exist for that foot, kind and direction: the trajectory controller's max
+push (``analysis.trajectory_reach``), searched every time (it has no stored answers).
+
 Unless ``bounds=False``, each row also carries the physical bound (``analysis.bounds``) and the fraction of it reached.
 Bounds are only read: exact for one_link, from the shipped cache of certificates above
 (``bounds.cache.viability_bound``); a bound that is not cached is left out (``compute_bounds=True`` runs the
@@ -37,6 +41,8 @@ from mjbalance.errors import MjBalanceError
 
 CONTROLLERS = ("lqr", "optimized")
 """Per push, the paper's LQR and the optimized push table (``maxpush``'s ``table`` controller)."""
+TRAJECTORY = "trajectory"
+"""The controller of the optional rows of the trajectory entries (``table1(trajectory=True)``)."""
 SEARCHES = ("stored", "full")
 """``stored``: replay each stored answer, search the rest; ``full``: search every row."""
 
@@ -57,6 +63,7 @@ def table1(
     search: str = "stored",
     store_path: Path | None = None,
     write_store: bool = False,
+    trajectory: bool = False,
 ) -> list[dict]:
     """Rows: model, foot, controller (lqr|optimized), kind, site, direction, max, unit, paper (+ bound, fraction).
 
@@ -71,6 +78,7 @@ def table1(
             which it got (``verified``: ``replay`` or ``search``).
         store_path: another store file (default: the shipped ``data/table1.json``).
         write_store: merge the rows searched here into the store.
+        trajectory: add the trajectory entries' rows where the model has them (module docstring).
     """
     if workers < 1:
         raise MjBalanceError(f"workers must be >= 1, got {workers}")
@@ -80,7 +88,7 @@ def table1(
     per_group = len(kinds) * len(directions) * len(CONTROLLERS)
     total = len(groups) * per_group
     args = (tuple(kinds), tuple(directions), site, table_dir, nthread, bounds, compute_bounds, bound_cache, search,
-            store_path)  # fmt: skip
+            store_path, trajectory)  # fmt: skip
     out: list[list[dict] | None] = [None] * len(groups)
     if workers == 1 or len(groups) == 1:
         for g, (model, foot) in enumerate(groups):
@@ -127,6 +135,7 @@ def _group_rows(
     bound_cache: Path | None,
     search: str = "stored",
     store_path: Path | None = None,
+    trajectory: bool = False,
     on_round: Callable[[int, int], None] | None = None,
 ) -> list[dict]:
     """The rows of one model and foot: stored answers replayed (``table1_store``), every other search in the same
@@ -174,6 +183,48 @@ def _group_rows(
                 row["max"] / float(bound.bound) if row["max"] is not None and bound.bound > 0 else None
             )
         rows.append(row)
+    if trajectory:
+        rows += _trajectory_rows(bm, kinds, directions, site, table_dir, bound_of)
+    return rows
+
+
+def _trajectory_rows(bm, kinds: Sequence[str], directions: Sequence[int], site: str, table_dir: str | Path | None,
+                     bound_of: dict) -> list[dict]:  # fmt: skip
+    """The trajectory controller's rows of one model and foot, where its trajectory entries have that push."""
+    from mjbalance.analysis.trajectory_reach import trajectory_max_push
+    from mjbalance.control.trajectory import default_path, trajectory_table
+
+    path = default_path(bm.name) if table_dir is None else Path(table_dir) / default_path(bm.name).name
+    if not path.is_file():
+        return []
+    t = trajectory_table(bm.name, path)
+    try:
+        foot = t.check_model(bm)
+    except MjBalanceError:
+        return []
+    rows = []
+    for kind in kinds:
+        for d in directions:
+            if not t.trajectory_entries(foot, kind, site, d):
+                continue
+            row: dict[str, Any] = {"model": bm.name, "foot": bm.foot_variant, "controller": TRAJECTORY,
+                                   "kind": kind, "site": site, "direction": d, "unit": "N.s" if kind == "impulse"
+                                   else "N", "error": None, "verified": "search", "paper": None}  # fmt: skip
+            try:
+                r = trajectory_max_push(bm, kind, site, d, t).as_dict()
+            except MjBalanceError as e:
+                row.update(max=None, smallest_failed=None, error=str(e))
+            else:
+                row.update({f: r.get(f) for f in ("max", "smallest_failed", "grid_top", "simulations")})
+            bound = bound_of[kind, d]
+            if bound is not None and bound.bound is not None:
+                row.update(
+                    bound=float(bound.bound),
+                    bound_method=bound.method,
+                    fraction_of_bound=row["max"] / float(bound.bound) if row["max"] is not None else None,
+                )
+            row["store_key"] = None
+            rows.append(row)
     return rows
 
 
@@ -200,8 +251,10 @@ def render(rows: list[dict]) -> str:
     for r in rows:
         by.setdefault((r["model"], r["foot"], r["kind"], r["direction"]), {})[r["controller"]] = r
     has_bound = any("bound" in r for r in rows)
+    has_traj = any(r["controller"] == TRAJECTORY for r in rows)
     head = f"{'model':<11}{'foot':<9}{'kind':<9}{'dir':>4}  {'paper':>7}  {'LQR':>8}  {'optimized':>9}  unit"
     head += "   bound  opt/bound" if has_bound else ""
+    head += "  trajectory" if has_traj else ""
     lines = [head]
 
     def fmt(x):
@@ -216,6 +269,8 @@ def render(rows: list[dict]) -> str:
                 f"{fmt(lqr.get('max')):>8}  {fmt(opt.get('max')):>9}  {opt.get('unit', '')}")  # fmt: skip
         if has_bound:
             line += f"  {fmt(opt.get('bound')):>6}  {fmt(opt.get('fraction_of_bound')):>9}"
+        if has_traj:
+            line += f"  {fmt(pair.get(TRAJECTORY, {}).get('max')):>10}"
         if opt.get("error"):
             line += f"   ({opt['error'][:60]})"
         lines.append(line)
@@ -253,19 +308,24 @@ def markdown(rows: list[dict]) -> str:
         by.setdefault((r["direction"], r["model"], r["foot"], r["kind"]), {})[r["controller"]] = r
     kinds = list(dict.fromkeys(r["kind"] for r in rows))
     units = {r["kind"]: r["unit"] for r in rows}
+    has_traj = any(r["controller"] == TRAJECTORY for r in rows)
     blocks = []
     for d in dict.fromkeys(r["direction"] for r in rows):
         side = "to the right (+x, the paper's Table 1)" if d > 0 else "to the left (-x)"
         lines = [f"Largest push at the head {side}:", "", "| model | foot |", "|---|---|"]
         for kind in kinds:
-            lines[2] += f" {kind} ({units[kind]}): paper | LQR | optimized | bound |"
-            lines[3] += "---:|---:|---:|---:|"
+            lines[2] += f" {kind} ({units[kind]}): paper | LQR | optimized |" + (" trajectory |" if has_traj else "")
+            lines[2] += " bound |"
+            lines[3] += "---:|---:|---:|---:|" + ("---:|" if has_traj else "")
         for model, foot in dict.fromkeys((m, f) for (dd, m, f, _) in by if dd == d):
             line = f"| {model} | {foot} |"
             for kind in kinds:
                 pair = by.get((d, model, foot, kind), {})
                 lqr, opt = pair.get("lqr", {}), pair.get("optimized", {})
-                line += f" {paper_cell(lqr, opt)} | {num(lqr.get('max'))} | {num(opt.get('max'))} | {bound_cell(opt)} |"
+                line += f" {paper_cell(lqr, opt)} | {num(lqr.get('max'))} | {num(opt.get('max'))} |"
+                if has_traj:
+                    line += f" {num(pair.get(TRAJECTORY, {}).get('max'))} |"
+                line += f" {bound_cell(opt)} |"
             lines.append(line)
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks) + "\n"

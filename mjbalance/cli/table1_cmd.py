@@ -38,6 +38,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--write-store", action="store_true", help="write the rows searched here into the store (data/table1.json)"
     )
+    p.add_argument(
+        "--trajectory",
+        action="store_true",
+        help="add the trajectory entries' max push where the model has them (searched, no stored answers)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--markdown", action="store_true", help="print the README's headline table (Markdown)")
     add_json_flag(p)
@@ -63,6 +68,7 @@ def run(args: argparse.Namespace) -> tuple[list, str]:
         workers=args.workers,
         search="full" if args.full else "stored",
         write_store=args.write_store,
+        trajectory=args.trajectory,
     )
     for row in rows:
         if row.get("stored_disagreed"):
