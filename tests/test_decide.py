@@ -147,3 +147,39 @@ def test_bench_times_each_control_step_per_policy():
         assert 0 < x["mean_ms"] <= x["max_ms"] and x["p99_ms"] <= x["max_ms"]
     assert doc["policies"]["score"]["decision"] == DecisionConfig().to_json()
     assert "decision" not in doc["policies"]["rules"]
+
+
+def test_rest_noise_cost_is_the_cost_rate_solved_once_per_key(monkeypatch):
+    """``noise.RestNoiseCost``: the closed-form rate of ``noise.cost_rate`` on the rest loop at the rounded force,
+    each rate solved once per (gains, rounded force, site) and each loop once per (force, site); the controller's
+    rules and its decision rule read the same one."""
+    from mjbalance.control import noise
+    from mjbalance.core.equilibrium import equilibrium_posture
+
+    bm = load_model("two_link", foot="pinned")
+    est = EstimatorConfig(noise_deg=0.1)
+    rests: list[tuple[float, str]] = []
+
+    def rest_state(force_n: float, site: str) -> np.ndarray:
+        rests.append((force_n, site))
+        return np.concatenate([equilibrium_posture(bm, force_n, site), np.zeros(2)])
+
+    rates = []
+    direct_rate = noise.cost_rate
+    monkeypatch.setattr(noise, "cost_rate", lambda *a, **k: rates.append(1) or direct_rate(*a, **k))
+    table = cached_table("two_link")
+    g10, g30 = (table.lookup(bm, "constant", f, 1, site="head").gains for f in (10.0, 30.0))
+    loop = noise.rest_loop(bm, rest_state(20.0, "head"), 20.0, "head", est)
+    direct = direct_rate(loop, g30, loop.kalman_gain())
+    rests.clear()
+    memo = noise.RestNoiseCost(bm, est, rest_state)
+    assert memo.rate(g30, 20.1, "head") == direct  # 20.1 N rounds to the 0.25 N step at 20 N
+    assert memo.rate(g30.copy(), 19.9, "head") == direct
+    assert (len(rates), rests) == (1, [(20.0, "head")])
+    assert memo.rate(g10, 20.0, "head") != direct  # another gain set: solved on the same loop
+    assert (len(rates), len(rests)) == (2, 1)
+    memo.rate(g30, -20.0, "head")  # another force: another loop
+    assert (len(rates), len(rests)) == (3, 2)
+
+    ctl = OnlineController(bm, table, OnlineConfig(policy="score"), est)
+    assert ctl.rule is not None and ctl.rule.view.noise_costs is ctl.noise_costs

@@ -44,19 +44,22 @@ penalty. Trajectory entries are not candidates (no model has a complete set yet)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mjbalance.control.belief import PushBelief, PushHypothesis
-from mjbalance.control.noise import REST_FORCE_STEP_N, cost_rate
+from mjbalance.control.noise import RestNoiseCost
 from mjbalance.control.predict import Candidate, Hypothesis, predict
 from mjbalance.core.pushes import Push
 from mjbalance.errors import MjBalanceError
 
 if TYPE_CHECKING:
-    from mjbalance.control.online import OnlineController
+    from mjbalance.control.feedback import LimitGuard
+    from mjbalance.control.table import PushTable
+    from mjbalance.core.models import BalanceModel
 
 POLICIES = ("rules", "score")
 """The online controller's policies: today's rules (``control.online``) or this module's expected score."""
@@ -122,6 +125,43 @@ class DecisionConfig:
 
 
 @dataclass(frozen=True)
+class ControllerView:
+    """What the rule reads of the online controller that owns it (the table, the rest targets, the noise costs): the
+    rule touches nothing else of it.
+
+    Attributes:
+        bm: the controlled model.
+        table, foot: the push table and the model's foot key in it (the late entries are read there).
+        rest_site: the site of the zero-push entry, and of a rest under no push.
+        zero_gains: the zero-push entry's gains (the table's smallest impulse entry at the head).
+        rest_posture: upright's rest posture (n,), inside the ranges.
+        predict_model: the filter's pinned model the candidates are simulated on.
+        prediction_guard: the joint-limit guard the predictions add (None: the feedback alone).
+        lookup: (kind, size, direction, site) -> the table entry's (gains, desired state) as the controller looks it
+            up (the nearest site with entries at the same ankle moment; the largest entry beyond the table).
+        rest_target: (gains, force_n, site) -> the desired state whose closed loop rests inside the ranges under
+            that push; None where there is none.
+        upright_target: gains -> their rest target under no push (upright where there is none).
+        rest_state: (force_n, site) -> the state (2n,) the closed loop should rest at under that push.
+        noise_costs: the encoder noise's cost rates at rest (shared with the controller's rules).
+    """
+
+    bm: BalanceModel
+    table: PushTable
+    foot: str
+    rest_site: str
+    zero_gains: np.ndarray
+    rest_posture: np.ndarray
+    predict_model: BalanceModel
+    prediction_guard: LimitGuard | None
+    lookup: Callable[[str, float, int, str], tuple[np.ndarray, np.ndarray]]
+    rest_target: Callable[[np.ndarray, float, str], np.ndarray | None]
+    upright_target: Callable[[np.ndarray], np.ndarray]
+    rest_state: Callable[[float, str], np.ndarray]
+    noise_costs: RestNoiseCost
+
+
+@dataclass(frozen=True)
 class Entry:
     """One candidate: the entry's gains and desired state, and what it is (kind ``none``, ``impulse``,
     ``constant`` or ``late``, its table size and site)."""
@@ -167,17 +207,16 @@ def size_points(h: PushHypothesis, n: int) -> list[tuple[float, float]]:
 
 
 class ScoreRule:
-    """The expected-score rule for one ``OnlineController`` (which owns the table, the rest targets and the noise
-    loops); ``torques`` is its policy."""
+    """The expected-score rule for one ``OnlineController``, read through ``view`` (the controller owns the table,
+    the rest targets and the noise costs); ``torques`` is its policy."""
 
-    def __init__(self, ctl: OnlineController, config: DecisionConfig) -> None:
-        self.ctl = ctl
+    def __init__(self, view: ControllerView, config: DecisionConfig) -> None:
+        self.view = view
         self.config = config
         self.period_steps = max(round(config.replan_period_s / _period()), 1)
-        self._noise: dict[tuple, float] = {}
-        n = ctl.bm.n_joints
-        self.zero = Entry("none", 0.0, ctl._rest_site, 0, ctl._none.gains, ctl._upright_target(ctl._none.gains))
-        self._upright_rest = np.concatenate([ctl.rest_posture, np.zeros(n)])
+        n = view.bm.n_joints
+        self.zero = Entry("none", 0.0, view.rest_site, 0, view.zero_gains, view.upright_target(view.zero_gains))
+        self._upright_rest = np.concatenate([view.rest_posture, np.zeros(n)])
 
     def reset(self, n_cases: int) -> None:
         self.current: list[Entry] = [self.zero] * n_cases
@@ -192,7 +231,6 @@ class ScoreRule:
             d = self.decide(belief, self.current[case])
             self.decisions[case].append(d)
             self.current[case] = d.entry
-            self.ctl.predictions[case] += 1
         e = self.current[case]
         return -e.gains @ (np.concatenate([belief.q, belief.qd]) - e.desired_state)
 
@@ -225,8 +263,8 @@ class ScoreRule:
         run = [Hypothesis(pushes[j].push, pushes[j].rest_state, None if keeps[i, j] else learn,
                           None if keeps[i, j] else Candidate(owns[j].gains, owns[j].desired_state))
                for i, j in pairs]  # fmt: skip
-        p = predict(self.ctl._predict_model, [Candidate(unique[i].gains, unique[i].desired_state) for i, _ in pairs],
-                    run, belief.q, belief.qd, cfg.horizon_s, self.ctl._prediction_guard, pairs=True)  # fmt: skip
+        p = predict(self.view.predict_model, [Candidate(unique[i].gains, unique[i].desired_state) for i, _ in pairs],
+                    run, belief.q, belief.qd, cfg.horizon_s, self.view.prediction_guard, pairs=True)  # fmt: skip
         shape = (len(unique), len(points))
         fell = p.failed[:, 0].reshape(shape).astype(float)
         cost = np.where(fell > 0, 0.0, p.cost[:, 0].reshape(shape))
@@ -247,10 +285,9 @@ class ScoreRule:
 
     def _push_of(self, h: PushHypothesis, size: float, belief: PushBelief) -> Hypothesis:
         """A hypothesis point as the push the prediction applies from now on, and the state it should rest at."""
-        ctl = self.ctl
         if h.kind == "constant" and h.site is not None:
             push = Push("constant", size, h.direction, h.site) if size > 0 else None
-            return Hypothesis(push, ctl._rest_state(h.direction * size, h.site))
+            return Hypothesis(push, self.view.rest_state(h.direction * size, h.site))
         if h.kind == "impulse" and h.ended_s is None and h.site is not None:  # going on: the rest of it
             delivered = h.direction * belief.detector.burst_impulse_ns
             force = next((abs(s.force_n) for s in belief.sites if s.site == h.site), 0.0)
@@ -264,13 +301,12 @@ class ScoreRule:
     def _entries(self, h: PushHypothesis, size: float) -> list[Entry]:
         """The table's entries near a hypothesis point: impulse entry for an impulse, constant and late entry for
         a constant push (none for ``none``)."""
-        ctl = self.ctl
         if h.kind == "none" or h.site is None or size <= 0:
             return []
         out = []
-        gains, xd = ctl._lookup(0, h.kind, size, h.direction, h.site)
+        gains, xd = self.view.lookup(h.kind, size, h.direction, h.site)
         if h.kind == "impulse":
-            xd = ctl._upright_target(gains)
+            xd = self.view.upright_target(gains)
         out.append(Entry(h.kind, size, h.site, h.direction, gains, xd))
         if h.kind == "constant" and self.config.late_entries:
             late = self._late(size, h.direction, h.site)
@@ -280,36 +316,27 @@ class ScoreRule:
 
     def _late(self, force_n: float, direction: int, site: str) -> Entry | None:
         """The balanced late entry nearest ``force_n`` (at the nearest site that has them, same ankle moment)."""
-        ctl = self.ctl
-        at = ctl.table.at_nearest_site(ctl.bm, "late", force_n, site, direction)
+        v = self.view
+        at = v.table.at_nearest_site(v.bm, "late", force_n, site, direction)
         if at is None:
             return None
         near, f_near = at
-        es = ctl.table.late_entries(ctl.foot, near, direction)
+        es = v.table.late_entries(v.foot, near, direction)
         if not es:
             return None
         e = min(es, key=lambda e: abs(e["size"] - f_near))
         gains = np.asarray(e["gains"], float)
-        target = ctl.rest_target(gains, direction * force_n, site)
-        xd = np.zeros(2 * ctl.bm.n_joints) if target is None else target
+        target = v.rest_target(gains, direction * force_n, site)
+        xd = np.zeros(2 * v.bm.n_joints) if target is None else target
         return Entry("late", force_n, site, direction, gains, xd)
 
     def _noise_cost(self, c: Entry, h: PushHypothesis) -> float:
         """The encoder noise's expected cost at rest over the horizon for entry ``c`` under hypothesis ``h``'s
         force (none and impulses: no push); ``fall_weight`` where the loop is not stable at rest."""
-        ctl = self.ctl
         force = h.direction * h.size if h.kind == "constant" else 0.0
-        site = h.site if h.kind == "constant" and h.site is not None else ctl._rest_site
-        force = round(force / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
-        key = (c.gains.tobytes(), force, site)
-        if key not in self._noise:
-            loop_key = (force, site)
-            if loop_key not in ctl._rest_loops:
-                ctl._rest_loops[loop_key] = ctl._rest_loop(force, site)
-            loop, kalman = ctl._rest_loops[loop_key]
-            rate = cost_rate(loop, c.gains, kalman)
-            self._noise[key] = self.config.horizon_s * rate if math.isfinite(rate) else self.config.fall_weight
-        return self._noise[key]
+        site = h.site if h.kind == "constant" and h.site is not None else self.view.rest_site
+        rate = self.view.noise_costs.rate(c.gains, force, site)
+        return self.config.horizon_s * rate if math.isfinite(rate) else self.config.fall_weight
 
 
 def _answers(c: Entry, h: PushHypothesis) -> bool:

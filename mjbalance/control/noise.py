@@ -23,7 +23,9 @@ infinite (``math.inf``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg
@@ -31,6 +33,9 @@ import scipy.linalg
 from mjbalance import constants as C
 from mjbalance.core.models import BalanceModel
 from mjbalance.errors import MjBalanceError
+
+if TYPE_CHECKING:
+    from mjbalance.control.estimator_config import EstimatorConfig
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,12 @@ class RestLoop:
 REST_FORCE_STEP_N = 0.25
 """A small push seen while no push is detected (inside the estimator's dead band) moves the online controller's rest
 target and its noise cost in steps of this force (N), so each rest posture and closed loop is solved once per step."""
+
+
+def rest_force(force_n: float) -> float:
+    """``force_n`` (N) rounded to the nearest ``REST_FORCE_STEP_N``: the force rest targets and noise costs are
+    solved at."""
+    return round(force_n / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
 
 
 def stationary_covariance(
@@ -134,7 +145,7 @@ def cost_rate(
     return float(np.trace(state) + torque_weight * np.trace(tau_cov))
 
 
-def rest_loop(bm: BalanceModel, rest_state: np.ndarray, force_n: float, site: str, config) -> RestLoop:
+def rest_loop(bm: BalanceModel, rest_state: np.ndarray, force_n: float, site: str, config: EstimatorConfig) -> RestLoop:
     """The pinned model linearized at ``rest_state`` (2n,) under a constant ``force_n`` (signed, N) at ``site``, and
     the estimator's filter for that site (``estimate.EstimatorConfig`` ``config``; one_link's single filter, whose
     push state is the moment F h) watching it."""
@@ -154,3 +165,44 @@ def rest_loop(bm: BalanceModel, rest_state: np.ndarray, force_n: float, site: st
     af[: 2 * n, : 2 * n] = a
     af[: 2 * n, 2 * n] = b @ sf.push_dofs(rest[:n]) / sf.scale
     return RestLoop(a, b, af, sf.ekf.Q, sf.ekf.R)
+
+
+class RestNoiseCost:
+    """``cost_rate`` of gain sets at rest, memoized per gain set, force (``rest_force``) and site, each rest loop and
+    its filter's steady-state gain solved once per force and site. One per online controller: its rules and its
+    decision rule (``control.decide``) weigh the same loops, and solving each Lyapunov equation once keeps a re-plan
+    cheap.
+
+    Args:
+        bm: the controlled model.
+        estimator: the estimator's settings (the filter watching the loop).
+        rest_state: (force_n, site) -> the state (2n,) the closed loop rests at under that push.
+    """
+
+    def __init__(
+        self, bm: BalanceModel, estimator: EstimatorConfig, rest_state: Callable[[float, str], np.ndarray]
+    ) -> None:
+        self.bm = bm
+        self.estimator = estimator
+        self.rest_state = rest_state
+        self._loops: dict[tuple[float, str], tuple[RestLoop, np.ndarray]] = {}
+        self._rates: dict[tuple[bytes, float, str], float] = {}
+
+    def rate(self, gains: np.ndarray, force_n: float, site: str) -> float:
+        """``cost_rate`` of ``gains`` at the rest under ``force_n`` (signed, N; rounded by ``rest_force``) at
+        ``site``; ``math.inf`` where the loop with the filter is not stable."""
+        force = rest_force(force_n)
+        key = (gains.tobytes(), force, site)
+        if key not in self._rates:
+            loop, kalman = self.loop(force, site)
+            self._rates[key] = cost_rate(loop, gains, kalman)
+        return self._rates[key]
+
+    def loop(self, force_n: float, site: str) -> tuple[RestLoop, np.ndarray]:
+        """``rest_loop`` at ``rest_state(force_n, site)`` under ``force_n`` (as given) at ``site``, and its filter's
+        steady-state gain."""
+        key = (force_n, site)
+        if key not in self._loops:
+            loop = rest_loop(self.bm, self.rest_state(force_n, site), force_n, site, self.estimator)
+            self._loops[key] = (loop, loop.kalman_gain())
+        return self._loops[key]

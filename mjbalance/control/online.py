@@ -54,17 +54,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mjbalance import constants as C
-from mjbalance.control.decide import POLICIES, DecisionConfig, ScoreRule
+from mjbalance.control.decide import POLICIES, ControllerView, DecisionConfig, ScoreRule
 from mjbalance.control.estimating import EstimatingController
 from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, pinned_model
 from mjbalance.control.feedback import LimitGuard
-from mjbalance.control.noise import REST_FORCE_STEP_N, RestLoop, cost_rate, rest_loop
+from mjbalance.control.noise import RestNoiseCost, rest_force
 from mjbalance.control.predict import Candidate, Hypothesis, best_candidate, predict
 from mjbalance.core.equilibrium import cached_equilibrium_posture, equilibrium_posture, rest_desired_state
 from mjbalance.core.models import BalanceModel
@@ -286,9 +287,27 @@ class OnlineController(EstimatingController):
         self.significant_sigma = SIGNIFICANT_SIGMA if bm.n_joints == 1 else SIGNIFICANT_SIGMA_LINKS
         self._predict_model = pinned_model(bm)
         self._prediction_guard = self.online.limit_guard if self.online.guard_in_prediction else None
-        self._noise_costs: dict[tuple, float] = {}
-        self._rest_loops: dict[tuple, tuple[RestLoop, np.ndarray]] = {}
-        self.rule = ScoreRule(self, config.decision) if config.policy == "score" else None
+        self.noise_costs = RestNoiseCost(bm, self.config, self._rest_state)
+        """The encoder noise's cost rates at rest, shared by the rules and the decision rule."""
+        self.rule = ScoreRule(self._rule_view(), config.decision) if config.policy == "score" else None
+
+    def _rule_view(self) -> ControllerView:
+        """What the decision rule reads of this controller (``decide.ControllerView``)."""
+        return ControllerView(
+            bm=self.bm,
+            table=self.table,
+            foot=self.foot,
+            rest_site=self._rest_site,
+            zero_gains=self._none.gains,
+            rest_posture=self.rest_posture,
+            predict_model=self._predict_model,
+            prediction_guard=self._prediction_guard,
+            lookup=partial(self._lookup, 0),
+            rest_target=self.rest_target,
+            upright_target=self._upright_target,
+            rest_state=self._rest_state,
+            noise_costs=self.noise_costs,
+        )
 
     def reset_policy(self, n_cases: int) -> None:
         self._last_constant: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n_cases
@@ -547,7 +566,8 @@ class OnlineController(EstimatingController):
             near_rest = burst is None and self._near_rest(est, hypotheses[0].rest_state)
             if NOISE_COST and near_rest:
                 # a known push, the robot near its rest: the encoder noise's share of each one's cost there
-                extra = np.array([self._noise_cost(g, direction * force_n, site) for g, _ in options])
+                rates = [self.noise_costs.rate(g, direction * force_n, site) for g, _ in options]
+                extra = self.online.predict_horizon_s * np.array(rates)
             incumbent = None
             if keep is not None and not near_rest:  # mid-recovery: a lower predicted cost alone does not switch
                 incumbent = next((i for i, (g, _) in enumerate(options) if np.array_equal(g, keep[0])), None)
@@ -592,7 +612,8 @@ class OnlineController(EstimatingController):
                 cands.append(Candidate(g, self._upright_target(g)))
             extra = None
             if settled:
-                extra = np.array([self._noise_cost(g, 0.0, self._rest_site) for g, _ in options])
+                rates = [self.noise_costs.rate(g, 0.0, self._rest_site) for g, _ in options]
+                extra = self.online.predict_horizon_s * np.array(rates)
             best, safe = self._best_recovery(cands, [Hypothesis(None, upright_rest)], est, extra)
             choice = options[best]
             self.predictions[case] += 1
@@ -652,25 +673,6 @@ class OnlineController(EstimatingController):
         close = np.max(np.abs(est.q - rest_state[:n])) <= within_rad
         return bool(close and np.max(np.abs(est.qd)) <= NEAR_REST_RAD_S)
 
-    def _noise_cost(self, gains: np.ndarray, force_n: float, site: str) -> float:
-        """The encoder noise's expected share of the predicted cost (``predict_horizon_s`` x ``jitter.cost_rate``)
-        for ``gains`` at rest under ``force_n`` at ``site`` (the force rounded to ``REST_FORCE_STEP_N``)."""
-        force = round(force_n / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
-        key = (gains.tobytes(), force, site)
-        if key not in self._noise_costs:
-            loop_key = (force, site)
-            if loop_key not in self._rest_loops:
-                self._rest_loops[loop_key] = self._rest_loop(force, site)
-            loop, kalman = self._rest_loops[loop_key]
-            self._noise_costs[key] = self.online.predict_horizon_s * cost_rate(loop, gains, kalman)
-        return self._noise_costs[key]
-
-    def _rest_loop(self, force_n: float, site: str) -> tuple[RestLoop, np.ndarray]:
-        """``jitter.rest_loop`` at the rest posture under ``force_n`` at ``site``, with the filter's steady-state
-        gain."""
-        loop = rest_loop(self.bm, self._rest_state(force_n, site), force_n, site, self.config)
-        return loop, loop.kalman_gain()
-
     def _rest_state(self, force_n: float, site: str) -> np.ndarray:
         """The state (2n,) the closed loop should rest at under ``force_n`` at ``site``: the least-effort posture
         ``limit_margin_rad`` inside the ranges (upright's rest posture where there is none)."""
@@ -702,10 +704,10 @@ class OnlineController(EstimatingController):
 
     def rest_target(self, gains: np.ndarray, force_n: float = 0.0, site: str | None = None) -> np.ndarray | None:
         """``equilibrium.rest_desired_state`` at ``limit_margin_rad`` under ``force_n`` at ``site`` (default: no
-        push), the force rounded to ``REST_FORCE_STEP_N`` and the result cached per gain set; None when no such
-        posture exists (the caller keeps the table's x_d)."""
+        push), the force rounded to ``noise.REST_FORCE_STEP_N`` and the result cached per gain set; None when no
+        such posture exists (the caller keeps the table's x_d)."""
         site = site or self._rest_site
-        force = round(force_n / REST_FORCE_STEP_N) * REST_FORCE_STEP_N
+        force = rest_force(force_n)
         key = (gains.tobytes(), force, site)
         if key not in self._rest_targets:
             self._rest_targets[key] = rest_desired_state(self.bm, gains, force, site, self.online.limit_margin_rad)
@@ -717,6 +719,7 @@ class OnlineController(EstimatingController):
         guard."""
         if self.rule is not None:  # the expected-score policy (control.decide)
             tau = self.rule.torques(case, belief)
+            self.predictions[case] = len(self.rule.decisions[case])  # one prediction batch per re-plan
             guard = self.online.limit_guard
             return tau if guard is None else tau + guard.torques(belief.q, belief.qd, self.bm.joint_range_rad)
         est = belief.estimate
