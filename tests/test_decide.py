@@ -166,7 +166,12 @@ def test_rest_noise_cost_is_the_cost_rate_solved_once_per_key(monkeypatch):
 
     rates = []
     direct_rate = noise.cost_rate
-    monkeypatch.setattr(noise, "cost_rate", lambda *a, **k: rates.append(1) or direct_rate(*a, **k))
+
+    def counted_rate(*args, **kwargs) -> float:
+        rates.append(args)
+        return direct_rate(*args, **kwargs)
+
+    monkeypatch.setattr(noise, "cost_rate", counted_rate)
     table = cached_table("two_link")
     g10, g30 = (table.lookup(bm, "constant", f, 1, site="head").gains for f in (10.0, 30.0))
     loop = noise.rest_loop(bm, rest_state(20.0, "head"), 20.0, "head", est)
