@@ -43,7 +43,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -260,8 +260,11 @@ class TrajectoryController:
     """The trajectory controller (module docstring) for a batch: one (entry, push) per case.
 
     Implements ``core.sim.Controller``; the simulator clips the torques to the limits. ``mode`` (``MODES``): what a
-    push other than the entry's own changes.
+    push other than the entry's own changes. Its trajectories and gains are on the chain whose foot is fixed to the
+    world, so it reads the ankle from the vertical (``base_frame``; the same as the encoder on the pinned foot).
     """
+
+    base_frame: ClassVar[str] = "world"
 
     def __init__(self, bm: BalanceModel, entries: Sequence[Trajectory], pushes: Sequence[Push],
                  mode: str = "feedforward") -> None:  # fmt: skip
