@@ -362,6 +362,30 @@ def test_lqr_episode_matches_sim(model, task):
     assert cost == pytest.approx(res.cost[0], rel=1e-4)
 
 
+def test_a_world_frame_controller_sees_the_same_in_the_environment_as_in_sim(monkeypatch):
+    """A controller that reads the ankle from the vertical (``base_frame = "world"``) gets the same view from the
+    policy as from ``core.sim``: the same trajectory on the contact foot under a push, and not the encoder view's."""
+    from mjbalance.tasks import policies
+
+    def world_lqr(name, bm, push, **options):
+        ctrl = make_controller("lqr", bm, push)
+        ctrl.base_frame = "world"
+        return ctrl
+
+    env_args = {"random": 5, "time_limit": 1.0, "size": (20.0, 20.0), "direction": 1}
+    env = tasks.load("two_link", "constant", task_kwargs=env_args)
+    monkeypatch.setattr(policies, "make_controller", world_lqr)
+    episode = run_episode(env, ControllerPolicy(env, "lqr"))
+    bm, push = env.physics.balance_model, env.task.push
+    config = SimConfig(horizon_s=1.0, nthread=1)
+    res = simulate(bm, world_lqr("lqr", bm, push), [push], config=config)
+    plain = simulate(bm, make_controller("lqr", bm, push), [push], config=config)
+    q = np.array([o["joint_angles"] for o in episode.observations])
+    assert episode.fail_reason is None and not res.failed[0]
+    np.testing.assert_allclose(q, res.q[0], atol=1e-5)
+    assert np.abs(res.q[0] - plain.q[0]).max() > 1e-4
+
+
 @pytest.mark.parametrize("model", ["one_link", "three_link"])
 def test_fall_matches_sim_and_ends_with_discount_zero(model):
     """Zero torque under a push: the episode ends at the step and for the reason mjbalance.core.sim reports."""
