@@ -45,15 +45,19 @@ SHIPPED = _shipped()
 IDS = [r.name for r, _ in SHIPPED]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the NLP bounds of three_link, four_link and two_link's chest rows are not computed yet "
-    "(mjbalance limits --all resumes them); strict: remove this mark once every row is shipped",
-)
 def test_every_shipped_row_has_a_bound() -> None:
     have = {r for r, _ in SHIPPED}
     missing = [r.name for r in shipped_rows() if r not in have]
     assert not missing, f"rows without an NLP bound (mjbalance limits --all computes them): {missing}"
+
+
+def test_the_cache_holds_only_the_current_recipe() -> None:
+    """An entry of another recipe is found by no row: ``mjbalance limits --prune`` drops it before shipping."""
+    from mjbalance.analysis.bounds.rows import config_key
+
+    settings = config_key(ROW_NLP, ROW_CERT)
+    stale = [k for k in cache.read_entries() if k.rsplit("|", 1)[-1] != settings]
+    assert not stale, f"entries of another recipe (mjbalance limits --prune drops them): {stale}"
 
 
 @pytest.mark.parametrize(("row", "entry"), SHIPPED, ids=IDS)
