@@ -21,7 +21,7 @@ import numpy as np
 from dm_control.rl import control
 
 from mjbalance.control.registry import make_controller
-from mjbalance.core.sim import Controller
+from mjbalance.core.sim import Controller, controller_view
 
 from .balance import CONTROL_TIMESTEP_S, BalanceTask, Physics
 
@@ -61,14 +61,14 @@ class ControllerPolicy:
             self._controller.reset(1)
             self._step = 0
         obs = timestep.observation
-        q = np.array(obs["joint_angles"], dtype=float)[None]
-        qd = np.array(obs["joint_velocities"], dtype=float)[None]
-        bm = self._physics.balance_model
-        pitch, rate = bm.root_qpos_adr, bm.root_dof_adr
-        if getattr(self._controller, "base_frame", "foot") == "world" and pitch is not None and rate is not None:
-            # as core.sim shows it: the ankle from the vertical (ankle plus the foot's pitch)
-            q[0, 0] += self._physics.data.qpos[pitch[2]]
-            qd[0, 0] += self._physics.data.qvel[rate[2]]
+        q, qd = controller_view(  # what core.sim shows the controller
+            self._physics.balance_model,
+            self._controller,
+            np.asarray(obs["joint_angles"], dtype=float)[None],
+            np.asarray(obs["joint_velocities"], dtype=float)[None],
+            np.asarray(self._physics.data.qpos)[None],
+            np.asarray(self._physics.data.qvel)[None],
+        )
         tau = np.asarray(self._controller.torques(self._step * CONTROL_TIMESTEP_S, q, qd), dtype=float)[0]
         self._step += 1
         return np.clip(np.nan_to_num(tau), -self._limit, self._limit)

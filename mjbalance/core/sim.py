@@ -114,6 +114,22 @@ BASE_FRAMES: tuple[str, ...] = ("foot", "world")
 vertical (the ankle plus the foot's pitch). They differ only on the contact foot, where the foot can tilt."""
 
 
+def controller_view(bm: BalanceModel, controller: object, q: np.ndarray, qd: np.ndarray, qpos: np.ndarray,
+                    qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The joint state (cases, n) a controller sees (``Controller``): the encoders' ``q``, ``qd``, or for a
+    ``base_frame = "world"`` controller on the contact foot the ankle's angle and speed plus the foot's pitch and pitch
+    rate, read from the full ``qpos``, ``qvel`` (cases, nq / nv). Raises for an unknown base frame."""
+    base_frame = getattr(controller, "base_frame", "foot")
+    if base_frame not in BASE_FRAMES:
+        raise MjBalanceError(f"unknown controller base frame {base_frame!r}; valid: {', '.join(BASE_FRAMES)}")
+    if base_frame == "foot" or bm.root_qpos_adr is None or bm.root_dof_adr is None:
+        return q, qd
+    q, qd = np.array(q, dtype=float), np.array(qd, dtype=float)
+    q[:, 0] += qpos[:, bm.root_qpos_adr[2]]
+    qd[:, 0] += qvel[:, bm.root_dof_adr[2]]
+    return q, qd
+
+
 class Controller(Protocol):
     """A batched torque controller: joint state of every case in, desired joint torques out (clipped later).
 
@@ -405,11 +421,7 @@ def simulate(
 
         tau_max = bm.torque_limit_nm
         pitch_adr = None if bm.root_qpos_adr is None else bm.root_qpos_adr[2]
-        base_frame = getattr(controller, "base_frame", "foot")
-        if base_frame not in BASE_FRAMES:
-            raise MjBalanceError(f"unknown controller base frame {base_frame!r}; valid: {', '.join(BASE_FRAMES)}")
-        world_base = base_frame == "world" and pitch_adr is not None
-        pitch_dof = None if bm.root_dof_adr is None else bm.root_dof_adr[2]
+        controller_view(bm, controller, x0[:, :nj], x0[:, nj:], qpos, qvel)  # an unknown base frame fails here
         foot_sl = bm.sensor_slice(C.FOOT_FLOOR_SENSOR)
         body_floor_adr = bm.sensor_slice(C.BODY_FLOOR_SENSOR).start
         act = bm.actuator_ids
@@ -474,11 +486,7 @@ def simulate(
                 break
             # control: zero-order hold over the substeps. A case that stopped stepping is shown to the controller as
             # NaN, so a controller that works per case (the online estimator and its predictions) skips it.
-            q_seen, qd_seen = q, qd
-            if world_base:  # the ankle's angle and speed from the vertical
-                q_seen, qd_seen = q.copy(), qd.copy()
-                q_seen[:, 0] += qpos[:, pitch_adr]
-                qd_seen[:, 0] += qvel[:, pitch_dof]
+            q_seen, qd_seen = controller_view(bm, controller, q, qd, qpos, qvel)
             if len(active) < n_cases:
                 stopped = np.ones(n_cases, dtype=bool)
                 stopped[active] = False
