@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mjbalance.control.belief import PushHypothesis
-from mjbalance.control.decide import DecisionConfig, size_points
+from mjbalance.control.decide import DecisionConfig, belief_change, size_points
 from mjbalance.control.estimator import EstimatorConfig
 from mjbalance.control.online import OnlineConfig, OnlineController
 from mjbalance.control.table import cached_table
@@ -23,7 +23,7 @@ from mjbalance.errors import MjBalanceError
 
 def test_config_round_trips_through_json():
     c = DecisionConfig(fall_weight=500.0, switch_penalty=1.5, replan_period_s=0.1, horizon_s=1.5, hypotheses=4,
-                       size_points=1, late_entries=False, learn_s=0.0)  # fmt: skip
+                       size_points=1, late_entries=False, learn_s=0.0, candidates=2, replan_change=0.1)  # fmt: skip
     assert DecisionConfig.from_json(json.loads(json.dumps(c.to_json()))) == c
     assert DecisionConfig.from_json(json.loads(json.dumps(DecisionConfig().to_json()))) == DecisionConfig()
     with pytest.raises(MjBalanceError, match="unknown decision settings: hold_s"):
@@ -37,7 +37,8 @@ def test_at_most_ten_settings():
 @pytest.mark.parametrize(
     "bad, message",
     [({"fall_weight": -1.0}, "fall_weight"), ({"replan_period_s": 0.0}, "replan_period_s"),
-     ({"size_points": 2}, "size_points"), ({"hypotheses": 0}, "hypotheses"), ({"learn_s": 5.0}, "learn_s")],
+     ({"size_points": 2}, "size_points"), ({"hypotheses": 0}, "hypotheses"), ({"learn_s": 5.0}, "learn_s"),
+     ({"candidates": -1}, "candidates"), ({"replan_change": 1.5}, "replan_change")],
 )  # fmt: skip
 def test_bad_settings_are_refused(bad, message):
     with pytest.raises(MjBalanceError, match=message):
@@ -70,8 +71,48 @@ def _run(push: str | None, horizon_s: float):
 def test_rest_keeps_the_zero_push_entry():
     r, decisions = _run(None, 0.5)
     assert not r.failed[0]
-    assert len(decisions) >= 9
-    assert all(d.entry.kind == "none" for d in decisions)
+    assert decisions and all(d.entry.kind == "none" for d in decisions)
+
+
+def _belief(*hyps: PushHypothesis):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(hypotheses=hyps)  # belief_change reads only the hypotheses
+
+
+def test_belief_change_is_the_weight_that_moved():
+    none = PushHypothesis("none", 0.9)
+    push = PushHypothesis("constant", 0.1, "head", 30.0, 2.0, 1)
+    same = _belief(none, push)
+    assert belief_change(same, _belief(none, push)) == 0.0
+    # 0.2 of the weight moved from no push to the push: total variation 0.2
+    moved = _belief(PushHypothesis("none", 0.7), PushHypothesis("constant", 0.3, "head", 30.0, 2.0, 1))
+    assert np.isclose(belief_change(same, moved), 0.2)
+    # the push's size moved by more than its standard deviation: its weight (0.1) counts; within it, nothing
+    assert np.isclose(belief_change(same, _belief(none, PushHypothesis("constant", 0.1, "head", 33.0, 2.0, 1))), 0.1)
+    assert belief_change(same, _belief(none, PushHypothesis("constant", 0.1, "head", 31.0, 2.0, 1))) == 0.0
+    # another site is another push: all of its weight moved
+    assert np.isclose(belief_change(same, _belief(none, PushHypothesis("constant", 0.1, "hip", 30.0, 2.0, 1))), 0.1)
+    # an impulse that is over says what no push says of the future: no change
+    over = PushHypothesis("impulse", 0.1, "head", 5.0, 1.0, 1, onset_s=0.0, ended_s=0.1)
+    assert belief_change(_belief(PushHypothesis("none", 1.0)), _belief(PushHypothesis("none", 0.9), over)) == 0.0
+
+
+def test_a_belief_that_has_not_moved_is_not_planned_again():
+    """The default plans only where the belief moved; ``replan_change=0`` plans on every tick of the clock, and the
+    closed loop of this case is the same (the decisions skipped would have been the same)."""
+    bm = load_model("two_link", foot="pinned")
+    runs = {}
+    for change in (0.0, DecisionConfig().replan_change):
+        cfg = OnlineConfig(seed=0, policy="score", decision=DecisionConfig(replan_change=change))
+        ctl = OnlineController(bm, cached_table("two_link"), cfg, EstimatorConfig(noise_deg=0.1))
+        r = simulate(bm, ctl, [None], config=SimConfig(horizon_s=0.5, nthread=1, record=False))
+        assert ctl.rule is not None
+        runs[change] = (r, ctl.rule.decisions[0])
+    (r0, every), (r1, moved) = runs[0.0], runs[DecisionConfig().replan_change]
+    assert len(every) == 10 and len(moved) < len(every)
+    assert [d.entry.kind for d in every] == ["none"] * 10
+    assert np.array_equal(r0.cost, r1.cost)
 
 
 def test_a_clear_impulse_gets_impulse_entries():

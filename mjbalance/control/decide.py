@@ -1,6 +1,6 @@
 """One decision rule for the online controller: the candidate entry of least expected score over the push belief.
 
-At every re-plan (every ``DecisionConfig.replan_period_s``, on a fixed clock) the rule takes the belief's
+At every re-plan the rule takes the belief's
 ``hypotheses`` most probable push hypotheses (``control.belief.PushBelief``; weights renormalized over them) and,
 for each push hypothesis, ``size_points`` points of its size (1: the mean; 3: the Gauss-Hermite points mean and
 mean +- sqrt(3) std, weights 2/3, 1/6, 1/6, exact for the mean of a polynomial of degree 5 in a Gaussian size).
@@ -9,6 +9,10 @@ Candidates are every kind of entry the table offers near those points:
 - the zero-push entry (the table's smallest impulse entry at the head), always;
 - per impulse point, the impulse entry at that size; per constant point, the constant entry and the late entry
   (``synthesis.late``) nearest that force (a site without entries: the nearest site at the same ankle moment);
+- per push hypothesis, ``candidates`` balanced entries of its kind (and as many late entries for a constant push)
+  spread evenly in size over the whole chain: the table's entries assume the push known from its first instant,
+  and the one that answers a push met late, from a state it has already moved, may be made for another size (a
+  stiffer one, or a late entry for a smaller force); the prediction, not the size, decides;
 - the entry in use (so that staying is always an option).
 
 Each (candidate, hypothesis point) pair is simulated from the belief's joint state over ``horizon_s`` on the
@@ -36,6 +40,12 @@ How a hypothesis is predicted:
   duration model expects 0.15 s, the paper's impulses last 0.1 s); its ``size_std`` is large, and the size points
   turn that spread into a spread of remaining durations, down to "it ends now". No special rule is needed.
 - a constant push: that force from now on; cost about its rest posture.
+
+When to re-plan: on the clock of ``replan_period_s``, a re-plan is made only where the belief has moved since the last
+one by at least ``replan_change`` (``belief_change``: the probability that changed hypothesis, plus that of the
+hypotheses whose size moved by more than its standard deviation). A decision is a function of the belief, so a
+belief that has not moved gives the same decision; the predictions are spent where something was learned (the push's
+onset, its end, its size settling), not at rest. The first step always plans.
 
 There are no phases, timers or holds: what the controller believed before enters only through the switching
 penalty. Trajectory entries are not candidates (no model has a complete set yet).
@@ -82,6 +92,10 @@ class DecisionConfig:
         late_entries: constant hypotheses also get the table's late entries as candidates (where it has them).
         learn_s: under each hypothesis point a candidate runs this long (s), then that point's own entry (the
             controller will have learned the push and re-planned); 0: every candidate for the whole horizon.
+        candidates: per push hypothesis, how many of the table's entries of its kind are weighed beside those at
+            its size points (spread evenly in size over the chain; as many late entries for a constant push).
+        replan_change: the belief change (``belief_change``, in [0, 1]) since the last re-plan that calls for a new
+            one; 0: re-plan on every tick of the clock.
     """
 
     fall_weight: float = 1000.0
@@ -92,6 +106,8 @@ class DecisionConfig:
     size_points: int = 3
     late_entries: bool = True
     learn_s: float = 0.1
+    candidates: int = 6
+    replan_change: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("fall_weight", "switch_penalty"):
@@ -108,6 +124,10 @@ class DecisionConfig:
             raise MjBalanceError(f"decision size_points must be 1 or 3, got {self.size_points!r}")
         if not (isinstance(self.learn_s, (int, float)) and 0 <= self.learn_s <= self.horizon_s):
             raise MjBalanceError(f"decision learn_s must be in [0, horizon_s] s, got {self.learn_s!r}")
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 0:
+            raise MjBalanceError(f"decision candidates must be a whole number >= 0, got {self.candidates!r}")
+        if not (isinstance(self.replan_change, (int, float)) and 0 <= self.replan_change <= 1):
+            raise MjBalanceError(f"decision replan_change must be in [0, 1], got {self.replan_change!r}")
         if not isinstance(self.late_entries, bool):
             raise MjBalanceError(f"decision late_entries must be true or false, got {self.late_entries!r}")
 
@@ -198,6 +218,39 @@ class Decision:
                 "score": self.score, "fall_probability": self.fall_probability}  # fmt: skip
 
 
+def _label(h: PushHypothesis) -> tuple:
+    """What a hypothesis says of the push from now on, apart from its size: kind, site and direction; an impulse
+    that is over says what ``none`` says (no push from now on)."""
+    if h.kind == "none" or (h.kind == "impulse" and h.ended_s is not None):
+        return ("none", None, 0)
+    return (h.kind, h.site, h.direction)
+
+
+def _by_label(b: PushBelief) -> dict[tuple, tuple[float, float, float]]:
+    """Per label: the total weight, and the size and size_std of its most probable hypothesis."""
+    out: dict[tuple, tuple[float, float, float]] = {}
+    for h in sorted(b.hypotheses, key=lambda h: -h.weight):
+        k = _label(h)
+        w, size, std = out.get(k, (0.0, h.size, h.size_std))
+        out[k] = (w + h.weight, size, std)
+    return out
+
+
+def belief_change(before: PushBelief, after: PushBelief) -> float:
+    """How far the push belief has moved, in [0, 1]: the total-variation distance between the two beliefs' weights
+    over what the hypotheses say of the push from now on (``_label``), plus the weight both give a push whose size
+    moved by more than its standard deviation then."""
+    w0, w1 = _by_label(before), _by_label(after)
+    labels = set(w0) | set(w1)
+    tv = 0.5 * sum(abs(w0.get(k, (0.0, 0.0, 0.0))[0] - w1.get(k, (0.0, 0.0, 0.0))[0]) for k in labels)
+    moved = sum(
+        min(w0[k][0], w1[k][0])
+        for k in set(w0) & set(w1)
+        if k[0] != "none" and abs(w1[k][1] - w0[k][1]) > max(w0[k][2], 1e-9)
+    )
+    return min(tv + moved, 1.0)
+
+
 def size_points(h: PushHypothesis, n: int) -> list[tuple[float, float]]:
     """(size, weight) points of a hypothesis' size: its mean alone, or the 3-point Gauss-Hermite rule (sizes
     clipped at 0)."""
@@ -220,17 +273,21 @@ class ScoreRule:
 
     def reset(self, n_cases: int) -> None:
         self.current: list[Entry] = [self.zero] * n_cases
-        self.last_plan: list[float | None] = [None] * n_cases
+        self.last_tick: list[float | None] = [None] * n_cases
+        self.planned_on: list[PushBelief | None] = [None] * n_cases
         self.decisions: list[list[Decision]] = [[] for _ in range(n_cases)]
 
     def torques(self, case: int, belief: PushBelief) -> np.ndarray:
-        """tau = -K (x_hat - x_d) of the entry in use, re-planned on the re-plan clock."""
-        last = self.last_plan[case]
+        """tau = -K (x_hat - x_d) of the entry in use, re-planned on the re-plan clock where the belief has moved."""
+        last = self.last_tick[case]
         if last is None or belief.time_s - last >= self.period_steps * _period() - 1e-9:
-            self.last_plan[case] = belief.time_s
-            d = self.decide(belief, self.current[case])
-            self.decisions[case].append(d)
-            self.current[case] = d.entry
+            self.last_tick[case] = belief.time_s
+            planned = self.planned_on[case]
+            if planned is None or belief_change(planned, belief) >= self.config.replan_change:
+                self.planned_on[case] = belief
+                d = self.decide(belief, self.current[case])
+                self.decisions[case].append(d)
+                self.current[case] = d.entry
         e = self.current[case]
         return -e.gains @ (np.concatenate([belief.q, belief.qd]) - e.desired_state)
 
@@ -245,9 +302,11 @@ class ScoreRule:
         cands: list[Entry] = [] if in_use is None else [in_use]
         cands.append(self.zero)
         for h in hyps:
-            for size, w in size_points(h, cfg.size_points):
+            pts = size_points(h, cfg.size_points)
+            for size, w in pts:
                 points.append((h.weight / total * w, h, size))
                 cands.extend(self._entries(h, size))
+            cands.extend(self._spread_entries(h))
         unique: list[Entry] = []
         for c in cands:
             if not any(c.same(u) for u in unique):
@@ -314,6 +373,34 @@ class ScoreRule:
                 out.append(late)
         return out
 
+    def _spread_entries(self, h: PushHypothesis) -> list[Entry]:
+        """Up to ``candidates`` balanced entries of the hypothesis' kind spread evenly in size over the chain (and
+        as many late entries for a constant push), each with its desired state for the hypothesis' push (upright
+        for an impulse, the rest under the force for a constant push)."""
+        v, n = self.view, self.config.candidates
+        if h.kind == "none" or h.site is None or h.size <= 0 or n == 0:
+            return []
+        kinds = [h.kind] + (["late"] if h.kind == "constant" and self.config.late_entries else [])
+        out = []
+        for kind in kinds:
+            at = v.table.at_nearest_site(v.bm, kind, h.size, h.site, h.direction if kind == "late" else None)
+            if at is None:
+                continue
+            near = at[0]
+            chain = (v.table.late_entries(v.foot, near, h.direction) if kind == "late"
+                     else v.table.balanced_entries(v.foot, kind, near, h.direction))  # fmt: skip
+            for e in _spread(chain, n):
+                gains = np.asarray(e["gains"], float)
+                if h.kind == "impulse":
+                    xd = v.upright_target(gains)
+                else:
+                    target = v.rest_target(gains, h.direction * h.size, h.site)
+                    if target is None:
+                        continue
+                    xd = target
+                out.append(Entry(kind, float(e["size"]), near, h.direction, gains, xd))
+        return out
+
     def _late(self, force_n: float, direction: int, site: str) -> Entry | None:
         """The balanced late entry nearest ``force_n`` (at the nearest site that has them, same ankle moment)."""
         v = self.view
@@ -337,6 +424,16 @@ class ScoreRule:
         site = h.site if h.kind == "constant" and h.site is not None else self.view.rest_site
         rate = self.view.noise_costs.rate(c.gains, force, site)
         return self.config.horizon_s * rate if math.isfinite(rate) else self.config.fall_weight
+
+
+def _spread(entries: list[dict], n: int) -> list[dict]:
+    """At most ``n`` of ``entries`` (sorted by size), spread evenly in size from the first to the last (a chain is
+    denser near its frontier, so not by order)."""
+    if len(entries) <= n:
+        return entries
+    sizes = np.array([e["size"] for e in entries])
+    targets = np.linspace(sizes[0], sizes[-1], n)
+    return [entries[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
 
 
 def _answers(c: Entry, h: PushHypothesis) -> bool:
