@@ -45,7 +45,8 @@ When to re-plan: on the clock of ``replan_period_s``, a re-plan is made only whe
 one by at least ``replan_change`` (``belief_change``: the probability that changed hypothesis, plus that of the
 hypotheses whose size moved by more than its standard deviation). A decision is a function of the belief, so a
 belief that has not moved gives the same decision; the predictions are spent where something was learned (the push's
-onset, its end, its size settling), not at rest. The first step always plans.
+onset, its end, its size settling), not at rest. The first step always plans, and a decision whose score counted on
+switching after ``learn_s`` under some point is planned again then (the switch its score assumed is considered).
 
 There are no phases, timers or holds: what the controller believed before enters only through the switching
 penalty. Trajectory entries are not candidates (no model has a complete set yet).
@@ -203,7 +204,9 @@ class Entry:
 
 @dataclass(frozen=True)
 class Decision:
-    """One re-plan's outcome: when, the entry chosen, its score and P(fall), how many candidates and points."""
+    """One re-plan's outcome: when, the entry chosen, its score and P(fall), how many candidates and points, and when
+    it must be planned again at the latest (``replan_by_s``: where its score counted on a switch after ``learn_s``
+    under some point, so that switch is then considered, whether or not the belief has moved; None otherwise)."""
 
     time_s: float
     entry: Entry
@@ -211,6 +214,7 @@ class Decision:
     fall_probability: float
     candidates: int
     points: int
+    replan_by_s: float | None = None
 
     def summary(self) -> dict[str, Any]:
         e = self.entry
@@ -283,7 +287,9 @@ class ScoreRule:
         if last is None or belief.time_s - last >= self.period_steps * _period() - 1e-9:
             self.last_tick[case] = belief.time_s
             planned = self.planned_on[case]
-            if planned is None or belief_change(planned, belief) >= self.config.replan_change:
+            due = self.decisions[case][-1].replan_by_s if self.decisions[case] else None
+            if (planned is None or belief_change(planned, belief) >= self.config.replan_change
+                    or (due is not None and belief.time_s >= due - 1e-9)):  # fmt: skip
                 self.planned_on[case] = belief
                 d = self.decide(belief, self.current[case])
                 self.decisions[case].append(d)
@@ -333,8 +339,9 @@ class ScoreRule:
         switch = np.array([0.0 if c.same(in_use) else cfg.switch_penalty for c in unique])
         score = score + switch
         best = int(np.argmin(score))
+        due = belief.time_s + cfg.learn_s if cfg.learn_s > 0 and not bool(np.all(keeps[best])) else None
         return Decision(belief.time_s, unique[best], float(score[best]), float(fell[best] @ weights),
-                        len(unique), len(points))  # fmt: skip
+                        len(unique), len(points), due)  # fmt: skip
 
     def _own(self, h: PushHypothesis, size: float) -> Entry:
         """The entry a hypothesis point calls for once known: the table's entry of its kind at its size (the
