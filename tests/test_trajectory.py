@@ -162,7 +162,7 @@ def test_arrays_round_trip_as_float32():
         unpack_array(dict(pack_array(a), dtype=">f8"))
 
 
-@pytest.mark.parametrize("model", ["one_link", "two_link"])
+@pytest.mark.parametrize("model", ["one_link", "two_link", "three_link", "four_link"])
 def test_shipped_trajectory_entries_reach_the_bound_and_replay(model):
     """The shipped file loads with its checks; every pinned head row has a balanced entry at >= 0.95 of its shipped
     bound, and the largest one recovers its own push in MuJoCo as stored."""
