@@ -3,9 +3,11 @@ MuJoCo and lose one well above the physical bound; the feed-forward of the push 
 push at the entry's posture; the stored form (knots) round-trips through the push table with its checks."""
 
 import json
+import math
 
 import numpy as np
 import pytest
+import scipy.optimize
 
 from mjbalance.analysis.bounds.cache import viability_bound
 from mjbalance.analysis.trajectory_reach import trajectory_max_push
@@ -13,6 +15,7 @@ from mjbalance.cli import main as cli_main
 from mjbalance.control.registry import make_controller
 from mjbalance.control.table import PushTable, load_table
 from mjbalance.control.trajectory import (
+    HOLD_TORQUE_RESERVE,
     TRAJECTORY_VERSION,
     TrajectoryController,
     choose_knots,
@@ -22,7 +25,7 @@ from mjbalance.control.trajectory import (
     push_jacobian_x,
     unpack_array,
 )
-from mjbalance.core.equilibrium import one_link_angle_rad, static_torques
+from mjbalance.core.equilibrium import holding_posture
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import SimConfig, simulate
@@ -64,24 +67,41 @@ def test_entry_recovers_its_push_and_loses_one_above_the_bound(one_link, entries
     assert not ok.any(), why
 
 
+def _one_link_hold(bm, q: float, force_n: float) -> float:
+    """The ankle torque that holds one link still at angle q under a horizontal force at the head (closed form)."""
+    g = -float(bm.model.opt.gravity[2])
+    return -bm.body_mass_kg * g * bm.com_height_m * math.sin(q) + force_n * bm.site_height_m("head") * math.cos(q)
+
+
 def test_a_smaller_constant_push_rests_under_its_own_force(one_link, entries):
-    """``feedforward`` (the default): at rest at the paper's equilibrium of the actual force (one link: eq. 4, in
-    closed form) with the static torque of that force; ``scale``: at the scaled final posture, held likewise."""
+    """``feedforward`` (the default): at rest where the recovery ended, held by the actual force's static torque (one
+    link: the closed form), since that posture can hold it; ``scale``: at the scaled final posture, held likewise."""
     _, entry, _ = entries["constant"]
     traj = decode(entry)
     smaller = Push("constant", 0.8 * entry["size"], 1, "head")
-    g = -float(one_link.model.opt.gravity[2])
-    eq4 = one_link_angle_rad(smaller.force_n, one_link.site_height_m("head"), one_link.body_mass_kg,
-                             one_link.com_height_m, g)  # fmt: skip
+    q_final = float(traj.final_state[0])
+    assert abs(_one_link_hold(one_link, q_final, smaller.force_n)) <= (1 - HOLD_TORQUE_RESERVE) * 50.0
     cfg = SimConfig(horizon_s=5.0, nthread=1, rest_window_s=0.5)
-    for mode, q_rest in (("feedforward", np.array([eq4])), ("scale", 0.8 * traj.final_state[:1])):
+    for mode, q_rest in (("feedforward", q_final), ("scale", 0.8 * q_final)):
         res = simulate(one_link, TrajectoryController(one_link, [traj], [smaller], mode=mode), [smaller], config=cfg)
         assert not res.failed[0], (mode, res.fail_reason[0])
-        q_end = res.q[0, -1]
-        assert np.allclose(q_end, q_rest, atol=2e-3), (mode, q_end, q_rest)
-        assert res.tau[0, -1] == pytest.approx(static_torques(one_link, q_end, smaller.force_n, "head"), abs=0.5)
-    # the two rest postures differ from each other and from the entry's own by more than the tolerance
-    assert abs(traj.final_state[0] - eq4) > 5e-3 and abs(0.8 * traj.final_state[0] - eq4) > 5e-3
+        q_end = float(res.q[0, -1, 0])
+        assert q_end == pytest.approx(q_rest, abs=2e-3), mode
+        assert res.tau[0, -1, 0] == pytest.approx(_one_link_hold(one_link, q_end, smaller.force_n), abs=0.5)
+
+
+def test_holding_posture_is_the_nearest_one_that_holds(one_link):
+    """Where the force cannot be held at the given posture, the nearest posture where it can: one link, at the
+    boundary |tau(q)| = (1 - reserve) x 50 N.m on the side of q_from (closed form solved by root finding)."""
+    force = 30.0
+    cap = 0.95 * 50.0
+    assert holding_posture(one_link, np.array([0.05]), force, "head")[0] == 0.05  # holds there: stays
+    q_from = -0.3  # leaning back under a +x push: the ankle would need far more than 50 N.m
+    assert abs(_one_link_hold(one_link, q_from, force)) > cap
+    q = holding_posture(one_link, np.array([q_from]), force, "head")
+    edge = scipy.optimize.brentq(lambda x: _one_link_hold(one_link, x, force) - cap, q_from, 0.5)
+    assert q is not None and q[0] == pytest.approx(edge, abs=1e-5)
+    assert holding_posture(one_link, np.array([0.0]), 1e4, "head") is None  # no posture holds 10 kN
 
 
 def test_feedforward_replays_the_entry_under_a_smaller_impulse(one_link, entries):

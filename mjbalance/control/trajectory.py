@@ -21,10 +21,13 @@ lookup gives the entry at or above the push; the push is known, as for the ``tab
 - ``feedforward`` (default): during the recovery the stored trajectory plus J(q)^T (f_entry,k - f_k), the
   difference of the two pushes as generalized forces at the measured posture (J the push point's horizontal
   Jacobian): the body follows the entry's own motion while the torques stay within the limits. After the
-  horizon a constant push's reference moves in ``SETTLE_PERIODS`` (smoothstep) from the entry's final posture to
-  the equilibrium of the *actual* force (``equilibrium.cached_equilibrium_posture``; it stays where there is
-  none), held by that force's static torques along the way (``equilibrium.static_torques``): the end state and
-  the holding torque follow the actual force, and the robot rests where the paper's x_d for it is.
+  horizon a constant push is held by the static torques of the *actual* force (``equilibrium.static_torques``) at
+  the posture nearest the entry's final one where that force can be held within the limits less
+  ``HOLD_TORQUE_RESERVE`` (``equilibrium.holding_posture``: with the foot pinned every posture is an equilibrium
+  under its static torques, so this is the final posture itself unless its hold exceeds the limits); where it is
+  another, the reference moves there in ``SETTLE_PERIODS`` (smoothstep). The holding torque follows the actual
+  force. (Moving instead to the paper's least-effort equilibrium of the actual force, a 0.1-2.8 rad move, lost
+  four_link's -x constant pushes 2-5 % below the entries near the bound, the knee meeting its stop in the move.)
 - ``scale``: the reference states, the feed-forward torques and the final posture scaled by r = size / entry
   size, the feed-forward corrected by inverse dynamics (the scaled motion's torques under the actual push minus r
   times the entry's, so r = 1 is the entry itself), the hold the static torques of the scaled final posture under
@@ -49,7 +52,7 @@ import mujoco
 import numpy as np
 
 from mjbalance import constants as C
-from mjbalance.core.equilibrium import LIMIT_MARGIN_RAD, cached_equilibrium_posture, static_torques
+from mjbalance.core.equilibrium import holding_posture, static_torques
 from mjbalance.core.lqr import solve_lqr
 from mjbalance.core.models import BalanceModel, load_model
 from mjbalance.core.pushes import PUSH_UNITS, Push
@@ -59,8 +62,10 @@ from mjbalance.errors import TableError
 TRAJECTORY_VERSION = 1
 """Version of a trajectory entry's stored form; an entry of another version is refused."""
 SETTLE_PERIODS = 100
-"""Control periods (1 s) over which ``feedforward`` moves a constant push's final posture to the equilibrium of
-the actual force."""
+"""Control periods (1 s) over which ``feedforward`` moves a constant push's final posture to where the actual force
+is held (``equilibrium.holding_posture``), where that is another posture."""
+HOLD_TORQUE_RESERVE = 0.05
+"""Fraction of each torque limit the hold of the actual force leaves free (the certificates' reserve)."""
 
 
 @dataclass(frozen=True)
@@ -315,9 +320,10 @@ class TrajectoryController:
             for c, (e, p) in enumerate(zip(entries, pushes, strict=True)):
                 f_end = p.force_n if p.kind == "constant" else 0.0
                 if p.kind == "constant" and p.size != e.size:
-                    q_eq = cached_equilibrium_posture(bm.name, float(f_end), p.location, LIMIT_MARGIN_RAD)
-                    if q_eq is not None:
-                        self.settle_to[c] = q_eq
+                    q_hold = holding_posture(bm, self.final_state[c, :n], float(f_end), p.location,
+                                             HOLD_TORQUE_RESERVE)  # fmt: skip
+                    if q_hold is not None:
+                        self.settle_to[c] = q_hold
                 q_path = self.final_state[c, :n] + self.settle_s[:, None] * (
                     self.settle_to[c] - self.final_state[c, :n]
                 )

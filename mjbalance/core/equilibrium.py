@@ -66,6 +66,29 @@ def static_torques(bm: BalanceModel, q: np.ndarray, force_n: float, location: st
     return d.qfrc_bias[pb.dof_adr] - jacp[0, pb.dof_adr] * force_n
 
 
+def holding_posture(bm: BalanceModel, q_from: np.ndarray, force_n: float, location: str,
+                    torque_reserve: float = 0.05, margin_rad: float = 0.0) -> np.ndarray | None:  # fmt: skip
+    """The posture nearest ``q_from`` (Euclidean, rad) at which the pinned body holds still under a constant
+    ``force_n`` at ``location``: static torques (``static_torques``) within (1 - ``torque_reserve``) of the limits,
+    angles within the ranges less ``margin_rad``. ``q_from`` itself where it is such a posture (with the foot pinned
+    every posture is an equilibrium under its static torques, so a recovery may rest where it ended); None where no
+    such posture is found."""
+    pb = _pinned(bm.name)
+    q0 = np.asarray(q_from, float)
+    lo = pb.joint_range_rad[:, 0] + margin_rad
+    hi = pb.joint_range_rad[:, 1] - margin_rad
+    cap = (1.0 - torque_reserve) * pb.torque_limit_nm
+
+    def slack(q: np.ndarray) -> np.ndarray:
+        return np.concatenate([cap - np.abs(static_torques(pb, q, force_n, location)), q - lo, hi - q])
+
+    if np.all(slack(q0) >= 0):
+        return q0.copy()
+    res = scipy.optimize.minimize(lambda q: float(np.sum((q - q0) ** 2)), np.clip(q0, lo, hi), method="SLSQP",
+                                  constraints=[{"type": "ineq", "fun": slack}], options={"maxiter": 200})  # fmt: skip
+    return res.x if res.success and np.all(slack(res.x) >= -1e-6) else None
+
+
 def desired_state(bm: BalanceModel, push: Push) -> np.ndarray:
     """The desired state x_d = (q_d, 0) of the paper's controller for this push (2n,)."""
     n = bm.n_joints
