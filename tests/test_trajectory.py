@@ -208,3 +208,28 @@ def test_cli(tmp_path, capsys):
         assert cli_main(["trajectory", "--model", "one_link", "--out", out, *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "error" in err, err
+
+
+def test_rebasin_measures_every_stored_entry_again(tmp_path, capsys):
+    """``mjbalance trajectory --rebasin``: a basin stored wrong is measured again (one_link, the shipped impulse
+    entries, whose controller is unchanged, so the measurement gives back the shipped basins); the file keeps its
+    checks. No table: one line, exit 2."""
+    shipped = load_table("one_link", default_path("one_link"))
+    out = tmp_path / "t.json"
+    t = load_table("one_link", default_path("one_link"))
+    chain = t.trajectory_entries("pinned", "impulse", "head", 1, balanced_only=False)
+    want = [e["basin"] for e in chain]
+    for e in chain:
+        e["basin"] = {"below": 0.77, "above": 0.77}
+    t.save(out)
+    args = ["trajectory", "--model", "one_link", "--foot", "pinned", "--kind", "impulse", "--rebasin", "--out"]
+    assert cli_main([*args, str(out), "--no-progress"]) == 0
+    back = load_table("one_link", out).trajectory_entries("pinned", "impulse", "head", 1, balanced_only=False)
+    assert [e["basin"] for e in back] == want
+    assert [e["all_balanced"] for e in back] == [
+        e["all_balanced"] for e in shipped.trajectory_entries("pinned", "impulse", "head", 1, balanced_only=False)
+    ]
+    capsys.readouterr()
+    assert cli_main([*args, str(tmp_path / "missing.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no trajectory table" in err, err

@@ -19,6 +19,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     size.add_argument("--report", action="store_true",
                       help="compute nothing: each entry's basin in the table at --out under every tracking mode, and "
                       "the trajectory controller's max push against the bound")  # fmt: skip
+    size.add_argument("--rebasin", action="store_true",
+                      help="make no entry: verify every entry in the table at --out again and measure its basin "
+                      "again under today's controller (after a change to it)")  # fmt: skip
     size.add_argument("--sizes", default=None, help="push sizes (N.s or N, comma-separated)")
     size.add_argument("--fractions", default=None,
                       help="push sizes as fractions of the shipped bound of each row (comma-separated)")  # fmt: skip
@@ -33,7 +36,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     from mjbalance.analysis.bounds.cache import viability_bound
     from mjbalance.core.pushes import PUSH_KINDS
-    from mjbalance.synthesis.trajectory import TrajectoryConfig, trajectory_chain
+    from mjbalance.synthesis.trajectory import TrajectoryConfig, rebasin_chain, trajectory_chain
 
     if args.kind not in PUSH_KINDS:
         raise MjBalanceError(f"unknown push kind {args.kind!r}; valid: {', '.join(PUSH_KINDS)}")
@@ -54,13 +57,17 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         return _report(bm, args)
     rows: list[dict[str, Any]] = []
     for d in parse_directions(args.directions):
-        if args.sizes is not None:
+        if args.rebasin:
+            table = rebasin_chain(bm, args.kind, args.site, d, args.out, config, progress)
+            bound = None
+        elif args.sizes is not None:
             sizes = positive_sizes(args.sizes)
             bound = None
         else:
             bound = viability_bound(bm, args.kind, args.site, d).bound
             sizes = [f * bound for f in positive_sizes(args.fractions, "--fractions")]
-        table = trajectory_chain(bm, args.kind, args.site, d, sizes, args.out, config, progress)
+        if not args.rebasin:
+            table = trajectory_chain(bm, args.kind, args.site, d, sizes, args.out, config, progress)
         from mjbalance.control.table import foot_key
 
         es = table.trajectory_entries(foot_key(bm), args.kind, args.site, d, balanced_only=False)

@@ -325,5 +325,29 @@ def trajectory_chain(bm: BalanceModel, kind: str, site: str, direction: int, siz
     return table
 
 
-__all__ = ["METHOD_VERSION", "Recovery", "TrajectoryConfig", "TrajectoryNlp", "basin", "make_entry", "recovered",
-           "trajectory_chain"]  # fmt: skip
+def rebasin_chain(bm: BalanceModel, kind: str, site: str, direction: int, out: str | Path,
+                  config: TrajectoryConfig = TrajectoryConfig(),
+                  progress: Callable[[dict], None] | None = None) -> PushTable:  # fmt: skip
+    """Verify every stored entry of one chain again and measure its basin again under today's controller (after a
+    change to ``control.trajectory``), in the table at ``out``, saved after every entry; the recoveries are kept."""
+    if kind not in PUSH_KINDS:
+        raise MjBalanceError(f"unknown push kind {kind!r}; valid: {', '.join(PUSH_KINDS)}")
+    if not Path(out).is_file():
+        raise MjBalanceError(f"no trajectory table at {out}")
+    table = load_table(bm.name, out)
+    table.path = Path(out)
+    foot = table.check_model(bm)
+    for e in table.trajectory_entries(foot, kind, site, direction, balanced_only=False):
+        traj = decode(e)
+        ok, why = recovered(bm, traj, [float(e["size"])], config.verify_horizon_s)
+        e["all_balanced"] = bool(e["nlp"]["success"] and ok[0])
+        e["fail_reason"] = "" if ok[0] else why[0]
+        e["basin"] = basin(bm, traj, config.basin_offsets, config.verify_horizon_s)
+        table.save()
+        if progress is not None:
+            progress(e)
+    return table
+
+
+__all__ = ["METHOD_VERSION", "Recovery", "TrajectoryConfig", "TrajectoryNlp", "basin", "make_entry", "rebasin_chain",
+           "recovered", "trajectory_chain"]  # fmt: skip
