@@ -42,7 +42,8 @@ from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import check_gains
 from mjbalance.errors import MjBalanceError
-from mjbalance.synthesis.exact_nlp import STARTS, ExactConfig, ExactNlp, closed_loop_objective, solve_continued
+from mjbalance.synthesis.exact_config import STARTS, ExactConfig
+from mjbalance.synthesis.exact_nlp import ExactNlp, closed_loop_objective, solve_continued
 from mjbalance.synthesis.fit import bound_fit
 from mjbalance.synthesis.optimize import OptimizeConfig, OptimizeResult, evaluate_gains, push_cases, verify_gains
 

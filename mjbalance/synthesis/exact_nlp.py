@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -21,78 +21,16 @@ from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import check_gains, push_schedule
 from mjbalance.errors import MjBalanceError
+from mjbalance.synthesis.exact_config import ExactConfig
 from mjbalance.synthesis.fit import smooth_clip
 from mjbalance.synthesis.optimize import OptimizeConfig, PushCases, gain_scale, push_cases
 
-STARTS: tuple[str, ...] = ("lqr", "previous", "bound_fit")
 MAXIMIZE_COST_WEIGHT = 1e-3
 """When the push size is maximized, the weight of the paper's cost (over the start's) beside the size (over the
 start's): a tie-break among the gains that hold the largest push."""
 _STRUCTURES: dict[tuple, _Structure] = {}
 _CHAINS: dict[tuple[str, str, str], Any] = {}
 _STEPS: dict[tuple, ca.Function] = {}
-
-
-@dataclass(frozen=True)
-class ExactConfig:
-    """The NLP's settings (the cost, cases, horizon and verification are ``OptimizeConfig``'s).
-
-    Attributes:
-        sharpness: m of the smooth saturation u / (1 + (u / tau_max)^m)^(1/m) (even; larger is closer to the clip).
-        range_margin_rad: how far inside every joint range the states stay (the verification's clip differs a
-            little from the smooth saturation).
-        rest_speed_rad_s, rest_angle_rad: at the horizon, the largest joint speed and distance from q*.
-        stability: constrain the closed loop's spectral radius at q* below ``nlp_radius`` (Lyapunov equation).
-        nlp_radius: that radius (below the verification's ``max_radius``, which MuJoCo's linearization checks).
-        lyapunov_trace_max: the largest trace of P: closes the set of stable gains (P grows without bound as the
-            radius nears ``nlp_radius``, so without it an optimum on that edge is not attained).
-        gain_bound: bound on every scaled gain |K_ij / S_ij|.
-        starts: the starts IPOPT runs from (``STARTS``); a start that does not exist for an entry is skipped.
-        max_iter, tol: IPOPT's iteration limit and tolerance.
-        ipopt_options: extra IPOPT options as (name, value) pairs.
-    """
-
-    sharpness: int = 16
-    range_margin_rad: float = 1e-3
-    rest_speed_rad_s: float = 0.05
-    rest_angle_rad: float = 0.05
-    stability: bool = True
-    nlp_radius: float = 0.995
-    lyapunov_trace_max: float = 1e4
-    gain_bound: float = 20.0
-    starts: tuple[str, ...] = STARTS
-    max_iter: int = 1000
-    tol: float = 1e-6
-    ipopt_options: tuple[tuple[str, Any], ...] = ()
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.sharpness, int) and self.sharpness >= 2 and self.sharpness % 2 == 0):
-            raise MjBalanceError(f"exact sharpness must be an even integer >= 2, got {self.sharpness!r}")
-        for name in (
-            "range_margin_rad",
-            "rest_speed_rad_s",
-            "rest_angle_rad",
-            "gain_bound",
-            "tol",
-            "lyapunov_trace_max",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0) or (name != "range_margin_rad" and v == 0):
-                raise MjBalanceError(f"exact {name} must be a finite number > 0 (margin >= 0), got {v!r}")
-        if not 0 < self.nlp_radius < 1:
-            raise MjBalanceError(f"exact nlp_radius must be in (0, 1), got {self.nlp_radius!r}")
-        bad = [s for s in self.starts if s not in STARTS]
-        if bad or not self.starts or isinstance(self.starts, str):
-            raise MjBalanceError(f"unknown exact start(s) {bad or self.starts!r}; valid: {', '.join(STARTS)}")
-        if self.max_iter < 1:
-            raise MjBalanceError(f"exact max_iter must be >= 1, got {self.max_iter}")
-
-    def describe(self) -> dict:
-        """JSON-ready settings."""
-        d = asdict(self)
-        d["starts"] = list(self.starts)
-        d["ipopt_options"] = [list(o) for o in self.ipopt_options]
-        return d
 
 
 def _tril_count(m: int) -> int:

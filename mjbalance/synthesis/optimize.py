@@ -166,7 +166,7 @@ class OptimizeConfig:
         if self.optimizer == "slsqp":
             d.pop("optimizer")
         else:
-            from mjbalance.synthesis.exact import ExactConfig
+            from mjbalance.synthesis.exact_config import ExactConfig
 
             for k in ("maxiter", "fd_step", "ftol", "bound"):  # SLSQP's alone
                 d.pop(k)
