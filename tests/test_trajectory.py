@@ -182,17 +182,22 @@ def test_arrays_round_trip_as_float32():
         unpack_array(dict(pack_array(a), dtype=">f8"))
 
 
-@pytest.mark.parametrize("model", ["one_link", "two_link", "three_link", "four_link"])
-def test_shipped_trajectory_entries_reach_the_bound_and_replay(model):
-    """The shipped file loads with its checks; every pinned head row has a balanced entry at >= 0.95 of its shipped
-    bound, and the largest one recovers its own push in MuJoCo as stored."""
-    bm = load_model(model, foot="pinned")
+@pytest.mark.parametrize(
+    "model, foot, fraction",
+    [("one_link", "pinned", 0.95), ("two_link", "pinned", 0.95), ("three_link", "pinned", 0.95),
+     ("four_link", "pinned", 0.95), ("two_link", "contact", 0.93)],
+)  # fmt: skip
+def test_shipped_trajectory_entries_reach_the_bound_and_replay(model, foot, fraction):
+    """The shipped file loads with its checks; every head row of the foot has a balanced entry at >= ``fraction`` of
+    its shipped bound (the contact foot's own bound there), and the largest one recovers its own push in MuJoCo as
+    stored."""
+    bm = load_model(model, foot=foot)
     t = load_table(model, default_path(model))
     for kind in ("impulse", "constant"):
         for d in (1, -1):
-            es = t.trajectory_entries("pinned", kind, "head", d)
+            es = t.trajectory_entries(foot, kind, "head", d)
             bound = viability_bound(bm, kind, "head", d).bound
-            assert es and es[-1]["size"] >= 0.95 * bound, (kind, d)
+            assert es and es[-1]["size"] >= fraction * bound, (kind, d)
             ok, why = recovered(bm, decode(es[-1]), [es[-1]["size"]])
             assert ok[0], (kind, d, why)
 
