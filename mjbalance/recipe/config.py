@@ -13,6 +13,10 @@ from mjbalance.errors import MjBalanceError
 if TYPE_CHECKING:
     from mjbalance.synthesis.trajectory import TrajectoryConfig
 
+LIBRARY_FRACTIONS: tuple[float, ...] = (0.02, 0.03, 0.05, 0.08, 0.12, 0.17, 0.25, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6,
+                                       0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 0.97)  # fmt: skip
+"""The trajectory entries' sizes as fractions of the bound: geometric to 0.35, then every 0.05, and 0.97 (an entry's
+basin below reaches 10-30 % on three and four links, so the max push's 1 % grid needs them this close)."""
 STAGES: tuple[str, ...] = ("paper", "bounds", "trajectory", "late", "contact", "table1", "videos")
 """Every stage, in dependency order: the paper's entries (push tables), the physical bounds (their chest rows and the
 controller start read the tables), the trajectory entries (sizes as fractions of the bounds), the late entries (they
@@ -73,8 +77,8 @@ class RecipeConfig:
     )
     optimize: tuple[tuple[str, Any], ...] = (("optimizer", "exact"),)
     trajectory_fractions: tuple[tuple[str, tuple[float, ...]], ...] = (
-        ("impulse", (0.5, 0.7, 0.85, 0.95, 0.97)),
-        ("constant", (0.25, 0.5, 0.7, 0.85, 0.95, 0.97)),
+        ("impulse", LIBRARY_FRACTIONS),
+        ("constant", LIBRARY_FRACTIONS),
     )
     trajectory_reserve: tuple[float, float] = (0.02, 0.01)
     late_directions: tuple[int, ...] = (1, -1)
