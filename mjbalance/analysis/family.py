@@ -76,9 +76,10 @@ def _shipped_frontier(bm: BalanceModel, kind: str, site: str, direction: int) ->
 
 def _feasible_size(bm: BalanceModel, kind: str, site: str, direction: int, gains: np.ndarray, top: float,
                    config: OptimizeConfig) -> float:  # fmt: skip
-    """The largest size up to ``top`` (1 % bisection) at which ``gains``' closed loop meets the NLP's constraints."""
+    """The largest size up to ``top`` (bisection to 1 % of ``top``) at which ``gains``' closed loop meets the NLP's
+    constraints; 0 where it meets them at none above 1 % of ``top``."""
     lo, hi = 0.0, top
-    while hi - lo > 0.01 * hi:
+    while hi - lo > 0.01 * top:
         mid = 0.5 * (lo + hi)
         try:
             ok = ExactNlp(bm, Push(kind, mid, direction, site), config).start_violation(gains) == 0
