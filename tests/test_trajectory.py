@@ -228,7 +228,7 @@ def test_rebasin_measures_every_stored_entry_again(tmp_path, capsys):
         e["basin"] = {"below": 0.77, "above": 0.77}
     t.save(out)
     args = ["trajectory", "--model", "one_link", "--foot", "pinned", "--kind", "impulse", "--rebasin", "--out"]
-    assert cli_main([*args, str(out), "--no-progress"]) == 0
+    assert cli_main([*args, str(out)]) == 0  # with its progress lines
     back = load_table("one_link", out).trajectory_entries("pinned", "impulse", "head", 1, balanced_only=False)
     assert [e["basin"] for e in back] == want
     assert [e["all_balanced"] for e in back] == [

@@ -49,9 +49,9 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         if not args.no_progress:
             ok = "balanced" if e["all_balanced"] else f"not balanced ({e['fail_reason'] or e['nlp']['status']})"
             b = e["basin"]
+            cpu = f", {e['cpu_s']:.0f} CPU s" if "cpu_s" in e else ""  # a stored entry keeps it in ``timing``
             sys.stderr.write(f"{bm.name} {e['kind']} {e['direction']:+d} {e['size']:g} {e['unit']}: {ok}, "
-                             f"cost {e['cost']:.4g}, basin -{b['below']:g}/+{b['above']:g}, "
-                             f"{e['cpu_s']:.0f} CPU s\n")  # fmt: skip
+                             f"cost {e['cost']:.4g}, basin -{b['below']:g}/+{b['above']:g}{cpu}\n")  # fmt: skip
 
     if args.report:
         return _report(bm, args)
