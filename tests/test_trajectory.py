@@ -185,7 +185,7 @@ def test_arrays_round_trip_as_float32():
 @pytest.mark.parametrize(
     "model, foot, fraction",
     [("one_link", "pinned", 0.95), ("two_link", "pinned", 0.95), ("three_link", "pinned", 0.95),
-     ("four_link", "pinned", 0.95), ("two_link", "contact", 0.93)],
+     ("four_link", "pinned", 0.95), ("two_link", "contact", 0.93), ("three_link", "contact", 0.93)],
 )  # fmt: skip
 def test_shipped_trajectory_entries_reach_the_bound_and_replay(model, foot, fraction):
     """The shipped file loads with its checks; every head row of the foot has a balanced entry at >= ``fraction`` of
