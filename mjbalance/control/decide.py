@@ -185,7 +185,8 @@ class ControllerView:
 @dataclass(frozen=True)
 class Entry:
     """One candidate: the entry's gains and desired state, and what it is (kind ``none``, ``impulse``,
-    ``constant`` or ``late``, its table size and site)."""
+    ``constant`` or ``late``) and the push it is set up for (size, site, direction: its desired state is that push's
+    rest), whatever size the table made its gains for."""
 
     kind: str
     size: float
@@ -405,7 +406,7 @@ class ScoreRule:
                     if target is None:
                         continue
                     xd = target
-                out.append(Entry(kind, float(e["size"]), near, h.direction, gains, xd))
+                out.append(Entry(kind, h.size, h.site, h.direction, gains, xd))  # set up for the hypothesis' push
         return out
 
     def _late(self, force_n: float, direction: int, site: str) -> Entry | None:
