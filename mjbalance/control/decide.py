@@ -49,7 +49,7 @@ onset, its end, its size settling), not at rest. The first step always plans, an
 switching after ``learn_s`` under some point is planned again then (the switch its score assumed is considered).
 
 There are no phases, timers or holds: what the controller believed before enters only through the switching
-penalty. Trajectory entries are not candidates (no model has a complete set yet).
+penalty. Trajectory entries are not candidates yet: they track a push known from its onset.
 """
 
 from __future__ import annotations
