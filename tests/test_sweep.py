@@ -51,12 +51,23 @@ def test_local_pool_matches_in_process_and_continues_chains(tmp_path):
     assert t.doc["horizon_s"] == 0.5 and "lookup" in t.doc["choices"]
 
 
+_RAY_SWEEP = """
+import sys
+from tests.test_sweep import CFG, _specs
+from mjbalance.synthesis.sweep import sweep
+sweep(_specs(), sys.argv[1], workers=2, backend="ray", config_kwargs=CFG)
+"""
+
+
 def test_ray_backend_matches_local(tmp_path):
+    """The Ray run is started from a fresh process: Ray forks its servers from the process that starts it, and a
+    test worker that has run other files may be too large to fork on a small machine."""
     pytest.importorskip("ray")
     local = tmp_path / "local.json"
     ray_out = tmp_path / "ray.json"
     sweep(_specs(), local, workers=1, config_kwargs=CFG)
-    sweep(_specs(), ray_out, workers=2, backend="ray", config_kwargs=CFG)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    subprocess.run([sys.executable, "-c", _RAY_SWEEP, str(ray_out)], check=True, cwd=root, timeout=600)
     a, b = _entries(local), _entries(ray_out)
     assert a.keys() == b.keys() and len(a) == 4
     for k in a:
