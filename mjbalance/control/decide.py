@@ -64,6 +64,7 @@ import numpy as np
 from mjbalance.control.belief import PushBelief, PushHypothesis
 from mjbalance.control.noise import RestNoiseCost
 from mjbalance.control.predict import Candidate, Hypothesis, predict
+from mjbalance.control.table import spread_by_size
 from mjbalance.core.pushes import Push
 from mjbalance.errors import MjBalanceError
 
@@ -309,8 +310,7 @@ class ScoreRule:
         cands: list[Entry] = [] if in_use is None else [in_use]
         cands.append(self.zero)
         for h in hyps:
-            pts = size_points(h, cfg.size_points)
-            for size, w in pts:
+            for size, w in size_points(h, cfg.size_points):
                 points.append((h.weight / total * w, h, size))
                 cands.extend(self._entries(h, size))
             cands.extend(self._spread_entries(h))
@@ -397,7 +397,7 @@ class ScoreRule:
             near = at[0]
             chain = (v.table.late_entries(v.foot, near, h.direction) if kind == "late"
                      else v.table.balanced_entries(v.foot, kind, near, h.direction))  # fmt: skip
-            for e in _spread(chain, n):
+            for e in spread_by_size(chain, n):
                 gains = np.asarray(e["gains"], float)
                 if h.kind == "impulse":
                     xd = v.upright_target(gains)
@@ -432,16 +432,6 @@ class ScoreRule:
         site = h.site if h.kind == "constant" and h.site is not None else self.view.rest_site
         rate = self.view.noise_costs.rate(c.gains, force, site)
         return self.config.horizon_s * rate if math.isfinite(rate) else self.config.fall_weight
-
-
-def _spread(entries: list[dict], n: int) -> list[dict]:
-    """At most ``n`` of ``entries`` (sorted by size), spread evenly in size from the first to the last (a chain is
-    denser near its frontier, so not by order)."""
-    if len(entries) <= n:
-        return entries
-    sizes = np.array([e["size"] for e in entries])
-    targets = np.linspace(sizes[0], sizes[-1], n)
-    return [entries[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
 
 
 def _answers(c: Entry, h: PushHypothesis) -> bool:

@@ -67,6 +67,7 @@ from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimat
 from mjbalance.control.feedback import LimitGuard
 from mjbalance.control.noise import RestNoiseCost, rest_force
 from mjbalance.control.predict import Candidate, Hypothesis, best_candidate, predict
+from mjbalance.control.table import spread_by_size
 from mjbalance.core.equilibrium import cached_equilibrium_posture, equilibrium_posture, rest_desired_state
 from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
@@ -658,12 +659,8 @@ class OnlineController(EstimatingController):
     @staticmethod
     def _spread_gains(entries: list[dict], floor: float) -> list[np.ndarray]:
         """The gains of the ``entries`` of size ``floor`` and up, at most ``PREDICT_CANDIDATES`` of them spread
-        evenly in size (not by order: a chain is denser near its frontier)."""
-        es = [e for e in entries if e["size"] >= floor]
-        if len(es) > PREDICT_CANDIDATES:
-            sizes = np.array([e["size"] for e in es])
-            targets = np.linspace(sizes[0], sizes[-1], PREDICT_CANDIDATES)
-            es = [es[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
+        evenly in size (``table.spread_by_size``)."""
+        es = spread_by_size([e for e in entries if e["size"] >= floor], PREDICT_CANDIDATES)
         return [np.asarray(e["gains"], float) for e in es]
 
     def _near_rest(self, est: PushEstimate, rest_state: np.ndarray, within_rad: float = NEAR_REST_RAD) -> bool:
