@@ -80,7 +80,8 @@ def test_a_smaller_constant_push_rests_under_its_own_force(one_link, entries):
     traj = decode(entry)
     smaller = Push("constant", 0.8 * entry["size"], 1, "head")
     q_final = float(traj.final_state[0])
-    assert abs(_one_link_hold(one_link, q_final, smaller.force_n)) <= (1 - HOLD_TORQUE_RESERVE) * 50.0
+    cap = (1 - HOLD_TORQUE_RESERVE) * one_link.torque_limit_nm[0]
+    assert abs(_one_link_hold(one_link, q_final, smaller.force_n)) <= cap
     cfg = SimConfig(horizon_s=5.0, nthread=1, rest_window_s=0.5)
     for mode, q_rest in (("feedforward", q_final), ("scale", 0.8 * q_final)):
         res = simulate(one_link, TrajectoryController(one_link, [traj], [smaller], mode=mode), [smaller], config=cfg)
@@ -94,7 +95,7 @@ def test_holding_posture_is_the_nearest_one_that_holds(one_link):
     """Where the force cannot be held at the given posture, the nearest posture where it can: one link, at the
     boundary |tau(q)| = (1 - reserve) x 50 N.m on the side of q_from (closed form solved by root finding)."""
     force = 30.0
-    cap = 0.95 * 50.0
+    cap = 0.95 * one_link.torque_limit_nm[0]  # holding_posture's default reserve: 5 %
     assert holding_posture(one_link, np.array([0.05]), force, "head")[0] == 0.05  # holds there: stays
     q_from = -0.3  # leaning back under a +x push: the ankle would need far more than 50 N.m
     assert abs(_one_link_hold(one_link, q_from, force)) > cap
