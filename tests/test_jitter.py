@@ -44,6 +44,7 @@ def test_the_closed_form_is_a_monte_carlo_of_the_same_linear_loop(upright):
     _, loop, _, stiff = upright
     n = loop.n_joints
     gain = loop.kalman_gain()
+    assert gain is not None
     h = np.hstack([np.eye(n), np.zeros((n, n + 1))])
     rng = np.random.default_rng(0)
     sigma = math.sqrt(loop.measurement_cov[0, 0])
@@ -147,3 +148,18 @@ def test_cli(capsys: pytest.CaptureFixture[str]) -> None:
     assert err.count("\n") == 1 and "valid: impulse, constant" in err
     assert main(["jitter", "--model", "two_link", "--force", "900"]) == 2
     assert "no rest posture" in capsys.readouterr().err
+
+
+def test_a_filter_without_a_steady_state_gives_no_stationary_jitter(upright):
+    """A filter state that grows and that no encoder sees (the push coupled to no joint, its transition 1.5): the
+    Riccati equation has no stabilizing solution, so there is no steady-state gain, and the rest has no stationary
+    cost (the online controller scores it as a fall) instead of an error."""
+    _, loop, lqr, _ = upright
+    af = loop.filter_transition.copy()
+    af[:-1, -1] = 0.0
+    af[-1, -1] = 1.5
+    blind = RestLoop(loop.a, loop.b, af, loop.filter_process_cov, loop.measurement_cov)
+    assert blind.kalman_gain() is None
+    assert stationary_covariance(blind, lqr) is None
+    assert math.isinf(cost_rate(blind, lqr))
+    assert loop.kalman_gain() is not None  # the same loop with the push seen has one

@@ -51,6 +51,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     rest = np.concatenate([q, np.zeros(bm.n_joints)])
     loop = rest_loop(bm, rest, float(args.force), args.site, config)
     gain = loop.kalman_gain()
+    if gain is None:
+        raise MjBalanceError(f"the estimator's filter has no steady state at {bm.name}'s rest under {args.force:g} N")
 
     def row(name: str, gains) -> dict:
         rms = joint_speed_rms(loop, gains, gain)

@@ -67,12 +67,17 @@ class RestLoop:
     def n_joints(self) -> int:
         return int(np.shape(self.b)[1])
 
-    def kalman_gain(self) -> np.ndarray:
-        """The filter's steady-state gain L (2n + k, n) (update after predict: x_hat+ = x_pred + L (z - H x_pred))."""
+    def kalman_gain(self) -> np.ndarray | None:
+        """The filter's steady-state gain L (2n + k, n) (update after predict: x_hat+ = x_pred + L (z - H x_pred));
+        None where the filter has no steady state (its Riccati equation no stabilizing solution: a mode it cannot
+        see grows, so its error covariance does too)."""
         h = self._h()
-        p_pred = scipy.linalg.solve_discrete_are(
-            self.filter_transition.T, h.T, self.filter_process_cov, self.measurement_cov
-        )
+        try:
+            p_pred = scipy.linalg.solve_discrete_are(
+                self.filter_transition.T, h.T, self.filter_process_cov, self.measurement_cov
+            )
+        except (np.linalg.LinAlgError, ValueError):
+            return None
         return p_pred @ h.T @ np.linalg.inv(h @ p_pred @ h.T + self.measurement_cov)
 
     def _h(self) -> np.ndarray:
@@ -95,12 +100,14 @@ def stationary_covariance(
     loop: RestLoop, gains: np.ndarray, kalman_gain: np.ndarray | None = None
 ) -> np.ndarray | None:
     """Stationary covariance (4n + k, 4n + k) of (x, e) under tau = -K x_hat (module docstring); None where the
-    loop is not stable (an eigenvalue of modulus >= 1)."""
+    loop is not stable (an eigenvalue of modulus >= 1) or the filter has no steady state (``RestLoop.kalman_gain``)."""
     n = loop.n_joints
     k = np.asarray(gains, float)
     if k.shape != (n, 2 * n):
         raise MjBalanceError(f"gains must be ({n}, {2 * n}), got {k.shape}")
     gain = loop.kalman_gain() if kalman_gain is None else kalman_gain
+    if gain is None:
+        return None
     m_f = np.shape(loop.filter_transition)[0]
     h = loop._h()
     size = 2 * n + m_f
@@ -185,7 +192,7 @@ class RestNoiseCost:
         self.bm = bm
         self.estimator = estimator
         self.rest_state = rest_state
-        self._loops: dict[tuple[float, str], tuple[RestLoop, np.ndarray]] = {}
+        self._loops: dict[tuple[float, str], tuple[RestLoop, np.ndarray | None]] = {}
         self._rates: dict[tuple[bytes, float, str], float] = {}
 
     def rate(self, gains: np.ndarray, force_n: float, site: str) -> float:
@@ -195,12 +202,12 @@ class RestNoiseCost:
         key = (gains.tobytes(), force, site)
         if key not in self._rates:
             loop, kalman = self.loop(force, site)
-            self._rates[key] = cost_rate(loop, gains, kalman)
+            self._rates[key] = math.inf if kalman is None else cost_rate(loop, gains, kalman)
         return self._rates[key]
 
-    def loop(self, force_n: float, site: str) -> tuple[RestLoop, np.ndarray]:
+    def loop(self, force_n: float, site: str) -> tuple[RestLoop, np.ndarray | None]:
         """``rest_loop`` at ``rest_state(force_n, site)`` under ``force_n`` (as given) at ``site``, and its filter's
-        steady-state gain."""
+        steady-state gain (None where it has none: every rate there is ``math.inf``)."""
         key = (force_n, site)
         if key not in self._loops:
             loop = rest_loop(self.bm, self.rest_state(force_n, site), force_n, site, self.estimator)

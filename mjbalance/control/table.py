@@ -116,7 +116,6 @@ class TableEntry:
     foot: str
 
 
-
 def spread_by_size(entries: list[dict], n: int) -> list[dict]:
     """At most ``n`` of ``entries`` (sorted by size), spread evenly in size from the first to the last (a chain is
     denser near its frontier, so not by order)."""
@@ -125,6 +124,7 @@ def spread_by_size(entries: list[dict], n: int) -> list[dict]:
     sizes = np.array([e["size"] for e in entries])
     targets = np.linspace(sizes[0], sizes[-1], n)
     return [entries[i] for i in np.unique(np.abs(sizes[None] - targets[:, None]).argmin(axis=1))]
+
 
 class PushTable:
     """A loaded (or new) push table of one model. ``doc`` is the JSON document."""
