@@ -11,10 +11,15 @@ import pytest
 import scipy.stats
 
 from mjbalance.control.belief import (
+    DetectorState,
+    KindPrior,
     PushBelief,
     PushHypothesis,
+    SiteEstimate,
+    build_hypotheses,
     impulse_probability,
     push_probability,
+    uniform_likelihood,
 )
 from mjbalance.control.estimating import EstimatingController
 from mjbalance.control.estimator import EstimatorConfig
@@ -56,6 +61,15 @@ def test_push_probability_is_the_savage_dickey_posterior():
     assert push_probability(1e3, 1.0, 60.0, 0.5) == 1.0 and push_probability(0.0, 1e-3, 60.0, 0.5) < 1e-4
 
 
+def test_the_default_push_prior_believes_a_force_where_the_jump_test_would():
+    """``push_prior_probability`` 0.03 with the 60 N prior scale: a force estimated to 1 N is as likely as not at
+    the two-sided 1e-4 tail of a normal (the jump test's ``jump_probability``), 3.89 standard deviations."""
+    cfg = EstimatorConfig()
+    z = scipy.stats.norm.isf(cfg.jump_probability / 2)
+    p = push_probability(z, 1.0, cfg.initial_force_std_n, cfg.push_prior_probability)
+    assert p == pytest.approx(0.5, abs=0.02)
+
+
 def test_impulse_probability_is_bayes_rule_on_the_burst_duration():
     """Even prior odds; an impulse lasts a time uniform within d, a constant push for ever: P(impulse | still on at
     a) = (1 - a/d) / (2 - a/d)."""
@@ -65,6 +79,48 @@ def test_impulse_probability_is_bayes_rule_on_the_burst_duration():
     assert impulse_probability(d, d) == 0.0 and impulse_probability(2 * d, d) == 0.0
     ages = np.linspace(0, d, 7)
     assert np.all(np.diff([impulse_probability(a, d) for a in ages]) < 0)
+
+
+def test_uniform_likelihood_is_the_uniform_prior_convolved_with_the_estimate():
+    """The density of an estimate N(f, s^2) of a force uniform in [-F, F], against scipy's quadrature of the same
+    integral; symmetric in f, and 1 / (2F) inside for a point estimate."""
+    import scipy.integrate
+
+    for f, s, lim in ((0.0, 5.0, 60.0), (40.0, 3.0, 60.0), (-58.0, 4.0, 60.0), (90.0, 10.0, 60.0), (150.0, 5.0, 180.0)):
+        density = scipy.stats.norm(loc=f, scale=s).pdf  # of the estimate f, as a function of the true force
+        quad, _ = scipy.integrate.quad(lambda x, d=density, w=lim: d(x) / (2 * w), -lim, lim, points=[f])
+        assert uniform_likelihood(f, s, lim) == pytest.approx(quad, rel=1e-9, abs=1e-15)
+        assert uniform_likelihood(-f, s, lim) == uniform_likelihood(f, s, lim)
+    assert uniform_likelihood(30.0, 0.0, 60.0) == 1 / 120 and uniform_likelihood(61.0, 0.0, 60.0) == 0.0
+
+
+def test_the_kind_prior_tells_an_impulse_from_a_constant_push_by_its_force():
+    """Impulses up to 180 N (18 N.s over 0.1 s), constant pushes up to 60 N: a 150 N force is an impulse (a constant
+    push that large is not in the prior), a 40 N one three times as likely a constant push (densities 1/360 and
+    1/120), so at the burst's start P(impulse) = (1/3) / (1/3 + 1) = 1/4 instead of the duration model's 1/2."""
+    prior = KindPrior(impulse_force_max_n={"head": 180.0}, constant_force_max_n={"head": 60.0})
+    assert prior.likelihood_ratio("head", 40.0, 0.0) == pytest.approx(1 / 3)
+    assert impulse_probability(0.0, 0.3, prior.likelihood_ratio("head", 40.0, 0.0)) == pytest.approx(0.25)
+    assert prior.likelihood_ratio("head", 150.0, 5.0) > 1e20
+    assert impulse_probability(0.1, 0.3, math.inf) == 1.0 and impulse_probability(0.3, 0.3, math.inf) == 0.0
+    assert prior.likelihood_ratio("hip", 40.0, 1.0) == 1.0  # no prior at that site: the duration model alone
+    with pytest.raises(MjBalanceError, match="kind prior"):
+        KindPrior(impulse_force_max_n={"head": 0.0}, constant_force_max_n={})
+
+    def burst(force_n: float, age_s: float) -> dict[str, PushHypothesis]:
+        site = SiteEstimate("head", 1.0, force_n, 2.0, 1.0)  # a push acting, for certain
+        det = DetectorState("burst", 0.0, 0.5 * force_n * age_s, 0.0, -math.inf, 0.1, 0.1, 4.0, "head")
+        hyps = build_hypotheses((site,), det, "head", age_s, 0.3, 0.98, 0.002, prior)
+        return {h.kind: h for h in hyps}
+
+    big = burst(150.0, 0.03)
+    assert big["impulse"].weight == pytest.approx(1.0) and "constant" not in big
+    # the paper's impulse at that force (150 N x 0.1 s), not the integral so far plus a remainder
+    assert big["impulse"].size == pytest.approx(15.0) and big["impulse"].size_std == pytest.approx(0.2)
+    moderate = burst(40.0, 0.0)
+    assert moderate["impulse"].weight == pytest.approx(0.25) and moderate["constant"].weight == pytest.approx(0.75)
+    late = burst(150.0, 0.2)  # longer than the paper's impulse: delivered so far plus the expected remainder
+    assert late["impulse"].size == pytest.approx(0.5 * 150.0 * 0.2 + 150.0 * 0.05)
 
 
 def test_weights_are_probabilities_at_every_step(seeded):

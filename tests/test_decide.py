@@ -17,7 +17,7 @@ from mjbalance.control.online import OnlineConfig, OnlineController
 from mjbalance.control.table import cached_table
 from mjbalance.core.models import load_model
 from mjbalance.core.pushes import parse_any_push
-from mjbalance.core.sim import SimConfig, simulate
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
 from mjbalance.errors import MjBalanceError
 
 
@@ -58,9 +58,9 @@ def test_size_points_are_the_gauss_hermite_rule():
     assert size_points(h, 1) == [(30.0, 1.0)]
 
 
-def _run(push: str | None, horizon_s: float):
+def _run(push: str | None, horizon_s: float, seed: int = 0):
     bm = load_model("two_link", foot="pinned")
-    ctl = OnlineController(bm, cached_table("two_link"), OnlineConfig(seed=0, policy="score"),
+    ctl = OnlineController(bm, cached_table("two_link"), OnlineConfig(seed=seed, policy="score"),
                            EstimatorConfig(noise_deg=0.1))  # fmt: skip
     p = None if push is None else parse_any_push(push)
     r = simulate(bm, ctl, [p], config=SimConfig(horizon_s=horizon_s, nthread=1, record=False))
@@ -68,8 +68,9 @@ def _run(push: str | None, horizon_s: float):
     return r, ctl.rule.decisions[0]
 
 
-def test_rest_keeps_the_zero_push_entry():
-    r, decisions = _run(None, 0.5)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rest_keeps_the_zero_push_entry(seed):
+    r, decisions = _run(None, 0.5, seed)
     assert not r.failed[0]
     assert decisions and all(d.entry.kind == "none" for d in decisions)
 
@@ -104,7 +105,7 @@ def test_a_belief_that_has_not_moved_is_not_planned_again():
     bm = load_model("two_link", foot="pinned")
     runs = {}
     for change in (0.0, DecisionConfig().replan_change):
-        cfg = OnlineConfig(seed=0, policy="score", decision=DecisionConfig(replan_change=change))
+        cfg = OnlineConfig(seed=0, policy="score", decision=DecisionConfig(replan_period_s=0.05, replan_change=change))
         ctl = OnlineController(bm, cached_table("two_link"), cfg, EstimatorConfig(noise_deg=0.1))
         r = simulate(bm, ctl, [None], config=SimConfig(horizon_s=0.5, nthread=1, record=False))
         assert ctl.rule is not None
@@ -116,7 +117,16 @@ def test_a_belief_that_has_not_moved_is_not_planned_again():
 
 
 def test_a_clear_impulse_gets_impulse_entries():
-    r, decisions = _run("impulse:8@head", 0.5)
+    """14 N.s at the head, which the zero-push entry alone does not hold (simulated here without noise): the rule
+    holds it with impulse entries toward +x from 0.05 s on. (An 8 N.s impulse the zero-push entry holds at a lower
+    cost, and the rule keeps it there.)"""
+    bm = load_model("two_link", foot="pinned")
+    zero = cached_table("two_link").lookup(bm, "impulse", 0.0, 1, site="head").gains
+    fixed = LinearFeedback(gains=zero[None], desired_state=np.zeros((1, 4)))
+    cfg = SimConfig(horizon_s=1.5, nthread=1, record=False)
+    alone = simulate(bm, fixed, [parse_any_push("impulse:14@head")], config=cfg)
+    assert alone.failed[0]
+    r, decisions = _run("impulse:14@head", 0.5)
     assert not r.failed[0]
     after = [d.entry for d in decisions if d.time_s >= 0.05]
     assert after and all(e.kind == "impulse" and e.direction == 1 and e.site == "head" for e in after)

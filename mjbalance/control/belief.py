@@ -16,12 +16,18 @@ three probabilities:
 3. **The kind**, from the detector's phase (which the end test drives):
    - ``none`` or ``constant``: a force acting now is a constant push (site i, force f_i); no force now is no push.
    - ``burst`` of age a (since the detector saw it begin): a force acting now is an impulse with probability
-     q(a) = (1 - a / d) / (2 - a / d) and a constant push with 1 - q(a). This is Bayes' rule with even prior odds
-     and the estimator's own duration model: an impulse ends at a time uniform within ``impulse_max_s`` = d (the
-     detector calls a longer burst constant), so P(still on at a | impulse) = 1 - a / d, 1 for a constant push.
-     The impulse's size is the impulse delivered so far (the detector's integral of the likeliest filter's force)
-     plus f_i times the expected remaining duration (d - a) / 2. No force now during a burst: no push (the burst
-     was noise).
+     q = (1 - a / d) L_I / ((1 - a / d) L_I + L_C) and a constant push with 1 - q. This is Bayes' rule with even
+     prior odds and two likelihoods. The estimator's duration model: an impulse ends at a time uniform within
+     ``impulse_max_s`` = d (the detector calls a longer burst constant), so P(still on at a | impulse) = 1 - a / d,
+     1 for a constant push. And the force (``KindPrior``, where the controller gives one; else L_I = L_C): each
+     kind's force is uniform within the largest the push table holds of it at the site (an impulse's: its size
+     over the paper's 0.1 s), so L_k = P(f_i's posterior | kind k), the uniform prior convolved with the filter's
+     Gaussian. The paper's impulses are large forces briefly and its constant pushes smaller ones: a force that
+     only an impulse could have is an impulse from the first period, a moderate one most likely a constant push.
+     The impulse's size is the paper's impulse at that force, f_i x ``IMPULSE_DURATION_S``, while the burst is
+     younger than that (its total is its force times its duration, whatever the detection lag); after, the
+     impulse delivered so far (the detector's integral of the likeliest filter's force) plus f_i times the
+     expected remaining duration (d - a) / 2. No force now during a burst: no push (the burst was noise).
    - ``impulse`` (the detector saw the last burst end within d): a force acting now is a constant push (a new one,
      not yet a burst); the "no force now" mass of all the sites is that impulse, over, with weight lambda^k, k
      control periods after its end was seen, lambda = exp(-period / site_memory_s) (the bank's forgetting factor:
@@ -43,6 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mjbalance.constants import IMPULSE_DURATION_S
 from mjbalance.core.pushes import Push
 from mjbalance.errors import MjBalanceError
 
@@ -135,8 +142,9 @@ class PushHypothesis:
         site: the push site (None for ``none``; for one_link the assumed site, the site is not observable).
         size: impulse: |J| in N.s; constant: |F| in N; none: 0. Always >= 0.
         size_std: standard deviation of ``size`` (N.s or N): for a constant push the filter's force standard
-            deviation; for an impulse that of the detector's integral (the errors taken as fully correlated: an upper
-            bound) plus, during a burst, the force's times the expected remaining duration; 0 for ``none``.
+            deviation; for an impulse over, that of the detector's integral; during a burst, the force's times the
+            paper's impulse duration (after it: the integral's plus the force's times the expected remaining
+            duration, the errors taken as fully correlated: an upper bound); 0 for ``none``.
         direction: +1 (+x) or -1 (-x); 0 for ``none``.
         onset_s: when the push began (s), as the detector saw it; None for ``none`` and for a constant push not yet
             detected (a force within the detector's dead band).
@@ -381,13 +389,58 @@ def push_probability(force_n: float, force_std_n: float, prior_std_n: float, pri
     return e / (1.0 + e)
 
 
-def impulse_probability(age_s: float, impulse_max_s: float) -> float:
+@dataclass(frozen=True)
+class KindPrior:
+    """The pushes a controller is made for, as the belief's prior over each kind's force at each site (module
+    docstring, step 3): uniform in [-F, F], F the largest force of that kind its push table holds there.
+
+    Attributes:
+        impulse_force_max_n: per site, the largest impulse's force (its size over ``IMPULSE_DURATION_S``), N.
+        constant_force_max_n: per site, the largest constant push, N.
+    A site missing from either has no force likelihood (the duration model alone decides its kind)."""
+
+    impulse_force_max_n: dict[str, float]
+    constant_force_max_n: dict[str, float]
+
+    def __post_init__(self) -> None:
+        for name in ("impulse_force_max_n", "constant_force_max_n"):
+            for site, f in getattr(self, name).items():
+                if not (math.isfinite(f) and f > 0):
+                    raise MjBalanceError(f"kind prior {name}[{site!r}] must be a finite force > 0 N, got {f!r}")
+
+    def likelihood_ratio(self, site: str, force_n: float, force_std_n: float) -> float:
+        """L_I / L_C: how much more likely the filter's force posterior N(force_n, force_std_n^2) is under an
+        impulse than under a constant push at ``site`` (1 where the site has no prior of either kind)."""
+        fi, fc = self.impulse_force_max_n.get(site), self.constant_force_max_n.get(site)
+        if fi is None or fc is None:
+            return 1.0
+        li, lc = uniform_likelihood(force_n, force_std_n, fi), uniform_likelihood(force_n, force_std_n, fc)
+        if lc <= 0.0:
+            return math.inf if li > 0.0 else 1.0
+        return li / lc
+
+
+def uniform_likelihood(force_n: float, force_std_n: float, limit_n: float) -> float:
+    """The density of an estimate N(force_n, force_std_n^2) of a force uniform in [-limit_n, limit_n]: the uniform
+    convolved with the Gaussian, (Phi((F - f) / s) - Phi((-F - f) / s)) / (2 F) (a point estimate: s = 0)."""
+    f = abs(force_n)
+    if force_std_n <= 0.0:
+        return 1.0 / (2.0 * limit_n) if f <= limit_n else 0.0
+    z = math.sqrt(2.0) * force_std_n
+    return 0.5 * (math.erf((limit_n - f) / z) - math.erf((-limit_n - f) / z)) / (2.0 * limit_n)
+
+
+def impulse_probability(age_s: float, impulse_max_s: float, likelihood_ratio: float = 1.0) -> float:
     """P(impulse | a burst still on ``age_s`` after it began), even prior odds, an impulse's duration uniform
-    within ``impulse_max_s`` (module docstring, step 3)."""
+    within ``impulse_max_s``, and the force's likelihood ratio impulse : constant (``KindPrior``; module
+    docstring, step 3)."""
     if impulse_max_s <= 0:
         return 0.0
     survive = min(max(1.0 - age_s / impulse_max_s, 0.0), 1.0)
-    return survive / (survive + 1.0)
+    if math.isinf(likelihood_ratio):
+        return 1.0 if survive > 0 else 0.0
+    odds = survive * likelihood_ratio
+    return odds / (odds + 1.0)
 
 
 def build_hypotheses(
@@ -398,12 +451,13 @@ def build_hypotheses(
     impulse_max_s: float,
     fade_per_period: float,
     period_s: float,
+    kind_prior: KindPrior | None = None,
 ) -> tuple[PushHypothesis, ...]:
     """The weighted hypotheses of one period from the bank's filters and the detector (module docstring).
-    ``impulse_site``: where the detector's last burst was seen (the likeliest filter's site during it)."""
+    ``impulse_site``: where the detector's last burst was seen (the likeliest filter's site during it);
+    ``kind_prior``: the force of each kind the controller is made for (None: the duration model alone)."""
     phase = detector.phase
     age = time_s - detector.burst_start_s
-    q_impulse = impulse_probability(age, impulse_max_s) if phase == "burst" else 0.0
     onset = detector.burst_start_s if phase in ("burst", "constant") else None
     remaining = 0.5 * max(impulse_max_s - age, 0.0)
     resting = 0.0  # no force now, summed over the sites
@@ -411,10 +465,18 @@ def build_hypotheses(
     for s in sites:
         pushing = s.probability * s.push_probability
         resting += s.probability - pushing
+        q_impulse = 0.0
+        if phase == "burst":
+            ratio = 1.0 if kind_prior is None else kind_prior.likelihood_ratio(s.site, s.force_n, s.force_std_n)
+            q_impulse = impulse_probability(age, impulse_max_s, ratio)
         w_impulse = pushing * q_impulse
-        if w_impulse > 0:  # a burst going on: the impulse delivered so far and its expected remainder
-            j = detector.burst_impulse_ns + s.force_n * remaining
-            std = detector.burst_impulse_std_ns + s.force_std_n * remaining
+        if w_impulse > 0:  # a burst going on
+            if age < IMPULSE_DURATION_S:  # the paper's impulse: this force for its whole duration
+                j = s.force_n * IMPULSE_DURATION_S
+                std = s.force_std_n * IMPULSE_DURATION_S
+            else:  # longer than the paper's: the impulse delivered so far and its expected remainder
+                j = detector.burst_impulse_ns + s.force_n * remaining
+                std = detector.burst_impulse_std_ns + s.force_std_n * remaining
             pushes.append(PushHypothesis("impulse", w_impulse, s.site, abs(j), std, 1 if j >= 0 else -1, onset))
         if pushing - w_impulse > 0:
             direction = 1 if s.force_n >= 0 else -1

@@ -20,7 +20,9 @@ filter's pinned model, all pairs in one ``mujoco.batch`` call (``control.predict
 a candidate made for that point's push (same kind, site and direction; the zero-push entry for ``none``) runs the
 whole horizon; any other runs ``learn_s`` and is then replaced by the point's own entry (the table's entry of its
 kind at its size): the controller re-plans once the push is known, so committing now to the wrong push costs what
-it does in those first ``learn_s``, and waiting is worth what it is. The score of candidate c, w_j the weight of
+it does in those first ``learn_s``, and waiting is worth what it is. For the entry in use, ``learn_s`` counts from
+when it was chosen: the switch its choice counted on is not put off at every re-plan (once that time is over, it
+answers for the whole horizon like any entry made for the push). The score of candidate c, w_j the weight of
 point j:
 
     S_c = sum_j w_j [fall_weight F_cj + (1 - F_cj) (J_cj + N_cj)] + switch_penalty [c != in use]
@@ -36,9 +38,10 @@ How a hypothesis is predicted:
 
 - ``none``, and an impulse that is over: no push from now on; cost about upright's rest.
 - an impulse going on (a burst): the push goes on at the site filter's force until the point's total size is
-  delivered (the detector's integral so far counts), then stops. The belief's size of a burst is biased high (its
-  duration model expects 0.15 s, the paper's impulses last 0.1 s); its ``size_std`` is large, and the size points
-  turn that spread into a spread of remaining durations, down to "it ends now". No special rule is needed.
+  delivered (the detector's integral so far counts), then stops. The belief sizes a young burst as the paper's
+  impulse at its force (0.1 s of it); the size points turn its ``size_std`` into a spread of remaining durations,
+  down to "it ends now". Whether a burst is an impulse at all the belief weighs by its force and its duration
+  (``control.belief.KindPrior``). No special rule is needed.
 - a constant push: that force from now on; cost about its rest posture.
 
 When to re-plan: on the clock of ``replan_period_s``, a re-plan is made only where the belief has moved since the last
@@ -102,7 +105,7 @@ class DecisionConfig:
 
     fall_weight: float = 1000.0
     switch_penalty: float = 5.0
-    replan_period_s: float = 0.05
+    replan_period_s: float = 0.01
     horizon_s: float = 2.0
     hypotheses: int = 3
     size_points: int = 3
@@ -279,6 +282,8 @@ class ScoreRule:
 
     def reset(self, n_cases: int) -> None:
         self.current: list[Entry] = [self.zero] * n_cases
+        self.since: list[float] = [0.0] * n_cases
+        """Per case: when the entry in use was chosen (s)."""
         self.last_tick: list[float | None] = [None] * n_cases
         self.planned_on: list[PushBelief | None] = [None] * n_cases
         self.decisions: list[list[Decision]] = [[] for _ in range(n_cases)]
@@ -293,14 +298,17 @@ class ScoreRule:
             if (planned is None or belief_change(planned, belief) >= self.config.replan_change
                     or (due is not None and belief.time_s >= due - 1e-9)):  # fmt: skip
                 self.planned_on[case] = belief
-                d = self.decide(belief, self.current[case])
+                d = self.decide(belief, self.current[case], self.since[case])
                 self.decisions[case].append(d)
+                if not d.entry.same(self.current[case]):
+                    self.since[case] = belief.time_s
                 self.current[case] = d.entry
         e = self.current[case]
         return -e.gains @ (np.concatenate([belief.q, belief.qd]) - e.desired_state)
 
-    def decide(self, belief: PushBelief, in_use: Entry | None = None) -> Decision:
-        """The candidate of least expected score (module docstring) for ``belief``."""
+    def decide(self, belief: PushBelief, in_use: Entry | None = None, in_use_since_s: float | None = None) -> Decision:
+        """The candidate of least expected score (module docstring) for ``belief``; ``in_use_since_s``: when the
+        entry in use was chosen (its switch after ``learn_s`` is counted from then; None: from now)."""
         cfg = self.config
         hyps = sorted(belief.hypotheses, key=lambda h: -h.weight)[: cfg.hypotheses]
         total = sum(h.weight for h in hyps)
@@ -324,9 +332,12 @@ class ScoreRule:
         owns = [self._own(h, size) for _, h, size in points]
         # a candidate made for a point's push (same kind, site and direction) is kept under it; others switch
         keeps = np.array([[_answers(c, h) for _, h, _ in points] for c in unique])
-        learn = cfg.learn_s if cfg.learn_s > 0 else cfg.horizon_s
+        learn = self._learning_times(
+            hyps, points, total, len(unique), in_use is not None, belief.time_s, in_use_since_s
+        )
+        keeps |= learn <= 1e-9  # nothing left to learn: the candidate answers for the whole horizon
         pairs = [(i, j) for i in range(len(unique)) for j in range(len(points))]
-        run = [Hypothesis(pushes[j].push, pushes[j].rest_state, None if keeps[i, j] else learn,
+        run = [Hypothesis(pushes[j].push, pushes[j].rest_state, None if keeps[i, j] else float(learn[i, j]),
                           None if keeps[i, j] else Candidate(owns[j].gains, owns[j].desired_state))
                for i, j in pairs]  # fmt: skip
         p = predict(self.view.predict_model, [Candidate(unique[i].gains, unique[i].desired_state) for i, _ in pairs],
@@ -340,9 +351,30 @@ class ScoreRule:
         switch = np.array([0.0 if c.same(in_use) else cfg.switch_penalty for c in unique])
         score = score + switch
         best = int(np.argmin(score))
-        due = belief.time_s + cfg.learn_s if cfg.learn_s > 0 and not bool(np.all(keeps[best])) else None
+        due = (
+            belief.time_s + float(np.max(np.where(keeps[best], 0.0, learn[best]))) if not np.all(keeps[best]) else None
+        )
         return Decision(belief.time_s, unique[best], float(score[best]), float(fell[best] @ weights),
                         len(unique), len(points), due)  # fmt: skip
+
+    def _learning_times(self, hyps: list[PushHypothesis], points: list, total: float, n_cands: int, first_in_use: bool,
+                        time_s: float, in_use_since_s: float | None) -> np.ndarray:  # fmt: skip
+        """Per candidate and point (n_cands, points): how long until the controller knows the point's push and
+        switches to its own entry: ``learn_s`` x (1 - W), W the weight of the point's push (its kind, site and
+        direction, ``_label``): the whole ``learn_s`` when nothing is known of it, none once it is certain. For the
+        entry in use (first where ``first_in_use``) at most what is left of ``learn_s`` since it was chosen: the
+        switch its choice counted on is not put off again at each re-plan."""
+        cfg = self.config
+        if cfg.learn_s <= 0:
+            return np.full((n_cands, len(points)), cfg.horizon_s)
+        known: dict[tuple, float] = {}
+        for h in hyps:
+            known[_label(h)] = known.get(_label(h), 0.0) + h.weight / total
+        per_point = np.array([cfg.learn_s * max(1.0 - known[_label(h)], 0.0) for _, h, _ in points])
+        out = np.tile(per_point, (n_cands, 1))
+        if first_in_use and in_use_since_s is not None:
+            out[0] = np.minimum(out[0], max(cfg.learn_s - (time_s - in_use_since_s), 0.0))
+        return out
 
     def _own(self, h: PushHypothesis, size: float) -> Entry:
         """The entry a hypothesis point calls for once known: the table's entry of its kind at its size (the

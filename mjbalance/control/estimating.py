@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from mjbalance.control.belief import KindPrior
 from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, PushEstimator
 from mjbalance.core.models import BalanceModel
 from mjbalance.errors import MjBalanceError
@@ -38,8 +39,10 @@ class EstimatingController:
         seed: int = 0,
         compensate: bool = True,
         encoder_noise_deg: float | None = None,
+        kind_prior: KindPrior | None = None,
     ) -> None:
-        """``encoder_noise_deg``: the real encoders' noise (default: what the filter assumes, ``config.noise_deg``)."""
+        """``encoder_noise_deg``: the real encoders' noise (default: what the filter assumes, ``config.noise_deg``);
+        ``kind_prior``: each estimator's prior over the kinds' forces (``control.belief.KindPrior``)."""
         if encoder_noise_deg is not None and (not math.isfinite(encoder_noise_deg) or encoder_noise_deg < 0):
             raise MjBalanceError(f"encoder noise must be a finite number >= 0 degrees, got {encoder_noise_deg!r}")
         self.encoder_noise_rad = config.noise_rad if encoder_noise_deg is None else math.radians(encoder_noise_deg)
@@ -47,7 +50,8 @@ class EstimatingController:
         self.compensate = compensate
         self.config = config
         self.seed = int(seed)
-        self._template = PushEstimator(bm, config)
+        self.kind_prior = kind_prior
+        self._template = PushEstimator(bm, config, kind_prior)
         self._tau_max = bm.torque_limit_nm
         self.estimators: list[PushEstimator] = []
         self.history: list[list[PushEstimate]] = []
@@ -61,7 +65,8 @@ class EstimatingController:
 
     def reset(self, n_cases: int) -> None:
         self.n_cases = n_cases
-        self.estimators = [self._template] + [PushEstimator(self.bm, self.config) for _ in range(n_cases - 1)]
+        more = [PushEstimator(self.bm, self.config, self.kind_prior) for _ in range(n_cases - 1)]
+        self.estimators = [self._template, *more]
         for e in self.estimators:
             e.reset()
         self.history = [[] for _ in range(n_cases)]

@@ -28,6 +28,7 @@ import numpy as np
 from mjbalance import constants as C
 from mjbalance.control.belief import (
     DetectorState,
+    KindPrior,
     PushBelief,
     PushEstimate,
     SiteEstimate,
@@ -58,8 +59,13 @@ class PushEstimator:
     ``time_s`` and the torques applied over the period that ended then (ignored at the first call).
     """
 
-    def __init__(self, bm: BalanceModel, config: EstimatorConfig = EstimatorConfig()) -> None:
+    def __init__(
+        self, bm: BalanceModel, config: EstimatorConfig = EstimatorConfig(), kind_prior: KindPrior | None = None
+    ) -> None:
+        """``kind_prior``: the force of each kind the controller is made for (``control.belief.KindPrior``), which
+        the belief's impulse-or-constant weights read; None: the detector's duration model alone."""
         self.config = config
+        self.kind_prior = kind_prior
         self.model_name = bm.name
         pm = pinned_model(bm)
         self.pm = pm
@@ -142,7 +148,7 @@ class PushEstimator:
         n = self.pm.n_joints
         hyps = build_hypotheses(
             sites, state, det.burst_site or self.filters[best].location, est.time_s, cfg.impulse_max_s,
-            self._decay, C.CONTROL_PERIOD_S,
+            self._decay, C.CONTROL_PERIOD_S, self.kind_prior,
         )  # fmt: skip
         return PushBelief(
             time_s=est.time_s,

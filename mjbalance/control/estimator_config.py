@@ -67,7 +67,9 @@ class EstimatorConfig:
         end_force_std_n: the force's standard deviation the end test restarts from (the push ended: near zero).
         push_prior_probability: the belief's prior probability that a force acts at a given period, against none
             (``control.belief``; with ``initial_force_std_n`` as the force's prior scale it sets how many standard
-            deviations from zero an estimated force must be to be believed).
+            deviations from zero an estimated force must be to be believed). 0.03: a force known to 1 N is believed
+            beyond 3.9 standard deviations, the two-sided tail of the jump test's ``jump_probability`` (1e-4), so
+            encoder noise at rest is not taken for a push.
     """
 
     noise_deg: float = 0.1
@@ -92,7 +94,7 @@ class EstimatorConfig:
     end_test_probability: float = 1e-4
     end_test_after_s: float = 0.03
     end_force_std_n: float = 4.0
-    push_prior_probability: float = 0.5
+    push_prior_probability: float = 0.03
 
     def __post_init__(self) -> None:
         for name in (

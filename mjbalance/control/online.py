@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from mjbalance import constants as C
+from mjbalance.control.belief import KindPrior
 from mjbalance.control.decide import POLICIES, ControllerView, DecisionConfig, ScoreRule
 from mjbalance.control.estimating import EstimatingController
 from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, pinned_model
@@ -271,12 +272,15 @@ class OnlineController(EstimatingController):
         config: OnlineConfig | None = None,
         estimator: EstimatorConfig | None = None,
     ) -> None:
-        config = config or OnlineConfig()
-        super().__init__(bm, estimator or EstimatorConfig(), seed=config.seed, compensate=False)
         from mjbalance.control.table import PushTable, cached_table
 
-        self.table = table if isinstance(table, PushTable) else cached_table(bm.name, table)
-        self.foot = self.table.check_model(bm)  # a table for another model or foot is refused here
+        config = config or OnlineConfig()
+        table = table if isinstance(table, PushTable) else cached_table(bm.name, table)
+        table.check_model(bm)  # a table for another model or foot is refused here
+        super().__init__(bm, estimator or EstimatorConfig(), seed=config.seed, compensate=False,
+                         kind_prior=table_kind_prior(bm, table))  # fmt: skip
+        self.table = table
+        self.foot = self.table.check_model(bm)
         self.online = config
         self._none = self.table.lookup(bm, "impulse", 0.0, 1, site="head" if "head" in bm.site_names else None,
                                        height_m=None if "head" in bm.site_names else bm.com_height_m)  # fmt: skip
@@ -735,6 +739,18 @@ class OnlineController(EstimatingController):
         if self.online.limit_guard is not None:
             tau = tau + self.online.limit_guard.torques(est.q, est.qd, self.bm.joint_range_rad)
         return tau
+
+
+def table_kind_prior(bm: BalanceModel, table: Any) -> KindPrior:
+    """The belief's prior over each kind's force at each of ``bm``'s sites (``control.belief.KindPrior``): the
+    largest the push table holds of each kind there (``PushTable.largest_force_n``)."""
+    limits: dict[str, dict[str, float]] = {"impulse": {}, "constant": {}}
+    for kind, out in limits.items():
+        for site in bm.site_names:
+            f = table.largest_force_n(bm, kind, site)
+            if f is not None:
+                out[site] = f
+    return KindPrior(impulse_force_max_n=limits["impulse"], constant_force_max_n=limits["constant"])
 
 
 def online_controller(

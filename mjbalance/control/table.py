@@ -319,6 +319,22 @@ class PushTable:
         near = self.nearest_site(bm, kind, height, direction)
         return None if near is None else (near, size * height / bm.site_height_m(near))
 
+    def largest_force_n(self, bm: BalanceModel, kind: str, site: str) -> float | None:
+        """The largest force (N) of the balanced ``kind`` entries toward either direction at ``site``, or at the
+        nearest site with entries at the same ankle moment (``at_nearest_site``); an impulse's force is its size
+        over the paper's ``IMPULSE_DURATION_S``. None where no site has any."""
+        from mjbalance.constants import IMPULSE_DURATION_S
+
+        foot = self.check_model(bm)
+        near = self.nearest_site(bm, kind, bm.site_height_m(site))
+        if near is None:
+            return None
+        sizes = [e["size"] for d in (1, -1) for e in self.balanced_entries(foot, kind, near, d)]
+        if not sizes:
+            return None
+        largest = max(sizes) * bm.site_height_m(near) / bm.site_height_m(site)
+        return largest / IMPULSE_DURATION_S if kind == "impulse" else largest
+
     def frontier(self, foot: str, kind: str, site: str, direction: int) -> dict:
         """The largest size whose optimization kept every case balanced, and the smallest that did not (or None)."""
         chain = self.chains.get(chain_key(foot, kind, site, direction), {})
