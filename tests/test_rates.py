@@ -91,6 +91,17 @@ def test_tiny_online_measurement_recovers_and_an_always_falling_controller_does_
     assert out["rows"][0]["recovered"] == 0 and out["rows"][0]["failed_seeds"] == [1000, 1001, 1002]
 
 
+@pytest.mark.slow
+def test_tiny_measurement_with_the_score_rule():
+    """The same tiny measurement with the expected-score rule (``online-score``): it holds the three draws of the
+    6 N.s impulse too, and its settings are recorded."""
+    out = R.measure_rates([ONE], R.RateConfig(draws=3, controller="online-score"), sizes={ONE.key: 6.0},
+                          judged_path=None)  # fmt: skip
+    (row,) = out["rows"]
+    assert (row["draws"], row["recovered"]) == (3, 3)
+    assert out["settings"]["decision"]["replan_period_s"] > 0
+
+
 def test_a_draw_is_reproducible_alone():
     """The second draw of a measurement, run by itself, gives the same outcome and the same closed loop."""
     out = R.measure_rates([ONE], R.RateConfig(draws=2), sizes={ONE.key: 12.0}, judged_path=None)
