@@ -123,6 +123,22 @@ def test_the_kind_prior_tells_an_impulse_from_a_constant_push_by_its_force():
     assert late["impulse"].size == pytest.approx(0.5 * 150.0 * 0.2 + 150.0 * 0.05)
 
 
+def test_the_online_controllers_kind_prior_is_its_tables_largest_pushes(two_link):
+    """two_link's table: at the head, the largest balanced impulse over 0.1 s and the largest balanced constant push
+    (either direction), read from the entries here; the online controller's estimators carry that prior."""
+    from mjbalance.control.table import cached_table
+
+    table = cached_table("two_link")
+    prior = table.kind_prior(two_link)
+    entries = [e for e in table.entries if e["foot"] == "pinned" and e["site"] == "head" and e.get("all_balanced")]
+    largest = {k: max(e["size"] for e in entries if e["kind"] == k) for k in ("impulse", "constant")}
+    assert prior.impulse_force_max_n["head"] == pytest.approx(largest["impulse"] / 0.1)
+    assert prior.constant_force_max_n["head"] == pytest.approx(largest["constant"])
+    ctl = OnlineController(two_link, table, OnlineConfig(), EstimatorConfig())
+    ctl.reset(2)
+    assert all(e.kind_prior == prior for e in ctl.estimators)
+
+
 def test_weights_are_probabilities_at_every_step(seeded):
     for c in range(3):
         assert len(seeded.belief_history[c]) == len(seeded.history[c]) > 90

@@ -61,7 +61,6 @@ from typing import Any
 import numpy as np
 
 from mjbalance import constants as C
-from mjbalance.control.belief import KindPrior
 from mjbalance.control.decide import POLICIES, ControllerView, DecisionConfig, ScoreRule
 from mjbalance.control.estimating import EstimatingController
 from mjbalance.control.estimator import EstimatorConfig, PushBelief, PushEstimate, pinned_model
@@ -278,7 +277,7 @@ class OnlineController(EstimatingController):
         table = table if isinstance(table, PushTable) else cached_table(bm.name, table)
         table.check_model(bm)  # a table for another model or foot is refused here
         super().__init__(bm, estimator or EstimatorConfig(), seed=config.seed, compensate=False,
-                         kind_prior=table_kind_prior(bm, table))  # fmt: skip
+                         kind_prior=table.kind_prior(bm))  # fmt: skip
         self.table = table
         self.foot = self.table.check_model(bm)
         self.online = config
@@ -739,18 +738,6 @@ class OnlineController(EstimatingController):
         if self.online.limit_guard is not None:
             tau = tau + self.online.limit_guard.torques(est.q, est.qd, self.bm.joint_range_rad)
         return tau
-
-
-def table_kind_prior(bm: BalanceModel, table: Any) -> KindPrior:
-    """The belief's prior over each kind's force at each of ``bm``'s sites (``control.belief.KindPrior``): the
-    largest the push table holds of each kind there (``PushTable.largest_force_n``)."""
-    limits: dict[str, dict[str, float]] = {"impulse": {}, "constant": {}}
-    for kind, out in limits.items():
-        for site in bm.site_names:
-            f = table.largest_force_n(bm, kind, site)
-            if f is not None:
-                out[site] = f
-    return KindPrior(impulse_force_max_n=limits["impulse"], constant_force_max_n=limits["constant"])
 
 
 def online_controller(

@@ -50,6 +50,7 @@ import mujoco
 import numpy as np
 
 from mjbalance import constants as C
+from mjbalance.control.belief import KindPrior
 from mjbalance.core.models import FOOT_PRESETS, BalanceModel, load_model
 from mjbalance.core.pushes import PUSH_UNITS, Push
 from mjbalance.core.sim import Controller, LinearFeedback
@@ -323,8 +324,6 @@ class PushTable:
         """The largest force (N) of the balanced ``kind`` entries toward either direction at ``site``, or at the
         nearest site with entries at the same ankle moment (``at_nearest_site``); an impulse's force is its size
         over the paper's ``IMPULSE_DURATION_S``. None where no site has any."""
-        from mjbalance.constants import IMPULSE_DURATION_S
-
         foot = self.check_model(bm)
         near = self.nearest_site(bm, kind, bm.site_height_m(site))
         if near is None:
@@ -333,7 +332,18 @@ class PushTable:
         if not sizes:
             return None
         largest = max(sizes) * bm.site_height_m(near) / bm.site_height_m(site)
-        return largest / IMPULSE_DURATION_S if kind == "impulse" else largest
+        return largest / C.IMPULSE_DURATION_S if kind == "impulse" else largest
+
+    def kind_prior(self, bm: BalanceModel) -> KindPrior:
+        """The push belief's prior over each kind's force at each of ``bm``'s sites (``control.belief.KindPrior``):
+        the largest this table holds of each kind there (``largest_force_n``)."""
+        limits: dict[str, dict[str, float]] = {"impulse": {}, "constant": {}}
+        for kind, out in limits.items():
+            for site in bm.site_names:
+                f = self.largest_force_n(bm, kind, site)
+                if f is not None:
+                    out[site] = f
+        return KindPrior(impulse_force_max_n=limits["impulse"], constant_force_max_n=limits["constant"])
 
     def frontier(self, foot: str, kind: str, site: str, direction: int) -> dict:
         """The largest size whose optimization kept every case balanced, and the smallest that did not (or None)."""
