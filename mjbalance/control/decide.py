@@ -2,9 +2,8 @@
 
 At every re-plan the rule takes the belief's
 ``hypotheses`` most probable push hypotheses (``control.belief.PushBelief``; weights renormalized over them) and,
-for each push hypothesis, ``size_points`` points of its size (1: the mean; 3 or 5: the Gauss-Hermite rule, exact for
-the mean of a polynomial of degree 5 or 9 in a Gaussian size; 3: mean and mean +- sqrt(3) std, weights 2/3, 1/6,
-1/6).
+for each push hypothesis, ``size_points`` points of its size (1: the mean; 3: the Gauss-Hermite points mean and
+mean +- sqrt(3) std, weights 2/3, 1/6, 1/6, exact for the mean of a polynomial of degree 5 in a Gaussian size).
 Candidates are every kind of entry the table offers near those points:
 
 - the zero-push entry (the table's smallest impulse entry at the head), always;
@@ -81,15 +80,8 @@ if TYPE_CHECKING:
 POLICIES = ("rules", "score")
 """The online controller's policies: today's rules (``control.online``) or this module's expected score."""
 
-SIZE_POINTS = (1, 3, 5)
-"""The sizes of the Gauss-Hermite rules ``size_points`` may name."""
-
-
-def gauss_hermite(n: int) -> tuple[tuple[float, float], ...]:
-    """(offset in standard deviations, weight) of the n-point Gauss-Hermite rule for a standard Gaussian (weights
-    summing to 1; exact for the mean of a polynomial of degree 2n - 1)."""
-    nodes, weights = np.polynomial.hermite_e.hermegauss(n)
-    return tuple((float(x), float(w / weights.sum())) for x, w in zip(nodes, weights, strict=True))
+GAUSS_HERMITE_3 = ((0.0, 2.0 / 3.0), (-math.sqrt(3.0), 1.0 / 6.0), (math.sqrt(3.0), 1.0 / 6.0))
+"""(offset in standard deviations, weight) of the 3-point Gauss-Hermite rule for a Gaussian."""
 
 
 @dataclass(frozen=True)
@@ -102,7 +94,7 @@ class DecisionConfig:
         replan_period_s: time between re-plans (s); a multiple of the control period.
         horizon_s: prediction horizon of each candidate under each hypothesis (s).
         hypotheses: how many of the belief's most probable hypotheses are weighed (renormalized).
-        size_points: points of each push hypothesis' size: 1 (its mean), 3 or 5 (the Gauss-Hermite rule).
+        size_points: points of each push hypothesis' size: 1 (its mean) or 3 (Gauss-Hermite, +-sqrt(3) std).
         late_entries: constant hypotheses also get the table's late entries as candidates (where it has them).
         learn_s: under each hypothesis point a candidate runs this long (s), then that point's own entry (the
             controller will have learned the push and re-planned); 0: every candidate for the whole horizon.
@@ -134,8 +126,8 @@ class DecisionConfig:
             raise MjBalanceError(f"decision horizon_s must be in (0, 10] s, got {self.horizon_s!r}")
         if isinstance(self.hypotheses, bool) or not isinstance(self.hypotheses, int) or self.hypotheses < 1:
             raise MjBalanceError(f"decision hypotheses must be a whole number >= 1, got {self.hypotheses!r}")
-        if self.size_points not in SIZE_POINTS or isinstance(self.size_points, bool):
-            raise MjBalanceError(f"decision size_points must be 1, 3 or 5, got {self.size_points!r}")
+        if self.size_points not in (1, 3) or isinstance(self.size_points, bool):
+            raise MjBalanceError(f"decision size_points must be 1 or 3, got {self.size_points!r}")
         if not (isinstance(self.learn_s, (int, float)) and 0 <= self.learn_s <= self.horizon_s):
             raise MjBalanceError(f"decision learn_s must be in [0, horizon_s] s, got {self.learn_s!r}")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 0:
@@ -274,7 +266,7 @@ def size_points(h: PushHypothesis, n: int) -> list[tuple[float, float]]:
     clipped at 0)."""
     if h.kind == "none" or n == 1 or h.size_std <= 0:
         return [(h.size, 1.0)]
-    return [(max(h.size + z * h.size_std, 0.0), w) for z, w in gauss_hermite(n)]
+    return [(max(h.size + z * h.size_std, 0.0), w) for z, w in GAUSS_HERMITE_3]
 
 
 class ScoreRule:
