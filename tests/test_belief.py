@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
+from mjbalance.constants import IMPULSE_DURATION_S
 from mjbalance.control.belief import (
     DetectorState,
     KindPrior,
@@ -132,7 +133,7 @@ def test_the_online_controllers_kind_prior_is_its_tables_largest_pushes(two_link
     prior = table.kind_prior(two_link)
     entries = [e for e in table.entries if e["foot"] == "pinned" and e["site"] == "head" and e.get("all_balanced")]
     largest = {k: max(e["size"] for e in entries if e["kind"] == k) for k in ("impulse", "constant")}
-    assert prior.impulse_force_max_n["head"] == pytest.approx(largest["impulse"] / 0.1)
+    assert prior.impulse_force_max_n["head"] == pytest.approx(largest["impulse"] / IMPULSE_DURATION_S)
     assert prior.constant_force_max_n["head"] == pytest.approx(largest["constant"])
     ctl = OnlineController(two_link, table, OnlineConfig(), EstimatorConfig())
     ctl.reset(2)

@@ -275,11 +275,11 @@ class OnlineController(EstimatingController):
 
         config = config or OnlineConfig()
         table = table if isinstance(table, PushTable) else cached_table(bm.name, table)
-        table.check_model(bm)  # a table for another model or foot is refused here
+        foot = table.check_model(bm)  # a table for another model or foot is refused here
         super().__init__(bm, estimator or EstimatorConfig(), seed=config.seed, compensate=False,
                          kind_prior=table.kind_prior(bm))  # fmt: skip
         self.table = table
-        self.foot = self.table.check_model(bm)
+        self.foot = foot
         self.online = config
         self._none = self.table.lookup(bm, "impulse", 0.0, 1, site="head" if "head" in bm.site_names else None,
                                        height_m=None if "head" in bm.site_names else bm.com_height_m)  # fmt: skip
