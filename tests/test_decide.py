@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mjbalance.control.belief import PushHypothesis
-from mjbalance.control.decide import DecisionConfig, belief_change, size_points
+from mjbalance.control.decide import SIZE_BRACKET_STD, DecisionConfig, FallThreshold, belief_change
 from mjbalance.control.estimator import EstimatorConfig
 from mjbalance.control.online import OnlineConfig, OnlineController
 from mjbalance.control.table import cached_table
@@ -23,7 +23,7 @@ from mjbalance.errors import MjBalanceError
 
 def test_config_round_trips_through_json():
     c = DecisionConfig(fall_weight=500.0, switch_penalty=1.5, replan_period_s=0.1, horizon_s=1.5, hypotheses=4,
-                       size_points=1, late_entries=False, learn_s=0.0, candidates=2, replan_change=0.1)  # fmt: skip
+                       size_tests=1, late_entries=False, learn_s=0.0, candidates=2, replan_change=0.1)  # fmt: skip
     assert DecisionConfig.from_json(json.loads(json.dumps(c.to_json()))) == c
     assert DecisionConfig.from_json(json.loads(json.dumps(DecisionConfig().to_json()))) == DecisionConfig()
     with pytest.raises(MjBalanceError, match="unknown decision settings: hold_s"):
@@ -37,7 +37,7 @@ def test_at_most_ten_settings():
 @pytest.mark.parametrize(
     "bad, message",
     [({"fall_weight": -1.0}, "fall_weight"), ({"replan_period_s": 0.0}, "replan_period_s"),
-     ({"size_points": 2}, "size_points"), ({"hypotheses": 0}, "hypotheses"), ({"learn_s": 5.0}, "learn_s"),
+     ({"size_tests": 0}, "size_tests"), ({"hypotheses": 0}, "hypotheses"), ({"learn_s": 5.0}, "learn_s"),
      ({"candidates": -1}, "candidates"), ({"replan_change": 1.5}, "replan_change")],
 )  # fmt: skip
 def test_bad_settings_are_refused(bad, message):
@@ -47,15 +47,44 @@ def test_bad_settings_are_refused(bad, message):
         OnlineConfig(policy="oracle")
 
 
-def test_size_points_are_the_gauss_hermite_rule():
-    h = PushHypothesis("constant", 1.0, "head", 30.0, 2.0, -1)
-    pts = size_points(h, 3)
-    sizes, weights = np.array(pts).T
-    assert np.isclose(weights.sum(), 1.0)
-    assert np.isclose(weights @ sizes, 30.0)  # the mean
-    assert np.isclose(weights @ (sizes - 30.0) ** 2, 4.0)  # the variance
-    assert np.isclose(weights @ (sizes - 30.0) ** 4, 3 * 2.0**4)  # a Gaussian's fourth moment
-    assert size_points(h, 1) == [(30.0, 1.0)]
+def _bisect(threshold: FallThreshold, falls_above: list[float]) -> None:
+    """Run the bisection with candidate i falling exactly at sizes above ``falls_above[i]``."""
+    while pairs := threshold.next_tests():
+        sizes = np.array([threshold.size[i, j] for i, j in pairs])
+        failed = np.array([s > falls_above[i] for (i, _), s in zip(pairs, sizes, strict=True)])
+        threshold.record(pairs, failed, sizes)  # the "cost" is the size tested, to see which is kept
+
+
+def test_fall_threshold_brackets_the_size_a_candidate_falls_from():
+    from scipy.stats import norm
+
+    h = PushHypothesis("constant", 1.0, "head", 5.0, 1.0, 1)
+    tests = 5
+    t = FallThreshold([h], 3, tests)
+    _bisect(t, [7.3, 100.0, 0.0])  # falls from 7.3; never; always
+    width = 2 * SIZE_BRACKET_STD * 1.0 / 2**tests
+    assert t.lo[0, 0] <= 7.3 < t.hi[0, 0] and np.isclose(t.hi[0, 0] - t.lo[0, 0], width)
+    p = t.fall_probability()[:, 0]
+    truncation = norm.sf(0.0, loc=5.0, scale=1.0)  # the size is > 0
+    assert norm.sf(t.hi[0, 0], 5.0, 1.0) / truncation <= p[0] <= norm.sf(t.lo[0, 0], 5.0, 1.0) / truncation
+    assert abs(p[0] - norm.sf(7.3, 5.0, 1.0)) < 0.01  # the bracket is narrow where the density is small
+    assert p[1] < norm.sf(5.0 + SIZE_BRACKET_STD - width, 5.0, 1.0) + 1e-12  # holds every size tested
+    assert p[2] > 1 - norm.sf(5.0 - SIZE_BRACKET_STD + width, 5.0, 1.0) - 1e-12  # holds none
+    cost = t.cost()[:, 0]
+    assert cost[0] == 5.0 and cost[1] == 5.0 and cost[2] == 0.0  # held nearest the mean; none held
+
+
+def test_fall_threshold_without_spread_is_the_mean_prediction():
+    none = PushHypothesis("none", 1.0, None, 0.0, 0.0, 0)
+    known = PushHypothesis("constant", 1.0, "head", 5.0, 0.0, 1)
+    for hyp in (none, known):
+        t = FallThreshold([hyp], 2, 4)
+        _bisect(t, [1.0, 10.0])
+        assert t.done == 1  # nothing to bisect
+        assert list(t.fall_probability()[:, 0]) == ([0.0, 0.0] if hyp is none else [1.0, 0.0])
+    t = FallThreshold([PushHypothesis("constant", 1.0, "head", 5.0, 1.0, 1)], 1, 1)
+    _bisect(t, [4.0])
+    assert t.done == 1 and t.fall_probability()[0, 0] == 1.0  # one test: a fall at the mean counts whole
 
 
 def _run(push: str | None, horizon_s: float, seed: int = 0):
@@ -118,8 +147,9 @@ def test_a_belief_that_has_not_moved_is_not_planned_again():
 
 def test_a_clear_impulse_gets_impulse_entries():
     """14 N.s at the head, which the zero-push entry alone does not hold (simulated here without noise): the rule
-    holds it with impulse entries toward +x from 0.05 s on. (An 8 N.s impulse the zero-push entry holds at a lower
-    cost, and the rule keeps it there.)"""
+    holds it, with impulse entries toward +x from 0.05 s until the impulse is seen to end (0.1 s and a period or
+    two). After that the push is over, and any entry that holds the recovery may follow. (An 8 N.s impulse the
+    zero-push entry holds at a lower cost, and the rule keeps it there.)"""
     bm = load_model("two_link", foot="pinned")
     zero = cached_table("two_link").lookup(bm, "impulse", 0.0, 1, site="head").gains
     fixed = LinearFeedback(gains=zero[None], desired_state=np.zeros((1, 4)))
@@ -128,8 +158,8 @@ def test_a_clear_impulse_gets_impulse_entries():
     assert alone.failed[0]
     r, decisions = _run("impulse:14@head", 0.5)
     assert not r.failed[0]
-    after = [d.entry for d in decisions if d.time_s >= 0.05]
-    assert after and all(e.kind == "impulse" and e.direction == 1 and e.site == "head" for e in after)
+    during = [d.entry for d in decisions if 0.05 <= d.time_s <= 0.11]
+    assert during and all(e.kind == "impulse" and e.direction == 1 and e.site == "head" for e in during)
 
 
 def test_a_clear_constant_push_gets_constant_entries_at_its_force():

@@ -1,47 +1,54 @@
 """One decision rule for the online controller: the candidate entry of least expected score over the push belief.
 
-At every re-plan the rule takes the belief's
-``hypotheses`` most probable push hypotheses (``control.belief.PushBelief``; weights renormalized over them) and,
-for each push hypothesis, ``size_points`` points of its size (1: the mean; 3: the Gauss-Hermite points mean and
-mean +- sqrt(3) std, weights 2/3, 1/6, 1/6, exact for the mean of a polynomial of degree 5 in a Gaussian size).
-Candidates are every kind of entry the table offers near those points:
+At every re-plan the rule takes the belief's ``hypotheses`` most probable push hypotheses
+(``control.belief.PushBelief``; weights renormalized over them). Candidates are every kind of entry the table offers
+near them:
 
 - the zero-push entry (the table's smallest impulse entry at the head), always;
-- per impulse point, the impulse entry at that size; per constant point, the constant entry and the late entry
-  (``synthesis.late``) nearest that force (a site without entries: the nearest site at the same ankle moment);
+- per push hypothesis, the entries of its kind at its mean size and at mean +- sqrt(3) std
+  (``ENTRY_OFFSETS_STD``): the impulse entry, or the constant entry and the late entry (``synthesis.late``) nearest
+  that force (a site without entries: the nearest site at the same ankle moment);
 - per push hypothesis, ``candidates`` balanced entries of its kind (and as many late entries for a constant push)
   spread evenly in size over the whole chain: the table's entries assume the push known from its first instant,
   and the one that answers a push met late, from a state it has already moved, may be made for another size (a
   stiffer one, or a late entry for a smaller force); the prediction, not the size, decides;
 - the entry in use (so that staying is always an option).
 
-Each (candidate, hypothesis point) pair is simulated from the belief's joint state over ``horizon_s`` on the
-filter's pinned model, all pairs in one ``mujoco.batch`` call (``control.predict.predict``, paired). Under a point,
-a candidate made for that point's push (same kind, site and direction; the zero-push entry for ``none``) runs the
-whole horizon; any other runs ``learn_s`` and is then replaced by the point's own entry (the table's entry of its
-kind at its size): the controller re-plans once the push is known, so committing now to the wrong push costs what
-it does in those first ``learn_s``, and waiting is worth what it is. That time is ``learn_s`` x (1 - W), W the
-weight of the point's push: the whole of it when nothing is known of the push, none once it is certain. For the
+Each candidate is simulated under each hypothesis from the belief's joint state over ``horizon_s`` on the filter's
+pinned model (``control.predict.predict``, paired, one ``mujoco.batch`` call per round). Under a hypothesis, a
+candidate made for its push (same kind, site and direction; the zero-push entry for ``none``) runs the whole
+horizon; any other runs ``learn_s`` and is then replaced by the hypothesis' own entry (the table's entry of its kind
+at the size predicted): the controller re-plans once the push is known, so committing now to the wrong push costs
+what it does in those first ``learn_s``, and waiting is worth what it is. That time is ``learn_s`` x (1 - W), W the
+weight of the hypothesis' push: the whole of it when nothing is known of the push, none once it is certain. For the
 entry in use it counts from when it was chosen: the switch its choice counted on is not put off at every re-plan
-(once that time is over, it answers for the whole horizon like any entry made for the push). The score of
-candidate c, w_j the weight of point j:
+(once that time is over, it answers for the whole horizon like any entry made for the push).
+
+A push's size is known only to its standard deviation, and near the limits of what the table holds, the candidates
+differ in how much more than the mean they can hold. So the rule predicts each pair first at the mean size, then
+bisects the size from which the candidate falls (``FallThreshold``, ``size_tests`` predictions in all), and takes
+P(fall) as the belief's probability that the push is larger. The score of candidate c, w_j the weight of
+hypothesis j:
 
     S_c = sum_j w_j [fall_weight F_cj + (1 - F_cj) (J_cj + N_cj)] + switch_penalty [c != in use]
 
-F_cj: 1 where the prediction falls; J_cj: the paper's cost over the horizon (from the point's rest state); N_cj:
-the encoder noise's expected cost at rest over the horizon of the entry running at the end (``control.noise.
-cost_rate`` at the rest under the point's force), ``fall_weight`` where that loop with the filter is not stable
-(it falls at rest). The least score is chosen; ties go to the first (the entry in use, then the zero-push entry).
-The switching penalty (cost units) also absorbs the spread of predicted costs that the estimate's own noise makes
-at rest (its jitter reaches 0.4 rad/s), which would otherwise switch among near-equal entries every re-plan.
+F_cj: P(fall) of c under j; J_cj: the paper's cost over the horizon (from the hypothesis' rest state), predicted
+nearest the mean size held; N_cj: the encoder noise's expected cost at rest over the horizon of the entry running at
+the end (``control.noise.cost_rate`` at the rest under the hypothesis' force), ``fall_weight`` where that loop with
+the filter is not stable (it falls at rest). The least score is chosen; ties go to the first (the entry in use, then
+the zero-push entry). The switching penalty (cost units) also absorbs the spread of predicted costs that the
+estimate's own noise makes at rest (its jitter reaches 0.4 rad/s), which would otherwise switch among near-equal
+entries every re-plan.
 
 How a hypothesis is predicted:
 
 - ``none``, and an impulse that is over: no push from now on; cost about upright's rest.
-- an impulse going on (a burst): the push goes on at the site filter's force until the point's total size is
-  delivered (the detector's integral so far counts), then stops. The belief sizes a young burst as the paper's
-  impulse at its force (0.1 s of it); the size points turn its ``size_std`` into a spread of remaining durations,
-  down to "it ends now". Whether a burst is an impulse at all the belief weighs by its force and its duration
+- an impulse going on (a burst): the push goes on at the site filter's force until the total size tested is
+  delivered, then stops. The belief sizes a young burst as the paper's impulse at its force (0.1 s of it), so what
+  it has delivered is that force since its onset, taken one period before the detector saw it (the force estimate
+  leaves the dead band a period late: the detector's integral misses that part, which the estimated state already
+  carries); an older burst's, the detector's integral. The bisection over its size is one over its remaining
+  duration, down to "it ends now". Whether a burst is an impulse at all the belief weighs by its force and its duration
   (``control.belief.KindPrior``). No special rule is needed.
 - a constant push: that force from now on; cost about its rest posture.
 
@@ -49,8 +56,10 @@ When to re-plan: on the clock of ``replan_period_s``, a re-plan is made only whe
 one by at least ``replan_change`` (``belief_change``: the probability that changed hypothesis, plus that of the
 hypotheses whose size moved by more than its standard deviation). A decision is a function of the belief, so a
 belief that has not moved gives the same decision; the predictions are spent where something was learned (the push's
-onset, its end, its size settling), not at rest. The first step always plans, and a decision whose score counted on
-switching after ``learn_s`` under some point is planned again then (the switch its score assumed is considered).
+onset, its end, its size settling), not at rest. The first step always plans; a decision whose score counted on
+switching after ``learn_s`` under some hypothesis is planned again then (the switch its score assumed is considered),
+and any other when its prediction's horizon ends (the state it was planned from has moved on: a recovery that came to
+rest may call for the zero-push entry's quieter loop).
 
 There are no phases, timers or holds: what the controller believed before enters only through the switching
 penalty. Trajectory entries are not candidates yet: they track a push known from its onset.
@@ -64,7 +73,9 @@ from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from scipy.special import ndtr
 
+from mjbalance.constants import IMPULSE_DURATION_S
 from mjbalance.control.belief import PushBelief, PushHypothesis
 from mjbalance.control.noise import RestNoiseCost
 from mjbalance.control.predict import Candidate, Hypothesis, predict
@@ -80,8 +91,10 @@ if TYPE_CHECKING:
 POLICIES = ("rules", "score")
 """The online controller's policies: today's rules (``control.online``) or this module's expected score."""
 
-GAUSS_HERMITE_3 = ((0.0, 2.0 / 3.0), (-math.sqrt(3.0), 1.0 / 6.0), (math.sqrt(3.0), 1.0 / 6.0))
-"""(offset in standard deviations, weight) of the 3-point Gauss-Hermite rule for a Gaussian."""
+ENTRY_OFFSETS_STD = (0.0, -math.sqrt(3.0), math.sqrt(3.0))
+"""A hypothesis' candidates include the table's entries at its mean size and these many std from it."""
+SIZE_BRACKET_STD = 3.0
+"""A candidate's fall threshold is sought within a hypothesis' mean size +- this many std (P(size outside) 0.003)."""
 
 
 @dataclass(frozen=True)
@@ -89,27 +102,29 @@ class DecisionConfig:
     """The decision rule's settings (at most 10; every JSON output that used them records them).
 
     Attributes:
-        fall_weight: score of a predicted fall (cost units; a recovery predicted over 1 s costs 0.1-100).
+        fall_weight: score of a predicted fall (cost units; a recovery predicted over the 2 s horizon costs 0.1-700,
+            the most on four_link near its constant frontier, so a fall must weigh far more).
         switch_penalty: score added to every candidate but the entry in use (cost units).
         replan_period_s: time between re-plans (s); a multiple of the control period.
         horizon_s: prediction horizon of each candidate under each hypothesis (s).
         hypotheses: how many of the belief's most probable hypotheses are weighed (renormalized).
-        size_points: points of each push hypothesis' size: 1 (its mean) or 3 (Gauss-Hermite, +-sqrt(3) std).
+        size_tests: predictions per candidate and push hypothesis: at its mean size, then bisecting the size from
+            which the candidate falls (``FallThreshold``); 1: the mean alone (a fall there counts whole).
         late_entries: constant hypotheses also get the table's late entries as candidates (where it has them).
-        learn_s: under each hypothesis point a candidate runs this long (s), then that point's own entry (the
+        learn_s: under each hypothesis a candidate runs this long (s), then that hypothesis' own entry (the
             controller will have learned the push and re-planned); 0: every candidate for the whole horizon.
         candidates: per push hypothesis, how many of the table's entries of its kind are weighed beside those at
-            its size points (spread evenly in size over the chain; as many late entries for a constant push).
+            its sizes (spread evenly in size over the chain; as many late entries for a constant push).
         replan_change: the belief change (``belief_change``, in [0, 1]) since the last re-plan that calls for a new
             one; 0: re-plan on every tick of the clock.
     """
 
-    fall_weight: float = 1000.0
+    fall_weight: float = 10000.0
     switch_penalty: float = 5.0
     replan_period_s: float = 0.01
     horizon_s: float = 2.0
     hypotheses: int = 3
-    size_points: int = 3
+    size_tests: int = 4
     late_entries: bool = True
     learn_s: float = 0.1
     candidates: int = 6
@@ -126,8 +141,8 @@ class DecisionConfig:
             raise MjBalanceError(f"decision horizon_s must be in (0, 10] s, got {self.horizon_s!r}")
         if isinstance(self.hypotheses, bool) or not isinstance(self.hypotheses, int) or self.hypotheses < 1:
             raise MjBalanceError(f"decision hypotheses must be a whole number >= 1, got {self.hypotheses!r}")
-        if self.size_points not in (1, 3) or isinstance(self.size_points, bool):
-            raise MjBalanceError(f"decision size_points must be 1 or 3, got {self.size_points!r}")
+        if isinstance(self.size_tests, bool) or not isinstance(self.size_tests, int) or not 1 <= self.size_tests <= 8:
+            raise MjBalanceError(f"decision size_tests must be a whole number in [1, 8], got {self.size_tests!r}")
         if not (isinstance(self.learn_s, (int, float)) and 0 <= self.learn_s <= self.horizon_s):
             raise MjBalanceError(f"decision learn_s must be in [0, horizon_s] s, got {self.learn_s!r}")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 0:
@@ -210,16 +225,17 @@ class Entry:
 
 @dataclass(frozen=True)
 class Decision:
-    """One re-plan's outcome: when, the entry chosen, its score and P(fall), how many candidates and points, and when
-    it must be planned again at the latest (``replan_by_s``: where its score counted on a switch after ``learn_s``
-    under some point, so that switch is then considered, whether or not the belief has moved; None otherwise)."""
+    """One re-plan's outcome: when, the entry chosen, its score and P(fall), how many candidates and predictions,
+    and when it must be planned again at the latest, whether or not the belief has moved (``replan_by_s``: where its
+    score counted on a switch after ``learn_s`` under some hypothesis, then, so that switch is considered; otherwise
+    when its prediction's horizon ends, beyond which its score says nothing)."""
 
     time_s: float
     entry: Entry
     score: float
     fall_probability: float
     candidates: int
-    points: int
+    predictions: int
     replan_by_s: float | None = None
 
     def summary(self) -> dict[str, Any]:
@@ -261,12 +277,83 @@ def belief_change(before: PushBelief, after: PushBelief) -> float:
     return min(tv + moved, 1.0)
 
 
-def size_points(h: PushHypothesis, n: int) -> list[tuple[float, float]]:
-    """(size, weight) points of a hypothesis' size: its mean alone, or the 3-point Gauss-Hermite rule (sizes
-    clipped at 0)."""
-    if h.kind == "none" or n == 1 or h.size_std <= 0:
-        return [(h.size, 1.0)]
-    return [(max(h.size + z * h.size_std, 0.0), w) for z, w in GAUSS_HERMITE_3]
+def entry_sizes(h: PushHypothesis) -> list[float]:
+    """The sizes whose table entries are a hypothesis' candidates: its mean and mean +- ``ENTRY_OFFSETS_STD`` std
+    (clipped at 0); the mean alone where it has no spread."""
+    if h.kind == "none" or h.size_std <= 0:
+        return [h.size]
+    return [max(h.size + z * h.size_std, 0.0) for z in ENTRY_OFFSETS_STD]
+
+
+def _sized(h: PushHypothesis) -> bool:
+    """Whether a hypothesis' prediction depends on its size: a constant push, or an impulse going on, with spread."""
+    going_on = h.kind == "constant" or (h.kind == "impulse" and h.ended_s is None)
+    return going_on and h.site is not None and h.size_std > 0 and h.size > 0
+
+
+class FallThreshold:
+    """Per candidate and hypothesis, the push size from which the candidate's prediction falls, found by bisection,
+    and the probability of a fall it gives under the hypothesis' Gaussian size (truncated at 0).
+
+    Every pair is first predicted at the hypothesis' mean size. Where the prediction depends on the size
+    (``_sized``), each candidate then has ``tests - 1`` more, each at the midpoint of its bracket [largest size
+    held, smallest size lost], which starts as mean +- ``SIZE_BRACKET_STD`` std. The threshold s* is the final
+    bracket's midpoint and P(fall) = P(size > s* | size > 0). Elsewhere (or with ``tests`` = 1) P(fall) is 1 where
+    the mean falls, 0 where it holds. The bisection assumes that a candidate that holds a push holds every smaller
+    one of the same kind; the fall probability then varies with the candidate's margin, not only with which of a few
+    fixed sizes it holds. The cost is the prediction's nearest the mean size among those held (0 where none is)."""
+
+    def __init__(self, hyps: list[PushHypothesis], n_cands: int, tests: int) -> None:
+        self.mean = np.array([h.size for h in hyps], float)
+        self.std = np.array([h.size_std for h in hyps], float)
+        self.sized = np.array([_sized(h) for h in hyps], bool) & (tests > 1)
+        shape = (n_cands, len(hyps))
+        self.lo = np.tile(np.maximum(self.mean - SIZE_BRACKET_STD * self.std, 0.0), (n_cands, 1))
+        self.hi = np.tile(self.mean + SIZE_BRACKET_STD * self.std, (n_cands, 1))
+        self.size = np.tile(self.mean, (n_cands, 1))
+        """The size each pair is predicted at next."""
+        self.fell_at_mean = np.zeros(shape, bool)
+        self._cost = np.zeros(shape)
+        self._cost_gap = np.full(shape, np.inf)
+        self.tests, self.done = tests, 0
+
+    def next_tests(self) -> list[tuple[int, int]]:
+        """The (candidate, hypothesis) pairs to predict next, at ``size``; empty when done."""
+        n_c, n_h = self.size.shape
+        if self.done == 0:
+            return [(i, j) for i in range(n_c) for j in range(n_h)]
+        if self.done >= self.tests:
+            return []
+        return [(i, j) for i in range(n_c) for j in range(n_h) if self.sized[j]]
+
+    def record(self, pairs: list[tuple[int, int]], failed: np.ndarray, cost: np.ndarray) -> None:
+        """The predictions of ``pairs`` at ``size``: narrow each bracket and move ``size`` to its midpoint."""
+        for (i, j), fell, c in zip(pairs, failed, cost, strict=True):
+            s = self.size[i, j]
+            if self.done == 0:
+                self.fell_at_mean[i, j] = fell
+            if fell:
+                self.hi[i, j] = min(self.hi[i, j], s)
+            else:
+                self.lo[i, j] = max(self.lo[i, j], s)
+                gap = abs(s - self.mean[j])
+                if gap < self._cost_gap[i, j]:
+                    self._cost[i, j], self._cost_gap[i, j] = c, gap
+        self.done += 1
+        self.size = 0.5 * (self.lo + self.hi)
+
+    def fall_probability(self) -> np.ndarray:
+        """P(fall) per candidate and hypothesis (n_cands, hypotheses)."""
+        out = self.fell_at_mean.astype(float)
+        j = np.flatnonzero(self.sized)
+        if j.size:
+            z = (0.5 * (self.lo[:, j] + self.hi[:, j]) - self.mean[j]) / self.std[j]
+            out[:, j] = ndtr(-z) / ndtr(self.mean[j] / self.std[j])
+        return np.clip(out, 0.0, 1.0)
+
+    def cost(self) -> np.ndarray:
+        """The paper's cost per candidate and hypothesis, predicted nearest the mean size held (0: none held)."""
+        return self._cost
 
 
 class ScoreRule:
@@ -315,82 +402,91 @@ class ScoreRule:
         total = sum(h.weight for h in hyps)
         if not total > 0:
             raise MjBalanceError("the belief's most probable hypotheses have no weight")
-        points: list[tuple[float, PushHypothesis, float]] = []
+        weights = np.array([h.weight / total for h in hyps])
         cands: list[Entry] = [] if in_use is None else [in_use]
         cands.append(self.zero)
         for h in hyps:
-            for size, w in size_points(h, cfg.size_points):
-                points.append((h.weight / total * w, h, size))
+            for size in entry_sizes(h):
                 cands.extend(self._entries(h, size))
             cands.extend(self._spread_entries(h))
         unique: list[Entry] = []
         for c in cands:
             if not any(c.same(u) for u in unique):
                 unique.append(c)
-        weights = np.array([w for w, _, _ in points])
-        # per point: the push, and the entry that replaces a candidate made for another push after learn_s
-        pushes = [self._push_of(h, size, belief) for _, h, size in points]
-        owns = [self._own(h, size) for _, h, size in points]
-        # a candidate made for a point's push (same kind, site and direction) is kept under it; others switch
-        keeps = np.array([[_answers(c, h) for _, h, _ in points] for c in unique])
-        learn = self._learning_times(
-            hyps, points, total, len(unique), in_use is not None, belief.time_s, in_use_since_s
-        )
+        n_c = len(unique)
+        # a candidate made for a hypothesis' push (same kind, site and direction) is kept under it; others switch
+        keeps = np.array([[_answers(c, h) for h in hyps] for c in unique])
+        learn = self._learning_times(hyps, total, n_c, in_use is not None, belief.time_s, in_use_since_s)
         keeps |= learn <= 1e-9  # nothing left to learn: the candidate answers for the whole horizon
-        pairs = [(i, j) for i in range(len(unique)) for j in range(len(points))]
-        run = [Hypothesis(pushes[j].push, pushes[j].rest_state, None if keeps[i, j] else float(learn[i, j]),
-                          None if keeps[i, j] else Candidate(owns[j].gains, owns[j].desired_state))
-               for i, j in pairs]  # fmt: skip
-        p = predict(self.view.predict_model, [Candidate(unique[i].gains, unique[i].desired_state) for i, _ in pairs],
-                    run, belief.q, belief.qd, cfg.horizon_s, self.view.prediction_guard, pairs=True)  # fmt: skip
-        shape = (len(unique), len(points))
-        fell = p.failed[:, 0].reshape(shape).astype(float)
-        cost = np.where(fell > 0, 0.0, p.cost[:, 0].reshape(shape))
-        noise = np.array([[self._noise_cost(unique[i] if keeps[i, j] else owns[j], points[j][1])
-                           for j in range(shape[1])] for i in range(shape[0])])  # fmt: skip
-        score = (fell * cfg.fall_weight + (1 - fell) * (cost + noise)) @ weights
+        threshold = FallThreshold(hyps, n_c, cfg.size_tests)
+        predictions = 0
+        while (pairs := threshold.next_tests()):
+            run = []
+            for i, j in pairs:
+                h, size = hyps[j], float(threshold.size[i, j])
+                hyp, own = self._push_of(h, size, belief), self._own(h, size)
+                run.append(Hypothesis(hyp.push, hyp.rest_state, None if keeps[i, j] else float(learn[i, j]),
+                                      None if keeps[i, j] else Candidate(own.gains, own.desired_state)))  # fmt: skip
+            tried = [Candidate(unique[i].gains, unique[i].desired_state) for i, _ in pairs]
+            p = predict(self.view.predict_model, tried, run, belief.q, belief.qd, cfg.horizon_s,
+                        self.view.prediction_guard, pairs=True)  # fmt: skip
+            threshold.record(pairs, p.failed[:, 0], p.cost[:, 0])
+            predictions += len(pairs)
+        fall = threshold.fall_probability()
+        cost = threshold.cost()
+        noise = np.array([[self._noise_cost(unique[i] if keeps[i, j] else self._own(h, h.size), h)
+                           for j, h in enumerate(hyps)] for i in range(n_c)])  # fmt: skip
+        score = (fall * cfg.fall_weight + (1 - fall) * (cost + noise)) @ weights
         switch = np.array([0.0 if c.same(in_use) else cfg.switch_penalty for c in unique])
         score = score + switch
         best = int(np.argmin(score))
-        due = (
-            belief.time_s + float(np.max(np.where(keeps[best], 0.0, learn[best]))) if not np.all(keeps[best]) else None
-        )
-        return Decision(belief.time_s, unique[best], float(score[best]), float(fell[best] @ weights),
-                        len(unique), len(points), due)  # fmt: skip
+        # planned again when the switch its score counted on is due, or at the latest when its prediction ends
+        due = belief.time_s + (cfg.horizon_s if np.all(keeps[best]) else float(np.max(np.where(keeps[best], 0.0,
+                                                                                                learn[best]))))
+        return Decision(belief.time_s, unique[best], float(score[best]), float(fall[best] @ weights),
+                        n_c, predictions, due)  # fmt: skip
 
-    def _learning_times(self, hyps: list[PushHypothesis], points: list, total: float, n_cands: int, first_in_use: bool,
+    def _learning_times(self, hyps: list[PushHypothesis], total: float, n_cands: int, first_in_use: bool,
                         time_s: float, in_use_since_s: float | None) -> np.ndarray:  # fmt: skip
-        """Per candidate and point (n_cands, points): how long until the controller knows the point's push and
-        switches to its own entry: ``learn_s`` x (1 - W), W the weight of the point's push (its kind, site and
+        """Per candidate and hypothesis (n_cands, hypotheses): how long until the controller knows the hypothesis'
+        push and switches to its own entry: ``learn_s`` x (1 - W), W the weight of its push (its kind, site and
         direction, ``_label``): the whole ``learn_s`` when nothing is known of it, none once it is certain. For the
         entry in use (first where ``first_in_use``) at most what is left of ``learn_s`` since it was chosen: the
         switch its choice counted on is not put off again at each re-plan."""
         cfg = self.config
         if cfg.learn_s <= 0:
-            return np.full((n_cands, len(points)), cfg.horizon_s)
+            return np.full((n_cands, len(hyps)), cfg.horizon_s)
         known: dict[tuple, float] = {}
         for h in hyps:
             known[_label(h)] = known.get(_label(h), 0.0) + h.weight / total
-        per_point = np.array([cfg.learn_s * max(1.0 - known[_label(h)], 0.0) for _, h, _ in points])
-        out = np.tile(per_point, (n_cands, 1))
+        per_hyp = np.array([cfg.learn_s * max(1.0 - known[_label(h)], 0.0) for h in hyps])
+        out = np.tile(per_hyp, (n_cands, 1))
         if first_in_use and in_use_since_s is not None:
             out[0] = np.minimum(out[0], max(cfg.learn_s - (time_s - in_use_since_s), 0.0))
         return out
 
     def _own(self, h: PushHypothesis, size: float) -> Entry:
-        """The entry a hypothesis point calls for once known: the table's entry of its kind at its size (the
-        constant entry for a constant push), the zero-push entry for ``none``."""
-        es = self._entries(h, size)
-        return es[0] if es else self.zero
+        """The entry a hypothesis calls for once its push is known to be of ``size``: the table's entry of its kind
+        at that size (the constant entry for a constant push), the zero-push entry for ``none``."""
+        if h.kind == "none" or h.site is None or size <= 0:
+            return self.zero
+        gains, xd = self.view.lookup(h.kind, size, h.direction, h.site)
+        if h.kind == "impulse":
+            xd = self.view.upright_target(gains)
+        return Entry(h.kind, size, h.site, h.direction, gains, xd)
 
     def _push_of(self, h: PushHypothesis, size: float, belief: PushBelief) -> Hypothesis:
-        """A hypothesis point as the push the prediction applies from now on, and the state it should rest at."""
+        """A hypothesis at ``size`` as the push the prediction applies from now on, and the state it should rest at."""
         if h.kind == "constant" and h.site is not None:
             push = Push("constant", size, h.direction, h.site) if size > 0 else None
             return Hypothesis(push, self.view.rest_state(h.direction * size, h.site))
         if h.kind == "impulse" and h.ended_s is None and h.site is not None:  # going on: the rest of it
-            delivered = h.direction * belief.detector.burst_impulse_ns
             force = next((abs(s.force_n) for s in belief.sites if s.site == h.site), 0.0)
+            age = belief.time_s - belief.detector.burst_start_s + _period()  # it began a period before it was seen
+            if age < IMPULSE_DURATION_S:  # the belief's young burst: the paper's impulse at this force, from onset
+                delivered = force * age
+            else:  # the belief's older burst: the detector's integral and the rest
+                delivered = h.direction * belief.detector.burst_impulse_ns
             remaining = size - delivered
             if force > 0 and remaining > force * _period():
                 duration = min(remaining / force, self.config.horizon_s)
@@ -399,15 +495,11 @@ class ScoreRule:
         return Hypothesis(None, self._upright_rest)
 
     def _entries(self, h: PushHypothesis, size: float) -> list[Entry]:
-        """The table's entries near a hypothesis point: impulse entry for an impulse, constant and late entry for
-        a constant push (none for ``none``)."""
+        """The table's entries at a hypothesis' ``size``: the impulse entry for an impulse, the constant and late
+        entry for a constant push (none for ``none``)."""
         if h.kind == "none" or h.site is None or size <= 0:
             return []
-        out = []
-        gains, xd = self.view.lookup(h.kind, size, h.direction, h.site)
-        if h.kind == "impulse":
-            xd = self.view.upright_target(gains)
-        out.append(Entry(h.kind, size, h.site, h.direction, gains, xd))
+        out = [self._own(h, size)]
         if h.kind == "constant" and self.config.late_entries:
             late = self._late(size, h.direction, h.site)
             if late is not None:
