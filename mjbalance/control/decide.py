@@ -420,7 +420,7 @@ class ScoreRule:
         keeps |= learn <= 1e-9  # nothing left to learn: the candidate answers for the whole horizon
         threshold = FallThreshold(hyps, n_c, cfg.size_tests)
         predictions = 0
-        while (pairs := threshold.next_tests()):
+        while pairs := threshold.next_tests():
             run = []
             for i, j in pairs:
                 h, size = hyps[j], float(threshold.size[i, j])
@@ -441,8 +441,9 @@ class ScoreRule:
         score = score + switch
         best = int(np.argmin(score))
         # planned again when the switch its score counted on is due, or at the latest when its prediction ends
-        due = belief.time_s + (cfg.horizon_s if np.all(keeps[best]) else float(np.max(np.where(keeps[best], 0.0,
-                                                                                                learn[best]))))
+        due = belief.time_s + (
+            cfg.horizon_s if np.all(keeps[best]) else float(np.max(np.where(keeps[best], 0.0, learn[best])))
+        )
         return Decision(belief.time_s, unique[best], float(score[best]), float(fall[best] @ weights),
                         n_c, predictions, due)  # fmt: skip
 
