@@ -269,3 +269,39 @@ def test_rest_noise_cost_is_the_cost_rate_solved_once_per_key(monkeypatch):
 
     ctl = OnlineController(bm, table, OnlineConfig(policy="score"), est)
     assert ctl.rule is not None and ctl.rule.view.noise_costs is ctl.noise_costs
+
+
+def test_a_young_burst_is_predicted_to_deliver_the_rest_of_the_papers_impulse():
+    """A burst seen 0.03 s ago at 150 N, which the belief sizes as the paper's impulse (150 N x 0.1 s): it began a
+    period before it was seen, so the prediction applies 150 N for the 0.1 s less those 0.04 s, whatever the
+    detector's integral since detection says. An older burst's rest is its size less the detector's integral."""
+    from types import SimpleNamespace
+
+    from mjbalance import constants as C
+
+    bm = load_model("two_link", foot="pinned")
+    rule = OnlineController(bm, cached_table("two_link"), OnlineConfig(seed=0, policy="score")).rule
+    assert rule is not None
+    force, seen = 150.0, 0.03
+    h = PushHypothesis("impulse", 1.0, "head", force * C.IMPULSE_DURATION_S, 1.0, 1, onset_s=0.05)
+    sites = (SimpleNamespace(site="head", force_n=force),)
+    young = SimpleNamespace(time_s=0.05 + seen, sites=sites,
+                            detector=SimpleNamespace(burst_start_s=0.05, burst_impulse_ns=2.0))  # fmt: skip
+    push = rule._push_of(h, h.size, young).push
+    assert push is not None and push.force_n == pytest.approx(force)
+    assert push.duration_s == pytest.approx(C.IMPULSE_DURATION_S - seen - C.CONTROL_PERIOD_S)
+    old = SimpleNamespace(time_s=0.25, sites=sites, detector=SimpleNamespace(burst_start_s=0.05, burst_impulse_ns=20.0))
+    push = rule._push_of(PushHypothesis("impulse", 1.0, "head", 26.0, 1.0, 1, onset_s=0.05), 26.0, old).push
+    assert push is not None and push.duration_s * push.force_n == pytest.approx(26.0 - 20.0)
+
+
+def test_a_decision_is_planned_again_when_its_horizon_ends():
+    """At rest, once the switch the first decision counted on (under the prior's small constant-push weight) is
+    past, the zero-push entry answers for the whole horizon: that decision is due again when its prediction ends,
+    and the rule plans then, though the belief has not moved."""
+    r, decisions = _run(None, 2.3)
+    assert not r.failed[0]
+    horizon = DecisionConfig().horizon_s
+    whole = [d for d in decisions if d.replan_by_s == pytest.approx(d.time_s + horizon)]
+    assert whole, [(d.time_s, d.replan_by_s) for d in decisions]
+    assert any(d.time_s == pytest.approx(whole[0].time_s + horizon) for d in decisions)
