@@ -7,9 +7,9 @@ Then one finite-difference gradient is timed twice on the same gains: as ONE bat
 (finite differences one simulation at a time). Their ratio is the speed-up; the entry's time without batching is
 estimated as the gradient share of its time multiplied by it.
 
-``exact_vs_slsqp``: one four_link entry (the same impulse, pinned foot) made by both optimizers in the same run, from
-LQR alone: wall and CPU seconds of each (the exact one's NLP build apart, since a chain builds it once), MuJoCo's
-cost and the verdict of each.
+``exact_vs_slsqp``: one four_link entry (the same impulse, pinned foot) made by the three optimizers in the same run,
+from LQR alone: wall and CPU seconds of each (the exact one's NLP build apart, since a chain builds it once; the
+shooting one's build, about a second, included), MuJoCo's cost and the verdict of each.
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ def _entry(r: OptimizeResult, seconds: float, cpu: float) -> dict:
 
 def bench_exact_vs_slsqp(model: str = "four_link", foot: str = "pinned", nthread: int = 2,
                          horizon_s: float | None = None) -> dict:  # fmt: skip
-    """One entry of ``model`` by the SLSQP optimizer and by the exact one (LQR start), timed in one run."""
-    from mjbalance.synthesis.exact import ExactConfig, ExactNlp, optimize_exact
+    """One entry of ``model`` by the SLSQP optimizer, the exact one and the shooting one (LQR start), in one run."""
+    from mjbalance.synthesis.exact import ExactConfig, ExactNlp, ShootingConfig, optimize_exact
 
     bm = load_model(model, foot=foot)
     push = Push("impulse", BENCH_IMPULSE, 1, "head")
@@ -64,8 +64,14 @@ def bench_exact_vs_slsqp(model: str = "four_link", foot: str = "pinned", nthread
     new = optimize_exact(bm, push, config=xcfg, exact=exact)
     row = _entry(new, time.perf_counter() - t, time.process_time() - c)
     row.update(build_s=round(build_s, 2), build_cpu_s=round(build_cpu, 2), optimized=new.optimized)
+    t, c = time.perf_counter(), time.process_time()
+    shot = optimize_exact(bm, push, config=replace(cfg, optimizer="shooting"), shooting=ShootingConfig(starts=("lqr",)))
+    shooting = _entry(shot, time.perf_counter() - t, time.process_time() - c)
+    shooting["optimized"] = shot.optimized
     return {"model": model, "foot": foot, "push": push.text(), "horizon_s": cfg.horizon_s, "slsqp": slsqp,
-            "exact": row, "exact_to_slsqp_seconds": round(row["seconds"] / max(slsqp["seconds"], 1e-9), 3)}  # fmt: skip
+            "exact": row, "shooting": shooting,
+            "exact_to_slsqp_seconds": round(row["seconds"] / max(slsqp["seconds"], 1e-9), 3),
+            "shooting_to_slsqp_seconds": round(shooting["seconds"] / max(slsqp["seconds"], 1e-9), 3)}  # fmt: skip
 
 
 def bench_optimize(foot: str = "contact", nthread: int = 2, models: tuple[str, ...] = C.MODEL_NAMES,

@@ -79,8 +79,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         x = result["optimize"]["exact_vs_slsqp"]
         text += (
             f"\n{x['model']} {x['foot']} {x['push']} entry: exact {x['exact']['seconds']} s (build "
-            f"{x['exact']['build_s']} s, cost {x['exact']['cost']:.4g}), slsqp {x['slsqp']['seconds']} s "
-            f"(cost {x['slsqp']['cost']:.4g})"
+            f"{x['exact']['build_s']} s, cost {x['exact']['cost']:.4g}), shooting {x['shooting']['seconds']} s "
+            f"(cost {x['shooting']['cost']:.4g}), slsqp {x['slsqp']['seconds']} s (cost {x['slsqp']['cost']:.4g})"
         )
     if args.online:
         from mjbalance.bench.online import bench_control_step, bench_online

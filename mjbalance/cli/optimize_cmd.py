@@ -61,8 +61,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--optimizer",
         default=None,
-        help="slsqp (default: finite differences of the simulated cost) or exact (IPOPT on the closed loop's exact "
-        "derivatives, from the LQR, the previous entry and the bound's recovery)",
+        help="slsqp (default: finite differences of the simulated cost), exact (IPOPT on the closed loop's exact "
+        "derivatives, from the LQR, the previous entry and the bound's recovery) or shooting (SLSQP on the exact "
+        "gradient of the rolled-out closed loop, same starts)",
     )
     p.add_argument(
         "--recheck",

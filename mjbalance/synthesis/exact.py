@@ -42,10 +42,11 @@ from mjbalance.core.models import BalanceModel
 from mjbalance.core.pushes import Push
 from mjbalance.core.sim import check_gains
 from mjbalance.errors import MjBalanceError
-from mjbalance.synthesis.exact_config import STARTS, ExactConfig
+from mjbalance.synthesis.exact_config import STARTS, ExactConfig, ShootingConfig
 from mjbalance.synthesis.exact_nlp import ExactNlp, closed_loop_objective, solve_continued
 from mjbalance.synthesis.fit import bound_fit
 from mjbalance.synthesis.optimize import OptimizeConfig, OptimizeResult, evaluate_gains, push_cases, verify_gains
+from mjbalance.synthesis.shooting import build_problem, solve_shooting
 
 
 @dataclass
@@ -55,9 +56,10 @@ class ExactResult(OptimizeResult):
 
     optimized: bool = True
     starts: dict[str, dict[str, Any]] = field(default_factory=dict)
+    optimizer: str = "exact"
 
     def record(self) -> dict:
-        return {**super().record(), "optimizer": "exact", "optimized": self.optimized, "starts": self.starts}
+        return {**super().record(), "optimizer": self.optimizer, "optimized": self.optimized, "starts": self.starts}
 
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
@@ -82,23 +84,29 @@ def optimize_exact(
     exact: ExactConfig | None = None,
     extra_penalty: Any = None,
     extra_starts: dict[str, np.ndarray] | None = None,
+    shooting: ShootingConfig | None = None,
 ) -> ExactResult:
-    """Optimize K for ``push`` over its five cases by IPOPT on the exact closed-loop NLP (module docstring), from
-    every start of ``exact.starts`` that exists (``previous``: ``start_gains``) and ``extra_starts``; each solution
-    verified in MuJoCo. ``extra_penalty`` enters the verification and the cost, not the NLP."""
+    """Optimize K for ``push`` over its five cases with exact derivatives, from every start that exists
+    (``previous``: ``start_gains``) and ``extra_starts``; each solution verified in MuJoCo. ``config.optimizer``
+    picks the solver: ``exact``, IPOPT on the multiple-shooting NLP (module docstring, ``exact``'s settings), or
+    ``shooting``, SLSQP on the single-shooting problem (``synthesis.shooting``, ``shooting``'s settings).
+    ``extra_penalty`` enters the verification and the cost, not the NLP."""
     t_start = time.perf_counter()
     config = config or OptimizeConfig()
     exact = exact or ExactConfig()
+    shooting = shooting or ShootingConfig()
+    use_shooting = config.optimizer == "shooting"
+    start_names = shooting.starts if use_shooting else exact.starts
     n = bm.n_joints
     cases = push_cases(bm, push)
     k_lqr = solve_lqr(bm).gains
     starts: dict[str, np.ndarray] = {}
     notes: dict[str, dict[str, Any]] = {}
-    if "lqr" in exact.starts:
+    if "lqr" in start_names:
         starts["lqr"] = k_lqr
-    if "previous" in exact.starts and start_gains is not None:
+    if "previous" in start_names and start_gains is not None:
         starts["previous"] = check_gains(np.asarray(start_gains, float), n)
-    if "bound_fit" in exact.starts:
+    if "bound_fit" in start_names:
         fit = bound_fit(bm, push, cases.desired_state)
         if fit is not None:
             starts["bound_fit"] = fit.gains
@@ -110,12 +118,13 @@ def optimize_exact(
     for name, k in (extra_starts or {}).items():
         starts[name] = check_gains(np.asarray(k, float), n)
     if not starts:
-        raise MjBalanceError(f"no start for the exact optimizer (starts {list(exact.starts)})")
+        raise MjBalanceError(f"no start for the {config.optimizer} optimizer (starts {list(start_names)})")
     radius_of = radius_function(bm, push, cases.desired_state) if config.max_radius > 0 else None
     solutions: dict[str, np.ndarray] = {}
+    problem = build_problem(bm, push, config, shooting) if use_shooting else None
     for name, k0 in starts.items():
         try:
-            run = solve_continued(bm, push, k0, config, exact)
+            run = solve_shooting(problem, k0, shooting) if problem else solve_continued(bm, push, k0, config, exact)
         except RuntimeError as e:  # CasADi raises when a function evaluation fails outright
             notes.setdefault(name, {})["status"] = f"error: {str(e).splitlines()[0][:200]}"
             continue
@@ -170,8 +179,9 @@ def optimize_exact(
         closed_loop_radius=radius,
         optimized=kind_ == "solution",
         starts=notes,
+        optimizer="shooting" if use_shooting else "exact",
     )
 
 
-__all__ = ["STARTS", "ExactConfig", "ExactNlp", "ExactResult", "closed_loop_objective", "optimize_exact",
-           "solve_continued"]  # fmt: skip
+__all__ = ["STARTS", "ExactConfig", "ExactNlp", "ExactResult", "ShootingConfig", "closed_loop_objective",
+           "optimize_exact", "solve_continued"]  # fmt: skip

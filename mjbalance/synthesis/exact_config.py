@@ -73,3 +73,49 @@ class ExactConfig:
         d["starts"] = list(self.starts)
         d["ipopt_options"] = [list(o) for o in self.ipopt_options]
         return d
+
+
+@dataclass(frozen=True)
+class ShootingConfig:
+    """The single-shooting optimizer's settings (``synthesis.shooting``; cost, cases and verification are
+    ``OptimizeConfig``'s).
+
+    Attributes:
+        sharpness: m of the smooth saturation, as ``ExactConfig.sharpness``.
+        range_margin_rad: how far inside every joint range the rolled-out states stay.
+        rest_speed_rad_s: at the horizon, the RMS joint speed of every case at most this.
+        nlp_radius: the closed loop's spectral radius at rest at most this (below the verification's ``max_radius``).
+        gain_bound: bound on every scaled gain |K_ij / S_ij|.
+        starts: the starts SLSQP runs from (``STARTS``); a start that does not exist for an entry is skipped.
+        max_iter, ftol: SLSQP's iteration limit and tolerance (on the cost divided by its value at the start).
+    """
+
+    sharpness: int = 16
+    range_margin_rad: float = 1e-3
+    rest_speed_rad_s: float = 0.05
+    nlp_radius: float = 0.995
+    gain_bound: float = 20.0
+    starts: tuple[str, ...] = STARTS
+    max_iter: int = 150
+    ftol: float = 1e-7
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.sharpness, int) and self.sharpness >= 2 and self.sharpness % 2 == 0):
+            raise MjBalanceError(f"shooting sharpness must be an even integer >= 2, got {self.sharpness!r}")
+        for name in ("range_margin_rad", "rest_speed_rad_s", "gain_bound", "ftol"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0) or (name != "range_margin_rad" and v == 0):
+                raise MjBalanceError(f"shooting {name} must be a finite number > 0 (margin >= 0), got {v!r}")
+        if not 0 < self.nlp_radius < 1:
+            raise MjBalanceError(f"shooting nlp_radius must be in (0, 1), got {self.nlp_radius!r}")
+        bad = [s for s in self.starts if s not in STARTS]
+        if bad or not self.starts or isinstance(self.starts, str):
+            raise MjBalanceError(f"unknown shooting start(s) {bad or self.starts!r}; valid: {', '.join(STARTS)}")
+        if self.max_iter < 1:
+            raise MjBalanceError(f"shooting max_iter must be >= 1, got {self.max_iter}")
+
+    def describe(self) -> dict:
+        """JSON-ready settings."""
+        d = asdict(self)
+        d["starts"] = list(self.starts)
+        return d

@@ -83,8 +83,9 @@ FALL_PENALTY = 1.0
 GAIN_SCALE_FLOOR = 0.1
 """Scale of a gain relative to the largest LQR gain of its row, for gains that LQR sets near zero."""
 
-OPTIMIZERS: tuple[str, ...] = ("slsqp", "exact")
-"""How an entry's gains are found: this module's SLSQP, or ``synthesis.exact``."""
+OPTIMIZERS: tuple[str, ...] = ("slsqp", "exact", "shooting")
+"""How an entry's gains are found: this module's SLSQP, ``synthesis.exact`` (IPOPT, multiple shooting) or
+``synthesis.shooting`` (SLSQP on exact single-shooting gradients)."""
 MAX_RADIUS = 0.999
 """Largest closed-loop spectral radius at the desired state an optimized entry may have (module docstring)."""
 STABILITY_PENALTY_SLOPE = 100.0
@@ -119,7 +120,8 @@ class OptimizeConfig:
     """Standard deviation, in scaled gains z, of the first population around the best start."""
     optimizer: str = "slsqp"
     """``slsqp`` (this module: finite differences of the simulated cost) or ``exact`` (``synthesis.exact``: IPOPT on
-    the closed loop's exact derivatives, with ``exact.ExactConfig``'s defaults)."""
+    the closed loop's exact derivatives, with ``exact.ExactConfig``'s defaults) or ``shooting``
+    (``synthesis.shooting``: SLSQP on the exact gradient of the rolled-out closed loop, ``ShootingConfig``'s)."""
 
     def __post_init__(self) -> None:
         for name in ("horizon_s", "verify_horizon_s", "fd_step", "ftol", "bound"):
@@ -146,8 +148,8 @@ class OptimizeConfig:
             raise MjBalanceError(f"optimize max_radius must be >= 0 (0: no stability term), got {self.max_radius!r}")
         if self.optimizer not in OPTIMIZERS:
             raise MjBalanceError(f"unknown optimizer {self.optimizer!r}; valid: {', '.join(OPTIMIZERS)}")
-        if self.optimizer == "exact" and (self.lqr_starts or self.de_generations):
-            raise MjBalanceError("the exact optimizer has its own starts: no lqr_starts or de_generations")
+        if self.optimizer != "slsqp" and (self.lqr_starts or self.de_generations):
+            raise MjBalanceError(f"the {self.optimizer} optimizer has its own starts: no lqr_starts or de_generations")
 
     def describe(self) -> dict:
         """The settings a table records (the start search only when it is on, so older records stay equal)."""
@@ -166,11 +168,14 @@ class OptimizeConfig:
         if self.optimizer == "slsqp":
             d.pop("optimizer")
         else:
-            from mjbalance.synthesis.exact_config import ExactConfig
+            from mjbalance.synthesis.exact_config import ExactConfig, ShootingConfig
 
             for k in ("maxiter", "fd_step", "ftol", "bound"):  # SLSQP's alone
                 d.pop(k)
-            d["exact"] = ExactConfig().describe()
+            if self.optimizer == "exact":
+                d["exact"] = ExactConfig().describe()
+            else:
+                d["shooting"] = ShootingConfig().describe()
         return d
 
 

@@ -115,7 +115,7 @@ def run_chain(
     cfg = OptimizeConfig(**config_kwargs)
     fk = foot_key(bm)
     optimize: Callable[..., OptimizeResult] = optimize_gains
-    if cfg.optimizer == "exact":
+    if cfg.optimizer in ("exact", "shooting"):
         from mjbalance.synthesis.exact import optimize_exact
 
         optimize = optimize_exact

@@ -1,0 +1,114 @@
+"""The single-shooting exact-gradient optimizer: its constraint rows against independent computations (the MuJoCo
+rollout's range margin, the radius of ``lqr.radius_function``), their derivatives against central differences, and
+an optimized entry verified in MuJoCo."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mjbalance.core.lqr import radius_function, solve_lqr
+from mjbalance.core.pushes import Push
+from mjbalance.core.sim import LinearFeedback, SimConfig, simulate
+from mjbalance.errors import MjBalanceError
+from mjbalance.synthesis.exact import optimize_exact
+from mjbalance.synthesis.exact_config import ShootingConfig
+from mjbalance.synthesis.optimize import OptimizeConfig
+from mjbalance.synthesis.shooting import RANGE_SOFTNESS_PER_RAD, build_problem
+
+
+@pytest.fixture(scope="module")
+def two_link_problem(model_cache):
+    """A constant push small enough that no torque comes near its limit (the smooth saturation is the identity)."""
+    bm = model_cache("two_link", "pinned")
+    return build_problem(bm, Push("constant", 10.0, 1, "head"), OptimizeConfig(horizon_s=0.4), ShootingConfig())
+
+
+def _perturbed_lqr_z(problem) -> np.ndarray:
+    k = solve_lqr(problem.bm).gains * np.array([[1.1, 0.9, 1.0, 1.2], [0.8, 1.0, 1.3, 0.9]])
+    return problem.z_of(k)
+
+
+def test_rows_are_the_rollouts_margin_speed_and_radius(two_link_problem):
+    """Each case's range row is within the soft minimum's bound below the smallest range margin of the MuJoCo
+    rollout (the chain is MuJoCo's steps; the rollout is sampled every 10 ms, the row every period), its rest row is
+    the rollout's final speed, and the radius row is ``radius_function``'s radius."""
+    p = two_link_problem
+    z = _perturbed_lqr_z(p)
+    k = p.gains_of(z)
+    n, cfg = p.bm.n_joints, ShootingConfig()
+    rows = np.asarray(p.constraints(z)[0]).ravel()
+    res = simulate(p.bm, LinearFeedback(gains=k, desired_state=p.cases.desired_state), list(p.cases.pushes),
+                   q0=p.cases.q0, config=SimConfig(horizon_s=0.4, nthread=1))  # fmt: skip
+    assert res.q is not None and res.qd is not None and res.tau is not None
+    assert np.abs(res.tau / p.bm.torque_limit_nm).max() < 0.6  # the smooth clip within 1e-5 of u
+    lo = p.bm.joint_range_rad[:, 0] + cfg.range_margin_rad
+    hi = p.bm.joint_range_rad[:, 1] - cfg.range_margin_rad
+    periods = res.q.shape[1]
+    slack = np.log(periods * 2 * n) / RANGE_SOFTNESS_PER_RAD
+    for c in range(len(p.cases.pushes)):
+        true_min = min((res.q[c] - lo).min(), (hi - res.q[c]).min())
+        assert true_min - slack <= rows[c] <= true_min + 1e-5
+        speed_row = 1 - np.sum(res.qd[c, -1] ** 2) / (n * cfg.rest_speed_rad_s**2)
+        assert rows[len(p.cases.pushes) + c] == pytest.approx(speed_row, rel=1e-4, abs=1e-6)
+    radius = radius_function(p.bm, p.push, p.cases.desired_state)(k[None])[0]
+    assert p.radius_row(z)[0] == pytest.approx(cfg.nlp_radius - radius, abs=1e-9)
+
+
+def test_row_derivatives_match_central_differences(two_link_problem):
+    """The AD Jacobian of the range and rest rows, and the eigenvector gradient of the radius row, agree with
+    central differences (the radius row's linearization moves with K under a constant push: it is held in the
+    gradient, so that part is compared at a looser tolerance)."""
+    p = two_link_problem
+    z = _perturbed_lqr_z(p)
+    g0, jac = (np.asarray(a, float) for a in p.constraints(z))
+    _, drad = p.radius_row(z)
+    h = 1e-6
+    for i in range(len(z)):
+        e = np.zeros_like(z)
+        e[i] = h
+        fd = (np.asarray(p.constraints(z + e)[0]).ravel() - np.asarray(p.constraints(z - e)[0]).ravel()) / (2 * h)
+        assert np.allclose(jac[:, i], fd, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(jac).max()))
+        fd_rad = (p.radius_row(z + e)[0] - p.radius_row(z - e)[0]) / (2 * h)
+        assert drad[i] == pytest.approx(fd_rad, rel=0.05, abs=1e-4)
+    f, grad = p.objective(z)
+    assert np.all(np.isfinite(np.asarray(grad))) and float(f) > 0
+
+
+def test_radius_gradient_is_exact_for_an_impulse(model_cache):
+    """For an impulse the linearization is upright for every K, so the radius row's gradient is the derivative of
+    the spectral radius itself: central differences agree tightly."""
+    bm = model_cache("two_link", "pinned")
+    p = build_problem(bm, Push("impulse", 10.0, 1, "head"), OptimizeConfig(horizon_s=0.2), ShootingConfig())
+    z = _perturbed_lqr_z(p)
+    _, drad = p.radius_row(z)
+    for i in range(len(z)):
+        e = np.zeros_like(z)
+        e[i] = 1e-7
+        fd = (p.radius_row(z + e)[0] - p.radius_row(z - e)[0]) / 2e-7
+        assert drad[i] == pytest.approx(fd, rel=1e-4, abs=1e-8)
+
+
+def test_shooting_entry_is_verified_and_not_above_lqr(model_cache):
+    """From LQR, SLSQP on the exact gradients gives a two_link entry that passes the existing check (five cases in
+    MuJoCo, at rest within 6 s, radius <= 0.999) and costs less than LQR in MuJoCo; its record says which optimizer."""
+    bm = model_cache("two_link", "pinned")
+    cfg = OptimizeConfig(horizon_s=1.0, optimizer="shooting")
+    r = optimize_exact(bm, Push("impulse", 12.0, 1, "head"), config=cfg, shooting=ShootingConfig(starts=("lqr",)))
+    run = r.starts["lqr"]
+    assert r.optimized and r.started_from == "lqr"
+    assert r.all_balanced and r.fail_reasons == []
+    assert r.cost < r.lqr_cost
+    assert run["min_constraint"] > -1e-6
+    assert r.closed_loop_radius is not None and r.closed_loop_radius <= ShootingConfig().nlp_radius + 1e-4
+    rec = json.loads(json.dumps(r.record()))
+    assert rec["optimizer"] == "shooting" and rec["all_balanced"]
+    assert OptimizeConfig(optimizer="shooting").describe()["shooting"] == ShootingConfig().describe()
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"nlp_radius": 1.0}, {"sharpness": 3}, {"starts": ("nope",)}, {"max_iter": 0}, {"ftol": 0.0}]
+)
+def test_bad_shooting_settings_are_refused(kwargs):
+    with pytest.raises(MjBalanceError):
+        ShootingConfig(**kwargs)
