@@ -14,7 +14,7 @@ from mjbalance.errors import MjBalanceError
 from mjbalance.synthesis.exact import optimize_exact
 from mjbalance.synthesis.exact_config import ShootingConfig
 from mjbalance.synthesis.optimize import OptimizeConfig
-from mjbalance.synthesis.shooting import RANGE_SOFTNESS_PER_RAD, build_problem
+from mjbalance.synthesis.shooting import RANGE_SOFTNESS_PER_RAD, REST_ROW_S, build_problem, solve_continued_shooting
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,8 @@ def test_rows_are_the_rollouts_margin_speed_and_radius(two_link_problem):
     z = _perturbed_lqr_z(p)
     k = p.gains_of(z)
     n, cfg = p.bm.n_joints, ShootingConfig()
-    rows = np.asarray(p.constraints(z)[0]).ravel()
+    rows = p.rows(z)
+    assert np.array_equal(rows, p.constraints(z)[0])
     res = simulate(p.bm, LinearFeedback(gains=k, desired_state=p.cases.desired_state), list(p.cases.pushes),
                    q0=p.cases.q0, config=SimConfig(horizon_s=0.4, nthread=1))  # fmt: skip
     assert res.q is not None and res.qd is not None and res.tau is not None
@@ -49,7 +50,7 @@ def test_rows_are_the_rollouts_margin_speed_and_radius(two_link_problem):
     for c in range(len(p.cases.pushes)):
         true_min = min((res.q[c] - lo).min(), (hi - res.q[c]).min())
         assert true_min - slack <= rows[c] <= true_min + 1e-5
-        speed_row = 1 - np.sum(res.qd[c, -1] ** 2) / (n * cfg.rest_speed_rad_s**2)
+        speed_row = REST_ROW_S * (np.sqrt(n) * cfg.rest_speed_rad_s - np.linalg.norm(res.qd[c, -1]))
         assert rows[len(p.cases.pushes) + c] == pytest.approx(speed_row, rel=1e-4, abs=1e-6)
     radius = radius_function(p.bm, p.push, p.cases.desired_state)(k[None])[0]
     assert p.radius_row(z)[0] == pytest.approx(cfg.nlp_radius - radius, abs=1e-9)
@@ -61,18 +62,16 @@ def test_row_derivatives_match_central_differences(two_link_problem):
     gradient, so that part is compared at a looser tolerance)."""
     p = two_link_problem
     z = _perturbed_lqr_z(p)
-    g0, jac = (np.asarray(a, float) for a in p.constraints(z))
-    _, drad = p.radius_row(z)
+    _, jac = p.constraints(z)
     h = 1e-6
     for i in range(len(z)):
         e = np.zeros_like(z)
         e[i] = h
-        fd = (np.asarray(p.constraints(z + e)[0]).ravel() - np.asarray(p.constraints(z - e)[0]).ravel()) / (2 * h)
-        assert np.allclose(jac[:, i], fd, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(jac).max()))
-        fd_rad = (p.radius_row(z + e)[0] - p.radius_row(z - e)[0]) / (2 * h)
-        assert drad[i] == pytest.approx(fd_rad, rel=0.05, abs=1e-4)
+        fd = (p.rows(z + e) - p.rows(z - e)) / (2 * h)
+        assert np.allclose(jac[:-1, i], fd[:-1], rtol=1e-4, atol=1e-6 * max(1.0, np.abs(jac).max()))
+        assert jac[-1, i] == pytest.approx(fd[-1], rel=0.05, abs=1e-4)
     f, grad = p.objective(z)
-    assert np.all(np.isfinite(np.asarray(grad))) and float(f) > 0
+    assert np.all(np.isfinite(grad)) and f > 0
 
 
 def test_radius_gradient_is_exact_for_an_impulse(model_cache):
@@ -99,11 +98,27 @@ def test_shooting_entry_is_verified_and_not_above_lqr(model_cache):
     assert r.optimized and r.started_from == "lqr"
     assert r.all_balanced and r.fail_reasons == []
     assert r.cost < r.lqr_cost
-    assert run["min_constraint"] > -1e-6
+    assert run["feasible"] and run["min_constraint"] > -1e-6 and run["continuation"] == [1.0]
     assert r.closed_loop_radius is not None and r.closed_loop_radius <= ShootingConfig().nlp_radius + 1e-4
     rec = json.loads(json.dumps(r.record()))
     assert rec["optimizer"] == "shooting" and rec["all_balanced"]
     assert OptimizeConfig(optimizer="shooting").describe()["shooting"] == ShootingConfig().describe()
+
+
+def test_an_infeasible_start_is_carried_by_continuation(model_cache):
+    """Gains that hold a two_link constant push of 20 N but not 40 N (a joint leaves its range) start a 40 N entry:
+    the run finds the largest feasible fraction of the size, steps toward the full size from each feasible solution,
+    and ends with gains that keep every row at 40 N."""
+    bm = model_cache("two_link", "pinned")
+    cfg = OptimizeConfig(horizon_s=1.0)
+    push = Push("constant", 40.0, 1, "head")
+    k0 = solve_lqr(bm).gains
+    p = build_problem(bm, push, cfg, ShootingConfig())
+    assert p.rows(p.z_of(k0)).min() < 0
+    run = solve_continued_shooting(bm, push, k0, cfg, ShootingConfig())
+    path = run["continuation"]
+    assert path[0] == 1.0 and 0 < path[1] < 1 and path[-1] == 1.0 and run["reached"] == 1.0, path
+    assert run["feasible"] and p.rows(p.z_of(run["gains"])).min() > -1e-6
 
 
 @pytest.mark.parametrize(

@@ -46,7 +46,7 @@ from mjbalance.synthesis.exact_config import STARTS, ExactConfig, ShootingConfig
 from mjbalance.synthesis.exact_nlp import ExactNlp, closed_loop_objective, solve_continued
 from mjbalance.synthesis.fit import bound_fit
 from mjbalance.synthesis.optimize import OptimizeConfig, OptimizeResult, evaluate_gains, push_cases, verify_gains
-from mjbalance.synthesis.shooting import build_problem, solve_shooting
+from mjbalance.synthesis.shooting import solve_continued_shooting
 
 
 @dataclass
@@ -121,10 +121,12 @@ def optimize_exact(
         raise MjBalanceError(f"no start for the {config.optimizer} optimizer (starts {list(start_names)})")
     radius_of = radius_function(bm, push, cases.desired_state) if config.max_radius > 0 else None
     solutions: dict[str, np.ndarray] = {}
-    problem = build_problem(bm, push, config, shooting) if use_shooting else None
     for name, k0 in starts.items():
         try:
-            run = solve_shooting(problem, k0, shooting) if problem else solve_continued(bm, push, k0, config, exact)
+            if use_shooting:
+                run = solve_continued_shooting(bm, push, k0, config, shooting)
+            else:
+                run = solve_continued(bm, push, k0, config, exact)
         except RuntimeError as e:  # CasADi raises when a function evaluation fails outright
             notes.setdefault(name, {})["status"] = f"error: {str(e).splitlines()[0][:200]}"
             continue
