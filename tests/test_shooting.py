@@ -105,10 +105,9 @@ def test_shooting_entry_is_verified_and_not_above_lqr(model_cache):
     assert OptimizeConfig(optimizer="shooting").describe()["shooting"] == ShootingConfig().describe()
 
 
-def test_an_infeasible_start_is_carried_by_continuation(model_cache):
+def test_an_infeasible_start_is_repaired(model_cache):
     """Gains that hold a two_link constant push of 20 N but not 40 N (a joint leaves its range) start a 40 N entry:
-    the run finds the largest feasible fraction of the size, steps toward the full size from each feasible solution,
-    and ends with gains that keep every row at 40 N."""
+    the run repairs them (phases zero and one, or continuation in size) and ends with gains that keep every row."""
     bm = model_cache("two_link", "pinned")
     cfg = OptimizeConfig(horizon_s=1.0)
     push = Push("constant", 40.0, 1, "head")
@@ -116,9 +115,24 @@ def test_an_infeasible_start_is_carried_by_continuation(model_cache):
     p = build_problem(bm, push, cfg, ShootingConfig())
     assert p.rows(p.z_of(k0)).min() < 0
     run = solve_continued_shooting(bm, push, k0, cfg, ShootingConfig())
-    path = run["continuation"]
-    assert path[0] == 1.0 and 0 < path[1] < 1 and path[-1] == 1.0 and run["reached"] == 1.0, path
-    assert run["feasible"] and p.rows(p.z_of(run["gains"])).min() > -1e-6
+    assert run["start_min_constraint"] < 0 and ("phase_one" in run or len(run["continuation"]) > 1)
+    assert run["feasible"] and run["reached"] == 1.0 and p.rows(p.z_of(run["gains"])).min() > -1e-4
+
+
+def test_a_fallen_case_stops_and_keeps_finite_derivatives(model_cache):
+    """A push far beyond what the LQR holds fells the chain; the rolled-out case stops near 0.3 rad beyond its range
+    (as core.sim stops a failed case), so its rows, cost and time inside stay finite with finite gradients, and the
+    time inside is shorter than the horizon."""
+    bm = model_cache("two_link", "pinned")
+    p = build_problem(bm, Push("impulse", 40.0, 1, "head"), OptimizeConfig(horizon_s=1.0), ShootingConfig())
+    z = p.z_of(solve_lqr(bm).gains)
+    rows = p.rows(z)
+    n_cases = len(p.cases.pushes)
+    assert rows[n_cases - 1] < -0.2 and rows[:n_cases].min() > -0.5
+    f, g = p.objective(z)
+    inside, g_inside, per_case = p.inside(z)
+    assert np.isfinite(f) and np.all(np.isfinite(g)) and np.all(np.isfinite(g_inside))
+    assert per_case[-1] < per_case[0] <= 1.0
 
 
 @pytest.mark.parametrize(

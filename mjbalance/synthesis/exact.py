@@ -123,8 +123,9 @@ def optimize_exact(
     solutions: dict[str, np.ndarray] = {}
     for name, k0 in starts.items():
         try:
-            if use_shooting:
-                run = solve_continued_shooting(bm, push, k0, config, shooting)
+            if use_shooting:  # continuation in size is what the previous entry is for; the other starts solve once
+                solves = 8 if name == "previous" else 1
+                run = solve_continued_shooting(bm, push, k0, config, shooting, max_solves=solves)
             else:
                 run = solve_continued(bm, push, k0, config, exact)
         except RuntimeError as e:  # CasADi raises when a function evaluation fails outright

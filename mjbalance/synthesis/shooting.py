@@ -53,8 +53,17 @@ FEASIBLE_MARGIN = 1e-3
 PHASE_ONE_MAX_ITER = 40
 """Most SLSQP iterations of phase one: where it succeeds it takes about ten (measured, two_link); a start it cannot
 repair is left to the continuation in size."""
-FEASIBLE_TOL = 1e-6
-"""A solution whose smallest row is above -this is feasible (SLSQP's constraint tolerance)."""
+STOP_BEYOND_RAD = 0.3
+STOP_SOFTNESS_PER_RAD = 200.0
+"""A rolled-out case stops once a joint is about ``STOP_BEYOND_RAD`` outside its range (a logistic gate of this
+slope, 1/rad): inside the range the gate is 1 to double precision (1 - 1e-26), so a case that holds is unchanged."""
+INSIDE_SOFTNESS_PER_RAD = 100.0
+"""Slope of the logistic that counts a period as inside the range (1/rad): half at the edge, 0.73 at 10 mrad."""
+HEADROOM_RAD = 0.05
+"""A continuation's intermediate sizes widen the smallest range margin up to this (rad)."""
+FEASIBLE_TOL = 1e-4
+"""A solution whose smallest row is above -this is feasible: SLSQP ends up to about 1e-4 outside an active row
+(measured), a tenth of the range rows' 1 mrad margin."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,6 +75,7 @@ class _Functions:
     objective: ca.Function
     constraints: ca.Function
     rows: ca.Function
+    inside: ca.Function
 
 
 @dataclass(eq=False)
@@ -97,6 +107,11 @@ class ShootingProblem:
         g, jac = self.functions.constraints(z, *self.params)
         r, dr = self.radius_row(z)
         return np.append(np.asarray(g, float).ravel(), r), np.vstack([np.asarray(jac, float), dr])
+
+    def inside(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """The cases' smooth time inside their ranges summed (s), its gradient, and per case."""
+        v, g, per_case = self.functions.inside(z, *self.params)
+        return float(v), np.asarray(g, float).ravel(), np.asarray(per_case, float).ravel()
 
     def rows(self, z: np.ndarray) -> np.ndarray:
         """The rows alone (no derivatives)."""
@@ -153,14 +168,24 @@ def _case_function(chain: Any, site: str, n_periods: int, scale: np.ndarray, sha
     lim = ca.DM(chain.torque_limit_nm)
     period = chain.period_function(site)
     x, q_stale, cost, margins = x0, x0[:n], ca.MX(0), []
+    gate = 1.0
     for j in range(n_periods):
         tau = smooth_clip(-kk @ (x - xd), lim, sharpness)
         cost += C.CONTROL_PERIOD_S * (ca.sumsqr(x - xd) + C.TORQUE_COST_WEIGHT * ca.sumsqr(tau))
-        x, _, q_stale, _ = period(x, tau, force[j], q_stale)
+        x_next, _, stale_next, _ = period(x, tau, force[j], q_stale)
+        # a case far outside its range stops (as core.sim stops a failed case): a fallen chain's state would grow
+        # without bound and turn the derivatives to NaN
+        x, q_stale = x + gate * (x_next - x), q_stale + gate * (stale_next - q_stale)
         margins.append(ca.vertcat(x[:n] - ca.DM(lo), ca.DM(hi) - x[:n]))
+        worst = -ca.logsumexp(-RANGE_SOFTNESS_PER_RAD * margins[-1]) / RANGE_SOFTNESS_PER_RAD
+        gate = gate / (1 + ca.exp(-STOP_SOFTNESS_PER_RAD * (worst + STOP_BEYOND_RAD)))
     m = ca.vec(ca.horzcat(*margins))
     soft_min = -ca.logsumexp(-RANGE_SOFTNESS_PER_RAD * m) / RANGE_SOFTNESS_PER_RAD
-    return ca.Function("case", [z, x0, xd, force], [cost, soft_min, ca.sqrt(ca.sumsqr(x[n:]) + 1e-12)])
+    # time inside the range: per period a logistic of the period's worst margin, summed (s)
+    worst = ca.vertcat(*[-ca.logsumexp(-RANGE_SOFTNESS_PER_RAD * mj) / RANGE_SOFTNESS_PER_RAD for mj in margins])
+    inside_s = C.CONTROL_PERIOD_S * ca.sum1(1 / (1 + ca.exp(-INSIDE_SOFTNESS_PER_RAD * worst)))
+    speed = ca.sqrt(ca.sumsqr(x[n:]) + 1e-12)
+    return ca.Function("case", [z, x0, xd, force], [cost, soft_min, speed, inside_s])
 
 
 _FUNCTIONS: dict[tuple, _Functions] = {}
@@ -178,7 +203,8 @@ def _functions(bm: BalanceModel, site: str, n_periods: int, n_cases: int, shooti
     z = ca.MX.sym("z", n * 2 * n)
     x0, xd = ca.MX.sym("x0", 2 * n, n_cases), ca.MX.sym("xd", 2 * n, n_cases)
     force = ca.MX.sym("force", n_periods, n_cases)
-    cost, rng, rest = case.map(n_cases, "thread", 2)(ca.repmat(z, 1, n_cases), x0, xd, force)
+    cost, rng, rest, inside = case.map(n_cases, "thread", 2)(ca.repmat(z, 1, n_cases), x0, xd, force)
+    inside_total = ca.sum2(inside)
     total = ca.sum2(cost)
     rows = ca.vertcat(rng.T, REST_ROW_S * (np.sqrt(n) * shooting.rest_speed_rad_s - rest.T))
     ins = [z, x0, xd, force]
@@ -186,6 +212,7 @@ def _functions(bm: BalanceModel, site: str, n_periods: int, n_cases: int, shooti
         objective=ca.Function("f", ins, [total, ca.gradient(total, z)]),
         constraints=ca.Function("g", ins, [rows, ca.jacobian(rows, z)]),
         rows=ca.Function("rows", ins, [rows]),
+        inside=ca.Function("inside", ins, [inside_total, ca.gradient(inside_total, z), inside.T]),
     )
     return _FUNCTIONS[key]
 
@@ -220,6 +247,9 @@ def solve_shooting(problem: ShootingProblem, gains: np.ndarray, shooting: Shooti
     record: dict[str, Any] = {"start_min_constraint": float(rows(z)[0].min())}
     if record["start_min_constraint"] < 0:
         z, record["phase_one"] = _phase_one(z, rows, bounds, shooting)
+        if record["phase_one"]["min_constraint"] < 0:  # a fall: its rows' gradients vanish, its exit time does not
+            z, record["phase_zero"] = _phase_zero(problem, z, bounds, shooting)
+            z, record["phase_one"] = _phase_one(z, rows, bounds, shooting)
         if record["phase_one"]["min_constraint"] < 0:  # no feasible point found: not worth a cost minimization
             return {**record, "gains": problem.gains_of(z), "status": "phase one found no feasible gains",
                     "converged": False, "feasible": False, "iterations": record["phase_one"]["iterations"],
@@ -253,22 +283,27 @@ def solve_shooting(problem: ShootingProblem, gains: np.ndarray, shooting: Shooti
     return record
 
 
-def _phase_one(z0: np.ndarray, rows: Any, bounds: list[tuple[float, float]],
-               shooting: ShootingConfig) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
-    """max t s.t. rows(z) >= t, t <= ``FEASIBLE_MARGIN``: the point where the worst row is best, and its record."""
-    y0 = np.append(z0, rows(z0)[0].min())
+def _phase_one(z0: np.ndarray, rows: Any, bounds: list[tuple[float, float]], shooting: ShootingConfig,
+               cap: float = FEASIBLE_MARGIN,
+               lifted: slice | None = None) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+    """max t s.t. rows(z) >= t, t <= ``cap``: the point where the worst row is best, and its record. With
+    ``lifted``, only those rows are lifted by t and the others are kept >= 0 (from a feasible point)."""
+    r0 = rows(z0)[0]
+    y0 = np.append(z0, (r0 if lifted is None else r0[lifted]).min())
     grad = np.zeros(len(y0))
     grad[-1] = -1.0
+    m = len(r0)
+    lift = np.ones(m) if lifted is None else np.isin(np.arange(m), np.arange(m)[lifted]).astype(float)
 
     def cons(y: np.ndarray) -> np.ndarray:
-        return rows(y[:-1])[0] - y[-1]
+        return rows(y[:-1])[0] - lift * y[-1]
 
     def cons_jac(y: np.ndarray) -> np.ndarray:
         jac = rows(y[:-1])[1]
-        return np.hstack([jac, -np.ones((jac.shape[0], 1))])
+        return np.hstack([jac, -lift[:, None]])
 
     res = scipy.optimize.minimize(
-        lambda y: (-y[-1], grad), y0, jac=True, method="SLSQP", bounds=[*bounds, (None, FEASIBLE_MARGIN)],
+        lambda y: (-y[-1], grad), y0, jac=True, method="SLSQP", bounds=[*bounds, (None, cap)],
         constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
         options={"maxiter": min(shooting.max_iter, PHASE_ONE_MAX_ITER), "ftol": 1e-9},
     )  # fmt: skip
@@ -276,16 +311,57 @@ def _phase_one(z0: np.ndarray, rows: Any, bounds: list[tuple[float, float]],
     return z, {"status": str(res.message), "iterations": int(res.nit), "min_constraint": float(rows(z)[0].min())}
 
 
+def _phase_zero(problem: ShootingProblem, z0: np.ndarray, bounds: list[tuple[float, float]],
+                shooting: ShootingConfig) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+    """Where a case leaves its range (a fall, every torque saturated, so the rows' gradients vanish): maximize the
+    cases' smooth time inside their ranges (``ShootingProblem.inside``), which grows as the exit comes later, by
+    L-BFGS-B within the gain bounds; the record says how the time inside changed."""
+    horizon_s = problem.params[2].shape[0] * C.CONTROL_PERIOD_S * len(problem.cases.pushes)
+    start = problem.inside(z0)[0]
+
+    def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+        v, g, _ = problem.inside(z)
+        return (horizon_s - v) / horizon_s, -g / horizon_s
+
+    res = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B", bounds=bounds,
+                                  options={"maxiter": PHASE_ONE_MAX_ITER})  # fmt: skip
+    return res.x, {"iterations": int(res.nit), "inside_s": [round(start, 4), round(problem.inside(res.x)[0], 4)],
+                   "horizon_s": horizon_s}  # fmt: skip
+
+
+def _headroom_step(problem: ShootingProblem, gains: np.ndarray, shooting: ShootingConfig) -> dict[str, Any]:
+    """One intermediate size of a continuation: repair the rows where ``gains`` break one (phase one), then widen
+    the smallest range margin up to ``HEADROOM_RAD`` with every other row kept (not the cost: only the full size's
+    cost matters, and a cost optimum sits on its constraints, where the next size breaks them)."""
+    t0 = time.process_time()
+    bounds = [(-shooting.gain_bound, shooting.gain_bound)] * problem.scale.size
+    z = problem.z_of(gains)
+    its = 0
+    if problem.rows(z).min() < 0:
+        z, rec = _phase_one(z, problem.constraints, bounds, shooting)
+        its += rec["iterations"]
+    feasible = problem.rows(z).min() >= -FEASIBLE_TOL
+    if feasible:
+        n_cases = len(problem.cases.pushes)
+        z_wide, rec = _phase_one(z, problem.constraints, bounds, shooting, HEADROOM_RAD, slice(0, n_cases))
+        its += rec["iterations"]
+        if rec["min_constraint"] >= -FEASIBLE_TOL:  # else keep the feasible point it started from
+            z = z_wide
+    return {"gains": problem.gains_of(z), "feasible": feasible, "iterations": its, "status": "headroom step",
+            "min_constraint": float(problem.rows(z).min()), "cpu_s": round(time.process_time() - t0, 3)}  # fmt: skip
+
+
 def solve_continued_shooting(bm: BalanceModel, push: Push, gains: np.ndarray, config: OptimizeConfig,
                              shooting: ShootingConfig, max_solves: int = 8) -> dict[str, Any]:  # fmt: skip
     """``solve_shooting`` for ``push`` from ``gains``; when they break a row at this size and no feasible point is
-    found from them, by continuation in the push's size, as ``exact_nlp.solve_continued``: from the largest fraction
-    of the size where the start is feasible (bisection on rollouts) toward the full size from each feasible solution,
-    halving the step after one that is not, in at most ``max_solves`` solves. The record's ``continuation`` lists
-    the fractions solved, ``reached`` the largest one with a feasible solution (0: none)."""
+    found from them, by continuation in the push's size: from the largest fraction of the size where the start is
+    feasible (bisection on rollouts), headroom steps (``_headroom_step``) toward the full size, each from the last
+    feasible one, halving the step after one that is not, and the full size's solve once a step is within reach, in
+    at most ``max_solves`` solves (1: no continuation). The record's ``continuation`` lists the fractions solved,
+    ``reached`` the largest one with a feasible solution (0: none)."""
     problem = build_problem(bm, push, config, shooting)
     run = solve_shooting(problem, gains, shooting)
-    if run["feasible"] or run["start_min_constraint"] >= 0:
+    if run["feasible"] or run["start_min_constraint"] >= 0 or max_solves <= 1:
         return {**run, "continuation": [1.0], "reached": 1.0 if run["feasible"] else 0.0}
 
     def at(fraction: float) -> ShootingProblem:
@@ -300,21 +376,22 @@ def solve_continued_shooting(bm: BalanceModel, push: Push, gains: np.ndarray, co
     if lo == 0.0:
         return {**run, "continuation": path, "reached": 0.0}
     done, k, reached = lo, np.asarray(gains, float), 0.0
-    step_to = 0.5 * (lo + 1.0)  # the full size from the start failed above
+    step_to = lo  # first widen the start's margins where it is feasible
     solves = 1
     while solves < max_solves:
-        run = solve_shooting(at(step_to) if step_to < 1.0 else problem, k, shooting)
+        full = step_to >= 1.0
+        run = solve_shooting(problem, k, shooting) if full else _headroom_step(at(step_to), k, shooting)
         path.append(step_to)
         solves += 1
         cpu, its = cpu + run["cpu_s"], its + run["iterations"]
         if run["feasible"]:
             done, k, reached = step_to, run["gains"], step_to
-            if done >= 1.0:
+            if full:
                 break
-            step_to = 1.0
+            step_to = min(1.0, done + 2 * max(done - lo, 0.5 * (1.0 - lo)))
         else:
             step_to = 0.5 * (done + step_to)
-            if step_to - done < 0.01:
+            if step_to - done < 0.005:
                 break
     if reached < 1.0:
         run = {**run, "status": f"continuation stopped at {done:.3f} of the size: {run['status']}", "gains": k,
