@@ -246,9 +246,19 @@ def solve_shooting(problem: ShootingProblem, gains: np.ndarray, shooting: Shooti
     bounds = [(-shooting.gain_bound, shooting.gain_bound)] * len(z)
     record: dict[str, Any] = {"start_min_constraint": float(rows(z)[0].min())}
     if record["start_min_constraint"] < 0:
-        z, record["phase_one"] = _phase_one(z, rows, bounds, shooting)
-        if record["phase_one"]["min_constraint"] < 0:  # a fall: its rows' gradients vanish, its exit time does not
+        n_cases = len(problem.cases.pushes)
+
+        def falls(z: np.ndarray) -> bool:  # a range row near the stop: a case left its range by far
+            return bool(rows(z)[0][:n_cases].min() < -0.5 * STOP_BEYOND_RAD)
+
+        fallen = falls(z)
+        if fallen:  # a fall: the rows' gradients vanish along it, its exit time's do not
             z, record["phase_zero"] = _phase_zero(problem, z, bounds, shooting)
+            fallen = falls(z)
+        if fallen:  # the rows cannot tell a late fall from an early one: phase one would be blind here
+            record["phase_one"] = {"status": "skipped: a case still falls", "iterations": 0,
+                                   "min_constraint": float(rows(z)[0].min())}  # fmt: skip
+        else:
             z, record["phase_one"] = _phase_one(z, rows, bounds, shooting)
         if record["phase_one"]["min_constraint"] < 0:  # no feasible point found: not worth a cost minimization
             return {**record, "gains": problem.gains_of(z), "status": "phase one found no feasible gains",
@@ -308,6 +318,8 @@ def _phase_one(z0: np.ndarray, rows: Any, bounds: list[tuple[float, float]], sho
         options={"maxiter": min(shooting.max_iter, PHASE_ONE_MAX_ITER), "ftol": 1e-9},
     )  # fmt: skip
     z = res.x[:-1]
+    if rows(z)[0].min() < r0.min():  # SLSQP may end worse than it began (a failed line search): keep the start
+        z = z0
     return z, {"status": str(res.message), "iterations": int(res.nit), "min_constraint": float(rows(z)[0].min())}
 
 
@@ -324,7 +336,9 @@ def _phase_zero(problem: ShootingProblem, z0: np.ndarray, bounds: list[tuple[flo
         return (horizon_s - v) / horizon_s, -g / horizon_s
 
     res = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B", bounds=bounds,
-                                  options={"maxiter": PHASE_ONE_MAX_ITER})  # fmt: skip
+                                  options={"maxiter": shooting.max_iter})  # fmt: skip
+    if problem.inside(res.x)[0] < start:
+        res.x = z0
     return res.x, {"iterations": int(res.nit), "inside_s": [round(start, 4), round(problem.inside(res.x)[0], 4)],
                    "horizon_s": horizon_s}  # fmt: skip
 
