@@ -14,7 +14,13 @@ from mjbalance.errors import MjBalanceError
 from mjbalance.synthesis.exact import optimize_exact
 from mjbalance.synthesis.exact_config import ShootingConfig
 from mjbalance.synthesis.optimize import OptimizeConfig
-from mjbalance.synthesis.shooting import RANGE_SOFTNESS_PER_RAD, REST_ROW_S, build_problem, solve_continued_shooting
+from mjbalance.synthesis.shooting import (
+    RANGE_SOFTNESS_PER_RAD,
+    REST_ROW_S,
+    build_problem,
+    solve_continued_shooting,
+    solve_shooting,
+)
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +139,20 @@ def test_a_fallen_case_stops_and_keeps_finite_derivatives(model_cache):
     inside, g_inside, per_case = p.inside(z)
     assert np.isfinite(f) and np.all(np.isfinite(g)) and np.all(np.isfinite(g_inside))
     assert per_case[-1] < per_case[0] <= 1.0
+
+
+def test_a_falling_start_is_repaired_by_its_time_inside(model_cache):
+    """The LQR fells two_link's largest case of a 14 N.s impulse (its LQR max is 12.2): phase zero lengthens the
+    cases' time inside their ranges to the whole horizon, then phase one and the cost end feasible."""
+    bm = model_cache("two_link", "pinned")
+    p = build_problem(bm, Push("impulse", 14.0, 1, "head"), OptimizeConfig(horizon_s=1.0), ShootingConfig())
+    k0 = solve_lqr(bm).gains
+    n_cases = len(p.cases.pushes)
+    assert p.rows(p.z_of(k0))[:n_cases].min() < -0.2  # stopped beyond the range: a fall
+    run = solve_shooting(p, k0, ShootingConfig())
+    before, after = run["phase_zero"]["inside_s"]
+    assert before < 0.97 * after and after > 0.99 * run["phase_zero"]["horizon_s"]
+    assert run["feasible"] and p.rows(p.z_of(run["gains"])).min() > -1e-4
 
 
 @pytest.mark.parametrize(
