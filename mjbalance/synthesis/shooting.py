@@ -6,20 +6,26 @@ its build alone takes minutes. Here the five cases are rolled out from K through
 saturation (``exact_nlp.closed_loop_objective``), and the constraints are few and smooth:
 
 - **Range** (one row per case): the soft minimum over every control period, joint and side of the margin to the
-  joint's range, -logsumexp(-beta m) / beta >= ``range_margin_rad`` (conservative by at most log(periods x 2n) /
-  beta rad, so every sample inside the range implies the row holds).
+  joint's range less ``range_margin_rad``, -logsumexp(-beta m) / beta >= 0. It lies below the true minimum by at
+  most log(periods x 2n) / beta rad, so a row that holds means every sample is inside the range.
 - **Rest at the horizon** (one row per case): the norm of the joint speeds at the horizon <= sqrt(n)
   ``rest_speed_rad_s`` (times ``REST_ROW_S``, so that every row is in rad).
 - **Local stability** (one row): the spectral radius of A - B K at the rest posture (``lqr.radius_function``'s
   linearization) <= ``nlp_radius``, its gradient from the eigenvalue's left and right eigenvectors
   (d|lambda| = Re(conj(lambda) w' dA v / (w' v)) / |lambda|, A and B held at the current rest posture).
 
-From a start that violates a row (the previous entry at a larger push, a fit to the bound), a phase one first
-maximizes the smallest row, max t s.t. every row >= t, until every row is at least ``FEASIBLE_MARGIN``; the cost is
-then minimized from there.
+Without the last two, the optimum balanced for the 3 s horizon and left the knee's range after it (spectral radius
+1.002), measured on four_link.
 
-Why these: without the last two the optimum found balanced for the 3 s horizon and left the knee's range after it
-(spectral radius 1.002), measured on four_link (``docs/notes``).
+A rolled-out case stops about ``STOP_BEYOND_RAD`` beyond its range, as ``core.sim`` stops a failed case (a fallen
+chain's state grows without bound and its derivatives turn to NaN). From a start that breaks a row:
+
+- **Phase zero**, where a case falls: along a fall the torques saturate and the rows' gradients vanish, but the
+  time the case stays inside its range still moves with K; L-BFGS-B maximizes the cases' smooth time inside.
+- **Phase one**, once no case falls: max t s.t. every row >= t, up to ``FEASIBLE_MARGIN``.
+- Then the cost, by SLSQP with every row.
+
+``solve_continued_shooting`` also carries a start by continuation in the push's size (the previous entry's start).
 """
 
 from __future__ import annotations
