@@ -56,9 +56,6 @@ REST_ROW_S = 0.1
 """The rest rows (rad/s) times this are in rad, like the range rows: every row is of order its margin."""
 FEASIBLE_MARGIN = 1e-3
 """Phase one (from a start that violates a row) stops once every row is at least this."""
-PHASE_ONE_MAX_ITER = 40
-"""Most SLSQP iterations of phase one: where it succeeds it takes about ten (measured, two_link); a start it cannot
-repair is left to the continuation in size."""
 STOP_BEYOND_RAD = 0.3
 STOP_SOFTNESS_PER_RAD = 200.0
 """A rolled-out case stops once a joint is about ``STOP_BEYOND_RAD`` outside its range (a logistic gate of this
@@ -252,20 +249,8 @@ def solve_shooting(problem: ShootingProblem, gains: np.ndarray, shooting: Shooti
     bounds = [(-shooting.gain_bound, shooting.gain_bound)] * len(z)
     record: dict[str, Any] = {"start_min_constraint": float(rows(z)[0].min())}
     if record["start_min_constraint"] < 0:
-        n_cases = len(problem.cases.pushes)
-
-        def falls(z: np.ndarray) -> bool:  # a range row near the stop: a case left its range by far
-            return bool(rows(z)[0][:n_cases].min() < -0.5 * STOP_BEYOND_RAD)
-
-        fallen = falls(z)
-        if fallen:  # a fall: the rows' gradients vanish along it, its exit time's do not
-            z, record["phase_zero"] = _phase_zero(problem, z, bounds, shooting)
-            fallen = falls(z)
-        if fallen:  # the rows cannot tell a late fall from an early one: phase one would be blind here
-            record["phase_one"] = {"status": "skipped: a case still falls", "iterations": 0,
-                                   "min_constraint": float(rows(z)[0].min())}  # fmt: skip
-        else:
-            z, record["phase_one"] = _phase_one(z, rows, bounds, shooting)
+        z, phases = _repair(problem, z, rows, bounds, shooting)
+        record.update(phases)
         if record["phase_one"]["min_constraint"] < 0:  # no feasible point found: not worth a cost minimization
             return {**record, "gains": problem.gains_of(z), "status": "phase one found no feasible gains",
                     "converged": False, "feasible": False, "iterations": record["phase_one"]["iterations"],
@@ -321,7 +306,7 @@ def _phase_one(z0: np.ndarray, rows: Any, bounds: list[tuple[float, float]], sho
     res = scipy.optimize.minimize(
         lambda y: (-y[-1], grad), y0, jac=True, method="SLSQP", bounds=[*bounds, (None, cap)],
         constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
-        options={"maxiter": min(shooting.max_iter, PHASE_ONE_MAX_ITER), "ftol": 1e-9},
+        options={"maxiter": shooting.max_iter, "ftol": 1e-9},
     )  # fmt: skip
     z = res.x[:-1]
     if rows(z)[0].min() < r0.min():  # SLSQP may end worse than it began (a failed line search): keep the start
@@ -349,8 +334,29 @@ def _phase_zero(problem: ShootingProblem, z0: np.ndarray, bounds: list[tuple[flo
                    "horizon_s": horizon_s}  # fmt: skip
 
 
+def _repair(problem: ShootingProblem, z: np.ndarray, rows: Any, bounds: list[tuple[float, float]],
+            shooting: ShootingConfig) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+    """Phase zero where a case falls, then phase one once none does: the repaired point and both phases' records."""
+    n_cases = len(problem.cases.pushes)
+    record: dict[str, Any] = {}
+
+    def falls(z: np.ndarray) -> bool:  # a range row near the stop: a case left its range by far
+        return bool(rows(z)[0][:n_cases].min() < -0.5 * STOP_BEYOND_RAD)
+
+    fallen = falls(z)
+    if fallen:  # a fall: the rows' gradients vanish along it, its exit time's do not
+        z, record["phase_zero"] = _phase_zero(problem, z, bounds, shooting)
+        fallen = falls(z)
+    if fallen:  # the rows cannot tell a late fall from an early one: phase one would be blind here
+        record["phase_one"] = {"status": "skipped: a case still falls", "iterations": 0,
+                               "min_constraint": float(rows(z)[0].min())}  # fmt: skip
+    else:
+        z, record["phase_one"] = _phase_one(z, rows, bounds, shooting)
+    return z, record
+
+
 def _headroom_step(problem: ShootingProblem, gains: np.ndarray, shooting: ShootingConfig) -> dict[str, Any]:
-    """One intermediate size of a continuation: repair the rows where ``gains`` break one (phase one), then widen
+    """One intermediate size of a continuation: repair the rows where ``gains`` break one (``_repair``), then widen
     the smallest range margin up to ``HEADROOM_RAD`` with every other row kept (not the cost: only the full size's
     cost matters, and a cost optimum sits on its constraints, where the next size breaks them)."""
     t0 = time.process_time()
@@ -358,8 +364,8 @@ def _headroom_step(problem: ShootingProblem, gains: np.ndarray, shooting: Shooti
     z = problem.z_of(gains)
     its = 0
     if problem.rows(z).min() < 0:
-        z, rec = _phase_one(z, problem.constraints, bounds, shooting)
-        its += rec["iterations"]
+        z, rec = _repair(problem, z, problem.constraints, bounds, shooting)
+        its += rec["phase_one"]["iterations"] + rec.get("phase_zero", {}).get("iterations", 0)
     feasible = problem.rows(z).min() >= -FEASIBLE_TOL
     if feasible:
         n_cases = len(problem.cases.pushes)
