@@ -13,6 +13,24 @@ STARTS: tuple[str, ...] = ("lqr", "previous", "bound_fit")
 """The gain sets the exact optimizer starts from: the paper's LQR, the previous entry, the fit to the bound."""
 
 
+def _check(cfg: Any, label: str, positive: tuple[str, ...]) -> None:
+    """The settings both optimizers share: an even sharpness >= 2, the ``positive`` fields finite and > 0 (a margin
+    may be 0), the radius in (0, 1), known starts, at least one iteration."""
+    if not (isinstance(cfg.sharpness, int) and cfg.sharpness >= 2 and cfg.sharpness % 2 == 0):
+        raise MjBalanceError(f"{label} sharpness must be an even integer >= 2, got {cfg.sharpness!r}")
+    for name in positive:
+        v = getattr(cfg, name)
+        if not (math.isfinite(v) and v >= 0) or (name != "range_margin_rad" and v == 0):
+            raise MjBalanceError(f"{label} {name} must be a finite number > 0 (margin >= 0), got {v!r}")
+    if not 0 < cfg.nlp_radius < 1:
+        raise MjBalanceError(f"{label} nlp_radius must be in (0, 1), got {cfg.nlp_radius!r}")
+    bad = [s for s in cfg.starts if s not in STARTS]
+    if bad or not cfg.starts or isinstance(cfg.starts, str):
+        raise MjBalanceError(f"unknown {label} start(s) {bad or cfg.starts!r}; valid: {', '.join(STARTS)}")
+    if cfg.max_iter < 1:
+        raise MjBalanceError(f"{label} max_iter must be >= 1, got {cfg.max_iter}")
+
+
 @dataclass(frozen=True)
 class ExactConfig:
     """The NLP's settings (the cost, cases, horizon and verification are ``OptimizeConfig``'s).
@@ -46,26 +64,8 @@ class ExactConfig:
     ipopt_options: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.sharpness, int) and self.sharpness >= 2 and self.sharpness % 2 == 0):
-            raise MjBalanceError(f"exact sharpness must be an even integer >= 2, got {self.sharpness!r}")
-        for name in (
-            "range_margin_rad",
-            "rest_speed_rad_s",
-            "rest_angle_rad",
-            "gain_bound",
-            "tol",
-            "lyapunov_trace_max",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0) or (name != "range_margin_rad" and v == 0):
-                raise MjBalanceError(f"exact {name} must be a finite number > 0 (margin >= 0), got {v!r}")
-        if not 0 < self.nlp_radius < 1:
-            raise MjBalanceError(f"exact nlp_radius must be in (0, 1), got {self.nlp_radius!r}")
-        bad = [s for s in self.starts if s not in STARTS]
-        if bad or not self.starts or isinstance(self.starts, str):
-            raise MjBalanceError(f"unknown exact start(s) {bad or self.starts!r}; valid: {', '.join(STARTS)}")
-        if self.max_iter < 1:
-            raise MjBalanceError(f"exact max_iter must be >= 1, got {self.max_iter}")
+        _check(self, "exact", ("range_margin_rad", "rest_speed_rad_s", "rest_angle_rad", "gain_bound", "tol",
+                               "lyapunov_trace_max"))  # fmt: skip
 
     def describe(self) -> dict:
         """JSON-ready settings."""
@@ -100,19 +100,7 @@ class ShootingConfig:
     ftol: float = 1e-7
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.sharpness, int) and self.sharpness >= 2 and self.sharpness % 2 == 0):
-            raise MjBalanceError(f"shooting sharpness must be an even integer >= 2, got {self.sharpness!r}")
-        for name in ("range_margin_rad", "rest_speed_rad_s", "gain_bound", "ftol"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0) or (name != "range_margin_rad" and v == 0):
-                raise MjBalanceError(f"shooting {name} must be a finite number > 0 (margin >= 0), got {v!r}")
-        if not 0 < self.nlp_radius < 1:
-            raise MjBalanceError(f"shooting nlp_radius must be in (0, 1), got {self.nlp_radius!r}")
-        bad = [s for s in self.starts if s not in STARTS]
-        if bad or not self.starts or isinstance(self.starts, str):
-            raise MjBalanceError(f"unknown shooting start(s) {bad or self.starts!r}; valid: {', '.join(STARTS)}")
-        if self.max_iter < 1:
-            raise MjBalanceError(f"shooting max_iter must be >= 1, got {self.max_iter}")
+        _check(self, "shooting", ("range_margin_rad", "rest_speed_rad_s", "gain_bound", "ftol"))
 
     def describe(self) -> dict:
         """JSON-ready settings."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -395,6 +396,16 @@ class ExactNlp:
         return float(max(0.0, *worst)) if np.all(np.isfinite(xs)) else math.inf
 
 
+def largest_feasible_fraction(feasible: Callable[[float], bool], bisections: int = 7) -> float:
+    """The largest fraction of a push's size in (0, 1) where ``feasible`` holds, by bisection to 2^-bisections
+    (0: none found); a continuation in size starts there."""
+    lo, hi = 0.0, 1.0
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if feasible(mid) else (lo, mid)
+    return lo
+
+
 def solve_continued(bm: BalanceModel, push: Push, gains: np.ndarray, config: OptimizeConfig,
                     exact: ExactConfig = ExactConfig(), max_solves: int = 6) -> dict[str, Any]:  # fmt: skip
     """``ExactNlp.solve`` for ``push`` from ``gains``; when their closed loop breaks a constraint at this size (a
@@ -410,14 +421,13 @@ def solve_continued(bm: BalanceModel, push: Push, gains: np.ndarray, config: Opt
     def at(fraction: float) -> ExactNlp:
         return ExactNlp(bm, push.scaled(push.size * fraction), config, exact)
 
-    lo, hi = 0.0, 1.0
-    for _ in range(7):
-        mid = 0.5 * (lo + hi)
+    def feasible(fraction: float) -> bool:
         try:
-            feasible = at(mid).start_violation(gains) == 0
+            return at(fraction).start_violation(gains) == 0
         except MjBalanceError:  # no equilibrium at that size
-            feasible = False
-        lo, hi = (mid, hi) if feasible else (lo, mid)
+            return False
+
+    lo = largest_feasible_fraction(feasible)
     if lo == 0.0:
         run = nlp.solve(gains)
         return {**run, "continuation": [1.0], "reached": 1.0 if run["converged"] else 0.0}

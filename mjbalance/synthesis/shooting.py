@@ -46,7 +46,7 @@ from mjbalance.core.pushes import Push
 from mjbalance.core.sim import push_schedule
 from mjbalance.errors import MjBalanceError
 from mjbalance.synthesis.exact_config import ShootingConfig
-from mjbalance.synthesis.exact_nlp import _chain
+from mjbalance.synthesis.exact_nlp import _chain, largest_feasible_fraction
 from mjbalance.synthesis.fit import smooth_clip
 from mjbalance.synthesis.optimize import OptimizeConfig, PushCases, gain_scale, push_cases
 
@@ -393,11 +393,11 @@ def solve_continued_shooting(bm: BalanceModel, push: Push, gains: np.ndarray, co
     def at(fraction: float) -> ShootingProblem:
         return build_problem(bm, push.scaled(push.size * fraction), config, shooting)
 
-    lo, hi = 0.0, 1.0
-    for _ in range(7):
-        mid = 0.5 * (lo + hi)
-        p_mid = at(mid)
-        lo, hi = (mid, hi) if p_mid.rows(p_mid.z_of(gains)).min() >= 0 else (lo, mid)
+    def feasible(fraction: float) -> bool:
+        p = at(fraction)
+        return bool(p.rows(p.z_of(gains)).min() >= 0)
+
+    lo = largest_feasible_fraction(feasible)
     cpu, its, path = run["cpu_s"], run["iterations"], [1.0]
     if lo == 0.0:
         return {**run, "continuation": path, "reached": 0.0}
