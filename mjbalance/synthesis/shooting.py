@@ -233,8 +233,8 @@ def build_problem(bm: BalanceModel, push: Push, config: OptimizeConfig, shooting
 
 
 def solve_shooting(problem: ShootingProblem, gains: np.ndarray, shooting: ShootingConfig) -> dict[str, Any]:
-    """Phase one where ``gains`` violate a row, then SLSQP on the cost: the run's record with its ``gains`` (the last
-    iterate; verified by the caller)."""
+    """Where ``gains`` break a row, ``_repair`` (phase zero, phase one); then SLSQP on the cost: the run's record
+    with its ``gains`` (the last iterate; verified by the caller)."""
     t0 = time.process_time()
     z = problem.z_of(gains)
     cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
