@@ -92,6 +92,7 @@ class ShootingProblem:
     functions: _Functions
     params: tuple[ca.DM, ca.DM, ca.DM]
     nlp_radius: float
+    _last: tuple[bytes, tuple[np.ndarray, np.ndarray]] | None = None
 
     def gains_of(self, z: np.ndarray) -> np.ndarray:
         n = self.bm.n_joints
@@ -106,10 +107,14 @@ class ShootingProblem:
         return float(v), np.asarray(g, float).ravel()
 
     def constraints(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every row (range and rest per case, then the radius row) and their Jacobian; >= 0 where satisfied."""
-        g, jac = self.functions.constraints(z, *self.params)
-        r, dr = self.radius_row(z)
-        return np.append(np.asarray(g, float).ravel(), r), np.vstack([np.asarray(jac, float), dr])
+        """Every row (range and rest per case, then the radius row) and their Jacobian; >= 0 where satisfied. The
+        last point's answer is kept: SLSQP asks for the rows and the Jacobian at each iterate separately."""
+        key = np.asarray(z, float).tobytes()
+        if self._last is None or self._last[0] != key:
+            g, jac = self.functions.constraints(z, *self.params)
+            r, dr = self.radius_row(z)
+            self._last = (key, (np.append(np.asarray(g, float).ravel(), r), np.vstack([np.asarray(jac, float), dr])))
+        return self._last[1]
 
     def inside(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """The cases' smooth time inside their ranges summed (s), its gradient, and per case."""
@@ -136,7 +141,7 @@ class ShootingProblem:
             a, b = self.linearization(k)
         except MjBalanceError:
             return -1.0, np.zeros_like(z)
-        lam, vl, vr = _eig(a - b @ k)
+        lam, vl, vr = scipy.linalg.eig(a - b @ k, left=True, right=True)
         i = int(np.argmax(np.abs(lam)))
         rho = float(abs(lam[i]))
         w, v = vl[:, i], vr[:, i]
@@ -154,11 +159,6 @@ def _upright_linearization(bm: BalanceModel) -> tuple[np.ndarray, np.ndarray]:
     if key not in _UPRIGHT:
         _UPRIGHT[key] = linearize(bm)
     return _UPRIGHT[key]
-
-
-def _eig(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    lam, vl, vr = scipy.linalg.eig(m, left=True, right=True)
-    return lam, vl, vr
 
 
 def _case_function(chain: Any, site: str, n_periods: int, scale: np.ndarray, sharpness: int,
@@ -237,19 +237,11 @@ def solve_shooting(problem: ShootingProblem, gains: np.ndarray, shooting: Shooti
     with its ``gains`` (the last iterate; verified by the caller)."""
     t0 = time.process_time()
     z = problem.z_of(gains)
-    cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-
-    def rows(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        key = z.tobytes()
-        if key not in cache:
-            cache.clear()
-            cache[key] = problem.constraints(z)
-        return cache[key]
-
+    rows = problem.constraints
     bounds = [(-shooting.gain_bound, shooting.gain_bound)] * len(z)
     record: dict[str, Any] = {"start_min_constraint": float(rows(z)[0].min())}
     if record["start_min_constraint"] < 0:
-        z, phases = _repair(problem, z, rows, bounds, shooting)
+        z, phases = _repair(problem, z, bounds, shooting)
         record.update(phases)
         if record["phase_one"]["min_constraint"] < 0:  # no feasible point found: not worth a cost minimization
             return {**record, "gains": problem.gains_of(z), "status": "phase one found no feasible gains",
@@ -334,10 +326,11 @@ def _phase_zero(problem: ShootingProblem, z0: np.ndarray, bounds: list[tuple[flo
                    "horizon_s": horizon_s}  # fmt: skip
 
 
-def _repair(problem: ShootingProblem, z: np.ndarray, rows: Any, bounds: list[tuple[float, float]],
+def _repair(problem: ShootingProblem, z: np.ndarray, bounds: list[tuple[float, float]],
             shooting: ShootingConfig) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
     """Phase zero where a case falls, then phase one once none does: the repaired point and both phases' records."""
     n_cases = len(problem.cases.pushes)
+    rows = problem.constraints
     record: dict[str, Any] = {}
 
     def falls(z: np.ndarray) -> bool:  # a range row near the stop: a case left its range by far
@@ -364,7 +357,7 @@ def _headroom_step(problem: ShootingProblem, gains: np.ndarray, shooting: Shooti
     z = problem.z_of(gains)
     its = 0
     if problem.rows(z).min() < 0:
-        z, rec = _repair(problem, z, problem.constraints, bounds, shooting)
+        z, rec = _repair(problem, z, bounds, shooting)
         its += rec["phase_one"]["iterations"] + rec.get("phase_zero", {}).get("iterations", 0)
     feasible = problem.rows(z).min() >= -FEASIBLE_TOL
     if feasible:
